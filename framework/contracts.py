@@ -1,0 +1,141 @@
+"""The small contracts every registered component of a kind fulfils.
+
+Shapes: ``N`` points, ``R`` rays, ``M`` packed samples (no padding to a fixed count per ray),
+``C`` expression-code channels. Device and dtype always follow the inputs, so every component
+runs unchanged on CPU and CUDA.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Callable, Dict, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+
+class Encoder(nn.Module, ABC):
+    """``forward(x [N, in_dim]) -> [N, out_dim]``; any N >= 0 (N = 0 gives ``[0, out_dim]``).
+
+    ``domain`` states the input range the encoding is defined on, e.g. ``(0, 1)`` for the hash
+    grid (the unit cube) or ``(-1, 1)`` for Fourier features; callers normalise into it.
+    """
+
+    in_dim: int
+    out_dim: int
+    domain: tuple = (-1.0, 1.0)
+
+    def set_step(self, step: int) -> None:
+        """Training step, for encoders with a schedule (coarse-to-fine windows). Default: none."""
+
+
+#: A regulariser term a deformer returns: already weighted, summed into the loss by the trainer.
+AuxLosses = Dict[str, torch.Tensor]
+
+
+class Deformer(nn.Module, ABC):
+    """``forward(x [N,3], code [N,C]) -> (x_canonical [N,3], aux)`` maps observed to canonical.
+
+    ``rigid`` is True for the identity (``none``) deformer, so the graph can skip it entirely.
+    ``prepare(code [C])`` lets a deformer do per-frame work once (e.g. evaluate its node network)
+    before many per-sample calls with the same code; the default does nothing.
+    """
+
+    rigid: bool = False
+
+    def prepare(self, code: torch.Tensor) -> None:
+        """Cache per-frame work for one expression code; default: nothing to cache."""
+
+
+@dataclass
+class Rays:
+    """A batch of rays in the head frame: ``origins, directions [R,3]`` (unit), ``near, far [R]``."""
+
+    origins: torch.Tensor
+    directions: torch.Tensor
+    near: torch.Tensor
+    far: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.origins.shape[0]
+
+
+@dataclass
+class Samples:
+    """Packed samples: sample ``i`` lies on ray ``ray_indices[i]`` over ``[t_starts, t_ends]``.
+
+    Samples of one ray are contiguous and ordered by ``t``; ``n_rays`` counts rays, including
+    rays with no samples (they composite to the background).
+    """
+
+    positions: torch.Tensor  # [M, 3]
+    t_starts: torch.Tensor  # [M]
+    t_ends: torch.Tensor  # [M]
+    ray_indices: torch.Tensor  # [M] int64
+    n_rays: int
+
+    def __len__(self) -> int:
+        return self.positions.shape[0]
+
+
+#: ``density_fn(x [N,3]) -> sigma [N]`` (max over training expressions for non-rigid scenes).
+DensityFn = Callable[[torch.Tensor], torch.Tensor]
+
+
+class Sampler(nn.Module, ABC):
+    """Places samples along rays. Stateful samplers (occupancy) keep their state as buffers."""
+
+    @abstractmethod
+    def sample(self, rays: Rays, training: bool) -> Samples:
+        ...
+
+    def update(self, step: int, density_fn: DensityFn) -> None:
+        """Refresh internal state from the field's density; stateless samplers ignore it."""
+
+
+class Field(nn.Module, ABC):
+    """Canonical radiance field: ``forward(x [M,3], dirs [M,3], code [M,C] | None)``
+    ``-> (sigma [M], rgb [M,3])``; ``density(x, code)`` returns sigma alone (for occupancy)."""
+
+    @abstractmethod
+    def density(self, x: torch.Tensor, code: Optional[torch.Tensor] = None) -> torch.Tensor:
+        ...
+
+
+@dataclass
+class FaceObservation:
+    """What a pose estimator reports for one frame with a face.
+
+    ``head_to_camera`` is the OpenCV-convention 4x4 (x right, y down, z forward) taking head-frame
+    points into the camera frame; ``expression`` lives in the shared expression space of the face
+    model, so a live code means what the training code meant.
+    """
+
+    head_to_camera: np.ndarray  # [4, 4]
+    expression: np.ndarray  # [C]
+    landmarks_2d: np.ndarray  # [L, 2] pixels
+    intrinsics: np.ndarray  # [3, 3]
+    confidence: float
+    extras: Dict[str, np.ndarray] = field(default_factory=dict)
+
+
+class PoseEstimator(ABC):
+    """``estimate(frame) -> FaceObservation | None`` (None when no face is found)."""
+
+    @abstractmethod
+    def estimate(self, landmarks: "Sequence | np.ndarray", image_size: tuple) -> Optional[FaceObservation]:
+        ...
+
+
+class Task(ABC):
+    """A job of ``python -m framework.run task=<name>``: ``run(cfg, output_dir) -> metrics``.
+
+    The returned metrics are written to ``<output_dir>/metrics.json``; ``cfg.objectives`` picks
+    the values a sweeper optimises.
+    """
+
+    @abstractmethod
+    def run(self, cfg, output_dir) -> Dict[str, float]:
+        ...

@@ -1,0 +1,36 @@
+"""``task=inspect``: validate the configured components and report what is registered.
+
+A cheap job (no training) that a sweep can run to check that every combination composes and
+builds: it resolves every configured component slot against its schema and writes the choices.
+"""
+
+from dataclasses import dataclass
+
+from framework import registry
+from framework.contracts import Task
+from framework.registry import ComponentConfig, register
+
+_SLOTS = ("encoder", "deformer", "sampler", "field", "pose")
+
+
+@register("task", "inspect")
+class InspectTask(Task):
+    """Resolve each configured component against its schema; list every registered option."""
+
+    @dataclass
+    class Config(ComponentConfig):
+        pass
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+
+    def run(self, cfg, output_dir):
+        metrics = {}
+        for kind in registry.KINDS:
+            print(f"{kind:9s} {', '.join(registry.names(kind))}")
+        for slot in _SLOTS:
+            if cfg.get(slot) is not None:
+                resolved = registry.resolve_config(slot, cfg[slot], where=slot)
+                print(f"configured {slot}: {resolved.name}")
+                metrics[f"registered_{slot}s"] = len(registry.names(slot))
+        return metrics

@@ -1,0 +1,25 @@
+"""Identity encoder: passes values through (optionally scaled), e.g. for expression codes."""
+
+from dataclasses import dataclass
+
+import torch
+
+from framework.contracts import Encoder
+from framework.registry import ComponentConfig, register
+
+
+@register("encoder", "identity")
+class IdentityEncoder(Encoder):
+    """x -> scale * x: no parameters, no cost; the baseline every encoder is measured against."""
+
+    @dataclass
+    class Config(ComponentConfig):
+        scale: float = 1.0
+
+    def __init__(self, cfg: Config, in_dim: int):
+        super().__init__()
+        self.in_dim = self.out_dim = in_dim
+        self.scale = cfg.scale
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.scale
