@@ -7,6 +7,28 @@ defaults:
   - _self_
 
 hydra:
+  help:
+    app_name: roundtable
+    header: |
+      Roundtable: expression-driven NeRF head avatars for VR video conferencing.
+
+      Usage: python -m framework.run [task=<task>] [group=option ...] [key=value ...]
+             python -m framework.run -m encoder=fourier,hash task=<task>     (a sweep)
+    footer: |
+      Groups named after a registry kind (encoder, deformer, sampler, field, pose, task) choose
+      a registered component; schema/<kind> lists every registered schema of that kind (the
+      typed configs the options build on). Slots take a kind twice, e.g.
+      encoder@field.dir_encoder=fourier. Third-party plugins add options here once installed.
+      --cfg job prints the composed config; --hydra-help shows Hydra's own flags.
+    template: |
+      ${hydra.help.header}
+      == Configuration groups ==
+      $APP_CONFIG_GROUPS
+
+      == Config (defaults) ==
+      $CONFIG
+
+      ${hydra.help.footer}
   run:
     # sub-second time: two runs started in the same second must not share a directory
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S.%f}_${hydra.job.override_dirname}

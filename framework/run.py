@@ -15,27 +15,31 @@ from omegaconf import DictConfig, OmegaConf
 
 from framework import registry
 from framework.discovery import load_plugins
-from framework.errors import RoundtableError
+from framework.errors import ConfigError, RoundtableError
 from framework.io import write_json, write_text
 
 #: Installed (and checked-out) configs; ``conf`` is shipped as a package for non-editable installs.
 CONFIG_PATH = "pkg://conf"
 
 
-def _unknown_component_message(argv: List[str]) -> str | None:
-    """Check ``kind=name`` overrides against the registry, for a message naming the choices.
-
-    Hydra would also fail on ``encoder=hsh``, but with a message about config files; this names
-    the registry and the valid choices. Anything we cannot parse is left for Hydra to judge.
-    """
+def _parse_cli(argv: List[str]) -> Any:
+    """Hydra's own parse of the command line (flags and overrides), or None if it fails."""
     try:
         from hydra._internal.utils import get_args_parser
         from hydra.core.override_parser.overrides_parser import OverridesParser
 
         args, _ = get_args_parser().parse_known_args(argv)
-        overrides = OverridesParser.create().parse_overrides(args.overrides)
+        return args, OverridesParser.create().parse_overrides(args.overrides)
     except Exception:
         return None
+
+
+def _unknown_component_message(overrides: List[Any]) -> str | None:
+    """Check ``kind=name`` overrides (sweeps included) against the registry.
+
+    Hydra would also fail on ``encoder=hsh``, but with a message about config files; this names
+    the registry and the valid choices.
+    """
     for override in overrides:
         group = override.key_or_group.split("/")[-1]
         if group not in registry.KINDS or override.is_delete():
@@ -49,11 +53,38 @@ def _unknown_component_message(argv: List[str]) -> str | None:
     return None
 
 
+def _composition_message(overrides: List[str]) -> str | None:
+    """Compose once up front so a misspelt key or a wrong type is reported as one line that
+    names the key and, for unknown keys, the valid ones (Hydra's message names neither list)."""
+    from hydra import compose, initialize_config_module
+    from hydra.errors import HydraException
+    from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
+
+    try:
+        with initialize_config_module("conf", version_base="1.3"):
+            compose("config", overrides=overrides)
+    except (HydraException, OmegaConfBaseException) as err:
+        cause = err.__cause__
+        if isinstance(cause, (ConfigKeyError, ConfigAttributeError)) and \
+                cause.parent_node is not None:
+            schema = getattr(cause.object_type, "__qualname__", "config")
+            return (f"unknown key '{cause.full_key}' in {schema}; valid keys: "
+                    f"{', '.join(str(k) for k in cause.parent_node.keys() if k != 'hydra')}")
+        if isinstance(cause, OmegaConfBaseException) and cause.full_key:
+            return f"{cause.full_key}: {str(cause.msg).splitlines()[0]}"
+        return str(err).split("\nConfig search path")[0].strip()
+    return None
+
+
 def run_task(cfg: DictConfig) -> Any:
     """Run the configured task in Hydra's output dir; returns the sweeper's objectives, if any."""
     from hydra.core.hydra_config import HydraConfig
 
     report = load_plugins()  # again: joblib workers are fresh processes
+    missing = sorted(OmegaConf.missing_keys(cfg))
+    if missing:
+        raise ConfigError(f"missing required value(s): {', '.join(missing)}; set them on the "
+                          f"command line, e.g. {missing[0]}=...")
     registry.check_finite(cfg)
     output_dir = Path(HydraConfig.get().runtime.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
@@ -83,7 +114,16 @@ def _hydra_entry(cfg: DictConfig) -> Any:
 
 def main() -> None:
     load_plugins()
-    message = _unknown_component_message(sys.argv[1:])
+    parsed = _parse_cli(sys.argv[1:])
+    message = None
+    if parsed is not None:
+        args, overrides = parsed
+        message = _unknown_component_message(overrides)
+        plain_run = not (args.multirun or args.help or args.hydra_help or args.info
+                         or args.shell_completion or args.cfg or args.config_path
+                         or args.config_name or args.config_dir or args.experimental_rerun)
+        if message is None and plain_run:
+            message = _composition_message(args.overrides)
     if message:
         print(f"roundtable: error: {message}", file=sys.stderr)
         sys.exit(2)
