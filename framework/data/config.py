@@ -1,0 +1,84 @@
+"""The shared schema of every ``data=`` option, and how options register theirs.
+
+``data`` is not a registry kind (a data source is not a component the graph builds), but its
+options still get typed schemas in Hydra's ConfigStore (``schema/data/<name>``), so
+``data.image_size=abc`` or a misspelt key fails at composition, naming the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Callable, Dict, Mapping, Optional, Type, TypeVar
+
+from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from framework.errors import ConfigError
+
+T = TypeVar("T", bound="DataConfig")
+
+
+@dataclass
+class DataConfig:
+    """Fields every data source shares: what the written dataset looks like and where it goes."""
+
+    #: the option's name (``synthetic``, ``video``): picks the schema when resolving.
+    name: str = MISSING
+    #: side of the square crop written to the dataset, in pixels.
+    image_size: int = 224
+    #: share of the frames (the last ones, by order) held out as ``val``.
+    val_fraction: float = 0.15
+    #: where the dataset is written; null: ``<run output dir>/dataset``.
+    dataset_dir: Optional[str] = None
+
+    def __post_init__(self) -> None:
+        if not 16 <= self.image_size <= 4096:
+            raise ConfigError(f"data.image_size={self.image_size}: must be in [16, 4096] pixels")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ConfigError(f"data.val_fraction={self.val_fraction}: must be in [0, 1)")
+
+
+_SCHEMAS: Dict[str, Type[DataConfig]] = {}
+
+
+def data_schema(name: str) -> Callable[[Type[T]], Type[T]]:
+    """Class decorator: store a ``DataConfig`` subclass as ``schema/data/<name>``."""
+
+    def decorate(cls: Type[T]) -> Type[T]:
+        from hydra.core.config_store import ConfigStore
+
+        if not (dataclasses.is_dataclass(cls) and issubclass(cls, DataConfig)):
+            raise TypeError(f"{cls.__qualname__}: a data schema is a dataclass subclassing "
+                            "framework.data.config.DataConfig")
+        old = _SCHEMAS.get(name)
+        if old is not None and old is not cls:
+            raise ConfigError(f"data schema '{name}' is defined twice: by "
+                              f"{old.__module__}.{old.__qualname__} and by "
+                              f"{cls.__module__}.{cls.__qualname__}")
+        _SCHEMAS[name] = cls
+        node = OmegaConf.structured(cls)
+        node.name = name
+        ConfigStore.instance().store(group="schema/data", name=name, node=node,
+                                     provider=cls.__module__)
+        return cls
+
+    return decorate
+
+
+def resolve_data_config(cfg: Any) -> DataConfig:
+    """Merge a ``data`` node (DictConfig, mapping or dataclass) onto its schema; validate it."""
+    if dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):
+        cfg = OmegaConf.structured(cfg)
+    if not isinstance(cfg, (Mapping, DictConfig)):
+        raise ConfigError(f"data: expected a data config with a 'name', got {cfg!r}")
+    name = cfg.get("name")
+    if name is None or name == MISSING or str(name) not in _SCHEMAS:
+        raise ConfigError(f"data: unknown data source {name!r}; choices: "
+                          f"{', '.join(sorted(_SCHEMAS)) or '(none registered)'}")
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(_SCHEMAS[str(name)]), cfg)
+        return OmegaConf.to_object(merged)
+    except OmegaConfBaseException as err:
+        key = getattr(err, "full_key", None) or ""
+        raise ConfigError(f"data.{key}: {getattr(err, 'msg', err)}") from None
