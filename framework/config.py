@@ -10,9 +10,93 @@ slot switches between options. Sections that belong to a stage of the pipeline a
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, List
+from typing import Any, List, Optional
 
 from omegaconf import DictConfig
+
+
+@dataclass
+class TrainConfig:
+    """The train task's options (``train.*``)."""
+
+    #: dataset directory written by ``task=preprocess``; the main job fills it in.
+    dataset: Optional[str] = None
+    #: where checkpoints are written (and read with ``resume``); null: ``<run dir>/checkpoint.pt``.
+    checkpoint: Optional[str] = None
+    resume: bool = False
+    steps: int = 2000
+    #: wall-clock budget in seconds (0: none); training stops at whichever budget ends first.
+    max_seconds: float = 0.0
+    batch_rays: int = 2048
+    #: share of each batch drawn from (dilated) foreground pixels; the rest uniformly.
+    foreground_fraction: float = 0.75
+    lr: float = 1e-2
+    #: learning rate at the last step relative to ``lr`` (exponential decay).
+    lr_final_ratio: float = 0.1
+    #: weight of the opacity-vs-mask loss (background rays learn to be empty).
+    mask_weight: float = 0.1
+    #: composite colour behind the avatar (targets are composited onto it through the mask).
+    background: List[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    #: expression codes whose maximum density the occupancy grid keeps.
+    occupancy_codes: int = 8
+    val_every: int = 250
+    checkpoint_every: int = 250
+    log_every: int = 10
+    #: rays per chunk when rendering whole images (memory bound).
+    chunk: int = 16384
+
+    def __post_init__(self) -> None:
+        from framework.errors import ConfigError
+
+        checks = {"steps": self.steps >= 1, "batch_rays": self.batch_rays >= 1,
+                  "lr": self.lr > 0, "max_seconds": self.max_seconds >= 0,
+                  "foreground_fraction": 0 <= self.foreground_fraction <= 1,
+                  "lr_final_ratio": 0 < self.lr_final_ratio <= 1,
+                  "mask_weight": self.mask_weight >= 0, "occupancy_codes": self.occupancy_codes >= 1,
+                  "val_every": self.val_every >= 1, "checkpoint_every": self.checkpoint_every >= 1,
+                  "log_every": self.log_every >= 1, "chunk": self.chunk >= 1,
+                  "background": len(self.background) == 3}
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise ConfigError(f"train.{bad[0]}={getattr(self, bad[0])} is out of range")
+
+
+@dataclass
+class EvaluateConfig:
+    """The evaluate task's options (``evaluate.*``)."""
+
+    checkpoint: Optional[str] = None
+    #: dataset to evaluate on; null: the one the checkpoint was trained on.
+    dataset: Optional[str] = None
+    #: held-out frames / novel views to evaluate (0: all).
+    max_frames: int = 0
+    max_novel_views: int = 0
+    chunk: int = 16384
+
+
+@dataclass
+class RenderConfig:
+    """The render task's options (``render.*``): round-table seats, turntable, camera paths."""
+
+    checkpoint: Optional[str] = None
+    #: seats around the table, the subject's own included (views are rendered for the others).
+    seats: int = 6
+    table_radius: float = 0.6
+    #: viewers' eye height above the subject's head centre, metres.
+    seat_height: float = 0.0
+    fov: float = 30.0
+    #: side of the rendered square views, pixels.
+    size: int = 224
+    turntable_frames: int = 36
+    turntable_degrees: float = 60.0
+    fps: float = 12.0
+    #: optional camera path: a .json list of {"camera_to_head": 4x4, "intrinsics": 3x3}.
+    camera_path: Optional[str] = None
+    #: expression: a dataset frame id, a .npy/.json code file, or frames to interpolate between.
+    expression_frame: int = 0
+    expression_file: Optional[str] = None
+    interpolate_frames: List[int] = field(default_factory=list)
+    chunk: int = 16384
 
 
 @dataclass
@@ -29,6 +113,9 @@ class RoundtableConfig:
     sampler: Any = None
     field: Any = None
     pose: Any = None
+    train: TrainConfig = field(default_factory=TrainConfig)
+    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
 
 
 def register_schema() -> None:

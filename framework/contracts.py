@@ -9,11 +9,28 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Callable, Dict, Optional, Sequence
+from typing import Callable, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 from torch import nn
+
+from framework.errors import InputError
+from framework.registry import ComponentConfig
+
+
+def check_tensor(name: str, x: torch.Tensor, shape: Tuple[Optional[int], ...],
+                 finite: bool = True) -> None:
+    """Raise :class:`InputError` unless ``x`` has exactly ``shape`` (None: any size) and, for
+    floats, only finite values: a wrong shape or a NaN must fail here, naming the input, not as
+    a broadcasting surprise or an out-of-range index deep inside a kernel."""
+    if not isinstance(x, torch.Tensor):
+        raise InputError(f"{name}: expected a tensor, got {type(x).__name__}")
+    if x.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, x.shape)):
+        want = ", ".join("*" if s is None else str(s) for s in shape)
+        raise InputError(f"{name}: expected shape [{want}], got {list(x.shape)}")
+    if finite and x.is_floating_point() and x.numel() and not torch.isfinite(x).all():
+        raise InputError(f"{name} contains NaN or inf")
 
 
 class Encoder(nn.Module, ABC):
@@ -29,6 +46,10 @@ class Encoder(nn.Module, ABC):
 
     def set_step(self, step: int) -> None:
         """Training step, for encoders with a schedule (coarse-to-fine windows). Default: none."""
+
+    def check_input(self, x: torch.Tensor) -> None:
+        """``x`` must be ``[N, in_dim]`` and finite (raises :class:`InputError` otherwise)."""
+        check_tensor(f"{type(self).__name__} input", x, (None, self.in_dim))
 
 
 #: A regulariser term a deformer returns: already weighted, summed into the loss by the trainer.
@@ -61,6 +82,16 @@ class Rays:
     def __len__(self) -> int:
         return self.origins.shape[0]
 
+    def check(self) -> None:
+        """Shapes ``[R,3], [R,3], [R], [R]``, finite values (``far`` may be inf), else InputError."""
+        check_tensor("rays.origins", self.origins, (None, 3))
+        r = self.origins.shape[0]
+        check_tensor("rays.directions", self.directions, (r, 3))
+        check_tensor("rays.near", self.near, (r,))
+        check_tensor("rays.far", self.far, (r,), finite=False)
+        if r and torch.isnan(self.far).any():
+            raise InputError("rays.far contains NaN")
+
 
 @dataclass
 class Samples:
@@ -85,10 +116,15 @@ DensityFn = Callable[[torch.Tensor], torch.Tensor]
 
 
 class Sampler(nn.Module, ABC):
-    """Places samples along rays. Stateful samplers (occupancy) keep their state as buffers."""
+    """Places samples along rays. Stateful samplers (occupancy) keep their state as buffers.
+
+    ``density_fn``, when given at inference, lets a sampler drop samples it can prove invisible
+    (early ray termination); samplers that cannot use it ignore it.
+    """
 
     @abstractmethod
-    def sample(self, rays: Rays, training: bool) -> Samples:
+    def sample(self, rays: Rays, training: bool,
+               density_fn: Optional["DensityFn"] = None) -> Samples:
         ...
 
     def update(self, step: int, density_fn: DensityFn) -> None:
@@ -122,10 +158,14 @@ class FaceObservation:
 
 
 class PoseEstimator(ABC):
-    """``estimate(frame) -> FaceObservation | None`` (None when no face is found)."""
+    """``estimate(landmarks [L, 2] | None, intrinsics [3, 3] | None, image_size (H, W) | None,
+    confidence) -> FaceObservation | None`` (None when there is no face). Without intrinsics the
+    estimator derives them from its configured field of view and ``image_size``."""
 
     @abstractmethod
-    def estimate(self, landmarks: "Sequence | np.ndarray", image_size: tuple) -> Optional[FaceObservation]:
+    def estimate(self, landmarks: "Sequence | np.ndarray | None", intrinsics=None,
+                 image_size: Optional[tuple] = None,
+                 confidence: float = 1.0) -> Optional[FaceObservation]:
         ...
 
 
@@ -133,8 +173,17 @@ class Task(ABC):
     """A job of ``python -m framework.run task=<name>``: ``run(cfg, output_dir) -> metrics``.
 
     The returned metrics are written to ``<output_dir>/metrics.json``; ``cfg.objectives`` picks
-    the values a sweeper optimises.
+    the values a sweeper optimises. Tasks read their options from the top-level sections
+    (``train.*``, ``render.*``, ...) because the main job runs several tasks with one config;
+    a task with options of its own overrides ``Config``.
     """
+
+    @dataclass
+    class Config(ComponentConfig):
+        pass
+
+    def __init__(self, cfg: "Task.Config"):
+        self.task_cfg = cfg
 
     @abstractmethod
     def run(self, cfg, output_dir) -> Dict[str, float]:

@@ -4,11 +4,9 @@ A cheap job (no training) that a sweep can run to check that every combination c
 builds: it resolves every configured component slot against its schema and writes the choices.
 """
 
-from dataclasses import dataclass
-
 from framework import registry
 from framework.contracts import Task
-from framework.registry import ComponentConfig, register
+from framework.registry import register
 
 _SLOTS = ("encoder", "deformer", "sampler", "field", "pose")
 
@@ -16,13 +14,6 @@ _SLOTS = ("encoder", "deformer", "sampler", "field", "pose")
 @register("task", "inspect")
 class InspectTask(Task):
     """Resolve each configured component against its schema; list every registered option."""
-
-    @dataclass
-    class Config(ComponentConfig):
-        pass
-
-    def __init__(self, cfg: Config):
-        self.cfg = cfg
 
     def run(self, cfg, output_dir):
         metrics = {}

@@ -1,0 +1,58 @@
+"""A trained avatar loaded from a checkpoint: the inference graph plus what the live path needs.
+
+The graph is rebuilt from the checkpoint's own model config (registry names and options), so
+evaluate/render/stream need no training config, and a checkpoint keeps working when a class
+moves between modules.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, Optional
+
+import torch
+from omegaconf import OmegaConf
+
+from framework import checkpoint
+from framework.errors import InputError
+from framework.graph import AvatarGraph
+
+
+@dataclass
+class Avatar:
+    graph: AvatarGraph
+    expression_mean: torch.Tensor
+    expression_std: torch.Tensor
+    background: torch.Tensor
+    face_model: Dict[str, torch.Tensor]
+    dataset: Optional[str]
+    step: int
+    path: Path
+
+    def normalise(self, code: torch.Tensor) -> torch.Tensor:
+        """Raw expression code(s) of the face model -> the network's normalised code."""
+        return (code.to(self.expression_mean) - self.expression_mean) / self.expression_std
+
+    @property
+    def device(self) -> torch.device:
+        return self.graph.aabb.device
+
+
+def load_avatar(path: "str | Path", device: str = "cpu") -> Avatar:
+    from framework.discovery import load_plugins
+
+    load_plugins()
+    saved = checkpoint.load(path)
+    cfg = OmegaConf.create(saved["model_config"])
+    graph = AvatarGraph(cfg, saved["aabb"], int(saved["code_dim"]))
+    try:
+        graph.load_state_dict(saved["model"])
+    except RuntimeError as err:
+        raise InputError(f"checkpoint {path} does not fit its own model config: {err}") from None
+    graph.to(device).eval()
+    return Avatar(graph=graph, expression_mean=saved["expression_mean"].to(device),
+                  expression_std=saved["expression_std"].to(device),
+                  background=saved["background"].to(device),
+                  face_model=saved.get("face_model", {}), dataset=saved.get("dataset"),
+                  step=int(saved["step"]), path=Path(path))

@@ -1,0 +1,99 @@
+"""Quality and cost of a trained avatar on held-out frames and ground-truth novel views.
+
+Self-reenactment: a held-out frame is rendered with its own camera and expression code and
+compared with the (masked) photo. On the synthetic data the novel views are ground-truth renders
+of the same frames from other round-table seats. Metric keys are stable (see docs/metrics.md).
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+from pathlib import Path
+from typing import Dict, List
+
+import numpy as np
+import torch
+
+from framework.avatar import Avatar
+from framework.data.dataset import Dataset
+from framework.training import write_png
+
+
+def image_metrics(render: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor
+                  ) -> Dict[str, float]:
+    """PSNR and SSIM (kornia) over the whole image, L1 inside the mask; images ``[H, W, 3]``."""
+    from kornia.metrics import psnr, ssim
+
+    a, b = render.permute(2, 0, 1)[None], truth.permute(2, 0, 1)[None]
+    inside = mask > 0.5
+    l1 = (render - truth).abs().mean(dim=-1)[inside].mean().item() if inside.any() else 0.0
+    return {"psnr": psnr(a, b, 1.0).item(), "ssim": ssim(a, b, 11).mean().item(), "l1": l1}
+
+
+def side_by_side(render: Dict[str, torch.Tensor], truth: torch.Tensor) -> torch.Tensor:
+    """truth | render | error (x4, clipped) | depth (normalised over the head), ``[H, 4W, 3]``."""
+    error = ((render["rgb"] - truth).abs().mean(-1, keepdim=True) * 4).clamp(0, 1).expand(-1, -1, 3)
+    depth = render["depth"]
+    hit = render["opacity"] > 0.5
+    if hit.any():
+        lo, hi = depth[hit].min(), depth[hit].max()
+        depth = torch.where(hit, 1 - (depth - lo) / (hi - lo + 1e-8), torch.zeros_like(depth))
+    return torch.cat([truth, render["rgb"], error, depth[..., None].expand(-1, -1, 3)], dim=1)
+
+
+def peak_memory_mb(device: torch.device) -> float:
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _summarise(prefix: str, rows: List[Dict[str, float]]) -> Dict[str, float]:
+    if not rows:
+        return {}
+    return {f"{k}_{prefix}": float(np.mean([r[k] for r in rows])) for k in rows[0]}
+
+
+def evaluate(avatar: Avatar, dataset: Dataset, output_dir: Path, max_frames: int = 0,
+             max_novel: int = 0, chunk: int = 16384) -> Dict[str, float]:
+    graph, bg, device = avatar.graph, avatar.background, avatar.device
+    val = dataset.tensors("val", device=device)
+    n = len(val["images"]) if not max_frames else min(max_frames, len(val["images"]))
+    height, width = dataset.image_size
+    rows, seconds, spr = [], [], []
+    for i in range(n):
+        code = avatar.normalise(val["expressions"][i])
+        start = time.perf_counter()
+        out = graph.render_view(val["intrinsics"][i], val["cameras"][i], height, width, code, bg,
+                                chunk=chunk)
+        seconds.append(time.perf_counter() - start)
+        spr.append(out["samples_per_ray"].mean().item())
+        mask = val["masks"][i]
+        truth = val["images"][i] * mask[..., None] + bg * (1 - mask[..., None])
+        rows.append(image_metrics(out["rgb"], truth, mask))
+        if i == 0:
+            write_png(output_dir / "eval_val.png", side_by_side(out, truth))
+    metrics = _summarise("val", rows)
+
+    novel = dataset.novel_views()
+    novel = novel if not max_novel else novel[:max_novel]
+    ids = {int(fid): k for k, fid in enumerate(dataset.ids())}
+    all_codes = torch.from_numpy(dataset.expressions()).to(device)
+    novel_rows = []
+    for k, view in enumerate(novel):
+        code = avatar.normalise(all_codes[ids[view.frame]])
+        out = graph.render_view(torch.from_numpy(view.intrinsics).float().to(device),
+                                torch.from_numpy(view.camera_to_head).float().to(device),
+                                height, width, code, bg, chunk=chunk)
+        mask = torch.from_numpy(view.mask).float().to(device) / 255.0
+        image = torch.from_numpy(view.image).float().to(device) / 255.0
+        truth = image * mask[..., None] + bg * (1 - mask[..., None])
+        novel_rows.append(image_metrics(out["rgb"], truth, mask))
+        if k == 0:
+            write_png(output_dir / "eval_novel.png", side_by_side(out, truth))
+    metrics.update(_summarise("novel", novel_rows))
+    metrics.update({"frames_val": n, "views_novel": len(novel_rows),
+                    "ms_per_frame": 1000.0 * float(np.median(seconds)) if seconds else float("nan"),
+                    "samples_per_ray": float(np.mean(spr)) if spr else float("nan"),
+                    "peak_memory_mb": peak_memory_mb(device)})
+    return metrics

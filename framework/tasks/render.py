@@ -1,0 +1,145 @@
+"""``task=render``: novel views of a trained avatar — round-table seats, a turntable, a path.
+
+Outputs (in the run directory): ``seats.png`` (every other seat's view side by side) and one PNG
+per seat, ``turntable.mp4``, ``path.mp4`` for a camera-path file, and ``interpolation.mp4``
+(seat views while the expression moves between frames) when ``render.interpolate_frames`` is set.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import List, Tuple
+
+import numpy as np
+import torch
+
+from framework.config import device_of
+from framework.contracts import Task
+from framework.errors import ConfigError, InputError
+from framework.registry import register
+
+
+def _codes_from_dataset(avatar, frames: List[int]) -> List[torch.Tensor]:
+    from framework.data.dataset import Dataset
+
+    if not avatar.dataset:
+        raise ConfigError("the checkpoint names no dataset; give render.expression_file")
+    dataset = Dataset.load(avatar.dataset)
+    ids = {int(i): k for k, i in enumerate(dataset.ids())}
+    missing = [f for f in frames if f not in ids]
+    if missing:
+        raise ConfigError(f"render: frames {missing} are not in the dataset; it has ids "
+                          f"{min(ids)}..{max(ids)}")
+    codes = dataset.expressions()
+    return [torch.from_numpy(codes[ids[f]]) for f in frames]
+
+
+def _code_from_file(path: str, dim: int) -> torch.Tensor:
+    file = Path(path)
+    if not file.is_file():
+        raise InputError(f"expression file {file} does not exist")
+    try:
+        values = np.load(file, allow_pickle=False) if file.suffix == ".npy" \
+            else np.asarray(json.loads(file.read_text()), dtype=np.float32)
+    except Exception as err:
+        raise InputError(f"expression file {file} cannot be read: {err}") from None
+    values = np.asarray(values, dtype=np.float32).reshape(-1)
+    if values.shape != (dim,) or not np.isfinite(values).all():
+        raise InputError(f"expression file {file}: expected {dim} finite values, got "
+                         f"{values.shape[0]}")
+    return torch.from_numpy(values)
+
+
+def _camera_path(path: str) -> List[Tuple[np.ndarray, np.ndarray]]:
+    file = Path(path)
+    if not file.is_file():
+        raise InputError(f"camera path {file} does not exist")
+    try:
+        entries = json.loads(file.read_text())
+        cams = [(np.asarray(e["intrinsics"], dtype=np.float32).reshape(3, 3),
+                 np.asarray(e["camera_to_head"], dtype=np.float32).reshape(4, 4))
+                for e in entries]
+    except Exception as err:
+        raise InputError(f"camera path {file}: expected a JSON list of {{'intrinsics': 3x3, "
+                         f"'camera_to_head': 4x4}} ({err})") from None
+    return cams
+
+
+def turntable(n: int, degrees: float, distance: float, height: float, fov: float, size: int):
+    """Cameras on an arc of ``degrees`` around the head at ``distance``, looking at its centre."""
+    from framework.geometry.cameras import intrinsics_from_fov, look_at
+
+    K = intrinsics_from_fov(fov, size, size)
+    cams = []
+    for k in range(n):
+        a = math.radians(-degrees / 2 + degrees * k / max(n - 1, 1))
+        eye = np.array([distance * math.sin(a), -height, -distance * math.cos(a)])
+        cams.append((K, look_at(eye, np.zeros(3))))
+    return cams
+
+
+@register("task", "render")
+class RenderTask(Task):
+    """Render the seats of a virtual round table, a turntable and optional paths to PNG/MP4."""
+
+    def run(self, cfg, output_dir):
+        from framework.avatar import load_avatar
+
+        opts = cfg.render
+        if not opts.checkpoint:
+            raise ConfigError("task=render needs render.checkpoint=<checkpoint.pt>")
+        avatar = load_avatar(opts.checkpoint, device_of(cfg))
+        return render_all(avatar, opts, Path(output_dir))
+
+
+def render_all(avatar, opts, output_dir: Path):
+    from framework.data.video_writer import write_mp4
+    from framework.geometry.cameras import round_table_seats
+    from framework.training import write_png
+
+    dim = avatar.graph.code_dim
+    code = (_code_from_file(opts.expression_file, dim) if opts.expression_file
+            else _codes_from_dataset(avatar, [opts.expression_frame])[0])
+    code = avatar.normalise(code)
+    device, size = avatar.device, opts.size
+
+    def view(K, c2h, c=code):
+        out = avatar.graph.render_view(torch.as_tensor(K, dtype=torch.float32, device=device),
+                                       torch.as_tensor(c2h, dtype=torch.float32, device=device),
+                                       size, size, c, avatar.background, chunk=opts.chunk)
+        return out["rgb"]
+
+    def u8(image):
+        return (image.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+
+    seats = round_table_seats(opts.seats, opts.table_radius, opts.seat_height, fov=opts.fov,
+                              image_size=(size, size))
+    start = time.perf_counter()
+    seat_views = [view(K, c2h) for K, c2h in seats]
+    ms_per_view = 1000 * (time.perf_counter() - start) / len(seats)
+    for k, image in enumerate(seat_views, start=1):
+        write_png(output_dir / f"seat_{k}.png", image)
+    write_png(output_dir / "seats.png", torch.cat(seat_views, dim=1))
+
+    frames = [u8(view(K, c2h)) for K, c2h in turntable(
+        opts.turntable_frames, opts.turntable_degrees, opts.table_radius, opts.seat_height,
+        opts.fov, size)]
+    write_mp4(output_dir / "turntable.mp4", frames, opts.fps)
+    outputs = {"seat_views": len(seats), "turntable_frames": len(frames)}
+    if opts.camera_path:
+        outputs["path_frames"] = write_mp4(output_dir / "path.mp4", (
+            u8(view(K, c2h)) for K, c2h in _camera_path(opts.camera_path)), opts.fps)
+    if len(opts.interpolate_frames) >= 2:
+        keys = [avatar.normalise(c) for c in _codes_from_dataset(avatar, list(opts.interpolate_frames))]
+        steps = max(opts.turntable_frames // (len(keys) - 1), 2)
+        K, c2h = seats[len(seats) // 2]
+        codes = [a + (b - a) * t for a, b in zip(keys[:-1], keys[1:])
+                 for t in torch.linspace(0, 1, steps)]
+        outputs["interpolation_frames"] = write_mp4(
+            output_dir / "interpolation.mp4", (u8(view(K, c2h, c)) for c in codes), opts.fps)
+    print(f"round-table views: {output_dir / 'seats.png'}; turntable: "
+          f"{output_dir / 'turntable.mp4'}")
+    return {**outputs, "ms_per_view": ms_per_view}

@@ -1,0 +1,239 @@
+"""The optimisation loop of the train graph: ray batches -> render -> loss -> Adam.
+
+Rays are drawn mostly from (dilated) foreground pixels, because the head is what we model;
+the rest are uniform, so background rays still teach the field to be empty there (mask loss).
+Everything random comes from the global torch RNG and one batch generator, both checkpointed,
+so ``train.resume=true`` continues exactly where the run stopped.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any, Dict, Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from omegaconf import OmegaConf
+
+from framework import checkpoint
+from framework.config import TrainConfig
+from framework.contracts import Encoder
+from framework.data.dataset import Dataset
+from framework.errors import RoundtableError
+from framework.geometry.cameras import pixel_rays
+from framework.graph import AvatarGraph
+from framework.io import atomic_path
+
+
+class TrainingDiverged(RoundtableError):
+    """The loss became NaN/inf: the run stops, the last good checkpoint stays intact."""
+
+
+def psnr(mse: float) -> float:
+    return -10.0 * math.log10(max(mse, 1e-12))
+
+
+def farthest_codes(codes: torch.Tensor, k: int) -> torch.Tensor:
+    """``k`` codes spread over the training codes (farthest-point order, starting nearest the
+    mean), so the occupancy grid's max over them covers the extremes of the expression range."""
+    if len(codes) <= k:
+        return codes
+    chosen = [int((codes - codes.mean(0)).norm(dim=1).argmin())]
+    dist = (codes - codes[chosen[0]]).norm(dim=1)
+    for _ in range(k - 1):
+        chosen.append(int(dist.argmax()))
+        dist = torch.minimum(dist, (codes - codes[chosen[-1]]).norm(dim=1))
+    return codes[chosen]
+
+
+class RayBatcher:
+    """Draws training rays with their targets from the train frames of a dataset."""
+
+    def __init__(self, data: Dict[str, torch.Tensor], codes: torch.Tensor, aabb: torch.Tensor,
+                 background: torch.Tensor, foreground_fraction: float, seed: int):
+        self.images, self.masks = data["images"], data["masks"]
+        self.cameras, self.intrinsics, self.codes = data["cameras"], data["intrinsics"], codes
+        self.aabb, self.background = aabb, background
+        self.n_frames, self.height, self.width = self.masks.shape
+        grown = F.max_pool2d(self.masks[:, None], kernel_size=7, stride=1, padding=3)[:, 0]
+        self.foreground = torch.nonzero(grown.reshape(-1) > 0.5).squeeze(1)
+        self.foreground_fraction = foreground_fraction if len(self.foreground) else 0.0
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def sample(self, n: int):
+        n_fg = int(round(n * self.foreground_fraction))
+        g = self.generator
+        flat = torch.cat([
+            self.foreground[torch.randint(len(self.foreground), (n_fg,), generator=g)]
+            if n_fg else torch.zeros(0, dtype=torch.long),
+            torch.randint(self.n_frames * self.height * self.width, (n - n_fg,), generator=g)])
+        frame = flat // (self.height * self.width)
+        pixel = flat % (self.height * self.width)
+        row, col = pixel // self.width, pixel % self.width
+        rays = pixel_rays(self.intrinsics[frame], self.cameras[frame], self.height, self.width,
+                          pixels=torch.stack([col, row], dim=1), aabb=self.aabb)
+        mask = self.masks[frame, row, col]
+        target = self.images[frame, row, col] * mask[:, None] + \
+            self.background * (1.0 - mask[:, None])
+        return rays, self.codes[frame], target, mask
+
+
+class Trainer:
+    """Trains an :class:`AvatarGraph` on a dataset; writes checkpoints and previews."""
+
+    def __init__(self, cfg, dataset: Dataset, output_dir: Path, device: str):
+        self.cfg, self.dataset, self.output_dir, self.device = cfg, dataset, output_dir, device
+        self.opts: TrainConfig = OmegaConf.to_object(cfg.train)
+        self.ckpt_path = Path(self.opts.checkpoint or output_dir / "checkpoint.pt")
+        torch.manual_seed(cfg.seed)
+        self.code_mean = torch.tensor(dataset.expression_mean, dtype=torch.float32)
+        self.code_std = torch.tensor(dataset.expression_std, dtype=torch.float32)
+        self.aabb = torch.tensor(dataset.scene_aabb, dtype=torch.float32, device=device)
+        self.graph = AvatarGraph(cfg, self.aabb, dataset.expression_dim).to(device)
+        self.background = torch.tensor(self.opts.background, dtype=torch.float32, device=device)
+        train = dataset.tensors("train", device=device)
+        self.codes = self.normalise(train["expressions"])
+        self.batcher = RayBatcher(train, self.codes, self.aabb, self.background,
+                                  self.opts.foreground_fraction, cfg.seed)
+        self.code_bank = farthest_codes(self.codes, self.opts.occupancy_codes)
+        self.optimizer = torch.optim.Adam(self.graph.parameters(), lr=self.opts.lr,
+                                          betas=(0.9, 0.99), eps=1e-15)
+        gamma = self.opts.lr_final_ratio ** (1.0 / self.opts.steps)
+        self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma)
+        self.step = 0
+
+    def normalise(self, codes: torch.Tensor) -> torch.Tensor:
+        mean, std = self.code_mean.to(codes.device), self.code_std.to(codes.device)
+        return (codes - mean) / std
+
+    # -- checkpoints
+    def state(self) -> Dict[str, Any]:
+        return {"step": self.step, "model": self.graph.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                "rng_torch": torch.get_rng_state(), "rng_batch": self.batcher.generator.get_state(),
+                "model_config": checkpoint.model_config(self.cfg),
+                "aabb": self.aabb.cpu(), "code_dim": self.dataset.expression_dim,
+                "expression_mean": self.code_mean, "expression_std": self.code_std,
+                "background": self.background.cpu(), "dataset": str(self.dataset.root),
+                "face_model": face_model_tensors(self.dataset)}
+
+    def save(self) -> None:
+        checkpoint.save(self.ckpt_path, self.state())
+
+    def resume(self) -> None:
+        saved = checkpoint.load(self.ckpt_path)
+        checkpoint.check_same_model(saved["model_config"], self.cfg, self.ckpt_path)
+        self.graph.load_state_dict(saved["model"])
+        self.optimizer.load_state_dict(saved["optimizer"])
+        self.scheduler.load_state_dict(saved["scheduler"])
+        torch.set_rng_state(saved["rng_torch"])
+        self.batcher.generator.set_state(saved["rng_batch"])
+        self.step = int(saved["step"])
+
+    # -- the loop
+    def train_step(self) -> Dict[str, float]:
+        graph, opts = self.graph, self.opts
+        graph.sampler.update(self.step, graph.max_density(self.code_bank))
+        graph.after_occupancy_update(self.step)
+        for module in graph.modules():
+            if isinstance(module, Encoder):
+                module.set_step(self.step)
+        rays, codes, target, mask = self.batcher.sample(opts.batch_rays)
+        out = graph.render_rays(rays, codes, training=True, background=self.background)
+        photometric = F.mse_loss(out["rgb"], target)
+        loss = photometric + opts.mask_weight * F.mse_loss(out["opacity"], mask) + out["aux_loss"]
+        if not torch.isfinite(loss):
+            raise TrainingDiverged(
+                f"training diverged: the loss became {loss.item()} at step {self.step} "
+                f"(lr {self.scheduler.get_last_lr()[0]:.3g}); the last good checkpoint is "
+                f"{self.ckpt_path if self.ckpt_path.exists() else '(none written yet)'}; "
+                "lower train.lr or check the data")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.scheduler.step()
+        self.step += 1
+        return {"loss": loss.item(), "psnr": psnr(photometric.item()),
+                "samples_per_ray": out["samples_per_ray"].mean().item()}
+
+    def run(self) -> Dict[str, float]:
+        from tqdm import tqdm
+
+        opts = self.opts
+        if opts.resume:
+            self.resume()
+        start, begin = self.step, time.perf_counter()
+        stats: Dict[str, float] = {}
+        history = []
+        bar = tqdm(total=opts.steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
+        try:
+            while self.step < opts.steps:
+                if opts.max_seconds and time.perf_counter() - begin > opts.max_seconds:
+                    break
+                stats = self.train_step()
+                history.append(stats["loss"])
+                bar.update(1)
+                if self.step % opts.log_every == 0 or self.step == opts.steps:
+                    rate = (self.step - start) * opts.batch_rays / (time.perf_counter() - begin)
+                    bar.set_postfix(loss=f"{stats['loss']:.4f}", psnr=f"{stats['psnr']:.2f}",
+                                    spr=f"{stats['samples_per_ray']:.1f}", rays_s=f"{rate:.0f}")
+                if self.step % opts.val_every == 0:
+                    stats["val_psnr"] = self.preview()
+                if self.step % opts.checkpoint_every == 0:
+                    self.save()
+        finally:
+            bar.close()
+        self.save()
+        seconds = time.perf_counter() - begin
+        return {"train_steps": self.step, "train_seconds": seconds,
+                "train_loss": float(np.mean(history[-20:])) if history else float("nan"),
+                "train_psnr": stats.get("psnr", float("nan")),
+                "train_samples_per_ray": stats.get("samples_per_ray", float("nan")),
+                "parameters": sum(p.numel() for p in self.graph.parameters())}
+
+    def preview(self) -> float:
+        """Render the first held-out frame; write ``preview.png`` (truth | render); its PSNR."""
+        val = self.dataset.tensors("val", device=self.device)
+        if not len(val["images"]):
+            return float("nan")
+        code = self.normalise(val["expressions"][0])
+        height, width = val["masks"].shape[1:]
+        self.graph.eval()
+        out = self.graph.render_view(val["intrinsics"][0], val["cameras"][0], height, width,
+                                     code, self.background, chunk=self.opts.chunk)
+        self.graph.train()
+        mask = val["masks"][0][..., None]
+        truth = val["images"][0] * mask + self.background * (1 - mask)
+        value = psnr(F.mse_loss(out["rgb"], truth).item())
+        write_png(self.output_dir / "preview.png", torch.cat([truth, out["rgb"]], dim=1))
+        return value
+
+
+def write_png(path: Path, image: torch.Tensor) -> None:
+    """Write an RGB float image in [0, 1] ``[H, W, 3]`` atomically."""
+    import cv2
+
+    array = (image.detach().clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+    with atomic_path(path) as tmp:  # the temp name keeps the .png suffix OpenCV goes by
+        if not cv2.imwrite(str(tmp), array[..., ::-1]):
+            raise RoundtableError(f"could not write {path}")
+
+
+def face_model_tensors(dataset: Dataset) -> Dict[str, torch.Tensor]:
+    """The dataset's face model as tensors (numeric arrays only), so a checkpoint carries the
+    identity and expression basis the live pose estimator needs."""
+    if dataset.face_model_path is None:
+        return {}
+    with np.load(dataset.face_model_path, allow_pickle=False) as npz:
+        return {k: torch.from_numpy(np.array(npz[k])) for k in npz.files
+                if np.issubdtype(npz[k].dtype, np.number) or npz[k].dtype == bool}
+
+
+def load_dataset(path: Optional[str]) -> Dataset:
+    if not path:
+        raise RoundtableError("no dataset given: set train.dataset=<dir written by "
+                              "task=preprocess>, or run the main job (task=main)")
+    return Dataset.load(path)
