@@ -1,0 +1,247 @@
+"""What the learned deformers share: input checks, the head box, the code-conditioned MLP, and
+the regularisers (displacement magnitude, divergence), so ``offset`` and ``dq_grid`` differ only
+in how they turn the MLP's output into a warp.
+"""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+from dataclasses import dataclass
+from typing import Any, Callable, Optional, Sequence
+
+import torch
+from torch import nn
+
+from framework.contracts import AuxLosses, Deformer
+from framework.errors import ConfigError, InputError
+from framework.registry import ComponentConfig, build
+
+#: A warp ``(x [N,3], code [N,C] | None) -> x_canonical [N,3]``; None means the prepared code.
+Warp = Callable[[torch.Tensor, Optional[torch.Tensor]], torch.Tensor]
+
+
+def parse_aabb(aabb: Any) -> torch.Tensor:
+    """The head box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` as a float tensor, checked."""
+    try:
+        box = torch.as_tensor(aabb, dtype=torch.get_default_dtype()).detach().flatten().cpu()
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ConfigError(f"deformer aabb must be 6 numbers (xmin..zmax), got {aabb!r}: {err}") \
+            from None
+    if box.numel() != 6 or not torch.isfinite(box).all() or not (box[3:] > box[:3]).all():
+        raise ConfigError(f"deformer aabb must be 6 finite numbers xmin,ymin,zmin,xmax,ymax,zmax "
+                          f"with max > min on every axis, got {box.tolist()}")
+    return box
+
+
+def check_points(x: Any) -> None:
+    """``x`` must be a floating ``[N, 3]`` tensor."""
+    if not isinstance(x, torch.Tensor) or x.dim() != 2 or x.shape[1] != 3 \
+            or not x.is_floating_point():
+        shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+        raise InputError(f"deformer points must be a floating tensor [N, 3], got {shape}")
+
+
+def check_code(code: Any, n: int, code_dim: int, like: torch.Tensor) -> None:
+    """``code`` must be ``[n, code_dim]`` on ``like``'s device."""
+    if not isinstance(code, torch.Tensor) or tuple(code.shape) != (n, code_dim):
+        shape = tuple(code.shape) if isinstance(code, torch.Tensor) else type(code).__name__
+        raise InputError(f"deformer expression code must be [N, C] = [{n}, {code_dim}] "
+                         f"(one row per point), got {shape}")
+    if code.device != like.device:
+        raise InputError(f"deformer expression code is on {code.device} but the points are on "
+                         f"{like.device}")
+
+
+@dataclass
+class LearnedDeformerConfig(ComponentConfig):
+    """Fields every learned deformer has. Encoders are registry slots; None means ``identity``
+    (the YAML fills in the real defaults)."""
+
+    pos_encoder: Any = None
+    code_encoder: Any = None
+    width: int = 128
+    #: hidden layers of the MLP
+    depth: int = 3
+    #: weight of mean |displacement|^p (displacement in units of the half box size); 0 = off
+    magnitude_weight: float = 1e-3
+    #: "l1" or "l2"
+    magnitude_norm: str = "l2"
+    #: weight of mean div(displacement)^2 (penalises local volume change); 0 = off (costs 3
+    #: extra backward passes on the sampled subset)
+    divergence_weight: float = 0.0
+    #: points (drawn with replacement) the divergence is evaluated on per call
+    divergence_samples: int = 1024
+
+    def __post_init__(self) -> None:
+        if self.width < 1:
+            raise ConfigError(f"deformer.width must be >= 1, got {self.width}")
+        if self.depth < 1:
+            raise ConfigError(f"deformer.depth must be >= 1, got {self.depth}")
+        if self.magnitude_weight < 0:
+            raise ConfigError(f"deformer.magnitude_weight must be >= 0, got "
+                              f"{self.magnitude_weight}")
+        if self.magnitude_norm not in ("l1", "l2"):
+            raise ConfigError(f"deformer.magnitude_norm must be 'l1' or 'l2', got "
+                              f"'{self.magnitude_norm}'")
+        if self.divergence_weight < 0:
+            raise ConfigError(f"deformer.divergence_weight must be >= 0, got "
+                              f"{self.divergence_weight}")
+        if self.divergence_samples < 1:
+            raise ConfigError(f"deformer.divergence_samples must be >= 1, got "
+                              f"{self.divergence_samples}")
+
+
+class ConditionedMLP(nn.Module):
+    """``MLP(enc(p), enc(e))`` with the first layer split into a position part and a code part.
+
+    The split is the same maths as one layer on the concatenation, but the code part can be
+    computed once per distinct code and broadcast, so a frame's code costs one row, not N.
+    The output layer starts at zero: the deformer starts as the identity.
+    """
+
+    def __init__(self, cfg: LearnedDeformerConfig, code_dim: int, out_dim: int):
+        super().__init__()
+        self.pos_encoder = build("encoder", cfg.pos_encoder or "identity",
+                                 where="deformer.pos_encoder", in_dim=3)
+        self.pos_in = nn.Linear(self.pos_encoder.out_dim, cfg.width)
+        self.code_encoder = self.code_in = None
+        if code_dim > 0:
+            self.code_encoder = build("encoder", cfg.code_encoder or "identity",
+                                      where="deformer.code_encoder", in_dim=code_dim)
+            self.code_in = nn.Linear(self.code_encoder.out_dim, cfg.width, bias=False)
+        layers: list[nn.Module] = [nn.ReLU()]
+        for _ in range(cfg.depth - 1):
+            layers += [nn.Linear(cfg.width, cfg.width), nn.ReLU()]
+        self.trunk = nn.Sequential(*layers)
+        self.out = nn.Linear(cfg.width, out_dim)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def embed_pos(self, unit: torch.Tensor) -> torch.Tensor:
+        """First-layer features of positions given in the unit box ``[0, 1]^3``."""
+        lo, hi = self.pos_encoder.domain
+        return self.pos_in(self.pos_encoder(lo + unit * (hi - lo)))
+
+    def embed_code(self, code: torch.Tensor) -> torch.Tensor | float:
+        """First-layer features of codes ``[..., C]`` (0 when there is no code)."""
+        if self.code_in is None:
+            return 0.0
+        return self.code_in(self.code_encoder(code))
+
+    def head(self, first_layer: torch.Tensor) -> torch.Tensor:
+        """The rest of the MLP, from the summed first-layer features."""
+        return self.out(self.trunk(first_layer))
+
+
+def divergence(warp: Warp, x: torch.Tensor, code: Optional[torch.Tensor]) -> torch.Tensor:
+    """Per-point ``div(warp(x) - x)`` ``[N]`` by autograd, differentiable (create_graph).
+
+    Each output row depends only on its own input row, so the gradient of a column sum is the
+    per-point diagonal of the Jacobian: three backward passes whatever N is.
+    """
+    x = x.detach().requires_grad_(True)
+    with torch.enable_grad():
+        displacement = warp(x, code) - x
+        return sum(torch.autograd.grad(displacement[:, i].sum(), x, create_graph=True)[0][:, i]
+                   for i in range(3))
+
+
+class LearnedDeformer(Deformer):
+    """Base of the learned deformers: checks inputs, keeps the head box and the prepared code,
+    and adds the configured regularisers to ``aux``.
+
+    ``forward(x, code=None)`` with ``code=None`` uses the code given to ``prepare(code [C])``
+    (the live path: one code per frame); without a prepared code it is an InputError, except
+    when ``code_dim == 0``.
+    """
+
+    def __init__(self, cfg: LearnedDeformerConfig, aabb: Any, code_dim: int):
+        super().__init__()
+        if isinstance(code_dim, bool) or not isinstance(code_dim, int) or code_dim < 0:
+            raise ConfigError(f"deformer code_dim must be an integer >= 0, got {code_dim!r}")
+        box = parse_aabb(aabb)
+        self.cfg = cfg
+        self.code_dim = code_dim
+        self.register_buffer("box_min", box[:3].clone())
+        self.register_buffer("box_max", box[3:].clone())
+        self._prepared_code: Optional[torch.Tensor] = None
+
+    @property
+    def scale(self) -> torch.Tensor:
+        """Half the box's longest side: network outputs are displacements in this unit, so
+        learning behaves the same whatever unit the head frame uses."""
+        return (self.box_max - self.box_min).max() / 2
+
+    def to_unit(self, x: torch.Tensor) -> torch.Tensor:
+        """Head-frame points to the unit box ``[0, 1]^3`` of the aabb."""
+        return (x - self.box_min) / (self.box_max - self.box_min)
+
+    def prepare(self, code: torch.Tensor) -> None:
+        """Remember one frame's code ``[C]``; ``forward(x, None)`` then uses it for every point."""
+        if not isinstance(code, torch.Tensor) or tuple(code.shape) != (self.code_dim,):
+            shape = tuple(code.shape) if isinstance(code, torch.Tensor) else type(code).__name__
+            raise InputError(f"deformer.prepare needs one expression code [C] = "
+                             f"[{self.code_dim}], got {shape}")
+        if not torch.isfinite(code).all():
+            raise InputError("deformer.prepare: the expression code has NaN or inf values")
+        self._prepared_code = code
+
+    @abstractmethod
+    def warp(self, x: torch.Tensor, code: Optional[torch.Tensor]) -> torch.Tensor:
+        """``x [N,3] -> x_canonical [N,3]``; ``code`` is ``[N,C]``, or None for the prepared one."""
+
+    def forward(self, x: torch.Tensor, code: Optional[torch.Tensor] = None):
+        check_points(x)
+        if code is None and self._prepared_code is None:
+            if self.code_dim:
+                raise InputError("deformer called with code=None before prepare(code); pass a "
+                                 "code [N, C] or call prepare(code [C]) first")
+            code = x.new_zeros(x.shape[0], 0)
+        if code is not None:
+            check_code(code, x.shape[0], self.code_dim, x)
+            if not torch.isfinite(code).all():
+                raise InputError("deformer: the expression code has NaN or inf values")
+        if not torch.isfinite(x).all():
+            raise InputError("deformer: the sample points have NaN or inf values")
+        x_canonical = self.warp(x, code)
+        return x_canonical, self.regularisers(x, code, x_canonical)
+
+    def regularisers(self, x: torch.Tensor, code: Optional[torch.Tensor],
+                     x_canonical: torch.Tensor) -> AuxLosses:
+        """The weighted terms for the loss; divergence only when gradients are being taken."""
+        cfg, aux = self.cfg, {}
+        if cfg.magnitude_weight > 0 and x.shape[0] > 0:
+            d = (x_canonical - x) / self.scale
+            size = d.abs().sum(-1) if cfg.magnitude_norm == "l1" else d.square().sum(-1)
+            aux["deformer.magnitude"] = cfg.magnitude_weight * size.mean()
+        if cfg.divergence_weight > 0 and x.shape[0] > 0 and torch.is_grad_enabled():
+            pick = torch.randint(x.shape[0], (cfg.divergence_samples,), device=x.device)
+            div = divergence(self.warp, x[pick], None if code is None else code[pick])
+            aux["deformer.divergence"] = cfg.divergence_weight * div.square().mean()
+        return aux
+
+
+def unique_codes(code: torch.Tensor) -> "tuple[torch.Tensor, torch.Tensor]":
+    """Distinct rows of ``code [N, C]`` and each row's index into them.
+
+    The common case (one frame's code for the whole batch) costs one comparison; otherwise
+    ``torch.unique``. The distinct rows are gathered from ``code`` itself (first occurrence), so
+    they stay differentiable: a group of identical rows receives its total gradient in its first
+    row, which is exact for codes gathered from a per-frame table (how learned codes are held).
+    """
+    n = code.shape[0]
+    if n == 0 or bool((code == code[:1]).all()):
+        return code[:1], torch.zeros(n, dtype=torch.long, device=code.device)
+    _, inverse = torch.unique(code, dim=0, return_inverse=True)
+    first = torch.full((int(inverse.max()) + 1,), n, dtype=torch.long, device=code.device)
+    first = first.scatter_reduce(0, inverse, torch.arange(n, device=code.device), "amin")
+    return code[first], inverse
+
+
+def as_points(value: Sequence | torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """Head-frame points ``[P, 3]`` on ``like``'s device and dtype, checked."""
+    points = torch.as_tensor(value, dtype=like.dtype, device=like.device)
+    check_points(points)
+    if not torch.isfinite(points).all():
+        raise InputError("deformer: the activation points have NaN or inf values")
+    return points

@@ -1,0 +1,243 @@
+"""Dual-quaternion sparse-grid deformer: one rigid transform per deformation node, blended per point.
+
+Instead of an MLP per sample (``offset``), a shared MLP maps (encoded node position, encoded
+expression code) to one rigid transform per *active* node, and every sample's warp is the
+dual-quaternion blend of its k nearest nodes. Per frame that is O(active nodes) MLP work plus an
+O(N k) blend; with ``prepare(code)`` on the live path the MLP runs once per frame, not per sample.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Optional, Sequence, Tuple
+
+import torch
+
+from framework.errors import ConfigError, InputError
+from framework.geometry.dual_quaternion import (dq_blend, dq_from_rotation_translation,
+                                                dq_transform_points, quat_rotate)
+from framework.registry import register
+from plugins.deformers.common import (ConditionedMLP, LearnedDeformer, LearnedDeformerConfig,
+                                      as_points, unique_codes)
+
+#: How far (in node spacings) every node a point can see is guaranteed to lie in its candidate
+#: block: any node outside the 2x2x2 cell corners is >= 1 spacing away along some axis, any node
+#: outside the 3x3x3 block around the nearest node >= 1.5.
+_REACH = {2: 1.0, 3: 1.5}
+
+
+@register("deformer", "dq_grid")
+class DualQuaternionGridDeformer(LearnedDeformer):
+    """DQ blend of the k nearest of a regular lattice of nodes, active only where the head is.
+
+    * Lattice: isotropic spacing ``h = longest box side / (resolution - 1)``, centred on the box.
+      Until :meth:`set_active_nodes` is called every lattice node is active.
+    * Node network: one MLP shared by all nodes, fed the node's position, so the active set can
+      change (occupancy-grid updates) without losing or reshaping trained parameters. Rotations
+      are about the node itself (``x -> R (x - g) + g + t``), so a small rotation is a local
+      change. The output layer is zero: identity at initialisation.
+    * Neighbours: the candidate nodes of a point are its 2x2x2 cell corners (``neighbourhood=2``)
+      or the 3x3x3 block around its nearest node (``3``), found through a lattice-index -> active
+      slot table; the k nearest active candidates are blended. No N x nodes distance matrix.
+    * Weights: ``exp(-d^2 / 2r^2)`` shifted down by its value at the cut-off (the (k+1)-th
+      candidate's distance, at most the block's reach), renormalised. The shift puts a node's
+      weight at exactly zero where it drops out of the k nearest or out of the block, so the warp
+      is continuous across cell faces and neighbour swaps. Points with no active node within
+      reach are left unchanged (identity, no 0/0).
+    * ``prepare(code)`` under ``torch.no_grad()`` evaluates the node network once and caches the
+      node transforms; ``forward(x, None)`` reuses them until the code, the active set or the
+      weights change (checked per call). With gradients on, ``forward(x, None)`` evaluates the
+      network from the prepared code each call, so the training graph is never stale.
+    """
+
+    @dataclass
+    class Config(LearnedDeformerConfig):
+        width: int = 64
+        depth: int = 2
+        #: lattice nodes along the box's longest side (>= 2); other sides get the same spacing
+        resolution: int = 16
+        #: nodes blended per point (1..neighbourhood^3)
+        k: int = 8
+        #: candidate block per point: 2 (cell corners, reach 1 spacing) or 3 (reach 1.5)
+        neighbourhood: int = 2
+        #: Gaussian width r of the blend weights, in node spacings
+        radius: float = 0.5
+        #: extra rings of lattice nodes activated around points given to set_active_nodes
+        activation_margin: int = 1
+        #: per-node rotation output: "axis_angle" (3 numbers) or "quaternion" (4, normalised)
+        rotation: str = "axis_angle"
+
+        def __post_init__(self) -> None:
+            super().__post_init__()
+            if self.resolution < 2:
+                raise ConfigError(f"deformer.resolution must be >= 2, got {self.resolution}")
+            if self.neighbourhood not in _REACH:
+                raise ConfigError(f"deformer.neighbourhood must be 2 or 3, got "
+                                  f"{self.neighbourhood}")
+            if not 1 <= self.k <= self.neighbourhood ** 3:
+                raise ConfigError(f"deformer.k must be in 1..{self.neighbourhood ** 3} (the "
+                                  f"candidate block of neighbourhood={self.neighbourhood}), "
+                                  f"got {self.k}")
+            if self.radius <= 0:
+                raise ConfigError(f"deformer.radius must be > 0, got {self.radius}")
+            if self.activation_margin < 0:
+                raise ConfigError(f"deformer.activation_margin must be >= 0, got "
+                                  f"{self.activation_margin}")
+            if self.rotation not in ("axis_angle", "quaternion"):
+                raise ConfigError(f"deformer.rotation must be 'axis_angle' or 'quaternion', "
+                                  f"got '{self.rotation}'")
+
+    def __init__(self, cfg: Config, aabb: Any, code_dim: int):
+        super().__init__(cfg, aabb, code_dim)
+        extent = self.box_max - self.box_min
+        spacing = float(extent.max()) / (cfg.resolution - 1)
+        dims = [max(cfg.neighbourhood, math.ceil(float(e) / spacing - 1e-6) + 1) for e in extent]
+        self.dims: Tuple[int, int, int] = tuple(dims)
+        centre = (self.box_min + self.box_max) / 2
+        self.register_buffer("origin", centre - (torch.tensor(dims) - 1) * spacing / 2)
+        self.register_buffer("spacing", torch.tensor(spacing))
+        self.register_buffer("active", torch.ones(self.dims, dtype=torch.bool))
+        n = cfg.neighbourhood
+        grid = torch.stack(torch.meshgrid(*[torch.arange(n)] * 3, indexing="ij"), -1)
+        self.register_buffer("_offsets", grid.reshape(-1, 3), persistent=False)
+        self.register_buffer("_strides", torch.tensor([dims[1] * dims[2], dims[2], 1]),
+                             persistent=False)
+        self.register_buffer("_slot", torch.empty(0, dtype=torch.long), persistent=False)
+        self.register_buffer("_active_index", torch.empty(0, dtype=torch.long),
+                             persistent=False)
+        self.mlp = ConditionedMLP(cfg, code_dim, out_dim=6 if cfg.rotation == "axis_angle" else 7)
+        self._active_version = 0
+        self._cache: Optional[Tuple[tuple, torch.Tensor]] = None
+        self._refresh_index()
+        self.register_load_state_dict_post_hook(lambda module, _keys: module._refresh_index())
+
+    # -- active nodes ------------------------------------------------------------------------
+
+    @property
+    def num_active_nodes(self) -> int:
+        return int(self._active_index.numel())
+
+    def set_active_nodes(self, where: "torch.Tensor | Sequence") -> None:
+        """Choose the active nodes; trained parameters are untouched (the MLP is shared).
+
+        ``where`` is either a bool mask of the lattice's shape ``self.dims``, or head-frame points
+        ``[P, 3]`` (occupied cell centres, landmarks, mesh vertices): every node within reach of
+        a point is activated, plus ``activation_margin`` rings around them. Cached node
+        transforms are dropped; a prepared code stays prepared.
+        """
+        if isinstance(where, torch.Tensor) and where.dtype == torch.bool:
+            if tuple(where.shape) != self.dims:
+                raise InputError(f"dq_grid active-node mask must have the lattice's shape "
+                                 f"{self.dims}, got {tuple(where.shape)}")
+            mask = where.to(self.active.device)
+        else:
+            points = as_points(where, like=self.origin)
+            flat, d2 = self._candidates(points)
+            near = flat[d2 < _REACH[self.cfg.neighbourhood] ** 2]
+            mask = torch.zeros(self.active.numel(), dtype=torch.bool, device=self.active.device)
+            mask[near] = True
+            mask = mask.reshape(self.dims)
+            m = self.cfg.activation_margin
+            if m:
+                mask = torch.nn.functional.max_pool3d(mask[None, None].float(), 2 * m + 1,
+                                                      stride=1, padding=m)[0, 0] > 0
+        self.active.copy_(mask)
+        self._refresh_index()
+
+    def _refresh_index(self) -> None:
+        """Rebuild the lattice-index -> active-slot table (-1 = inactive) from ``active``."""
+        flat = self.active.flatten()
+        self._active_index = flat.nonzero().flatten()
+        self._slot = torch.full(flat.shape, -1, dtype=torch.long, device=flat.device)
+        self._slot[self._active_index] = torch.arange(self._active_index.numel(),
+                                                      device=flat.device)
+        self._active_version += 1
+        self._cache = None
+
+    def node_positions(self) -> torch.Tensor:
+        """Head-frame positions ``[A, 3]`` of the active nodes, in slot order."""
+        idx = self._active_index[:, None]
+        cells = idx // self._strides % torch.tensor(self.dims, device=idx.device)
+        return self.origin + cells.to(self.origin.dtype) * self.spacing
+
+    # -- node network ------------------------------------------------------------------------
+
+    def node_transforms(self, codes: torch.Tensor) -> torch.Tensor:
+        """Unit dual quaternions ``[U, A, 8]`` of the active nodes for codes ``[U, C]``."""
+        g = self.node_positions()
+        first = self.mlp.embed_pos(self.to_unit(g))[None]  # [1, A, W]
+        code_features = self.mlp.embed_code(codes)
+        if isinstance(code_features, torch.Tensor):
+            first = first + code_features[:, None]  # [U, A, W]
+        out = self.mlp.head(first)
+        if self.cfg.rotation == "axis_angle":
+            from kornia.geometry.conversions import axis_angle_to_quaternion
+
+            q = axis_angle_to_quaternion(out[..., :3])
+        else:
+            from kornia.geometry.conversions import normalize_quaternion
+
+            q = normalize_quaternion(out[..., :4] + out.new_tensor((1.0, 0.0, 0.0, 0.0)))
+        t = out[..., -3:] * self.scale
+        return dq_from_rotation_translation(q, t + g - quat_rotate(q, g))
+
+    def prepare(self, code: torch.Tensor) -> None:
+        """Store the frame's code; under no_grad also evaluate and cache the node transforms."""
+        super().prepare(code)
+        self._cache = None
+        if not torch.is_grad_enabled():
+            self._prepared_table()
+
+    def _prepared_table(self) -> torch.Tensor:
+        """Node transforms ``[A, 8]`` for the prepared code, cached when gradients are off."""
+        if torch.is_grad_enabled():
+            return self.node_transforms(self._prepared_code[None])[0]
+        key = (self._active_version, id(self._prepared_code), self._prepared_code._version,
+               tuple((p.data_ptr(), p._version) for p in self.parameters()))
+        if self._cache is None or self._cache[0] != key:
+            self._cache = (key, self.node_transforms(self._prepared_code[None])[0])
+        return self._cache[1]
+
+    # -- per-point blend ---------------------------------------------------------------------
+
+    def _candidates(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Flat lattice indices ``[N, K0]`` of each point's candidate block and the squared
+        distances to them in spacings ``[N, K0]``."""
+        u = (x - self.origin) / self.spacing
+        dims = torch.tensor(self.dims, device=x.device)
+        n = self.cfg.neighbourhood
+        v = u.detach().clamp(-1.0, max(self.dims))  # no integer overflow for far points
+        base = (v.floor() if n == 2 else v.round() - 1).long()
+        base = torch.minimum(base.clamp_min(0), dims - n)
+        corners = base[:, None, :] + self._offsets  # [N, K0, 3]
+        d2 = (u[:, None, :] - corners.to(u.dtype)).square().sum(-1)
+        return (corners * self._strides).sum(-1), d2
+
+    def neighbours(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Active slots ``[N, k]`` (0 where unused) and blend weights ``[N, k]`` (0 = unused)."""
+        flat, d2 = self._candidates(x)
+        slot = self._slot[flat]
+        d2 = torch.where(slot >= 0, d2, torch.full_like(d2, math.inf))
+        cut = _REACH[self.cfg.neighbourhood] ** 2
+        k = self.cfg.k
+        if k < d2.shape[1]:
+            d2, order = d2.topk(k + 1, dim=1, largest=False)
+            cut = d2[:, k:].clamp(max=cut)
+            d2, slot = d2[:, :k], slot.gather(1, order[:, :k])
+        scale = -0.5 / self.cfg.radius ** 2
+        weights = (torch.exp(d2 * scale) - torch.exp(torch.as_tensor(cut, dtype=d2.dtype,
+                                                                     device=d2.device) * scale))
+        return slot.clamp_min(0), weights.clamp_min(0)
+
+    def warp(self, x: torch.Tensor, code: Optional[torch.Tensor]) -> torch.Tensor:
+        if x.shape[0] == 0 or self.num_active_nodes == 0:
+            return x
+        slot, weights = self.neighbours(x)
+        if code is None:
+            dq = self._prepared_table()[slot]
+        else:
+            codes, which = unique_codes(code)
+            table = self.node_transforms(codes)
+            dq = table[0][slot] if table.shape[0] == 1 else table[which[:, None], slot]
+        return dq_transform_points(dq_blend(dq, weights), x)
