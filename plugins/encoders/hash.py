@@ -1,0 +1,148 @@
+"""Instant-NGP multiresolution hash encoding (Mueller et al., 2022), in pure PyTorch.
+
+Level ``l`` of ``L`` is a grid of ``N_l = floor(N_min * b^l)`` cells per axis over the unit
+cube, with ``b = exp((ln N_max - ln N_min) / (L - 1))``; each of its ``(N_l + 1)^3`` vertices
+owns ``F`` features. Levels whose vertices fit in the table size ``T = 2^log2_table_size`` are
+stored densely (vertex ``(i, j, k)`` at ``i + j (N+1) + k (N+1)^2``, no collisions); finer levels
+hash ``(i * 1) ^ (j * 2654435761) ^ (k * 805459861) mod T``, which equals the reference's uint32
+arithmetic because ``T`` is a power of two (the low 32 bits of an int64 product are the uint32
+product). Features are trilinearly interpolated from the 8 corners of the point's cell and the
+levels concatenated: ``out_dim = L * F``.
+
+Inputs live in the unit cube. Points outside are clamped onto it (``outside: clamp``, they take
+the value of the nearest face) or encode to zero (``outside: zero``).
+
+Speed on CPU (see STACK-NOTES): all levels are computed at once (one gather of ``[N, L, 8]``
+rows); the per-axis contributions are formed once and combined per corner; the 8-corner
+weighted sum is written out (a ``.sum`` over the corner axis made Inductor misplace its OpenMP
+loop). ``compile: true`` wraps the kernel in ``torch.compile``; inputs are processed in chunks
+of ``chunk_size`` points, which bounds the ``[chunk, L, 8, F]`` intermediates.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import List
+
+import torch
+from torch import nn
+
+from framework.contracts import Encoder
+from framework.errors import ConfigError
+from framework.registry import ComponentConfig, register
+
+PRIMES = (1, 2654435761, 805459861)
+_OUTSIDE = ("clamp", "zero")
+
+
+def level_resolutions(num_levels: int, base: int, finest: int) -> List[int]:
+    """Cells per axis of each level: ``floor(N_min * b^l)`` with the growth ``b`` derived."""
+    if num_levels == 1:
+        return [base]
+    growth = math.exp((math.log(finest) - math.log(base)) / (num_levels - 1))
+    # the small epsilon keeps floor(N_min * b^(L-1)) == N_max despite rounding in exp/log
+    return [int(math.floor(base * growth ** level * (1 + 1e-12))) for level in range(num_levels)]
+
+
+def _corners(a0: torch.Tensor, a1: torch.Tensor, op) -> torch.Tensor:
+    """Combine per-axis contributions of the lower (a0) and upper (a1) vertex into the 8
+    corners' indices ``[..., 8]``, corner ``c = cx + 2 cy + 4 cz``."""
+    x0, y0, z0 = a0.unbind(-1)
+    x1, y1, z1 = a1.unbind(-1)
+    xy = (op(x0, y0), op(x1, y0), op(x0, y1), op(x1, y1))
+    return torch.stack([op(v, z0) for v in xy] + [op(v, z1) for v in xy], dim=-1)
+
+
+@register("encoder", "hash")
+class HashEncoder(Encoder):
+    """Instant-NGP multiresolution hash grid: L levels x F features, trilinear, unit cube."""
+
+    @dataclass
+    class Config(ComponentConfig):
+        num_levels: int = 16
+        features_per_level: int = 2
+        log2_table_size: int = 19
+        base_resolution: int = 16
+        max_resolution: int = 2048
+        #: points outside the unit cube: clamp onto it, or encode to zero.
+        outside: str = "clamp"
+        #: points per kernel call (bounds the [chunk, L, 8, F] intermediates).
+        chunk_size: int = 262144
+        #: wrap the kernel in torch.compile (fast on CPU; first call compiles).
+        compile: bool = False
+
+        def __post_init__(self):
+            for key in ("num_levels", "features_per_level", "base_resolution", "chunk_size"):
+                if getattr(self, key) < 1:
+                    raise ConfigError(f"encoder.{key} must be >= 1, got {getattr(self, key)}")
+            if not 1 <= self.log2_table_size <= 30:
+                raise ConfigError(f"encoder.log2_table_size must be in [1, 30], "
+                                  f"got {self.log2_table_size}")
+            if self.max_resolution < self.base_resolution:
+                raise ConfigError(f"encoder.max_resolution ({self.max_resolution}) must be >= "
+                                  f"base_resolution ({self.base_resolution})")
+            if self.outside not in _OUTSIDE:
+                raise ConfigError(f"encoder.outside '{self.outside}' is not one of "
+                                  f"{', '.join(_OUTSIDE)}")
+
+    domain = (0.0, 1.0)
+
+    def __init__(self, cfg: Config, in_dim: int):
+        super().__init__()
+        if in_dim != 3:
+            raise ConfigError(f"encoder 'hash' encodes 3-D points; got in_dim={in_dim}")
+        self.cfg = cfg
+        self.in_dim = 3
+        self.out_dim = cfg.num_levels * cfg.features_per_level
+        table = 2 ** cfg.log2_table_size
+        self.resolutions = level_resolutions(cfg.num_levels, cfg.base_resolution,
+                                             cfg.max_resolution)
+        sizes = [min(table, (n + 1) ** 3) for n in self.resolutions]
+        self.num_dense = sum((n + 1) ** 3 <= table for n in self.resolutions)
+        offsets = [0] + list(torch.tensor(sizes).cumsum(0)[:-1].tolist())
+        dense_strides = [[1, n + 1, (n + 1) ** 2] for n in self.resolutions[:self.num_dense]]
+        hash_strides = [list(PRIMES)] * (cfg.num_levels - self.num_dense)
+        self.register_buffer("_res", torch.tensor(self.resolutions), persistent=False)
+        self.register_buffer("_offsets", torch.tensor(offsets), persistent=False)
+        self.register_buffer("_strides", torch.tensor(dense_strides + hash_strides),
+                             persistent=False)
+        self.table_mask = table - 1
+        self.embeddings = nn.Parameter(
+            torch.empty(sum(sizes), cfg.features_per_level).uniform_(-1e-4, 1e-4))
+        self._kernel = torch.compile(self._encode, dynamic=True) if cfg.compile else self._encode
+
+    def level_indices(self, x: torch.Tensor):
+        """Table rows ``[N, L, 8]`` of each point's 8 cell corners per level, and the point's
+        position inside its cell ``[N, L, 3]`` in [0, 1] (the trilinear weights)."""
+        pos = x[:, None, :] * self._res.to(x.dtype)[:, None]  # [N, L, 3]
+        cell = torch.minimum(pos.floor(), (self._res - 1).to(x.dtype)[:, None])
+        frac = pos - cell
+        lo = cell.long()
+        a0, a1 = lo * self._strides, (lo + 1) * self._strides
+        d = self.num_dense
+        dense = _corners(a0[:, :d], a1[:, :d], torch.add)
+        hashed = _corners(a0[:, d:], a1[:, d:], torch.bitwise_xor) & self.table_mask
+        rows = torch.cat([dense, hashed], dim=1) + self._offsets[:, None]
+        return rows, frac
+
+    def _encode(self, x: torch.Tensor) -> torch.Tensor:
+        rows, frac = self.level_indices(x)
+        n, levels = x.shape[0], self.cfg.num_levels
+        f = self.embeddings.index_select(0, rows.flatten()).view(n, levels, 8, -1)
+        wx1, wy1, wz1 = frac.unbind(-1)
+        wx0, wy0, wz0 = 1 - wx1, 1 - wy1, 1 - wz1
+        w00, w10, w01, w11 = wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1
+        out = (f[:, :, 0] * (w00 * wz0)[..., None] + f[:, :, 1] * (w10 * wz0)[..., None]
+               + f[:, :, 2] * (w01 * wz0)[..., None] + f[:, :, 3] * (w11 * wz0)[..., None]
+               + f[:, :, 4] * (w00 * wz1)[..., None] + f[:, :, 5] * (w10 * wz1)[..., None]
+               + f[:, :, 6] * (w01 * wz1)[..., None] + f[:, :, 7] * (w11 * wz1)[..., None])
+        return out.flatten(1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        self.check_input(x)
+        inside = ((x >= 0) & (x <= 1)).all(dim=1, keepdim=True)
+        xc = x.clamp(0.0, 1.0)
+        out = torch.cat([self._kernel(c) for c in xc.split(self.cfg.chunk_size)]) \
+            if x.shape[0] else xc.new_zeros(0, self.out_dim)
+        return out * inside if self.cfg.outside == "zero" else out
