@@ -302,3 +302,22 @@ def test_bad_configs_raise_config_errors(name, cfg, field):
 def test_bad_boxes_raise_config_errors(aabb):
     with pytest.raises(ConfigError, match="aabb"):
         build("deformer", "dq_grid", aabb=aabb, code_dim=C)
+
+
+@pytest.mark.parametrize("name", ["none", "offset", "dq_grid"])
+def test_yaml_composes_builds_and_starts_at_identity(name):
+    from hydra import compose, initialize_config_module
+
+    from framework.discovery import load_plugins
+
+    load_plugins()
+    with initialize_config_module("conf", version_base="1.3"):
+        cfg = compose("config", overrides=[f"deformer={name}"])
+        if name != "none":  # nested encoder slots take overrides like any group
+            swapped = compose("config", overrides=[f"deformer={name}",
+                                                   "encoder@deformer.code_encoder=identity",
+                                                   "deformer.code_encoder.scale=2.0"])
+            assert swapped.deformer.code_encoder.scale == 2.0
+    d = build("deformer", cfg.deformer, aabb=torch.tensor(AABB), code_dim=C)
+    x = points(20)
+    assert torch.equal(d(x, codes(20))[0], x)
