@@ -1,0 +1,241 @@
+"""Occupancy-grid sampler (Instant-NGP / nerfacc): march at a fixed step, skip empty cells.
+
+A ``resolution^3`` grid over the scene AABB stores each cell's optical thickness
+``sigma * dt`` (``dt`` the marching step). ``update(step, density_fn)`` refreshes it every
+``update_every`` steps: all cells during warm-up, afterwards a random ``update_fraction`` of
+all cells plus as many occupied ones, each at a jittered point of the cell, by decay-max
+``max(0.95 prev, new)`` (a cell empties only after several looks). A cell is occupied when its
+thickness exceeds ``min(threshold, mean)``. Before the first update every cell is occupied.
+
+For a non-rigid head ``density_fn`` is the maximum over training expressions: in the head-centred
+frame that union stays a thin shell around the head, so the grid remains sparse.
+
+Sampling is vectorised over rays: each ray's ``[near, far]`` is clipped to the box, cut into
+steps of ``dt`` (``cone_angle > 0``: steps grow as ``t * cone_angle`` up to one cell, for far
+views), and steps whose midpoint lies in an empty cell are dropped. In evaluation, given a
+``density_fn``, samples behind transmittance ``early_stop_eps`` are dropped too (they carry less
+than that of the pixel's weight). The grid is a buffer: ``state_dict()`` checkpoints it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Tuple
+
+import torch
+
+from framework.contracts import DensityFn, Rays, Sampler, Samples, check_tensor
+from framework.errors import ConfigError
+from framework.geometry.aabb import check_aabb, clip_rays
+from framework.io import atomic_path
+from framework.registry import ComponentConfig, register
+from framework.render import visible
+
+#: candidate steps handled per batch while marching (bounds the marching intermediates).
+_MARCH_CHUNK = 1 << 22
+
+
+@register("sampler", "occupancy")
+class OccupancySampler(Sampler):
+    """Occupancy grid over the scene box: fixed-step marching that skips empty cells."""
+
+    @dataclass
+    class Config(ComponentConfig):
+        resolution: int = 128
+        #: marching steps along the box diagonal: dt = diagonal / num_steps.
+        num_steps: int = 512
+        #: > 0: steps grow as t * cone_angle (capped at one cell); 0: fixed steps.
+        cone_angle: float = 0.0
+        update_every: int = 16
+        warmup_steps: int = 256
+        decay: float = 0.95
+        threshold: float = 0.01
+        #: after warm-up: this fraction of all cells, plus as many occupied cells, per update.
+        update_fraction: float = 0.25
+        early_stop_eps: float = 1e-4
+        #: random per-ray offset of the marching lattice in training.
+        stratified: bool = True
+        #: points per density_fn call during updates and early termination.
+        chunk_size: int = 262144
+
+        def __post_init__(self):
+            for key in ("resolution", "num_steps", "update_every", "chunk_size"):
+                if getattr(self, key) < 1:
+                    raise ConfigError(f"sampler.{key} must be >= 1, got {getattr(self, key)}")
+            if self.warmup_steps < 0:
+                raise ConfigError(f"sampler.warmup_steps must be >= 0, got {self.warmup_steps}")
+            if self.cone_angle < 0:
+                raise ConfigError(f"sampler.cone_angle must be >= 0, got {self.cone_angle}")
+            for key in ("decay", "update_fraction", "early_stop_eps"):
+                if not 0.0 <= getattr(self, key) <= 1.0:
+                    raise ConfigError(f"sampler.{key} must be in [0, 1], got {getattr(self, key)}")
+            if self.threshold < 0:
+                raise ConfigError(f"sampler.threshold must be >= 0, got {self.threshold}")
+
+    def __init__(self, cfg: Config, aabb):
+        super().__init__()
+        self.cfg = cfg
+        box = check_aabb(aabb).float()
+        self.register_buffer("aabb", box, persistent=False)
+        extent = box[3:] - box[:3]
+        self.res = cfg.resolution
+        self.step_size = float(extent.norm()) / cfg.num_steps
+        self.max_step = max(self.step_size, float(extent.min()) / cfg.resolution)
+        cells = cfg.resolution ** 3
+        self.register_buffer("thickness", torch.zeros(cells))
+        self.register_buffer("occupied", torch.ones(cells, dtype=torch.bool))
+
+    # --- the grid -------------------------------------------------------------------------
+    @property
+    def occupied_fraction(self) -> float:
+        return float(self.occupied.float().mean())
+
+    def cell_index(self, x: torch.Tensor) -> torch.Tensor:
+        """Flat cell index ``[N]`` (``(ix * res + iy) * res + iz``) of points, clamped to the box."""
+        lo, hi = self.aabb[:3].to(x), self.aabb[3:].to(x)
+        ijk = ((x - lo) / (hi - lo) * self.res).floor().long().clamp(0, self.res - 1)
+        return (ijk[:, 0] * self.res + ijk[:, 1]) * self.res + ijk[:, 2]
+
+    def cell_points(self, index: torch.Tensor, jitter: bool = False) -> torch.Tensor:
+        """World points ``[N, 3]`` in the given cells: centres, or uniform in the cell."""
+        ijk = torch.stack([index // self.res ** 2, (index // self.res) % self.res,
+                           index % self.res], dim=1).to(self.aabb.dtype)
+        ijk = ijk + (torch.rand_like(ijk) if jitter else 0.5)
+        lo, hi = self.aabb[:3], self.aabb[3:]
+        return lo + ijk / self.res * (hi - lo)
+
+    def is_occupied(self, x: torch.Tensor) -> torch.Tensor:
+        """Whether each point ``[N, 3]`` lies in an occupied cell (outside the box: False)."""
+        check_tensor("is_occupied x", x, (None, 3))
+        lo, hi = self.aabb[:3].to(x), self.aabb[3:].to(x)
+        inside = ((x >= lo) & (x <= hi)).all(dim=1)
+        return self.occupied[self.cell_index(x)] & inside
+
+    def occupied_cell_centers(self) -> torch.Tensor:
+        """Centres ``[K, 3]`` of the occupied cells (e.g. where a deformer places its nodes)."""
+        return self.cell_points(torch.nonzero(self.occupied).squeeze(1))
+
+    @torch.no_grad()
+    def _densities(self, density_fn: DensityFn, x: torch.Tensor) -> torch.Tensor:
+        out = []
+        for chunk in x.split(self.cfg.chunk_size):
+            sigma = density_fn(chunk)
+            check_tensor("density_fn output", sigma, (chunk.shape[0],))
+            out.append(sigma.to(x.dtype))
+        return torch.cat(out) if out else x.new_zeros(0)
+
+    @torch.no_grad()
+    def update(self, step: int, density_fn: DensityFn) -> None:
+        if step % self.cfg.update_every:
+            return
+        cells = self.thickness.shape[0]
+        device = self.thickness.device
+        if step < self.cfg.warmup_steps:
+            index = torch.arange(cells, device=device)
+        else:
+            m = max(1, int(cells * self.cfg.update_fraction))
+            index = torch.randint(cells, (m,), device=device)
+            occupied = torch.nonzero(self.occupied).squeeze(1)
+            if len(occupied):
+                index = torch.cat([index, occupied[torch.randint(len(occupied), (m,),
+                                                                 device=device)]])
+        sigma = self._densities(density_fn, self.cell_points(index, jitter=True))
+        fresh = torch.full_like(self.thickness, -1.0).scatter_reduce(
+            0, index, sigma.clamp(min=0) * self.step_size, "amax")
+        seen = fresh >= 0
+        self.thickness[seen] = torch.maximum(self.thickness[seen] * self.cfg.decay, fresh[seen])
+        self.occupied.copy_(self.thickness > min(self.cfg.threshold, float(self.thickness.mean())))
+
+    # --- marching -------------------------------------------------------------------------
+    def _s_of_t(self, t: torch.Tensor) -> torch.Tensor:
+        """Marching coordinate: steps between samples are unit steps in ``s`` (with the cone
+        angle, ``ds/dt = 1 / clamp(t c, dt, dt_max)``, integrated piecewise)."""
+        c, dt, dmax = self.cfg.cone_angle, self.step_size, self.max_step
+        if c == 0:
+            return t / dt
+        ta, tb = dt / c, dmax / c
+        sa, sb = 1.0 / c, 1.0 / c + math.log(tb / ta) / c
+        return torch.where(t < ta, t / dt, torch.where(
+            t < tb, sa + torch.log(t.clamp(min=ta) / ta) / c, sb + (t - tb) / dmax))
+
+    def _t_of_s(self, s: torch.Tensor) -> torch.Tensor:
+        c, dt, dmax = self.cfg.cone_angle, self.step_size, self.max_step
+        if c == 0:
+            return s * dt
+        ta, tb = dt / c, dmax / c
+        sa, sb = 1.0 / c, 1.0 / c + math.log(tb / ta) / c
+        return torch.where(s < sa, s * dt, torch.where(
+            s < sb, ta * torch.exp(c * (s.clamp(max=sb) - sa)), tb + (s - sb) * dmax))
+
+    def _march(self, rays: Rays, ray_ids: torch.Tensor, s0: torch.Tensor, s1: torch.Tensor,
+               t0: torch.Tensor, t1: torch.Tensor, counts: torch.Tensor) -> Tuple[torch.Tensor, ...]:
+        """All steps of the given rays, packed; keeps the ones in occupied cells."""
+        ray_of = torch.repeat_interleave(torch.arange(len(ray_ids), device=s0.device), counts)
+        first = torch.cumsum(counts, 0) - counts
+        k = torch.arange(len(ray_of), device=s0.device) - first[ray_of]
+        sa = s0[ray_of] + k
+        ts = torch.maximum(self._t_of_s(sa), t0[ray_of])
+        te = torch.minimum(self._t_of_s(torch.minimum(sa + 1, s1[ray_of])), t1[ray_of])
+        rid = ray_ids[ray_of]
+        mid = 0.5 * (ts + te)
+        pos = rays.origins[rid] + rays.directions[rid] * mid[:, None]
+        keep = self.occupied[self.cell_index(pos)] & (te > ts)
+        return pos[keep], ts[keep], te[keep], rid[keep]
+
+    def sample(self, rays: Rays, training: bool,
+               density_fn: Optional[DensityFn] = None) -> Samples:
+        rays.check()
+        t0, t1, hit = clip_rays(rays, self.aabb)
+        ray_ids = torch.nonzero(hit).squeeze(1)
+        t0, t1 = t0[ray_ids], t1[ray_ids]
+        s0, s1 = self._s_of_t(t0), self._s_of_t(t1)
+        if training and self.cfg.stratified:
+            s0 = s0 + torch.rand_like(s0)
+        counts = torch.ceil(s1 - s0).clamp(min=0).long()
+        parts = []
+        # split the rays so that no batch marches more than _MARCH_CHUNK steps at once
+        batch = torch.div(torch.cumsum(counts, 0) - counts, _MARCH_CHUNK, rounding_mode="floor")
+        for b in torch.unique(batch).tolist() if len(batch) else []:
+            sel = batch == b
+            parts.append(self._march(rays, ray_ids[sel], s0[sel], s1[sel], t0[sel], t1[sel],
+                                     counts[sel]))
+        if parts:
+            pos, ts, te, rid = (torch.cat(p) for p in zip(*parts))
+        else:
+            pos, ts = rays.origins.new_zeros(0, 3), rays.origins.new_zeros(0)
+            te, rid = ts.clone(), torch.zeros(0, dtype=torch.long, device=ts.device)
+        if not training and density_fn is not None and len(ts):
+            tau = self._densities(density_fn, pos) * (te - ts)
+            keep = visible(tau, rid, self.cfg.early_stop_eps)
+            pos, ts, te, rid = pos[keep], ts[keep], te[keep], rid[keep]
+        return Samples(positions=pos, t_starts=ts, t_ends=te, ray_indices=rid, n_rays=len(rays))
+
+    # --- inspection -----------------------------------------------------------------------
+    def export_points(self, path: "str | Path | None" = None):
+        """The occupied cells' centres as a ``trimesh.PointCloud``, written to ``path`` if given."""
+        import trimesh
+
+        cloud = trimesh.PointCloud(self.occupied_cell_centers().cpu().numpy())
+        if path is not None:
+            with atomic_path(path) as tmp:
+                cloud.export(tmp)
+        return cloud
+
+    def export_mesh(self, path: "str | Path | None" = None):
+        """The occupied cells' outer surface as boxes (a ``trimesh.Trimesh``), written if asked."""
+        import numpy as np
+        import trimesh
+
+        lo, hi = self.aabb[:3].cpu().numpy(), self.aabb[3:].cpu().numpy()
+        cell = (hi - lo) / self.res
+        transform = np.eye(4)
+        transform[:3, :3] = np.diag(cell)
+        transform[:3, 3] = lo + cell / 2
+        grid = self.occupied.view(self.res, self.res, self.res).cpu().numpy()
+        mesh = trimesh.voxel.VoxelGrid(grid, transform=transform).hollow().as_boxes()
+        if path is not None:
+            with atomic_path(path) as tmp:
+                mesh.export(tmp)
+        return mesh
