@@ -181,7 +181,8 @@ def test_dq_grid_warp_is_continuous():
         d = make("dq_grid", perturb=0.3, k=k, neighbourhood=nb, resolution=5)
         t = torch.linspace(0, 1, 4001)[:, None]
         line = torch.tensor([[-0.9, -0.7, -0.5]]) + t * torch.tensor([[1.7, 1.3, 0.9]])
-        out, _ = d(line, codes(len(line)))
+        with torch.no_grad():
+            out, _ = d(line, codes(len(line)))
         jumps = (out[1:] - out[:-1]).norm(dim=1)
         step = (line[1] - line[0]).norm()
         assert float(jumps.max()) < 20 * float(step), (k, nb)
@@ -258,9 +259,11 @@ def test_code_free_deformers():
 def test_bad_inputs_raise_input_errors(name):
     d = make(name)
     x, c = points(10), codes(10)
-    with pytest.raises(InputError, match=r"\[N, 3\]"):
+    with pytest.raises(InputError, match=r"points: expected shape \[\*, 3\]"):
         d(torch.zeros(10, 2), c)
-    with pytest.raises(InputError, match=r"\[10, 4\]"):
+    with pytest.raises(InputError, match="points must be floating"):
+        d(torch.zeros(10, 3, dtype=torch.long), c)
+    with pytest.raises(InputError, match=r"code \(one row per point\): expected shape \[10, 4\]"):
         d(x, c[:5])
     with pytest.raises(InputError, match="NaN"):
         d(torch.full((10, 3), math.nan), c)
@@ -268,9 +271,9 @@ def test_bad_inputs_raise_input_errors(name):
         d(x, torch.full((10, C), math.nan))
     with pytest.raises(InputError, match="prepare"):
         d(x, None)
-    with pytest.raises(InputError, match=r"\[C\] = \[4\]"):
+    with pytest.raises(InputError, match=r"prepare: one expression code: expected shape \[4\]"):
         d.prepare(c)
-    with pytest.raises(InputError, match=r"\[N, 3\]"):
+    with pytest.raises(InputError, match=r"expected shape \[\*, 3\]"):
         build("deformer", "none", aabb=AABB, code_dim=C)(torch.zeros(3))
 
 

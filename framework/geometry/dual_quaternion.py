@@ -138,10 +138,14 @@ def dq_blend(dq: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     if weights.shape != dq.shape[:-1]:
         raise InputError(f"blend weights {tuple(weights.shape)} do not match dual quaternions "
                          f"{tuple(dq.shape)}: expected {tuple(dq.shape[:-1])}")
-    pivot = weights.argmax(dim=-1, keepdim=True)  # [..., 1]
-    pivot_real = torch.gather(dq[..., :4], -2, pivot[..., None].expand(*pivot.shape, 4))
-    sign = torch.where((dq[..., :4] * pivot_real).sum(-1) < 0, -1.0, 1.0).to(dq.dtype)
-    blended = ((weights * sign)[..., None] * dq).sum(dim=-2)
+    real = dq[..., :4].detach()  # the signs are piecewise constant: no gradient through them
+    pivot = weights.argmax(dim=-1)[..., None, None]  # [..., 1, 1]
+    pivot_real = torch.gather(real, -2, pivot.expand(*pivot.shape[:-1], 4))  # [..., 1, 4]
+    signed = weights.copysign((real @ pivot_real.transpose(-1, -2))[..., 0])  # [..., K]
+    if torch.is_grad_enabled() and (dq.requires_grad or weights.requires_grad):
+        blended = (signed[..., None] * dq).sum(dim=-2)  # its backward is ~2x faster on CPU
+    else:
+        blended = torch.einsum("...k,...kc->...c", signed, dq)  # its forward is ~2x faster
     empty = weights.sum(dim=-1, keepdim=True) <= torch.finfo(dq.dtype).eps
     blended = torch.where(empty, dq_identity(1, like=dq), blended)
     return dq_normalize(blended)

@@ -12,7 +12,7 @@ from typing import Any, Callable, Optional, Sequence
 import torch
 from torch import nn
 
-from framework.contracts import AuxLosses, Deformer
+from framework.contracts import AuxLosses, Deformer, check_tensor
 from framework.errors import ConfigError, InputError
 from framework.registry import ComponentConfig, build
 
@@ -33,23 +33,11 @@ def parse_aabb(aabb: Any) -> torch.Tensor:
     return box
 
 
-def check_points(x: Any) -> None:
-    """``x`` must be a floating ``[N, 3]`` tensor."""
-    if not isinstance(x, torch.Tensor) or x.dim() != 2 or x.shape[1] != 3 \
-            or not x.is_floating_point():
-        shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
-        raise InputError(f"deformer points must be a floating tensor [N, 3], got {shape}")
-
-
-def check_code(code: Any, n: int, code_dim: int, like: torch.Tensor) -> None:
-    """``code`` must be ``[n, code_dim]`` on ``like``'s device."""
-    if not isinstance(code, torch.Tensor) or tuple(code.shape) != (n, code_dim):
-        shape = tuple(code.shape) if isinstance(code, torch.Tensor) else type(code).__name__
-        raise InputError(f"deformer expression code must be [N, C] = [{n}, {code_dim}] "
-                         f"(one row per point), got {shape}")
-    if code.device != like.device:
-        raise InputError(f"deformer expression code is on {code.device} but the points are on "
-                         f"{like.device}")
+def check_points(x: Any, finite: bool = True) -> None:
+    """``x`` must be a floating ``[N, 3]`` tensor (and finite, unless ``finite`` is False)."""
+    check_tensor("deformer points", x, (None, 3), finite=finite)
+    if not x.is_floating_point():
+        raise InputError(f"deformer points must be floating point, got {x.dtype}")
 
 
 @dataclass
@@ -178,12 +166,7 @@ class LearnedDeformer(Deformer):
 
     def prepare(self, code: torch.Tensor) -> None:
         """Remember one frame's code ``[C]``; ``forward(x, None)`` then uses it for every point."""
-        if not isinstance(code, torch.Tensor) or tuple(code.shape) != (self.code_dim,):
-            shape = tuple(code.shape) if isinstance(code, torch.Tensor) else type(code).__name__
-            raise InputError(f"deformer.prepare needs one expression code [C] = "
-                             f"[{self.code_dim}], got {shape}")
-        if not torch.isfinite(code).all():
-            raise InputError("deformer.prepare: the expression code has NaN or inf values")
+        check_tensor("deformer.prepare: one expression code", code, (self.code_dim,))
         self._prepared_code = code
 
     @abstractmethod
@@ -198,11 +181,11 @@ class LearnedDeformer(Deformer):
                                  "code [N, C] or call prepare(code [C]) first")
             code = x.new_zeros(x.shape[0], 0)
         if code is not None:
-            check_code(code, x.shape[0], self.code_dim, x)
-            if not torch.isfinite(code).all():
-                raise InputError("deformer: the expression code has NaN or inf values")
-        if not torch.isfinite(x).all():
-            raise InputError("deformer: the sample points have NaN or inf values")
+            check_tensor("deformer expression code (one row per point)", code,
+                         (x.shape[0], self.code_dim))
+            if code.device != x.device:
+                raise InputError(f"deformer expression code is on {code.device} but the points "
+                                 f"are on {x.device}")
         x_canonical = self.warp(x, code)
         return x_canonical, self.regularisers(x, code, x_canonical)
 
@@ -241,7 +224,5 @@ def unique_codes(code: torch.Tensor) -> "tuple[torch.Tensor, torch.Tensor]":
 def as_points(value: Sequence | torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     """Head-frame points ``[P, 3]`` on ``like``'s device and dtype, checked."""
     points = torch.as_tensor(value, dtype=like.dtype, device=like.device)
-    check_points(points)
-    if not torch.isfinite(points).all():
-        raise InputError("deformer: the activation points have NaN or inf values")
+    check_tensor("deformer activation points", points, (None, 3))
     return points

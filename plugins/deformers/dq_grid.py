@@ -100,9 +100,11 @@ class DualQuaternionGridDeformer(LearnedDeformer):
         self.register_buffer("active", torch.ones(self.dims, dtype=torch.bool))
         n = cfg.neighbourhood
         grid = torch.stack(torch.meshgrid(*[torch.arange(n)] * 3, indexing="ij"), -1)
+        strides = torch.tensor([dims[1] * dims[2], dims[2], 1])
         self.register_buffer("_offsets", grid.reshape(-1, 3), persistent=False)
-        self.register_buffer("_strides", torch.tensor([dims[1] * dims[2], dims[2], 1]),
+        self.register_buffer("_offset_flat", (grid.reshape(-1, 3) * strides).sum(1),
                              persistent=False)
+        self.register_buffer("_strides", strides, persistent=False)
         self.register_buffer("_slot", torch.empty(0, dtype=torch.long), persistent=False)
         self.register_buffer("_active_index", torch.empty(0, dtype=torch.long),
                              persistent=False)
@@ -210,9 +212,13 @@ class DualQuaternionGridDeformer(LearnedDeformer):
         v = u.detach().clamp(-1.0, max(self.dims))  # no integer overflow for far points
         base = (v.floor() if n == 2 else v.round() - 1).long()
         base = torch.minimum(base.clamp_min(0), dims - n)
-        corners = base[:, None, :] + self._offsets  # [N, K0, 3]
-        d2 = (u[:, None, :] - corners.to(u.dtype)).square().sum(-1)
-        return (corners * self._strides).sum(-1), d2
+        # |f - o|^2 = |f|^2 - 2 f.o + |o|^2 for the fraction f = u - base and block offsets o:
+        # one small matmul instead of an [N, K0, 3] temporary
+        frac = u - base.to(u.dtype)
+        offsets = self._offsets.to(u.dtype)
+        d2 = frac.square().sum(1, keepdim=True) - 2 * frac @ offsets.T + offsets.square().sum(1)
+        flat = (base * self._strides).sum(1, keepdim=True) + self._offset_flat
+        return flat, d2.clamp_min(0)
 
     def neighbours(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """Active slots ``[N, k]`` (0 where unused) and blend weights ``[N, k]`` (0 = unused)."""
@@ -235,9 +241,15 @@ class DualQuaternionGridDeformer(LearnedDeformer):
             return x
         slot, weights = self.neighbours(x)
         if code is None:
-            dq = self._prepared_table()[slot]
+            dq = _rows(self._prepared_table(), slot)
         else:
             codes, which = unique_codes(code)
             table = self.node_transforms(codes)
-            dq = table[0][slot] if table.shape[0] == 1 else table[which[:, None], slot]
+            dq = _rows(table[0], slot) if table.shape[0] == 1 \
+                else _rows(table.flatten(0, 1), which[:, None] * table.shape[1] + slot)
         return dq_transform_points(dq_blend(dq, weights), x)
+
+
+def _rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``table[index]`` for a 2-D table; index_select is faster than advanced indexing on CPU."""
+    return table.index_select(0, index.flatten()).view(*index.shape, table.shape[-1])

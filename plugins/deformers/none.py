@@ -24,5 +24,5 @@ class NoDeformer(Deformer):
         super().__init__()
 
     def forward(self, x: torch.Tensor, code: Optional[torch.Tensor] = None):
-        check_points(x)
+        check_points(x, finite=False)  # shape only: the identity costs nothing
         return x, {}
