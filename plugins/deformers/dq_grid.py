@@ -105,6 +105,7 @@ class DualQuaternionGridDeformer(LearnedDeformer):
         self.register_buffer("_offset_flat", (grid.reshape(-1, 3) * strides).sum(1),
                              persistent=False)
         self.register_buffer("_strides", strides, persistent=False)
+        self.register_buffer("_dims", torch.tensor(dims), persistent=False)
         self.register_buffer("_slot", torch.empty(0, dtype=torch.long), persistent=False)
         self.register_buffer("_active_index", torch.empty(0, dtype=torch.long),
                              persistent=False)
@@ -160,7 +161,7 @@ class DualQuaternionGridDeformer(LearnedDeformer):
     def node_positions(self) -> torch.Tensor:
         """Head-frame positions ``[A, 3]`` of the active nodes, in slot order."""
         idx = self._active_index[:, None]
-        cells = idx // self._strides % torch.tensor(self.dims, device=idx.device)
+        cells = idx // self._strides % self._dims
         return self.origin + cells.to(self.origin.dtype) * self.spacing
 
     # -- node network ------------------------------------------------------------------------
@@ -207,11 +208,10 @@ class DualQuaternionGridDeformer(LearnedDeformer):
         """Flat lattice indices ``[N, K0]`` of each point's candidate block and the squared
         distances to them in spacings ``[N, K0]``."""
         u = (x - self.origin) / self.spacing
-        dims = torch.tensor(self.dims, device=x.device)
         n = self.cfg.neighbourhood
         v = u.detach().clamp(-1.0, max(self.dims))  # no integer overflow for far points
         base = (v.floor() if n == 2 else v.round() - 1).long()
-        base = torch.minimum(base.clamp_min(0), dims - n)
+        base = torch.minimum(base.clamp_min(0), self._dims - n)
         # |f - o|^2 = |f|^2 - 2 f.o + |o|^2 for the fraction f = u - base and block offsets o:
         # one small matmul instead of an [N, K0, 3] temporary
         frac = u - base.to(u.dtype)
