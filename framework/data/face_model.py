@@ -238,3 +238,28 @@ class FaceModel:
         flip = np.sign(basis.reshape(C, -1)[np.arange(C), np.abs(basis.reshape(C, -1)).argmax(1)])
         return cls(mean=mean, expression_basis=basis * flip[:, None, None], stable=stable,
                    stable_weights=stable_weights, layout=layout)
+
+    @classmethod
+    def from_track(cls, track, max_components: int = 16,
+                   explained_variance: float = 0.999) -> "FaceModel":
+        """:meth:`from_clip` on a ``LandmarkTrack`` with 3-D landmarks and its layout."""
+        if track.points_3d is None:
+            raise InputError("the landmark source gives no 3-D landmarks to build a face model "
+                             "from; set pose.face_model=<model.npz>")
+        layout = track.layout
+        return cls.from_clip(track.points_3d, layout.stable, layout.reference,
+                             max_components=max_components,
+                             explained_variance=explained_variance,
+                             stable_weights=layout.stable_weights, layout=layout.name)
+
+    def scene_aabb(self, hair: float = 0.45, neck: float = 0.6, back: float = 1.1,
+                   side: float = 0.2) -> np.ndarray:
+        """Head-frame box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` around head, hair and neck,
+        grown from the identity landmarks' extent: ``hair`` / ``neck`` of the face height above
+        / below, ``back`` of the face width behind the face, ``side`` of it left and right."""
+        p = self.identity_shape()
+        lo, hi = p.min(0), p.max(0)
+        height, width = hi[1] - lo[1], hi[0] - lo[0]
+        return np.array([lo[0] - side * width, lo[1] - hair * height, lo[2] - 0.1 * width,
+                         hi[0] + side * width, hi[1] + neck * height, hi[2] + back * width])
+

@@ -13,6 +13,7 @@ from typing import Iterator, List, Optional, Union
 
 import numpy as np
 
+from framework.data.config import DataConfig, data_schema
 from framework.errors import ConfigError, InputError
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
@@ -166,3 +167,50 @@ def _classify(source: Union[str, int, Path]) -> tuple:
 def read_frames(source: Union[str, int, Path], **options) -> List[Frame]:
     """All frames of ``source`` as a list (see :class:`VideoSource` for the options)."""
     return list(VideoSource(source, **options))
+
+
+@data_schema("video")
+@dataclass
+class VideoDataConfig(DataConfig):
+    """``data=video``: a real clip -> MediaPipe landmarks -> pose -> masks -> crops."""
+
+    #: a video file, an image folder, or a camera index (``0``).
+    source: str = ""
+    stride: int = 1
+    start: int = 0
+    end: Optional[int] = None
+    max_frames: Optional[int] = None
+    #: the FaceLandmarker bundle (``face_landmarker.task``).
+    landmark_model: str = "${oc.env:ROUNDTABLE_FACE_LANDMARKER,../shared/data/face_landmarker.task}"
+    min_detection_confidence: float = 0.5
+    min_presence_confidence: float = 0.5
+    #: temporal smoothing of the landmarks (Gaussian sigma in frames; 0: off).
+    smoothing: float = 1.0
+    #: ``segmentation`` (the model below) or ``hull`` (landmark hull + hair + neck: fallback).
+    mask: str = "segmentation"
+    segmentation_model: str = \
+        "${oc.env:ROUNDTABLE_SEGMENTATION,../shared/data/selfie_segmentation.tflite}"
+    mask_threshold: float = 0.5
+    #: hull fallback: hair / neck extension and dilation, as shares of the face size.
+    hull_hair: float = 0.45
+    hull_neck: float = 0.5
+    hull_grow: float = 0.08
+    #: crop side as a multiple of the landmark extent; upward shift of its centre (face sizes).
+    crop_scale: float = 1.9
+    crop_shift_up: float = 0.12
+    #: temporal smoothing of the crop box (sigma in frames).
+    crop_smoothing: float = 2.0
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if str(self.source).strip() == "":
+            raise ConfigError("data.source is empty: give a video file, an image folder or a "
+                              "camera index (data.source=clip.mp4)")
+        if self.mask not in ("segmentation", "hull"):
+            raise ConfigError(f"data.mask={self.mask!r}: must be 'segmentation' or 'hull'")
+        if self.smoothing < 0 or self.crop_smoothing < 0:
+            raise ConfigError("data.smoothing and data.crop_smoothing must be >= 0 frames")
+        if self.crop_scale <= 0:
+            raise ConfigError(f"data.crop_scale={self.crop_scale}: must be > 0")
+

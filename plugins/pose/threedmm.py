@@ -49,7 +49,7 @@ class ThreeDMMPose(PoseEstimator):
         #: most expression components of a model built from the clip.
         max_components: int = 16
         #: share of the landmark variance the built model's expression basis explains.
-        explained_variance: float = 0.99
+        explained_variance: float = 0.999
         #: Huber threshold on reprojection residuals, pixels.
         huber_px: float = 2.0
         #: weight of the unit-Gaussian prior on expression codes (per frame, per channel).
@@ -86,21 +86,11 @@ class ThreeDMMPose(PoseEstimator):
 
     # -- clip ---------------------------------------------------------------------------------
 
-    def build_face_model(self, track) -> FaceModel:
-        """The subject's own model from a :class:`LandmarkTrack` with 3-D landmarks."""
-        if track.points_3d is None:
-            raise InputError("pose=threedmm: the landmark source gives no 3-D landmarks to build "
-                             "a face model from; set pose.face_model=<model.npz>")
-        layout = track.layout
-        return FaceModel.from_clip(track.points_3d, layout.stable, layout.reference,
-                                   max_components=self.cfg.max_components,
-                                   explained_variance=self.cfg.explained_variance,
-                                   stable_weights=layout.stable_weights, layout=layout.name)
-
     def fit(self, track, intrinsics=None) -> ClipFit:
         """Fit the whole :class:`LandmarkTrack`; afterwards :meth:`estimate` uses its identity."""
         if self.face_model is None:
-            self.face_model = self.build_face_model(track)
+            self.face_model = FaceModel.from_track(track, self.cfg.max_components,
+                                                   self.cfg.explained_variance)
         model = self.face_model
         K = np.asarray(intrinsics, np.float64) if intrinsics is not None \
             else camera_matrix(self.cfg, track.image_size)

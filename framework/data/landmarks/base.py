@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import List, Optional, Tuple
 
 import numpy as np
@@ -84,6 +84,25 @@ class LandmarkTrack:
                    np.array([r.confidence for _, r in found], np.float64),
                    tuple(image_size), layout, stack(lambda r: r.points_3d),
                    stack(lambda r: r.blendshapes), skipped)
+
+
+    def smoothed(self, sigma: float) -> "LandmarkTrack":
+        """A copy with 2-D (and 3-D) landmarks smoothed over time; gaps (skipped frames, and
+        jumps in frame id) are never bridged."""
+        ids = np.asarray(self.frame_ids)
+        step = np.diff(ids).min() if len(ids) > 1 else 1
+        slot = (ids - ids[0]) // max(step, 1)
+        present = np.zeros(slot[-1] + 1, bool)
+        present[slot] = True
+
+        def smooth(x):
+            if x is None:
+                return None
+            full = np.zeros((len(present),) + x.shape[1:])
+            full[slot] = x
+            return smooth_tracks(full, present, sigma)[slot]
+
+        return replace(self, points_2d=smooth(self.points_2d), points_3d=smooth(self.points_3d))
 
 
 class LandmarkSource(ABC):
