@@ -234,8 +234,8 @@ def test_regularisers_are_weighted_and_differentiable():
     assert aux["deformer.divergence"] > 0
     aux["deformer.divergence"].backward()
     assert d.mlp.out.weight.grad.abs().sum() > 0
-    with torch.no_grad():  # no divergence term when no gradients are taken
-        assert set(d(x, c)[1]) == {"deformer.magnitude"}
+    with torch.no_grad():  # no terms when nothing is trained
+        assert d(x, c)[1] == {}
     assert make("offset", magnitude_weight=0.0)(x, c)[1] == {}
 
 

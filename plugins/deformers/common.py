@@ -191,13 +191,16 @@ class LearnedDeformer(Deformer):
 
     def regularisers(self, x: torch.Tensor, code: Optional[torch.Tensor],
                      x_canonical: torch.Tensor) -> AuxLosses:
-        """The weighted terms for the loss; divergence only when gradients are being taken."""
+        """The weighted terms for the loss; none under no_grad (nothing is trained, and the
+        live path should not pay for them)."""
         cfg, aux = self.cfg, {}
-        if cfg.magnitude_weight > 0 and x.shape[0] > 0:
+        if not torch.is_grad_enabled() or x.shape[0] == 0:
+            return aux
+        if cfg.magnitude_weight > 0:
             d = (x_canonical - x) / self.scale
             size = d.abs().sum(-1) if cfg.magnitude_norm == "l1" else d.square().sum(-1)
             aux["deformer.magnitude"] = cfg.magnitude_weight * size.mean()
-        if cfg.divergence_weight > 0 and x.shape[0] > 0 and torch.is_grad_enabled():
+        if cfg.divergence_weight > 0:
             pick = torch.randint(x.shape[0], (cfg.divergence_samples,), device=x.device)
             div = divergence(self.warp, x[pick], None if code is None else code[pick])
             aux["deformer.divergence"] = cfg.divergence_weight * div.square().mean()

@@ -126,8 +126,10 @@ class DualQuaternionGridDeformer(LearnedDeformer):
 
         ``where`` is either a bool mask of the lattice's shape ``self.dims``, or head-frame points
         ``[P, 3]`` (occupied cell centres, landmarks, mesh vertices): every node within reach of
-        a point is activated, plus ``activation_margin`` rings around them. Cached node
-        transforms are dropped; a prepared code stays prepared.
+        a point is activated, plus ``activation_margin`` rings around them. Give points about
+        a node spacing apart or closer (an occupancy grid at least as fine as the lattice), or
+        raise the margin: gaps wider than that stay inactive. Cached node transforms are
+        dropped; a prepared code stays prepared.
         """
         if isinstance(where, torch.Tensor) and where.dtype == torch.bool:
             if tuple(where.shape) != self.dims:
