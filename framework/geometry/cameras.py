@@ -15,6 +15,7 @@ import torch
 
 from framework.contracts import Rays
 from framework.errors import InputError
+from framework.geometry.aabb import check_aabb, ray_aabb
 from framework.geometry.arrays import check_shape, same_kind, tensor
 
 #: "up" in the head frame (y points down, as in the OpenCV camera frame).
@@ -129,26 +130,6 @@ def round_table_seats(n_seats: int, radius: float = 0.6, height: float = 0.0,
     return seats
 
 
-def ray_aabb(origins: torch.Tensor, directions: torch.Tensor, aabb) -> Tuple[torch.Tensor,
-                                                                              torch.Tensor]:
-    """Entry and exit distances of rays through an axis-aligned box ``[xmin..zmax]`` (slab test).
-
-    Rays that miss get ``near == far`` (an empty interval); entries behind the origin clamp to 0.
-    """
-    box = tensor(aabb, origins).reshape(-1)
-    if box.numel() != 6 or not (box[3:] > box[:3]).all():
-        raise InputError(f"scene_aabb {box.tolist()}: expected [xmin, ymin, zmin, xmax, ymax, "
-                         "zmax] with max > min")
-    inv = 1.0 / torch.where(directions.abs() < 1e-12, torch.full_like(directions, 1e-12),
-                            directions)
-    t0 = (box[:3] - origins) * inv
-    t1 = (box[3:] - origins) * inv
-    near = torch.minimum(t0, t1).amax(dim=-1).clamp_min(0.0)
-    far = torch.maximum(t0, t1).amin(dim=-1)
-    far = torch.maximum(far, near)
-    return near, far
-
-
 def pixel_rays(K, camera_to_head, height: int, width: int, pixels=None, aabb=None,
                near: float = 0.05, far: float = 3.0) -> Rays:
     """Rays through pixel centres, in the head frame.
@@ -182,7 +163,9 @@ def pixel_rays(K, camera_to_head, height: int, width: int, pixels=None, aabb=Non
     origins = t.expand_as(dirs) if t.ndim == 1 else t
     origins = origins.contiguous()
     if aabb is not None:
-        n, f = ray_aabb(origins, dirs, aabb)
+        t_enter, t_exit = ray_aabb(origins, dirs, check_aabb(aabb).to(dirs))
+        n = t_enter.clamp_min(0.0)
+        f = torch.maximum(t_exit, n)  # a miss: near == far, an empty interval
     else:
         n = torch.full_like(dirs[:, 0], near)
         f = torch.full_like(dirs[:, 0], far)
