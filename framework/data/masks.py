@@ -10,7 +10,7 @@ documented as the lower-quality fallback (no real hair outline, no shoulders).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional, Sequence, Tuple
+from typing import Sequence, Tuple
 
 import numpy as np
 
