@@ -189,6 +189,21 @@ def test_occupancy_samples_only_occupied_cells_and_renders_like_full_marching():
     assert len(s) < 0.1 * len(full)
 
 
+def test_occupancy_marches_only_the_occupied_box_and_nothing_when_empty(grid):
+    box = grid.occupied_box()
+    centers = grid.occupied_cell_centers()
+    torch.testing.assert_close(box, torch.cat([centers.amin(0), centers.amax(0)])
+                               + torch.tensor([-1.0, -1, -1, 1, 1, 1]) / 32)
+    rays = camera_rays(8)
+    s = grid.sample(rays, training=False)
+    assert ((s.positions >= box[:3] - 1e-5) & (s.positions <= box[3:] + 1e-5)).all()
+    empty = sampler("occupancy", resolution=8)
+    empty.update(0, lambda x: torch.zeros(len(x)))
+    assert empty.occupied_box() is None and empty.occupied_fraction == 0
+    s = empty.sample(rays, training=True)
+    assert len(s) == 0 and s.n_rays == len(rays)
+
+
 def test_occupancy_early_termination_drops_only_invisible_samples(grid):
     rays = camera_rays(12)
     smp = grid

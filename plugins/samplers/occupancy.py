@@ -10,7 +10,8 @@ thickness exceeds ``min(threshold, mean)``. Before the first update every cell i
 For a non-rigid head ``density_fn`` is the maximum over training expressions: in the head-centred
 frame that union stays a thin shell around the head, so the grid remains sparse.
 
-Sampling is vectorised over rays: each ray's ``[near, far]`` is clipped to the box, cut into
+Sampling is vectorised over rays: each ray's ``[near, far]`` is clipped to the tightest box
+around the occupied cells (rays that miss the head cost nothing), cut into
 steps of ``dt`` (``cone_angle > 0``: steps grow as ``t * cone_angle`` up to one cell, for far
 views), and steps whose midpoint lies in an empty cell are dropped. In evaluation, given a
 ``density_fn``, samples behind transmittance ``early_stop_eps`` are dropped too (they carry less
@@ -35,6 +36,13 @@ from framework.render import visible
 
 #: candidate steps handled per batch while marching (bounds the marching intermediates).
 _MARCH_CHUNK = 1 << 22
+
+
+def _no_samples(rays: Rays) -> Samples:
+    empty = rays.origins.new_zeros(0)
+    return Samples(positions=rays.origins.new_zeros(0, 3), t_starts=empty, t_ends=empty.clone(),
+                   ray_indices=torch.zeros(0, dtype=torch.long, device=empty.device),
+                   n_rays=len(rays))
 
 
 @register("sampler", "occupancy")
@@ -86,6 +94,11 @@ class OccupancySampler(Sampler):
         cells = cfg.resolution ** 3
         self.register_buffer("thickness", torch.zeros(cells))
         self.register_buffer("occupied", torch.ones(cells, dtype=torch.bool))
+        self._box: Optional[torch.Tensor] = None  # cache of occupied_box(), derived state
+        self.register_load_state_dict_post_hook(lambda module, keys: module._forget_box())
+
+    def _forget_box(self) -> None:
+        self._box = None
 
     # --- the grid -------------------------------------------------------------------------
     @property
@@ -117,6 +130,20 @@ class OccupancySampler(Sampler):
         """Centres ``[K, 3]`` of the occupied cells (e.g. where a deformer places its nodes)."""
         return self.cell_points(torch.nonzero(self.occupied).squeeze(1))
 
+    def occupied_box(self) -> Optional[torch.Tensor]:
+        """The tightest box ``[6]`` around the occupied cells (None when none is occupied):
+        rays are marched only through it, so empty space around the head costs nothing."""
+        if self._box is None or self._box.device != self.occupied.device:
+            index = torch.nonzero(self.occupied).squeeze(1)
+            if len(index) == 0:
+                return None
+            ijk = torch.stack([index // self.res ** 2, (index // self.res) % self.res,
+                               index % self.res], dim=1)
+            lo, hi = self.aabb[:3], self.aabb[3:]
+            size = (hi - lo) / self.res
+            self._box = torch.cat([lo + ijk.amin(0) * size, lo + (ijk.amax(0) + 1) * size])
+        return self._box
+
     @torch.no_grad()
     def _densities(self, density_fn: DensityFn, x: torch.Tensor) -> torch.Tensor:
         out = []
@@ -147,6 +174,7 @@ class OccupancySampler(Sampler):
         seen = fresh >= 0
         self.thickness[seen] = torch.maximum(self.thickness[seen] * self.cfg.decay, fresh[seen])
         self.occupied.copy_(self.thickness > min(self.cfg.threshold, float(self.thickness.mean())))
+        self._forget_box()
 
     # --- marching -------------------------------------------------------------------------
     def _s_of_t(self, t: torch.Tensor) -> torch.Tensor:
@@ -187,7 +215,10 @@ class OccupancySampler(Sampler):
     def sample(self, rays: Rays, training: bool,
                density_fn: Optional[DensityFn] = None) -> Samples:
         rays.check()
-        t0, t1, hit = clip_rays(rays, self.aabb)
+        box = self.occupied_box()
+        if box is None:  # nothing occupied: every ray shows the background
+            return _no_samples(rays)
+        t0, t1, hit = clip_rays(rays, box)
         ray_ids = torch.nonzero(hit).squeeze(1)
         t0, t1 = t0[ray_ids], t1[ray_ids]
         s0, s1 = self._s_of_t(t0), self._s_of_t(t1)
@@ -201,11 +232,9 @@ class OccupancySampler(Sampler):
             sel = batch == b
             parts.append(self._march(rays, ray_ids[sel], s0[sel], s1[sel], t0[sel], t1[sel],
                                      counts[sel]))
-        if parts:
-            pos, ts, te, rid = (torch.cat(p) for p in zip(*parts))
-        else:
-            pos, ts = rays.origins.new_zeros(0, 3), rays.origins.new_zeros(0)
-            te, rid = ts.clone(), torch.zeros(0, dtype=torch.long, device=ts.device)
+        if not parts:
+            return _no_samples(rays)
+        pos, ts, te, rid = (torch.cat(p) for p in zip(*parts))
         if not training and density_fn is not None and len(ts):
             tau = self._densities(density_fn, pos) * (te - ts)
             keep = visible(tau, rid, self.cfg.early_stop_eps)
