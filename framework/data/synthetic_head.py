@@ -227,6 +227,7 @@ class SyntheticHead:
         for centre in self.eye_centres:
             on_lid |= np.abs(np.linalg.norm(self.skin_vertices - centre, axis=1)
                              - LID_RADIUS) < 1e-9
+        self._vertex_on_lid = on_lid
         self._face_on_lid = on_lid[self.skin_faces].all(1)
         self.skin_colours = self._skin_albedo(rng, hair.reshape(-1), on_lid)
 
@@ -331,10 +332,16 @@ class SyntheticHead:
             for what, dx in (("inner", 0.012), ("mid", 0.03), ("outer", 0.046)):
                 surface(f"brow_{what}_{s}", sx * dx, BROW_Y - 0.003 * (what == "mid"), "brows")
         for k, (s, sx) in enumerate(sides):
-            for name, q, edge in (("corner_inner", -sx, "corner"), ("corner_outer", sx, "corner"),
-                                  ("upper_inner", -0.45 * sx, "upper"), ("upper_mid", 0.0, "upper"),
-                                  ("upper_outer", 0.45 * sx, "upper"),
-                                  ("lower_mid", 0.0, "lower")):
+            c = self.eye_centres[k]
+            for name, q in (("corner_inner", -sx), ("corner_outer", sx)):
+                # corners do not move with a blink: the lid vertex nearest the opening's end
+                d = np.where(self._vertex_on_lid & (skin[:, 2] < c[2]),
+                             (skin[:, 0] - c[0] - q * EYE_HALF_WIDTH) ** 2
+                             + (skin[:, 1] - c[1]) ** 2, np.inf)
+                self._surface_idx.append((add(f"eye_{name}_{s}", "eyes"), int(np.argmin(d))))
+            for name, q, edge in (("upper_inner", -0.45 * sx, "upper"),
+                                  ("upper_mid", 0.0, "upper"),
+                                  ("upper_outer", 0.45 * sx, "upper"), ("lower_mid", 0.0, "lower")):
                 self._lid_specs.append((add(f"eye_{name}_{s}", "eyes"), k, q, edge))
         for s, sx in sides:
             surface(f"mouth_corner_{s}", sx * MOUTH_HALF_WIDTH, MOUTH_Y, "mouth")
@@ -360,7 +367,7 @@ class SyntheticHead:
         dx = q * EYE_HALF_WIDTH
         shape = 1.0 - q * q
         upper = UPPER_LID - blink * (UPPER_LID + LOWER_LID)
-        dy = {"corner": 0.0, "upper": -upper * shape, "lower": LOWER_LID * shape}[edge]
+        dy = -upper * shape if edge == "upper" else LOWER_LID * shape
         dz = -np.sqrt(LID_RADIUS ** 2 - dx * dx - dy * dy)
         return c + np.array([dx, dy, dz])
 
