@@ -8,7 +8,7 @@ the inputs' device and dtype. The OpenCV -> OpenGL axis flip lives here and nowh
 from __future__ import annotations
 
 import math
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Sequence, Tuple
 
 import numpy as np
 import torch
