@@ -1,6 +1,6 @@
 """Deformer cost side by side: none / offset / dq_grid (several lattices), per sample count.
 
-Times, per configuration and sample count (median of ``--repeats`` after one warm-up):
+Times, per configuration and sample count (best of ``--repeats`` after one warm-up):
 
 * ``fwd``: ``forward(x, code)`` without gradients, one expression code for all points;
 * ``fwd+bwd``: the same with gradients, plus the backward pass of ``out.sum()`` (training);
@@ -12,6 +12,7 @@ dq_grid's nodes are activated from points of that ellipsoid, as the occupancy gr
 
     python bench/deformers.py                      # 100k and 1M samples
     python bench/deformers.py --sizes 20000 --repeats 2   # a quick look
+    python bench/deformers.py --threads 1                 # steadier on a busy machine
 
 Writes ``bench/results/deformers.json`` and ``bench/results/deformers.png``.
 """
@@ -19,8 +20,8 @@ Writes ``bench/results/deformers.json`` and ``bench/results/deformers.png``.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
-import statistics
 import time
 from pathlib import Path
 
@@ -60,18 +61,20 @@ def ellipsoid_points(n: int, generator: torch.Generator) -> torch.Tensor:
     return centre + torch.cat(out)[:n] * half
 
 
-def median_ms(fn, repeats: int) -> float:
-    fn()  # warm-up
+def best_ms(fn, repeats: int) -> float:
+    """Fastest of ``repeats`` runs after a warm-up: on a machine shared with other jobs the
+    minimum estimates the cost itself, the median mostly measures the neighbours."""
+    fn()
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         fn()
         times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times)
+    return min(times)
 
 
 def measure(deformer, x: torch.Tensor, code: torch.Tensor, repeats: int, sync) -> dict:
-    """Median ms of the three paths; ``sync`` waits for the device (CUDA) before the clock."""
+    """Best-of-``repeats`` ms of the three paths; ``sync`` waits for the device (CUDA) before the clock."""
     codes = code.expand(len(x), -1)
 
     def forward():
@@ -94,9 +97,9 @@ def measure(deformer, x: torch.Tensor, code: torch.Tensor, repeats: int, sync) -
             deformer(x, None)
         sync()
 
-    return {"fwd_ms": median_ms(forward, repeats),
-            "fwd_bwd_ms": median_ms(forward_backward, repeats),
-            "live_ms": median_ms(live, repeats)}
+    return {"fwd_ms": best_ms(forward, repeats),
+            "fwd_bwd_ms": best_ms(forward_backward, repeats),
+            "live_ms": best_ms(live, repeats)}
 
 
 def plot(rows, sizes, path: Path) -> None:
@@ -131,9 +134,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--code-dim", type=int, default=32)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch CPU threads (0: torch's default); 1 is steadier on a busy "
+                             "machine")
     parser.add_argument("--out", type=Path, default=RESULTS / "deformers.json")
     args = parser.parse_args()
 
+    if args.threads:
+        torch.set_num_threads(args.threads)
     load_plugins()
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
@@ -143,11 +151,12 @@ def main() -> None:
     activation = ellipsoid_points(20_000, gen).to(device)
     data = {n: ellipsoid_points(n, gen).to(device) for n in args.sizes}
 
-    rows = []
+    rows, load_start = [], os.getloadavg()[0]
     header = f"{'config':20s} {'nodes':>6s} {'samples':>9s} {'fwd ms':>9s} {'fwd+bwd ms':>11s} " \
              f"{'live ms':>9s}"
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {device}, "
-          f"code_dim {args.code_dim}, median of {args.repeats}\n{header}\n{'-' * len(header)}")
+          f"code_dim {args.code_dim}, best of {args.repeats}, load average "
+          f"{load_start:.1f}\n{header}\n{'-' * len(header)}")
     for label, cfg in configs():
         deformer = build("deformer", cfg, aabb=AABB.to(device), code_dim=args.code_dim)
         deformer = deformer.to(device)
@@ -162,10 +171,12 @@ def main() -> None:
             print(f"{label:20s} {nodes:6d} {n:9,d} {result['fwd_ms']:9.1f} "
                   f"{result['fwd_bwd_ms']:11.1f} {result['live_ms']:9.1f}", flush=True)
 
-    write_json(args.out, {"torch": torch.__version__, "threads": torch.get_num_threads(),
-                          "device": str(device), "machine": platform.processor() or
-                          platform.machine(), "code_dim": args.code_dim,
-                          "repeats": args.repeats, "aabb": AABB.tolist(), "rows": rows})
+    write_json(args.out, {
+        "torch": torch.__version__, "threads": torch.get_num_threads(), "device": str(device),
+        "machine": platform.processor() or platform.machine(), "code_dim": args.code_dim,
+        "repeats": args.repeats, "statistic": "min",
+        "load_average_1min_start_end": [load_start, os.getloadavg()[0]],
+        "aabb": AABB.tolist(), "rows": rows})
     plot(rows, args.sizes, args.out.with_suffix(".png"))
     print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
 
