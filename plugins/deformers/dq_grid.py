@@ -44,7 +44,8 @@ class DualQuaternionGridDeformer(LearnedDeformer):
       candidate's distance, at most the block's reach), renormalised. The shift puts a node's
       weight at exactly zero where it drops out of the k nearest or out of the block, so the warp
       is continuous across cell faces and neighbour swaps. Points with no active node within
-      reach are left unchanged (identity, no 0/0).
+      reach are left unchanged (identity, no 0/0). Renormalising makes that one switch a jump:
+      at the outer edge of the active region, in space the occupancy grid holds empty.
     * ``prepare(code)`` under ``torch.no_grad()`` evaluates the node network once and caches the
       node transforms; ``forward(x, None)`` reuses them until the code, the active set or the
       weights change (checked per call). With gradients on, ``forward(x, None)`` evaluates the
