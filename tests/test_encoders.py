@@ -212,6 +212,20 @@ def test_hash_init_range_outside_points_and_chunking():
     torch.testing.assert_close(masked(x), enc(x))
 
 
+@pytest.mark.slow
+def test_hash_compiled_kernel_matches_eager():
+    eager = build("hash", **SMALL_HASH)
+    torch.nn.init.normal_(eager.embeddings)
+    compiled = build("hash", **SMALL_HASH, compile=True)
+    compiled.load_state_dict(eager.state_dict())
+    x = torch.rand(100, 3, requires_grad=True)
+    torch.testing.assert_close(compiled(x), eager(x))
+    g_eager = torch.autograd.grad(eager(x).square().sum(), [x, eager.embeddings])
+    g_compiled = torch.autograd.grad(compiled(x).square().sum(), [x, compiled.embeddings])
+    for a, b in zip(g_compiled, g_eager):
+        torch.testing.assert_close(a, b)
+
+
 def test_hash_config_errors():
     with pytest.raises(ConfigError, match="max_resolution"):
         build("hash", base_resolution=64, max_resolution=32)

@@ -21,6 +21,7 @@ of ``chunk_size`` points, which bounds the ``[chunk, L, 8, F]`` intermediates.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from typing import List
@@ -100,7 +101,7 @@ class HashEncoder(Encoder):
                                              cfg.max_resolution)
         sizes = [min(table, (n + 1) ** 3) for n in self.resolutions]
         self.num_dense = sum((n + 1) ** 3 <= table for n in self.resolutions)
-        offsets = [0] + list(torch.tensor(sizes).cumsum(0)[:-1].tolist())
+        offsets = list(itertools.accumulate(sizes[:-1], initial=0))
         dense_strides = [[1, n + 1, (n + 1) ** 2] for n in self.resolutions[:self.num_dense]]
         hash_strides = [list(PRIMES)] * (cfg.num_levels - self.num_dense)
         self.register_buffer("_res", torch.tensor(self.resolutions), persistent=False)
