@@ -2,8 +2,13 @@
 # `python -m framework.run --help` lists every option, third-party ones included.
 defaults:
   - roundtable_schema
-  - encoder: identity
-  - task: inspect
+  - encoder: hash
+  - deformer: dq_grid
+  - sampler: occupancy
+  - field: nerf
+  - pose: threedmm
+  - data: synthetic
+  - task: main
   - _self_
 
 hydra:

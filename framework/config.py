@@ -9,7 +9,8 @@ slot switches between options. Sections that belong to a stage of the pipeline a
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from dataclasses import field as default
 from typing import Any, List, Optional
 
 from omegaconf import DictConfig
@@ -36,7 +37,7 @@ class TrainConfig:
     #: weight of the opacity-vs-mask loss (background rays learn to be empty).
     mask_weight: float = 0.1
     #: composite colour behind the avatar (targets are composited onto it through the mask).
-    background: List[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    background: List[float] = default(default_factory=lambda: [0.0, 0.0, 0.0])
     #: expression codes whose maximum density the occupancy grid keeps.
     occupancy_codes: int = 8
     val_every: int = 250
@@ -95,7 +96,7 @@ class RenderConfig:
     #: expression: a dataset frame id, a .npy/.json code file, or frames to interpolate between.
     expression_frame: int = 0
     expression_file: Optional[str] = None
-    interpolate_frames: List[int] = field(default_factory=list)
+    interpolate_frames: List[int] = default(default_factory=list)
     chunk: int = 16384
 
 
@@ -105,7 +106,7 @@ class RoundtableConfig:
     #: ``cpu``, ``cuda``, ``cuda:1``... ; ``auto`` takes CUDA when present.
     device: str = "auto"
     #: metric keys a job returns to a sweeper (Optuna), e.g. ``[psnr_val, ms_per_frame]``.
-    objectives: List[str] = field(default_factory=list)
+    objectives: List[str] = default(default_factory=list)
     task: Any = None
     data: Any = None
     encoder: Any = None
@@ -113,9 +114,9 @@ class RoundtableConfig:
     sampler: Any = None
     field: Any = None
     pose: Any = None
-    train: TrainConfig = field(default_factory=TrainConfig)
-    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
-    render: RenderConfig = field(default_factory=RenderConfig)
+    train: TrainConfig = default(default_factory=TrainConfig)
+    evaluate: EvaluateConfig = default(default_factory=EvaluateConfig)
+    render: RenderConfig = default(default_factory=RenderConfig)
 
 
 def register_schema() -> None:

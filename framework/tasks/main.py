@@ -1,0 +1,67 @@
+"""``task=main`` (the default job): the whole pipeline on the configured data.
+
+preprocess (the synthetic talking head by default, or ``data=video data.source=<clip>``) ->
+train -> evaluate on held-out frames (and ground-truth novel views) -> render the round-table
+views. Each stage writes into its own sub-directory of the run; the headline metrics are printed.
+"""
+
+from pathlib import Path
+
+from omegaconf import open_dict
+
+from framework import registry
+from framework.config import device_of
+from framework.contracts import Task
+from framework.registry import register
+
+
+@register("task", "main")
+class MainTask(Task):
+    """Preprocess -> train -> evaluate -> render, in one run directory."""
+
+    def run(self, cfg, output_dir):
+        from framework.avatar import load_avatar
+        from framework.data.dataset import Dataset
+        from framework.evaluation import evaluate
+        from framework.tasks.render import render_all
+        from framework.training import Trainer
+
+        output_dir = Path(output_dir)
+        stages = {name: output_dir / name for name in ("preprocess", "train", "evaluate", "render")}
+        for path in stages.values():
+            path.mkdir(parents=True, exist_ok=True)
+        metrics = {}
+        if cfg.train.dataset:
+            dataset_dir = Path(cfg.train.dataset)
+        else:
+            preprocess = registry.build("task", {"name": "preprocess"})
+            metrics.update({f"preprocess_{k}": v for k, v in
+                            preprocess.run(cfg, stages["preprocess"]).items()})
+            dataset_dir = Path(cfg.data.dataset_dir or stages["preprocess"] / "dataset")
+        dataset = Dataset.load(dataset_dir)
+        with open_dict(cfg):
+            cfg.train.dataset = str(dataset_dir)
+        trainer = Trainer(cfg, dataset, stages["train"], device_of(cfg))
+        metrics.update(trainer.run())
+        avatar = load_avatar(trainer.ckpt_path, device_of(cfg))
+        metrics.update(evaluate(avatar, dataset, stages["evaluate"], cfg.evaluate.max_frames,
+                                cfg.evaluate.max_novel_views, cfg.evaluate.chunk))
+        metrics.update(render_all(avatar, cfg.render, stages["render"]))
+        print(headline(metrics, output_dir))
+        return metrics
+
+
+def headline(metrics, output_dir: Path) -> str:
+    def fmt(key, unit=""):
+        value = metrics.get(key)
+        return "n/a" if value is None else f"{value:.2f}{unit}"
+
+    return "\n".join([
+        f"Roundtable main job finished: {output_dir}",
+        f"  held-out frames:  PSNR {fmt('psnr_val', ' dB')}, SSIM {fmt('ssim_val')}",
+        f"  novel views:      PSNR {fmt('psnr_novel', ' dB')}, SSIM {fmt('ssim_novel')}",
+        f"  render:           {fmt('ms_per_frame', ' ms')}/frame, "
+        f"{fmt('samples_per_ray')} samples/ray",
+        f"  outputs:          {output_dir / 'evaluate'} (side-by-side PNGs), "
+        f"{output_dir / 'render'} (seats.png, turntable.mp4), train/checkpoint.pt",
+    ])
