@@ -101,6 +101,42 @@ class RenderConfig:
 
 
 @dataclass
+class BenchConfig:
+    """The bench task's options (``bench.*``): which graph renders which views, how often."""
+
+    #: a trained checkpoint; null: an untrained graph built from the config (timing only).
+    checkpoint: Optional[str] = None
+    #: dataset whose held-out cameras and codes are rendered (for an untrained graph its masks
+    #: also carve the occupancy grid); null: the checkpoint's dataset, or round-table seats.
+    dataset: Optional[str] = None
+    #: scene box of an untrained graph without a dataset (the synthetic head's, metres).
+    aabb: List[float] = default(default_factory=lambda: [-0.1, -0.135, -0.125, 0.1, 0.23, 0.115])
+    #: expression-code size of an untrained graph without a dataset.
+    code_dim: int = 4
+    #: timed frames (views cycle if the dataset has fewer); untimed warm-up frames before them.
+    frames: int = 8
+    warmup: int = 1
+    #: side of the rendered square views; 0: the dataset's image size (64 for seats).
+    size: int = 0
+    #: rounds of the timer-overhead check (profiler off / hooks removed / on); 0: skip it.
+    overhead_rounds: int = 5
+    #: time the live pose estimator (``pose=landmark`` on the dataset's landmarks) per frame.
+    pose: bool = False
+    chunk: int = 16384
+
+    def __post_init__(self) -> None:
+        from framework.errors import ConfigError
+
+        checks = {"frames": self.frames >= 1, "warmup": self.warmup >= 0, "size": self.size >= 0,
+                  "overhead_rounds": self.overhead_rounds >= 0, "chunk": self.chunk >= 1,
+                  "code_dim": self.code_dim >= 0, "aabb": len(self.aabb) == 6 and all(
+                      hi > lo for lo, hi in zip(self.aabb[:3], self.aabb[3:]))}
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise ConfigError(f"bench.{bad[0]}={getattr(self, bad[0])} is out of range")
+
+
+@dataclass
 class RoundtableConfig:
     seed: int = 0
     #: ``cpu``, ``cuda``, ``cuda:1``... ; ``auto`` takes CUDA when present.
@@ -117,6 +153,9 @@ class RoundtableConfig:
     train: TrainConfig = default(default_factory=TrainConfig)
     evaluate: EvaluateConfig = default(default_factory=EvaluateConfig)
     render: RenderConfig = default(default_factory=RenderConfig)
+    bench: BenchConfig = default(default_factory=BenchConfig)
+    #: ``task=report``: the multirun directory whose jobs are collected.
+    sweep_dir: Optional[str] = None
 
 
 def register_schema() -> None:

@@ -56,7 +56,8 @@ class AvatarGraph(nn.Module):
         """Density at observed points under one expression code ``[C]`` (or None)."""
         codes = None if code is None else code.reshape(1, -1).expand(x.shape[0], -1)
         x_canonical, _ = self.canonical(x, codes)
-        return self.field.density(x_canonical, codes)
+        with PROFILER.section("model.field"):  # a method, not a forward: no hook sees it
+            return self.field.density(x_canonical, codes)
 
     def max_density(self, code_bank: Optional[torch.Tensor]):
         """``density_fn`` for the occupancy grid: the max over a bank of expression codes ``[K, C]``
