@@ -23,13 +23,16 @@ def check_tensor(name: str, x: torch.Tensor, shape: Tuple[Optional[int], ...],
                  finite: bool = True) -> None:
     """Raise :class:`InputError` unless ``x`` has exactly ``shape`` (None: any size) and, for
     floats, only finite values: a wrong shape or a NaN must fail here, naming the input, not as
-    a broadcasting surprise or an out-of-range index deep inside a kernel."""
+    a broadcasting surprise or an out-of-range index deep inside a kernel. While a graph is
+    traced for export (ONNX) or compiled, the value check is skipped: it is data-dependent, and
+    the exported graph's caller checks its own inputs."""
     if not isinstance(x, torch.Tensor):
         raise InputError(f"{name}: expected a tensor, got {type(x).__name__}")
     if x.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, x.shape)):
         want = ", ".join("*" if s is None else str(s) for s in shape)
         raise InputError(f"{name}: expected shape [{want}], got {list(x.shape)}")
-    if finite and x.is_floating_point() and x.numel() and not torch.isfinite(x).all():
+    if (finite and x.is_floating_point() and not torch.compiler.is_compiling() and x.numel()
+            and not torch.isfinite(x).all()):
         raise InputError(f"{name} contains NaN or inf")
 
 
@@ -68,6 +71,17 @@ class Deformer(nn.Module, ABC):
 
     def prepare(self, code: torch.Tensor) -> None:
         """Cache per-frame work for one expression code; default: nothing to cache."""
+
+    def frame_state(self, code: torch.Tensor) -> Optional[torch.Tensor]:
+        """The per-frame work of ``prepare(code [C])`` as one tensor that
+        :meth:`warp_with_state` applies, or None when there is none (``forward(x, codes)`` is
+        then already per-sample). It lets an exported per-sample graph (ONNX) take the frame's
+        work as an input instead of redoing it on every call."""
+        return None
+
+    def warp_with_state(self, x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """``x [N,3] -> x_canonical [N,3]`` under a :meth:`frame_state` result."""
+        raise NotImplementedError(f"{type(self).__name__} has no per-frame state")
 
 
 @dataclass

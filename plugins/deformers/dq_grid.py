@@ -195,14 +195,18 @@ class DualQuaternionGridDeformer(LearnedDeformer):
         if not torch.is_grad_enabled():
             self._prepared_table()
 
+    def frame_state(self, code: torch.Tensor) -> torch.Tensor:
+        """The node transforms ``[A, 8]`` for one code ``[C]`` (what ``prepare`` caches)."""
+        return self.node_transforms(code.reshape(1, -1))[0]
+
     def _prepared_table(self) -> torch.Tensor:
         """Node transforms ``[A, 8]`` for the prepared code, cached when gradients are off."""
         if torch.is_grad_enabled():
-            return self.node_transforms(self._prepared_code[None])[0]
+            return self.frame_state(self._prepared_code)
         key = (self._active_version, id(self._prepared_code), self._prepared_code._version,
                tuple((p.data_ptr(), p._version) for p in self.parameters()))
         if self._cache is None or self._cache[0] != key:
-            self._cache = (key, self.node_transforms(self._prepared_code[None])[0])
+            self._cache = (key, self.frame_state(self._prepared_code))
         return self._cache[1]
 
     # -- per-point blend ---------------------------------------------------------------------
@@ -212,7 +216,7 @@ class DualQuaternionGridDeformer(LearnedDeformer):
         distances to them in spacings ``[N, K0]``."""
         u = (x - self.origin) / self.spacing
         n = self.cfg.neighbourhood
-        v = u.detach().clamp(-1.0, max(self.dims))  # no integer overflow for far points
+        v = u.detach().clamp(-1.0, float(max(self.dims)))  # no integer overflow for far points
         base = (v.floor() if n == 2 else v.round() - 1).long()
         base = torch.minimum(base.clamp_min(0), self._dims - n)
         # |f - o|^2 = |f|^2 - 2 f.o + |o|^2 for the fraction f = u - base and block offsets o:
@@ -242,15 +246,21 @@ class DualQuaternionGridDeformer(LearnedDeformer):
     def warp(self, x: torch.Tensor, code: Optional[torch.Tensor]) -> torch.Tensor:
         if x.shape[0] == 0 or self.num_active_nodes == 0:
             return x
-        slot, weights = self.neighbours(x)
         if code is None:
-            dq = _rows(self._prepared_table(), slot)
-        else:
-            codes, which = unique_codes(code)
-            table = self.node_transforms(codes)
-            dq = _rows(table[0], slot) if table.shape[0] == 1 \
-                else _rows(table.flatten(0, 1), which[:, None] * table.shape[1] + slot)
+            return self.warp_with_state(x, self._prepared_table())
+        slot, weights = self.neighbours(x)
+        codes, which = unique_codes(code)
+        table = self.node_transforms(codes)
+        dq = _rows(table[0], slot) if table.shape[0] == 1 \
+            else _rows(table.flatten(0, 1), which[:, None] * table.shape[1] + slot)
         return dq_transform_points(dq_blend(dq, weights), x)
+
+    def warp_with_state(self, x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Blend the node transforms ``state [A, 8]`` (from :meth:`frame_state`) at ``x``."""
+        if x.shape[0] == 0 or self.num_active_nodes == 0:
+            return x
+        slot, weights = self.neighbours(x)
+        return dq_transform_points(dq_blend(_rows(state, slot), weights), x)
 
 
 def _rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:

@@ -144,6 +144,9 @@ class HashEncoder(Encoder):
         self.check_input(x)
         inside = ((x >= 0) & (x <= 1)).all(dim=1, keepdim=True)
         xc = x.clamp(0.0, 1.0)
-        out = torch.cat([self._kernel(c) for c in xc.split(self.cfg.chunk_size)]) \
-            if x.shape[0] else xc.new_zeros(0, self.out_dim)
+        if torch.compiler.is_exporting():  # one graph for any N (ONNX): its caller chunks
+            out = self._encode(xc)
+        else:
+            out = torch.cat([self._kernel(c) for c in xc.split(self.cfg.chunk_size)]) \
+                if x.shape[0] else xc.new_zeros(0, self.out_dim)
         return out * inside if self.cfg.outside == "zero" else out
