@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import math
 import platform
-import statistics
 import time
 from pathlib import Path
 
@@ -49,7 +48,8 @@ def timed(fn, repeats: int) -> float:
 # --- 1. encoders -------------------------------------------------------------------------
 def encoder_cases(compile_hash: bool):
     hash19 = {"name": "hash", "log2_table_size": 19}
-    cases = [("hash 16x2x2^19", hash19), ("hash 16x2x2^14", {"name": "hash", "log2_table_size": 14})]
+    hash14 = {"name": "hash", "log2_table_size": 14}
+    cases = [("hash 16x2x2^19", hash19), ("hash 16x2x2^14", hash14)]
     if compile_hash:
         cases.append(("hash 16x2x2^19 compiled", {**hash19, "compile": True}))
     return cases + [("fourier L=6", {"name": "fourier", "num_frequencies": 6}),
@@ -125,8 +125,9 @@ def bench_samplers(size: int, repeats: int, grid_resolution: int, warmup_updates
         cases.append((f"uniform N={n}", uniform, False))
     for n in (64, 128, 256):  # the same step as uniform N on the box's axis-parallel chord 2
         occupancy = registry.build("sampler", {
-            "name": "occupancy", "resolution": grid_resolution, "num_steps": round(n * math.sqrt(3)),
-            "update_every": 1, "warmup_steps": 10 ** 9}, aabb=AABB)
+            "name": "occupancy", "resolution": grid_resolution,
+            "num_steps": round(n * math.sqrt(3)), "update_every": 1, "warmup_steps": 10 ** 9},
+            aabb=AABB)
         torch.manual_seed(n)
         for step in range(warmup_updates):
             occupancy.update(step, sphere_density)
@@ -160,7 +161,9 @@ def bench_samplers(size: int, repeats: int, grid_resolution: int, warmup_updates
 
 def print_table(rows, columns):
     widths = [max(len(c), *(len(fmt(r[c])) for r in rows)) for c in columns]
-    line = lambda cells: "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths)) + " |"  # noqa: E731
+    def line(cells):
+        return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths)) + " |"
+
     print(line(columns))
     print("|" + "|".join("-" * (w + 2) for w in widths) + "|")
     for r in rows:

@@ -111,7 +111,8 @@ def test_long_pack_float32_keeps_per_ray_precision():
     """A million samples ahead of a ray must not cost its transmittance digits (the naive
     float32 global cumsum loses ~1e-1 here)."""
     n_before, n = 1_000_000, 50
-    ray_indices = torch.cat([torch.zeros(n_before, dtype=torch.long), torch.ones(n, dtype=torch.long)])
+    ray_indices = torch.cat([torch.zeros(n_before, dtype=torch.long),
+                             torch.ones(n, dtype=torch.long)])
     tau = torch.cat([torch.full((n_before,), 3.0), torch.full((n,), 0.01)])
     excl = exclusive_cumsum(tau, ray_indices)[n_before:]
     torch.testing.assert_close(excl, 0.01 * torch.arange(n, dtype=torch.float32), atol=1e-6, rtol=0)

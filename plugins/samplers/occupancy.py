@@ -106,7 +106,7 @@ class OccupancySampler(Sampler):
         return float(self.occupied.float().mean())
 
     def cell_index(self, x: torch.Tensor) -> torch.Tensor:
-        """Flat cell index ``[N]`` (``(ix * res + iy) * res + iz``) of points, clamped to the box."""
+        """Flat cell index ``[N]``, ``(ix * res + iy) * res + iz``, of points (clamped to the box)."""
         lo, hi = self.aabb[:3].to(x), self.aabb[3:].to(x)
         ijk = ((x - lo) / (hi - lo) * self.res).floor().long().clamp(0, self.res - 1)
         return (ijk[:, 0] * self.res + ijk[:, 1]) * self.res + ijk[:, 2]
@@ -198,7 +198,8 @@ class OccupancySampler(Sampler):
             s < sb, ta * torch.exp(c * (s.clamp(max=sb) - sa)), tb + (s - sb) * dmax))
 
     def _march(self, rays: Rays, ray_ids: torch.Tensor, s0: torch.Tensor, s1: torch.Tensor,
-               t0: torch.Tensor, t1: torch.Tensor, counts: torch.Tensor) -> Tuple[torch.Tensor, ...]:
+               t0: torch.Tensor, t1: torch.Tensor,
+               counts: torch.Tensor) -> Tuple[torch.Tensor, ...]:
         """All steps of the given rays, packed; keeps the ones in occupied cells."""
         ray_of = torch.repeat_interleave(torch.arange(len(ray_ids), device=s0.device), counts)
         first = torch.cumsum(counts, 0) - counts
