@@ -87,6 +87,9 @@ def test_prepared_code_matches_per_point_code(name):
     assert torch.allclose(got, expected, atol=1e-6)
     got_grad, _ = d(x)  # with gradients on: evaluated afresh from the prepared code
     assert torch.allclose(got_grad, expected, atol=1e-6) and got_grad.requires_grad
+    state = d.frame_state(c[0])  # the export path: per-frame work as an explicit tensor
+    if state is not None:
+        assert torch.allclose(d.warp_with_state(x, state), expected, atol=1e-6)
 
 
 @pytest.mark.parametrize("name", ["offset", "dq_grid"])
