@@ -25,6 +25,7 @@ A ``-m`` sweep of bench jobs is compared side by side (one column per configurat
 
 from __future__ import annotations
 
+import math
 import statistics
 import time
 from contextlib import nullcontext
@@ -338,8 +339,8 @@ def format_table(columns: Mapping[str, Mapping[str, float]]) -> str:
     def value(key: str, fmt: str) -> Callable[[Mapping[str, float]], str]:
         return lambda m: format(m[key], fmt) if key in m else "–"
 
-    row("**ms / frame**", lambda m: f"**{m['ms_per_frame']:.1f} ± {m['ms_per_frame_std']:.1f}**"
-        if "ms_per_frame" in m else "–")
+    row("**ms / frame**", lambda m: f"**{m['ms_per_frame']:.1f} ± "
+        f"{m.get('ms_per_frame_std', math.nan):.1f}**" if "ms_per_frame" in m else "–")
     row("samples / ray", value("samples_per_ray", ".1f"))
     row("rays / s", value("rays_per_s", ",.0f"))
     row("PSNR held-out (dB)", value("psnr_val", ".2f"))

@@ -1,0 +1,34 @@
+# @package _global_
+# Multi-objective search (maximise psnr_val, minimise ms_per_frame) with Hydra's Optuna sweeper
+# (NSGA-II), jobs run by the joblib launcher (local processes; hydra/launcher=submitit_slurm for
+# a cluster). The Pareto front of the trials is in optimization_results.yaml and <sweep dir>/report.
+#   python -m framework.run -m +experiment=optuna [hydra.sweeper.n_trials=32]
+defaults:
+  - /preset/fast
+  - override /hydra/sweeper: optuna
+  - override /hydra/sweeper/sampler: nsgaii
+  - override /hydra/launcher: joblib
+  - _self_
+
+objectives: [psnr_val, ms_per_frame]
+
+hydra:
+  sweeper:
+    direction: [maximize, minimize]
+    study_name: roundtable-tradeoff
+    storage: null
+    n_trials: 16
+    n_jobs: 2
+    sampler:
+      seed: 0
+    params:
+      encoder: choice(fourier, hash)
+      deformer: choice(none, offset, dq_grid)
+      sampler: choice(uniform, occupancy)
+      data.image_size: choice(32, 48, 64)
+  launcher:
+    n_jobs: 2
+  callbacks:
+    report:
+      _target_: framework.tasks.report.ReportCallback
+      quality: [psnr_val]

@@ -1,0 +1,19 @@
+# @package _global_
+# The speed/accuracy sweep (issue 7, README): task=main at the fast preset, one job per variant in
+# conf/tradeoff/ -- each changes one axis of the preset: encoder (fourier / hash table size and
+# levels), deformer (none / offset / dq_grid node spacing), sampler (uniform N / occupancy step),
+# image size. One axis at a time keeps it to 14 jobs on 2 CPU cores; tradeoff_grid.yaml is the
+# full product for a wider launcher.
+#   python -m framework.run -m +experiment=tradeoff
+# The report (table, frontier.png) lands in <sweep dir>/report; or: task=report sweep_dir=<dir>
+defaults:
+  - /preset/fast
+  - _self_
+
+hydra:
+  sweeper:
+    params:
+      +tradeoff: glob(*)
+  callbacks:
+    report:
+      _target_: framework.tasks.report.ReportCallback

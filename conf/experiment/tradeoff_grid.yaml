@@ -1,0 +1,19 @@
+# @package _global_
+# The full product of the trade-off axes at the fast preset (24 jobs): for a wider launcher, e.g.
+#   python -m framework.run -m +experiment=tradeoff_grid hydra/launcher=joblib hydra.launcher.n_jobs=8
+#   python -m framework.run -m +experiment=tradeoff_grid hydra/launcher=submitit_slurm \
+#       hydra.launcher.partition=<partition> hydra.launcher.timeout_min=60
+defaults:
+  - /preset/fast
+  - _self_
+
+hydra:
+  sweeper:
+    params:
+      encoder: fourier,hash
+      deformer: none,offset,dq_grid
+      sampler: uniform,occupancy
+      data.image_size: 32,64
+  callbacks:
+    report:
+      _target_: framework.tasks.report.ReportCallback

@@ -1,0 +1,6 @@
+# @package _global_
+# Sampler axis: 96 uniform samples per ray through the box.
+defaults:
+  - override /sampler: uniform
+sampler:
+  num_samples: 96
