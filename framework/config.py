@@ -137,6 +137,79 @@ class BenchConfig:
 
 
 @dataclass
+class StreamConfig:
+    """The stream task's options (``stream.*``): the live path, frame by frame (docs/stream.md).
+
+    The round table's geometry (seats, radius, height, fov) is read from ``render.*``.
+    """
+
+    checkpoint: Optional[str] = None
+    #: a video file, an image folder or a camera index ("0"); null: a synthetic clip from
+    #: ``data`` (data=synthetic), whose landmarks come from the synthetic landmark source.
+    source: Optional[str] = None
+    #: the FaceLandmarker bundle for real video (MediaPipe on LiteRT).
+    landmark_model: str = "${oc.env:ROUNDTABLE_FACE_LANDMARKER,../shared/data/face_landmarker.task}"
+    min_detection_confidence: float = 0.5
+    min_presence_confidence: float = 0.5
+    max_frames: Optional[int] = None
+    stride: int = 1
+    #: side of each rendered seat view (pixels).
+    size: int = 96
+    #: seats to render (1..render.seats-1); empty: every other seat.
+    views: List[int] = default(default_factory=list)
+    #: also re-render the subject's own webcam view (self-reenactment, beside the input).
+    own_view: bool = False
+    #: seat views follow the subject's head motion relative to facing the webcam; false: the
+    #: seats see the head frame fixed (only the expression moves).
+    head_motion: bool = True
+    #: simulate the arrival clock from the source's fps: frames that arrive while the previous
+    #: one is still being processed are late. false: process every frame (offline).
+    realtime: bool = True
+    #: late frames are dropped (true) or rendered with the previous pose and code, skipping
+    #: detection and pose (false; the pose is re-estimated at least every other frame).
+    drop_late: bool = True
+    #: show a window (cv2.imshow) when a display and a GUI-enabled OpenCV exist.
+    window: bool = False
+    #: write stream.mp4 (input | seat views).
+    write_video: bool = True
+    chunk: int = 16384
+
+    def __post_init__(self) -> None:
+        from framework.errors import ConfigError
+
+        checks = {"size": 8 <= self.size <= 4096, "stride": self.stride >= 1,
+                  "max_frames": self.max_frames is None or self.max_frames >= 1,
+                  "chunk": self.chunk >= 1,
+                  "min_detection_confidence": 0 <= self.min_detection_confidence <= 1,
+                  "min_presence_confidence": 0 <= self.min_presence_confidence <= 1,
+                  "views": all(v >= 1 for v in self.views)}
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise ConfigError(f"stream.{bad[0]}={getattr(self, bad[0])} is out of range")
+
+
+@dataclass
+class ExportConfig:
+    """The export task's options (``export.*``): the trained field as ONNX (framework/export.py)."""
+
+    checkpoint: Optional[str] = None
+    #: directory to write; null: ``<run dir>/onnx``.
+    output: Optional[str] = None
+    #: random samples on which ONNX Runtime is checked against PyTorch.
+    verify_samples: int = 65536
+    #: largest accepted difference (rgb absolute, sigma relative to max(1, |sigma|)).
+    tolerance: float = 1e-3
+
+    def __post_init__(self) -> None:
+        from framework.errors import ConfigError
+
+        if self.verify_samples < 1:
+            raise ConfigError(f"export.verify_samples={self.verify_samples}: must be >= 1")
+        if not self.tolerance > 0:
+            raise ConfigError(f"export.tolerance={self.tolerance}: must be > 0")
+
+
+@dataclass
 class RoundtableConfig:
     seed: int = 0
     #: ``cpu``, ``cuda``, ``cuda:1``... ; ``auto`` takes CUDA when present.
@@ -153,6 +226,12 @@ class RoundtableConfig:
     train: TrainConfig = default(default_factory=TrainConfig)
     evaluate: EvaluateConfig = default(default_factory=EvaluateConfig)
     render: RenderConfig = default(default_factory=RenderConfig)
+    stream: StreamConfig = default(default_factory=StreamConfig)
+    export: ExportConfig = default(default_factory=ExportConfig)
+    #: how render/evaluate/stream evaluate the model: ``torch`` or ``onnx`` (ONNX Runtime on
+    #: ``onnx_model``, a directory written by ``task=export``; sampler and compositor stay torch).
+    backend: str = "torch"
+    onnx_model: Optional[str] = None
     bench: BenchConfig = default(default_factory=BenchConfig)
     #: ``task=report``: the multirun directory whose jobs are collected.
     sweep_dir: Optional[str] = None

@@ -18,6 +18,7 @@ from torch import nn
 
 from framework import registry
 from framework.contracts import Rays, check_tensor
+from framework.errors import ConfigError
 from framework.profiling import PROFILER
 from framework.render import composite
 
@@ -39,6 +40,14 @@ class AvatarGraph(nn.Module):
         PROFILER.time_module(self.field, "model.field")
         PROFILER.time_module(self.deformer, "model.deformation")
         self._prepared = False
+        self.backend = None
+
+    def use_radiance_backend(self, backend) -> None:
+        """Evaluate ``radiance``/``density`` (and per-frame preparation) with ``backend`` -- an
+        object with ``prepare(code)``, ``unprepare()``, ``radiance(x, dirs, codes) -> (sigma,
+        rgb)`` and ``density(x, codes)``, e.g. ONNX Runtime (``framework/export.py``) -- instead
+        of the torch modules; sampler and compositor stay in torch. None: back to torch."""
+        self.backend = backend
 
     # -- per-sample evaluation
     def canonical(self, x: torch.Tensor, codes: Optional[torch.Tensor]):
@@ -48,6 +57,8 @@ class AvatarGraph(nn.Module):
         return self.deformer(x, None if self._prepared else codes)
 
     def radiance(self, x: torch.Tensor, dirs: torch.Tensor, codes: Optional[torch.Tensor]):
+        if self.backend is not None:
+            return (*self.backend.radiance(x, dirs, codes), {})
         x_canonical, aux = self.canonical(x, codes)
         sigma, rgb = self.field(x_canonical, dirs, codes)
         return sigma, rgb, aux
@@ -55,6 +66,8 @@ class AvatarGraph(nn.Module):
     def density(self, x: torch.Tensor, code: Optional[torch.Tensor]) -> torch.Tensor:
         """Density at observed points under one expression code ``[C]`` (or None)."""
         codes = None if code is None else code.reshape(1, -1).expand(x.shape[0], -1)
+        if self.backend is not None:
+            return self.backend.density(x, codes)
         x_canonical, _ = self.canonical(x, codes)
         with PROFILER.section("model.field"):  # a method, not a forward: no hook sees it
             return self.field.density(x_canonical, codes)
@@ -80,6 +93,9 @@ class AvatarGraph(nn.Module):
     # -- per-frame preparation (inference)
     def prepare(self, code: Optional[torch.Tensor]) -> None:
         """Do per-frame deformer work once (e.g. dq_grid's node network) for one code ``[C]``."""
+        if self.backend is not None:
+            self.backend.prepare(code)
+            return
         if self.deformer.rigid or code is None:
             return
         self.deformer.prepare(code)
@@ -87,6 +103,8 @@ class AvatarGraph(nn.Module):
 
     def unprepare(self) -> None:
         self._prepared = False
+        if self.backend is not None:
+            self.backend.unprepare()
 
     # -- rays to pixels
     def render_rays(self, rays: Rays, codes: Optional[torch.Tensor], training: bool,
@@ -100,6 +118,8 @@ class AvatarGraph(nn.Module):
         """
         if codes is not None:
             check_tensor("codes", codes, (len(rays), self.code_dim))
+        if training and self.backend is not None:
+            raise ConfigError("the radiance backend is inference-only; train with backend=torch")
         density_fn = None
         if not training and early_stop_code is not None:
             density_fn = lambda x: self.density(x, early_stop_code)  # noqa: E731

@@ -31,7 +31,7 @@ from __future__ import annotations
 import io
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Any, Mapping, Optional
 
 import numpy as np
 
@@ -157,11 +157,19 @@ class FaceModel:
         if version != VERSION:
             raise InputError(f"face model {path}: version {version}, this Roundtable reads "
                              f"version {VERSION}")
+        return cls.from_arrays(arrays, where=f"face model {path}")
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, Any], where: str = "face model") -> "FaceModel":
+        """A model from the ``.npz`` layout's arrays (numpy arrays or CPU tensors), e.g. the
+        copy a checkpoint carries; problems name ``where`` and the key."""
+        arrays = {k: np.asarray(v.numpy() if hasattr(v, "numpy") else v)
+                  for k, v in arrays.items()}
         for key in ("mean", "expression_basis", "stable"):
             if key not in arrays:
-                raise InputError(f"face model {path}: missing key '{key}'")
+                raise InputError(f"{where}: missing key '{key}'")
         if arrays["stable"].dtype.kind not in "iu":
-            raise InputError(f"face model {path}: 'stable' must hold integer indices")
+            raise InputError(f"{where}: 'stable' must hold integer indices")
         try:
             return cls(mean=arrays["mean"], expression_basis=arrays["expression_basis"],
                        stable=arrays["stable"],
@@ -170,10 +178,9 @@ class FaceModel:
                        stable_weights=arrays.get("stable_weights"),
                        layout=str(arrays.get("layout", "unknown")))
         except InputError as err:
-            raise InputError(f"face model {path}: {str(err).removeprefix('face model: ')}") \
-                from None
+            raise InputError(f"{where}: {str(err).removeprefix('face model: ')}") from None
         except (ValueError, TypeError) as err:
-            raise InputError(f"face model {path}: malformed array: {err}") from None
+            raise InputError(f"{where}: malformed array: {err}") from None
 
     # -- building from a clip -----------------------------------------------------------------
 

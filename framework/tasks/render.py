@@ -87,11 +87,13 @@ class RenderTask(Task):
 
     def run(self, cfg, output_dir):
         from framework.avatar import load_avatar
+        from framework.export import use_backend
 
         opts = cfg.render
         if not opts.checkpoint:
             raise ConfigError("task=render needs render.checkpoint=<checkpoint.pt>")
         avatar = load_avatar(opts.checkpoint, device_of(cfg))
+        use_backend(avatar, cfg.backend, cfg.onnx_model)
         return render_all(avatar, opts, Path(output_dir))
 
 

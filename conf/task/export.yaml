@@ -1,0 +1,4 @@
+# The trained field as ONNX, verified: python -m framework.run task=export export.checkpoint=<file>
+defaults:
+  - /schema/task/export@_here_
+  - _self_

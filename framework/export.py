@@ -1,0 +1,391 @@
+"""The trained radiance function as ONNX, and an ONNX Runtime backend with the graph's interface.
+
+What is exported is the model part of :class:`~framework.graph.AvatarGraph` -- deformer,
+encoders and field MLPs -- as ``radiance(x [M,3], dirs [M,3], codes [M,C]) -> (sigma [M],
+rgb [M,3])`` (and ``density(x, codes) -> sigma``, its colour-free part), with a dynamic sample axis
+(``torch.onnx.export(..., dynamo=True)``; the legacy exporter fails on the hash grid's
+``bitwise_xor``). The sampler and the compositor stay in torch, so :class:`OnnxRadiance` plugs
+into the graph through ``AvatarGraph.use_radiance_backend`` and every task renders unchanged.
+
+Per-frame deformer work (``dq_grid``'s node network) is exported as its own graph,
+``frame(code [1,C]) -> state`` (the node transforms ``[A, 8]``), and the per-sample graphs take
+that state as an input. Why not code-in-graph: a frame is rendered in many sample chunks (and an
+early-termination density pass), so a node network inside the per-sample graph would run once
+per call instead of once per frame, and "one code for the whole batch?" is a data-dependent
+branch that ``torch.export`` cannot trace. Deformers without per-frame state (``offset``, ``none``)
+export the per-sample warp with the codes as input.
+
+An export is a directory: ``radiance.onnx``, ``density.onnx``, optionally ``frame.onnx``, and
+``export.json`` (format, the avatar's code size and scene box, a fingerprint of the weights it
+was made from, and the verification against PyTorch on random samples).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Dict, Optional, Tuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from framework.contracts import check_tensor
+from framework.errors import ConfigError, InputError, RoundtableError
+from framework.io import atomic_path, write_json
+from framework.profiling import PROFILER
+
+FORMAT = "roundtable-onnx-export"
+VERSION = 1
+MANIFEST = "export.json"
+BACKENDS = ("torch", "onnx")
+
+
+def weights_fingerprint(graph: nn.Module) -> str:
+    """sha256 over the graph's state dict (names, shapes, values): an export names the exact
+    weights it was made from, so it is never paired with another checkpoint by mistake."""
+    digest = hashlib.sha256()
+    for name, value in sorted(graph.state_dict().items()):
+        array = value.detach().cpu().contiguous()
+        digest.update(f"{name}:{array.dtype}:{list(array.shape)}".encode())
+        digest.update(array.numpy().tobytes() if array.dtype != torch.bfloat16
+                      else array.float().numpy().tobytes())
+    return digest.hexdigest()
+
+
+# ------------------------------------------------------------------------- traced modules
+
+class _Canonical(nn.Module):
+    """Observed -> canonical points, per sample, with the frame's deformer state as an input."""
+
+    def __init__(self, graph):
+        super().__init__()
+        self.deformer, self.rigid = graph.deformer, graph.deformer.rigid
+
+    def forward(self, x, codes, state):
+        if self.rigid:
+            return x
+        if state is not None:
+            return self.deformer.warp_with_state(x, state)
+        return self.deformer(x, codes)[0]
+
+
+class _Radiance(nn.Module):
+    def __init__(self, graph):
+        super().__init__()
+        self.canonical, self.field = _Canonical(graph), graph.field
+
+    def forward(self, x, dirs, codes=None, state=None):
+        return self.field(self.canonical(x, codes, state), dirs, codes)
+
+
+class _FrameState(nn.Module):
+    def __init__(self, graph):
+        super().__init__()
+        self.deformer = graph.deformer
+
+    def forward(self, code):
+        return self.deformer.frame_state(code[0])
+
+
+def _signbit(x):
+    """``prims.signbit`` (from ``copysign`` in the DQ blend) has no ONNX op: ``1 / x < 0`` is
+    exact for every non-NaN ``x``, signed zeros included."""
+    from onnxscript import opset18 as op
+
+    return op.Less(op.Reciprocal(x), op.CastLike(0.0, x))
+
+
+def _export(module: nn.Module, inputs: Dict[str, Optional[torch.Tensor]], outputs,
+            path: Path) -> None:
+    """One ``torch.onnx.export(dynamo=True)`` of ``module(**inputs)`` (None: an absent input);
+    every input but ``state`` and ``code`` has the dynamic sample axis 0. Written atomically."""
+    import warnings
+
+    samples = torch.export.Dim("samples")
+    names = [k for k, v in inputs.items() if v is not None]
+    dynamic = {k: ({0: samples} if v is not None and k not in ("state", "code") else None)
+               for k, v in inputs.items()}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            program = torch.onnx.export(
+                module, tuple(inputs.values()), dynamo=True, input_names=names,
+                output_names=list(outputs), dynamic_shapes=dynamic, verbose=False,
+                custom_translation_table={torch.ops.prims.signbit.default: _signbit})
+        except Exception as err:
+            raise RoundtableError(f"ONNX export of {path.name} failed: "
+                                  f"{type(err).__name__}: {str(err).splitlines()[0]}") from None
+    with atomic_path(path) as tmp:
+        program.save(str(tmp))
+
+
+def _density_from_radiance(radiance: Path, path: Path) -> None:
+    """``density.onnx``: the part of the radiance graph that computes ``sigma`` (the colour
+    head cut away), extracted from the ONNX graph instead of tracing
+    again -- the same nodes, so density and radiance can never disagree."""
+    import onnx
+    import onnx.utils
+
+    graph = onnx.load(str(radiance)).graph
+    producer = {out: node for node in graph.node for out in node.output}
+    needed, todo = set(), ["sigma"]
+    while todo:  # the graph inputs sigma depends on (dirs only through a Shape, if at all)
+        name = todo.pop()
+        if name in needed:
+            continue
+        needed.add(name)
+        todo.extend(producer[name].input if name in producer else [])
+    inputs = [i.name for i in graph.input if i.name in needed]
+    with atomic_path(path) as tmp:
+        onnx.utils.extract_model(str(radiance), str(tmp), inputs, ["sigma"],
+                                 check_model=True)
+
+
+# --------------------------------------------------------------------------------- export
+
+def random_samples(graph, n: int, seed: int) -> Dict[str, torch.Tensor]:
+    """Points uniform in the scene box (plus 5% margin), unit directions, one normal code."""
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = graph.aabb[:3].cpu(), graph.aabb[3:].cpu()
+    pad = 0.05 * (hi - lo)
+    x = lo - pad + (hi - lo + 2 * pad) * torch.rand(n, 3, generator=g)
+    dirs = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1)
+    code = torch.randn(graph.code_dim, generator=g)
+    device = graph.aabb.device
+    return {"x": x.to(device), "dirs": dirs.to(device), "code": code.to(device)}
+
+
+@torch.no_grad()
+def export_onnx(graph, out_dir: "str | Path", verify_samples: int = 65536, seed: int = 0,
+                tolerance: float = 1e-3, source: str = "") -> Dict:
+    """Export ``graph``'s radiance/density (and per-frame state) to ``out_dir``; verify them.
+
+    Verification runs ONNX Runtime and PyTorch on ``verify_samples`` fresh random samples and
+    one random code; the max abs differences are returned and stored in the manifest. A diff
+    above ``tolerance`` (rgb absolute; sigma relative to ``max(1, |sigma|)``) is an error.
+    """
+    if verify_samples < 1:
+        raise ConfigError(f"export.verify_samples={verify_samples}: must be >= 1")
+    if not tolerance > 0:
+        raise ConfigError(f"export.tolerance={tolerance}: must be > 0")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    graph = graph.eval()
+    example = random_samples(graph, 4096, seed)
+    x, dirs, code = example["x"], example["dirs"], example["code"]
+    has_code = graph.code_dim > 0
+    codes = code.reshape(1, -1).expand(len(x), -1).contiguous() if has_code else None
+    state = None if graph.deformer.rigid or not has_code else graph.deformer.frame_state(code)
+    started = time.perf_counter()
+    _export(_Radiance(graph), dict(x=x, dirs=dirs, codes=codes, state=state), ("sigma", "rgb"),
+            out / "radiance.onnx")
+    _density_from_radiance(out / "radiance.onnx", out / "density.onnx")
+    if state is not None:
+        _export(_FrameState(graph), dict(code=code.reshape(1, -1)), ("state",),
+                out / "frame.onnx")
+    seconds = time.perf_counter() - started
+
+    manifest = {"format": FORMAT, "version": VERSION, "code_dim": graph.code_dim,
+                "aabb": graph.aabb.cpu().tolist(), "frame_state": state is not None,
+                "fingerprint": weights_fingerprint(graph), "source": source,
+                "versions": _versions()}
+    write_json(out / MANIFEST, manifest)
+    report = verify(graph, OnnxRadiance(out), verify_samples, seed + 1)
+    manifest["verification"] = report
+    write_json(out / MANIFEST, manifest)
+    if report["rgb_max_abs_diff"] > tolerance or report["sigma_max_rel_diff"] > tolerance:
+        raise RoundtableError(f"ONNX export in {out} does not match PyTorch: max |d rgb| = "
+                              f"{report['rgb_max_abs_diff']:.3g}, max relative |d sigma| = "
+                              f"{report['sigma_max_rel_diff']:.3g} (tolerance {tolerance})")
+    return {**report, "export_seconds": seconds}
+
+
+def verify(graph, backend: "OnnxRadiance", n: int, seed: int) -> Dict[str, float]:
+    """Max differences ONNX Runtime vs PyTorch on ``n`` random samples (radiance and density)."""
+    s = random_samples(graph, n, seed)
+    codes = s["code"].reshape(1, -1).expand(n, -1) if graph.code_dim else None
+    with torch.no_grad():
+        graph.prepare(s["code"] if graph.code_dim else None)
+        try:
+            sigma_t, rgb_t, _ = graph.radiance(s["x"], s["dirs"], codes)
+            density_t = graph.density(s["x"], s["code"] if graph.code_dim else None)
+        finally:
+            graph.unprepare()
+    backend.prepare(s["code"] if graph.code_dim else None)
+    try:
+        sigma_o, rgb_o = backend.radiance(s["x"], s["dirs"], codes)
+        density_o = backend.density(s["x"], codes)
+    finally:
+        backend.unprepare()
+    rel = lambda a, b: float(((a - b).abs() / b.abs().clamp(min=1.0)).max())  # noqa: E731
+    return {"samples": n,
+            "sigma_max_abs_diff": float((sigma_o - sigma_t).abs().max()),
+            "sigma_max_rel_diff": max(rel(sigma_o, sigma_t), rel(density_o, density_t)),
+            "rgb_max_abs_diff": float((rgb_o - rgb_t).abs().max()),
+            "density_max_abs_diff": float((density_o - density_t).abs().max()),
+            "sigma_max": float(sigma_t.abs().max())}
+
+
+def _versions() -> Dict[str, str]:
+    import onnx
+    import onnxruntime
+
+    return {"torch": torch.__version__, "onnx": onnx.__version__,
+            "onnxruntime": onnxruntime.__version__}
+
+
+# -------------------------------------------------------------------------------- backend
+
+def read_manifest(path: "str | Path") -> Tuple[Path, Dict]:
+    """``(export dir, manifest)`` for an export directory or its ``export.json``."""
+    path = Path(path).expanduser()
+    root = path.parent if path.name == MANIFEST else path
+    file = root / MANIFEST
+    if not file.is_file():
+        raise InputError(f"ONNX export {path} not found: expected a directory written by "
+                         f"task=export (with {MANIFEST})")
+    try:
+        manifest = json.loads(file.read_text())
+    except (OSError, ValueError) as err:
+        raise InputError(f"ONNX export manifest {file} cannot be read: {err}") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise InputError(f"{file} is not a Roundtable ONNX export manifest")
+    if manifest.get("version") != VERSION:
+        raise InputError(f"ONNX export {file} has version {manifest.get('version')}; this "
+                         f"Roundtable reads version {VERSION}")
+    return root, manifest
+
+
+class OnnxRadiance:
+    """ONNX Runtime in place of the graph's torch modules: ``prepare(code [C])``, ``unprepare()``,
+    ``radiance(x, dirs, codes) -> (sigma, rgb)`` and ``density(x, codes) -> sigma``.
+
+    Tensors cross to ONNX Runtime as float32 numpy arrays and come back on the input's device and
+    dtype. ``threads`` (0: torch's thread count, so comparisons are like for like) sets its
+    intra-op pool; ``chunk`` bounds the samples per call (memory).
+    """
+
+    def __init__(self, path: "str | Path", threads: int = 0, chunk: int = 262144):
+        import onnxruntime as ort
+
+        if threads < 0 or chunk < 1:
+            raise ConfigError(f"onnx backend: threads={threads} must be >= 0 and chunk={chunk} "
+                              ">= 1")
+        self.root, self.manifest = read_manifest(path)
+        self.code_dim = int(self.manifest["code_dim"])
+        self.chunk = chunk
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads or torch.get_num_threads()
+        options.inter_op_num_threads = 1
+        options.log_severity_level = 3
+
+        def session(name):
+            file = self.root / name
+            if not file.is_file():
+                raise InputError(f"ONNX export {self.root}: {name} is missing")
+            try:
+                return ort.InferenceSession(str(file), options,
+                                            providers=["CPUExecutionProvider"])
+            except Exception as err:
+                raise InputError(f"ONNX model {file} cannot be loaded: {err}") from None
+
+        self._radiance = session("radiance.onnx")
+        self._density = session("density.onnx")
+        self._frame = session("frame.onnx") if self.manifest["frame_state"] else None
+        self._state: Optional[np.ndarray] = None
+
+    def check_matches(self, graph) -> None:
+        """Refuse to stand in for a graph with other weights (a stale or foreign export)."""
+        if weights_fingerprint(graph) != self.manifest["fingerprint"]:
+            raise InputError(f"ONNX export {self.root} was made from other weights than this "
+                             f"checkpoint ({self.manifest.get('source') or 'unknown source'}); "
+                             "export it again with task=export")
+
+    # -- per frame
+    def prepare(self, code: Optional[torch.Tensor]) -> None:
+        """Run the per-frame graph once for one code ``[C]`` (nothing to do without one)."""
+        self._state = None
+        if self._frame is None or code is None:
+            return
+        check_tensor("onnx backend: one expression code", code, (self.code_dim,))
+        with PROFILER.section("model.onnx"):
+            self._state = self._frame.run(None, {"code": _numpy(code.reshape(1, -1))})[0]
+
+    def unprepare(self) -> None:
+        self._state = None
+
+    # -- per sample
+    def radiance(self, x: torch.Tensor, dirs: torch.Tensor, codes: Optional[torch.Tensor]):
+        check_tensor("onnx backend x", x, (None, 3))
+        check_tensor("onnx backend dirs", dirs, (x.shape[0], 3))
+        feeds = self._feeds(x, codes)
+        feeds["dirs"] = dirs
+        sigma, rgb = self._run(self._radiance, feeds, x, (x.shape[0],), (x.shape[0], 3))
+        return sigma, rgb
+
+    def density(self, x: torch.Tensor, codes: Optional[torch.Tensor]) -> torch.Tensor:
+        check_tensor("onnx backend x", x, (None, 3))
+        feeds = self._feeds(x, codes)
+        feeds["dirs"] = x  # if the graph kept dirs, it reads only its shape (see the export)
+        return self._run(self._density, feeds, x, (x.shape[0],))[0]
+
+    def _feeds(self, x: torch.Tensor, codes: Optional[torch.Tensor]) -> Dict[str, torch.Tensor]:
+        feeds = {"x": x}
+        if self.code_dim:
+            if codes is None:
+                raise InputError(f"onnx backend needs expression codes [N, {self.code_dim}]")
+            check_tensor("onnx backend codes", codes, (x.shape[0], self.code_dim))
+            feeds["codes"] = codes
+        if self._frame is not None and self._state is None and self.code_dim:
+            self._state_for(codes)
+        return feeds
+
+    def _state_for(self, codes: torch.Tensor) -> None:
+        """Unprepared call: the per-frame state of the batch's one code (one frame per call)."""
+        if len(codes) and not bool((codes == codes[:1]).all()):
+            raise InputError("onnx backend: a batch with several expression codes needs one "
+                             "call per code (prepare(code) per frame)")
+        if len(codes):
+            self.prepare(codes[0])
+
+    def _run(self, session, feeds: Dict[str, torch.Tensor], like: torch.Tensor, *shapes):
+        n = like.shape[0]
+        if n == 0:
+            return tuple(like.new_zeros(s) for s in shapes)
+        names = [i.name for i in session.get_inputs()]
+        parts = []
+        with PROFILER.section("model.onnx"):
+            for start in range(0, n, self.chunk):
+                sl = slice(start, start + self.chunk)
+                inputs = {k: _numpy(v[sl]) for k, v in feeds.items() if k in names}
+                if "state" in names:
+                    inputs["state"] = self._state
+                parts.append(session.run(None, inputs))
+        return tuple(torch.from_numpy(np.concatenate([p[i] for p in parts]))
+                     .to(device=like.device, dtype=like.dtype) for i in range(len(shapes)))
+
+
+def _numpy(t: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.detach().to("cpu", torch.float32).numpy())
+
+
+def use_backend(avatar, backend: str = "torch", onnx_model: Optional[str] = None,
+                threads: int = 0) -> None:
+    """Select how ``avatar.graph`` evaluates its model: ``torch`` (its own modules) or ``onnx``
+    (ONNX Runtime on the export in ``onnx_model``, checked to hold the same weights)."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend={backend!r} is not one of {', '.join(BACKENDS)}")
+    if backend == "torch":
+        avatar.graph.use_radiance_backend(None)
+        return
+    if not onnx_model:
+        raise ConfigError("backend=onnx needs onnx_model=<directory written by task=export>")
+    onnx = OnnxRadiance(onnx_model, threads=threads)
+    if onnx.code_dim != avatar.graph.code_dim:
+        raise InputError(f"ONNX export {onnx.root} takes {onnx.code_dim}-channel codes; the "
+                         f"checkpoint has {avatar.graph.code_dim}")
+    onnx.check_matches(avatar.graph)
+    avatar.graph.use_radiance_backend(onnx)

@@ -1,0 +1,265 @@
+"""The live path: frame -> landmarks -> ``landmark`` pose -> code -> seat views, on a clock.
+
+Each frame *arrives* at its timestamp (the source's fps; a camera's frames at the wall-clock time
+they were read). Processing one frame (detect + pose + render) takes what it measures, on a
+virtual clock that starts when the pipeline is free, so a file is streamed "as if live" without
+sleeping. A frame that arrives while the previous one is still being processed is *late*:
+``drop_late`` drops it (the output shows the last views again), otherwise it is rendered with the
+previous pose and code, skipping detection and pose (never two in a row, so the pose keeps
+updating). A frame without a face (or whose pose fit fails) reuses the last good pose and code --
+the neutral code and the rest pose before the first face. Every case is counted.
+
+The seats of the round table live in the *table* frame: the subject's head at rest, facing the
+webcam (OpenCV axes, docs/capture.md). With ``head_motion`` the head moves in it as it moves
+relative to the webcam (rotation, and translation since the first face), so the others see the
+subject turn; the own view re-renders the webcam's own camera (self-reenactment).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Dict, Iterable, Iterator, List, Optional
+
+import numpy as np
+import torch
+
+from framework.errors import InputError
+from framework.profiling import PROFILER
+
+#: stages reported per frame (ms), besides the render categories of framework/profiling.py
+STAGES = ("detect", "pose", "render", "total", "latency")
+PERCENTILES = (50, 95, 99)
+
+
+def schedule(arrival: float, free_at: float, realtime: bool, drop_late: bool,
+             previous_reused: bool) -> str:
+    """What to do with a frame arriving at ``arrival`` (s) when the pipeline is free at
+    ``free_at``: ``process`` (on time, or not real time), ``drop``, or ``reuse`` (render with
+    the previous pose and code; not twice in a row)."""
+    if not realtime or arrival >= free_at:
+        return "process"
+    if drop_late:
+        return "drop"
+    return "process" if previous_reused else "reuse"
+
+
+def head_motion(head_to_camera: np.ndarray, reference_translation: np.ndarray) -> np.ndarray:
+    """The head's pose in the table frame ``[4, 4]``: its rotation relative to facing the webcam
+    and its translation since ``reference_translation`` (the first face)."""
+    motion = np.array(head_to_camera, dtype=np.float64)
+    motion[:3, 3] -= reference_translation
+    return motion
+
+
+@dataclass
+class FrameRecord:
+    """What happened to one input frame (the per-frame log, ``stream_frames.json``)."""
+
+    index: int
+    arrival_ms: float
+    status: str  # rendered | dropped | reused | no_face
+    ms: Dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class LiveStats:
+    frames: List[FrameRecord] = field(default_factory=list)
+
+    def count(self, status: str) -> int:
+        return sum(f.status == status for f in self.frames)
+
+    def summary(self) -> Dict[str, float]:
+        """Counts, and p50/p95/p99/mean ms per stage and render category over processed frames
+        (detect and pose over the frames that ran them)."""
+        out: Dict[str, float] = {
+            "frames": len(self.frames),
+            "rendered_frames": sum(f.status != "dropped" for f in self.frames),
+            "dropped_frames": self.count("dropped"), "reused_pose_frames": self.count("reused"),
+            "no_face_frames": self.count("no_face")}
+        keys = sorted({k for f in self.frames for k in f.ms})
+        for key in keys:
+            values = np.array([f.ms[key] for f in self.frames if key in f.ms])
+            for p in PERCENTILES:
+                out[f"{key}_ms_p{p}"] = float(np.percentile(values, p))
+            out[f"{key}_ms_mean"] = float(values.mean())
+        if self.frames:
+            span = (self.frames[-1].arrival_ms - self.frames[0].arrival_ms) / 1000.0
+            out["input_fps"] = (len(self.frames) - 1) / span if span > 0 else 0.0
+        return out
+
+    def table(self) -> str:
+        """The printed latency table: one row per stage / render category."""
+        s = self.summary()
+        keys = [k for k in STAGES if f"{k}_ms_p50" in s] + sorted(
+            {k.rsplit("_ms_", 1)[0] for k in s if "_ms_" in k} - set(STAGES))
+        lines = [f"{'stage':<22}{'p50':>9}{'p95':>9}{'p99':>9}{'mean':>9}  ms",
+                 "-" * 61]
+        for k in keys:
+            lines.append(f"{k:<22}" + "".join(f"{s[f'{k}_ms_{q}']:9.1f}"
+                                              for q in ("p50", "p95", "p99", "mean")))
+        lines.append(f"frames {s['frames']}: rendered {s['rendered_frames']}, dropped "
+                     f"{s['dropped_frames']}, reused pose {s['reused_pose_frames']}, no face "
+                     f"{s['no_face_frames']}")
+        return "\n".join(lines)
+
+
+#: ``detector(frame) -> LandmarkResult | None`` (None: no face in the frame)
+Detector = Callable[[object], Optional[object]]
+
+
+class LiveStream:
+    """Runs the live path over ``frames`` (``framework.data.video.Frame``), yielding one output
+    image ``[H, W, 3]`` uint8 per input frame: input | own view | seat views.
+
+    ``seats`` are ``(K, camera_to_table)`` of the views, all ``size`` x ``size``; ``intrinsics``
+    is the source camera's ``K`` (None: the pose estimator's from its fov and the image size).
+    """
+
+    def __init__(self, avatar, pose, detector: Detector, seats, size: int,
+                 intrinsics: Optional[np.ndarray] = None, own_view: bool = False,
+                 follow_head: bool = True, realtime: bool = True, drop_late: bool = True,
+                 live_camera: bool = False, chunk: int = 16384):
+        self.avatar, self.pose, self.detector = avatar, pose, detector
+        self.seats, self.size, self.K = seats, size, intrinsics
+        self.own_view, self.follow_head = own_view, follow_head
+        self.realtime, self.drop_late, self.live_camera = realtime, drop_late, live_camera
+        self.chunk = chunk
+        self.stats = LiveStats()
+        self.code = avatar.normalise(torch.zeros(avatar.graph.code_dim))  # neutral, until a face
+        self.head_to_camera: Optional[np.ndarray] = None
+        self._reference: Optional[np.ndarray] = None  # translation of the first face
+        self._webcam_K: Optional[np.ndarray] = None
+        self._views: List[np.ndarray] = []
+
+    # -- one frame
+    def _estimate(self, frame):
+        """(head_to_camera, normalised code, K) of the frame, or None (no face / failed fit)."""
+        with PROFILER.section("detect"):
+            found = self.detector(frame)
+        with PROFILER.section("pose"):
+            if found is None:
+                return None
+            points = np.asarray(found.points_2d)
+            model = self.pose.face_model
+            if points.shape != (model.num_landmarks, 2):
+                raise InputError(f"stream: the landmark source gives {points.shape[0]} points "
+                                 f"per face but the checkpoint's face model has "
+                                 f"{model.num_landmarks}: it was trained on another kind of "
+                                 "clip (synthetic vs real video)")
+            try:
+                obs = self.pose.estimate(points, self.K, image_size=frame.image.shape[:2],
+                                         confidence=float(found.confidence))
+            except InputError:  # PnP found no pose: a lost face, not a broken stream
+                return None
+            code = torch.as_tensor(np.asarray(obs.expression), dtype=torch.float32)
+            if not (torch.isfinite(code).all() and np.isfinite(obs.head_to_camera).all()):
+                return None
+            return obs.head_to_camera, self.avatar.normalise(code), obs.intrinsics
+
+    def _camera(self, K, camera_to_table, height, width):
+        device = self.avatar.device
+        c2h = camera_to_table
+        if self.follow_head and self.head_to_camera is not None:
+            from framework.geometry.rigid import invert_rigid
+
+            c2h = invert_rigid(head_motion(self.head_to_camera, self._reference)) @ c2h
+        return (torch.as_tensor(K, dtype=torch.float32, device=device),
+                torch.as_tensor(c2h, dtype=torch.float32, device=device), height, width)
+
+    def _render(self, image_shape) -> List[np.ndarray]:
+        graph, bg = self.avatar.graph, self.avatar.background
+        cameras = [self._camera(K, c2t, self.size, self.size) for K, c2t in self.seats]
+        views = []
+        if self.own_view:
+            views.append(self._own_view(image_shape))
+        for K, c2h, h, w in cameras:
+            out = graph.render_view(K, c2h, h, w, self.code, bg, chunk=self.chunk)
+            views.append(_u8(out["rgb"]))
+        return views
+
+    def _own_view(self, image_shape) -> np.ndarray:
+        """The subject's webcam re-rendered at the panel height (background before a face)."""
+        from framework.geometry.cameras import resize_intrinsics
+        from framework.geometry.rigid import invert_rigid
+
+        h, w = image_shape[:2]
+        height, width = self.size, max(1, round(w * self.size / h))
+        if self.head_to_camera is None:
+            return np.broadcast_to(_u8(self.avatar.background), (height, width, 3)).copy()
+        K = resize_intrinsics(self._webcam_K, width / w, height / h)
+        device = self.avatar.device
+        out = self.avatar.graph.render_view(
+            torch.as_tensor(K, dtype=torch.float32, device=device),
+            torch.as_tensor(invert_rigid(self.head_to_camera), dtype=torch.float32,
+                            device=device), height, width, self.code, self.avatar.background,
+            chunk=self.chunk)
+        return _u8(out["rgb"])
+
+    def _process(self, frame, fresh: bool) -> str:
+        status = "reused"
+        with PROFILER.frame():
+            if fresh:
+                found = self._estimate(frame)
+                status = "rendered" if found is not None else "no_face"
+                if found is not None:
+                    self.head_to_camera, self.code, self._webcam_K = found
+                    if self._reference is None:
+                        self._reference = self.head_to_camera[:3, 3].copy()
+            self._views = self._render(frame.image.shape)
+        return status
+
+    # -- the loop
+    def run(self, frames: Iterable) -> Iterator[np.ndarray]:
+        """Process ``frames`` in order; yields the output image of every input frame."""
+        enabled, PROFILER.enabled = PROFILER.enabled, True
+        first_time, wall0, free_at, previous_reused = None, time.perf_counter(), 0.0, False
+        try:
+            for frame in frames:
+                if first_time is None:
+                    self._warm_up(frame)
+                    first_time, wall0 = frame.time_s, time.perf_counter()
+                arrival = (time.perf_counter() - wall0) if self.live_camera \
+                    else frame.time_s - first_time
+                action = schedule(arrival, free_at, self.realtime, self.drop_late,
+                                  previous_reused)
+                record = FrameRecord(frame.index, 1000.0 * arrival, "dropped")
+                if action != "drop":
+                    start = max(arrival, free_at)
+                    record.status = self._process(frame, fresh=action == "process")
+                    ms = PROFILER.frames.pop()
+                    free_at = start + ms["total"] / 1000.0
+                    record.ms = dict(ms)
+                    record.ms["render"] = ms["total"] - ms.get("detect", 0.0) - \
+                        ms.get("pose", 0.0)
+                    record.ms["latency"] = 1000.0 * (free_at - arrival)
+                    previous_reused = action == "reuse"
+                self.stats.frames.append(record)
+                yield self.compose(frame.image, record.status)
+        finally:
+            PROFILER.enabled = enabled
+
+    def _warm_up(self, frame) -> None:
+        """Process the first frame once off the clock: first calls pay for lazy imports and
+        allocations, which are start-up cost, not per-frame latency. State is reset after."""
+        code = self.code
+        self._process(frame, fresh=True)
+        PROFILER.frames.pop()
+        self.code, self.head_to_camera, self._reference, self._webcam_K = code, None, None, None
+
+    def compose(self, image: np.ndarray, status: str) -> np.ndarray:
+        """Input (resized to the view height, with its status) | views, side by side."""
+        import cv2
+
+        h, w = image.shape[:2]
+        panel = cv2.resize(image, (max(1, round(w * self.size / h)), self.size),
+                           interpolation=cv2.INTER_AREA)
+        if status != "rendered":
+            cv2.putText(panel, status.replace("_", " "), (2, self.size - 4),
+                        cv2.FONT_HERSHEY_SIMPLEX, max(self.size / 320, 0.25), (255, 64, 64), 1,
+                        cv2.LINE_AA)
+        return np.concatenate([panel, *self._views], axis=1)  # the first frame always renders
+
+
+def _u8(image: torch.Tensor) -> np.ndarray:
+    return (image.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)

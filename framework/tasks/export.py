@@ -1,0 +1,36 @@
+"""``task=export``: a checkpoint's radiance function as ONNX, verified against PyTorch.
+
+Writes ``<export.output or run dir/onnx>/`` (radiance.onnx, density.onnx, frame.onnx for a
+deformer with per-frame work, export.json; see framework/export.py). Render, evaluate and stream
+then take ``backend=onnx onnx_model=<that directory>``.
+"""
+
+from pathlib import Path
+
+from framework.config import device_of
+from framework.contracts import Task
+from framework.errors import ConfigError
+from framework.registry import register
+
+
+@register("task", "export")
+class ExportTask(Task):
+    """Export the trained field (deformer + encoders + MLPs) to ONNX and verify it."""
+
+    def run(self, cfg, output_dir):
+        from omegaconf import OmegaConf
+
+        from framework.avatar import load_avatar
+        from framework.export import export_onnx
+
+        opts = OmegaConf.to_object(cfg.export)
+        if not opts.checkpoint:
+            raise ConfigError("task=export needs export.checkpoint=<checkpoint.pt>")
+        avatar = load_avatar(opts.checkpoint, device_of(cfg))
+        out = Path(opts.output) if opts.output else Path(output_dir) / "onnx"
+        metrics = export_onnx(avatar.graph, out, opts.verify_samples, seed=cfg.seed,
+                              tolerance=opts.tolerance, source=str(opts.checkpoint))
+        print(f"export: {out} (max |d sigma| {metrics['sigma_max_abs_diff']:.2e}, "
+              f"max |d rgb| {metrics['rgb_max_abs_diff']:.2e} on {metrics['samples']} random "
+              f"samples); use it with backend=onnx onnx_model={out}")
+        return metrics
