@@ -248,7 +248,8 @@ class LiveStream:
         self.code, self.head_to_camera, self._reference, self._webcam_K = code, None, None, None
 
     def compose(self, image: np.ndarray, status: str) -> np.ndarray:
-        """Input (resized to the view height, with its status) | views, side by side."""
+        """Input (resized to the view height, with its status) | views, side by side, padded
+        to even sides (what video codecs need)."""
         import cv2
 
         h, w = image.shape[:2]
@@ -258,7 +259,8 @@ class LiveStream:
             cv2.putText(panel, status.replace("_", " "), (2, self.size - 4),
                         cv2.FONT_HERSHEY_SIMPLEX, max(self.size / 320, 0.25), (255, 64, 64), 1,
                         cv2.LINE_AA)
-        return np.concatenate([panel, *self._views], axis=1)  # the first frame always renders
+        out = np.concatenate([panel, *self._views], axis=1)  # the first frame always renders
+        return np.pad(out, ((0, out.shape[0] % 2), (0, out.shape[1] % 2), (0, 0)))
 
 
 def _u8(image: torch.Tensor) -> np.ndarray:
