@@ -4,7 +4,7 @@
 # a cluster). The Pareto front of the trials is in optimization_results.yaml and <sweep dir>/report.
 #   python -m framework.run -m +experiment=optuna [hydra.sweeper.n_trials=32]
 defaults:
-  - /preset/fast
+  - override /preset: fast
   - override /hydra/sweeper: optuna
   - override /hydra/sweeper/sampler: nsgaii
   - override /hydra/launcher: joblib
@@ -21,6 +21,7 @@ hydra:
     n_jobs: 2
     sampler:
       seed: 0
+      population_size: 8  # generations of 8 trials (the default 50 would be random search here)
     params:
       encoder: choice(fourier, hash)
       deformer: choice(none, offset, dq_grid)

@@ -7,7 +7,7 @@
 #   python -m framework.run -m +experiment=tradeoff
 # The report (table, frontier.png) lands in <sweep dir>/report; or: task=report sweep_dir=<dir>
 defaults:
-  - /preset/fast
+  - override /preset: fast
   - _self_
 
 hydra:

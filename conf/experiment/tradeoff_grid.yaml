@@ -4,7 +4,7 @@
 #   python -m framework.run -m +experiment=tradeoff_grid hydra/launcher=submitit_slurm \
 #       hydra.launcher.partition=<partition> hydra.launcher.timeout_min=60
 defaults:
-  - /preset/fast
+  - override /preset: fast
   - _self_
 
 hydra:
