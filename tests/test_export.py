@@ -1,0 +1,147 @@
+"""task=export and the ONNX Runtime backend: same numbers as PyTorch, same images, clear errors."""
+
+import json
+
+import pytest
+import torch
+
+from framework import registry
+from framework.errors import ConfigError, InputError
+from framework.export import OnnxRadiance, read_manifest, use_backend
+from tests.conftest import compose
+from tests.tiny_avatar import MODEL, train_tiny_avatar
+
+
+def test_bad_export_paths_fail_clearly(tmp_path):
+    with pytest.raises(InputError, match="not found: expected a directory written by task=export"):
+        OnnxRadiance(tmp_path / "nowhere")
+    (tmp_path / "export.json").write_text("{not json")
+    with pytest.raises(InputError, match="cannot be read"):
+        read_manifest(tmp_path)
+    (tmp_path / "export.json").write_text(json.dumps({"format": "something-else"}))
+    with pytest.raises(InputError, match="not a Roundtable ONNX export"):
+        read_manifest(tmp_path / "export.json")
+    (tmp_path / "export.json").write_text(json.dumps({"format": "roundtable-onnx-export",
+                                                      "version": 99}))
+    with pytest.raises(InputError, match="version 99"):
+        read_manifest(tmp_path)
+    with pytest.raises(ConfigError, match="not one of torch, onnx"):
+        use_backend(None, "tensorrt")
+    with pytest.raises(ConfigError, match="backend=onnx needs onnx_model"):
+        use_backend(None, "onnx", None)
+
+
+def test_export_config_is_checked(tmp_path):
+    with pytest.raises(ConfigError, match="needs export.checkpoint"):
+        cfg = compose(["task=export"])
+        registry.build("task", cfg.task).run(cfg, tmp_path)
+    with pytest.raises(ConfigError, match="export.verify_samples"):
+        cfg = compose(["task=export", "export.checkpoint=x.pt", "export.verify_samples=0"])
+        registry.build("task", cfg.task).run(cfg, tmp_path)
+
+
+# ------------------------------------------------------- a tiny avatar, exported once
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    root = tmp_path_factory.mktemp("export")
+    checkpoint = train_tiny_avatar(root)
+    cfg = compose(["task=export", f"export.checkpoint={checkpoint}", "export.verify_samples=4096",
+                   f"export.output={root / 'onnx'}"])
+    metrics = registry.build("task", cfg.task).run(cfg, root)
+    return checkpoint, root / "onnx", metrics
+
+
+def _avatar(checkpoint):
+    from framework.avatar import load_avatar
+
+    return load_avatar(checkpoint)
+
+
+@pytest.mark.slow
+def test_export_matches_pytorch(exported):
+    checkpoint, onnx_dir, metrics = exported
+    assert sorted(p.name for p in onnx_dir.iterdir()) == \
+        ["density.onnx", "export.json", "frame.onnx", "radiance.onnx"]
+    assert metrics["samples"] == 4096
+    assert metrics["rgb_max_abs_diff"] < 1e-5 and metrics["sigma_max_rel_diff"] < 1e-5
+    manifest = json.loads((onnx_dir / "export.json").read_text())
+    assert manifest["verification"]["rgb_max_abs_diff"] == metrics["rgb_max_abs_diff"]
+    # the sample axis is dynamic: odd sizes, one sample, none
+    avatar = _avatar(checkpoint)
+    graph, backend = avatar.graph, OnnxRadiance(onnx_dir, chunk=5)  # chunking is exercised too
+    g = torch.Generator().manual_seed(3)
+    code = torch.randn(graph.code_dim, generator=g)
+    for n in (0, 1, 17):
+        x = (torch.rand(n, 3, generator=g) - 0.5) * 0.2
+        dirs = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1)
+        codes = code.expand(n, -1)
+        with torch.no_grad():
+            graph.prepare(code)
+            sigma, rgb, _ = graph.radiance(x, dirs, codes)
+            graph.unprepare()
+        backend.prepare(code)
+        sigma_o, rgb_o = backend.radiance(x, dirs, codes)
+        assert sigma_o.shape == (n,) and rgb_o.shape == (n, 3)
+        torch.testing.assert_close(sigma_o, sigma, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(rgb_o, rgb, atol=1e-5, rtol=0)
+        torch.testing.assert_close(backend.density(x, codes), sigma_o, atol=1e-6, rtol=1e-6)
+    # unprepared with one code per batch: the backend prepares itself; mixed codes are refused
+    backend.unprepare()
+    torch.testing.assert_close(backend.radiance(x, dirs, codes)[0], sigma_o, atol=0, rtol=0)
+    backend.unprepare()
+    with pytest.raises(InputError, match="several expression codes"):
+        backend.radiance(x, dirs, torch.randn(17, graph.code_dim, generator=g))
+    with pytest.raises(InputError, match="NaN"):
+        backend.radiance(x * float("nan"), dirs, codes)
+
+
+@pytest.mark.slow
+def test_onnx_render_path_gives_the_torch_image(exported):
+    from framework.geometry.cameras import round_table_seats
+
+    checkpoint, onnx_dir, _ = exported
+    avatar = _avatar(checkpoint)
+    K, c2h = (torch.as_tensor(m, dtype=torch.float32)
+              for m in round_table_seats(6, 0.6, fov=30, image_size=(20, 20))[2])
+    code = avatar.normalise(torch.zeros(avatar.graph.code_dim))
+    torch_view = avatar.graph.render_view(K, c2h, 20, 20, code, avatar.background)
+    use_backend(avatar, "onnx", str(onnx_dir))
+    onnx_view = avatar.graph.render_view(K, c2h, 20, 20, code, avatar.background)
+    assert torch_view["opacity"].max() > 0.01  # something is there to compare
+    torch.testing.assert_close(onnx_view["rgb"], torch_view["rgb"], atol=1e-4, rtol=0)
+    torch.testing.assert_close(onnx_view["samples_per_ray"], torch_view["samples_per_ray"])
+    with pytest.raises(ConfigError, match="inference-only"):
+        from framework.geometry.cameras import pixel_rays
+
+        rays = pixel_rays(K, c2h, 2, 2, aabb=avatar.graph.aabb)
+        avatar.graph.render_rays(rays, code.expand(4, -1), True, avatar.background)
+    use_backend(avatar, "torch")
+    assert avatar.graph.backend is None
+
+
+@pytest.mark.slow
+def test_export_of_other_weights_is_refused(exported):
+    checkpoint, onnx_dir, _ = exported
+    avatar = _avatar(checkpoint)
+    with torch.no_grad():
+        next(avatar.graph.field.parameters()).add_(1e-3)
+    with pytest.raises(InputError, match="made from other weights"):
+        use_backend(avatar, "onnx", str(onnx_dir))
+
+
+@pytest.mark.slow
+def test_deformer_without_frame_state_exports_codes_per_sample(tmp_path):
+    """``offset`` has no per-frame state: its warp is exported per sample, codes as input."""
+    from framework.export import export_onnx
+    from framework.graph import AvatarGraph
+
+    cfg = compose([o for o in MODEL if not o.startswith("deformer.")]
+                  + ["deformer=offset", "deformer.width=16"])
+    aabb = torch.tensor([-0.1, -0.1, -0.1, 0.1, 0.1, 0.1])
+    graph = AvatarGraph(cfg, aabb, code_dim=3)
+    with torch.no_grad():  # a deformation that is not the identity
+        graph.deformer.mlp.out.weight.normal_(0, 0.1)
+    report = export_onnx(graph, tmp_path, verify_samples=2048)
+    assert not (tmp_path / "frame.onnx").exists()
+    assert report["rgb_max_abs_diff"] < 1e-5 and report["sigma_max_rel_diff"] < 1e-5
