@@ -143,15 +143,19 @@ def bench_samplers(size: int, repeats: int, grid_resolution: int, warmup_updates
         with torch.no_grad():  # what a real field costs on these samples
             dirs = rays.directions[samples.ray_indices]
             t_field = timed(lambda: field(samples.positions, dirs), repeats)
-            t_pass = 0.0
-            if early:  # early termination needs the field's density on every candidate first
-                candidates = sampler.sample(rays, training=False).positions
-                t_pass = timed(lambda: field.density(candidates), repeats)
+            t_pass, evaluated = 0.0, samples.positions[:0]
+            if early:  # early termination first evaluates the density front to back
+                seen = []
+                sampler.sample(rays, training=False,
+                               density_fn=lambda x: seen.append(x) or sphere_density(x))
+                evaluated = torch.cat(seen)
+                t_pass = timed(lambda: field.density(evaluated), repeats)
         per_ray = torch.bincount(samples.ray_indices, minlength=len(rays))
         rows.append({"sampler": label, "samples_per_ray": len(samples) / len(rays),
                      "max_per_ray": int(per_ray.max()), "sample_ms": 1e3 * t_sample,
                      "render_ms": 1e3 * t_render, "field_ms": 1e3 * t_field,
                      "density_pass_ms": 1e3 * t_pass,
+                     "density_evals_per_ray": len(evaluated) / len(rays),
                      "render_hash_ms": 1e3 * (t_render + t_field + t_pass),
                      "psnr_db": psnr(image, reference),
                      "occupied_fraction": getattr(sampler, "occupied_fraction", 1.0)})
@@ -229,9 +233,10 @@ def main():
           f"occupancy grid {args.grid}^3 after {args.warmup_updates} warm-up updates; "
           "PSNR against uniform N=1024.\nrender = sample + analytic field + composite; "
           "field = nerf field (hash 16x2x2^19 + MLPs) on the final samples; density_pass = its "
-          "density on the candidates early termination looks at; render_hash = the three summed")
+          "density on the steps early termination evaluates; render_hash = the three summed")
     print_table(smp_rows, ["sampler", "samples_per_ray", "max_per_ray", "sample_ms", "render_ms",
-                           "field_ms", "density_pass_ms", "render_hash_ms", "psnr_db",
+                           "field_ms", "density_evals_per_ray", "density_pass_ms",
+                           "render_hash_ms", "psnr_db",
                            "occupied_fraction"])
 
     args.out.mkdir(parents=True, exist_ok=True)

@@ -15,7 +15,7 @@ with every ray), so it runs in float64, and ``tau`` is capped at ``TAU_MAX`` ins
 
 from __future__ import annotations
 
-from typing import Dict, Union
+from typing import Dict, Optional, Union
 
 import torch
 
@@ -51,18 +51,15 @@ def optical_thickness(sigma: torch.Tensor, samples: Samples) -> torch.Tensor:
     return sigma * (samples.t_ends - samples.t_starts)
 
 
-def transmittance(tau: torch.Tensor, ray_indices: torch.Tensor) -> torch.Tensor:
-    """Light reaching the start of each sample: ``exp(-exclusive_cumsum(tau))`` ``[M]``."""
-    return torch.exp(-exclusive_cumsum(tau.clamp(max=TAU_MAX), ray_indices))
+def transmittance(tau: torch.Tensor, ray_indices: torch.Tensor,
+                  before: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Light reaching the start of each sample: ``exp(-exclusive_cumsum(tau))`` ``[M]``.
 
-
-def visible(tau: torch.Tensor, ray_indices: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
-    """Early ray termination: mask ``[M]`` of samples whose transmittance is still >= ``eps``.
-
-    Per ray the kept samples are a prefix, so filtering keeps the packing valid. The dropped
-    samples carry at most ``eps`` of the ray's weight.
+    ``before [M]`` adds optical depth already accumulated in front of each sample's ray segment
+    (front-to-back marching in rounds, for early ray termination).
     """
-    return transmittance(tau, ray_indices) >= eps
+    depth = exclusive_cumsum(tau.clamp(max=TAU_MAX), ray_indices)
+    return torch.exp(-(depth if before is None else depth + before.to(depth.dtype)))
 
 
 def _segment_sum(values: torch.Tensor, ray_indices: torch.Tensor, n_rays: int) -> torch.Tensor:
@@ -88,7 +85,8 @@ def composite(sigma: torch.Tensor, rgb: torch.Tensor, samples: Samples,
     opacity = _segment_sum(weights, samples.ray_indices, r)
     color = _segment_sum(weights[:, None] * rgb, samples.ray_indices, r)
     t_mid = 0.5 * (samples.t_starts + samples.t_ends)
-    depth = _segment_sum(weights * t_mid, samples.ray_indices, r) / opacity.clamp(min=_DEPTH_EPS)
+    floor = max(_DEPTH_EPS, torch.finfo(opacity.dtype).tiny)  # 1e-10 is 0 in float16
+    depth = _segment_sum(weights * t_mid, samples.ray_indices, r) / opacity.clamp(min=floor)
     bg = torch.as_tensor(background, dtype=color.dtype, device=color.device)
     if bg.ndim and bg.shape not in ((3,), (r, 3)):
         raise InputError(f"composite background: expected a float, [3] or [{r}, 3]; "

@@ -6,7 +6,7 @@ from torch.autograd import gradcheck
 
 from framework.contracts import Samples
 from framework.errors import InputError
-from framework.render import composite, exclusive_cumsum, first_sample_index, transmittance, visible
+from framework.render import composite, exclusive_cumsum, first_sample_index, transmittance
 
 
 def packed(counts, dtype=torch.float64, seed=0):
@@ -118,11 +118,16 @@ def test_long_pack_float32_keeps_per_ray_precision():
     torch.testing.assert_close(excl, 0.01 * torch.arange(n, dtype=torch.float32), atol=1e-6, rtol=0)
 
 
-def test_first_sample_index_and_visible_prefix():
+def test_first_sample_index_and_transmittance_with_depth_in_front():
     rays = torch.tensor([0, 0, 0, 2, 2, 5])
     assert first_sample_index(rays).tolist() == [0, 0, 0, 3, 3, 5]
-    tau = torch.tensor([0.1, 20.0, 0.1, 0.1, 0.1, 50.0])
-    assert visible(tau, rays, eps=1e-4).tolist() == [True, True, False, True, True, True]
+    tau = torch.tensor([0.1, 20.0, 0.1, 0.1, 0.1, 50.0], dtype=torch.float64)
+    whole = transmittance(tau, rays)
+    torch.testing.assert_close(whole, torch.exp(-torch.tensor(
+        [0.0, 0.1, 20.1, 0.0, 0.1, 0.0], dtype=torch.float64)))
+    # the same ray marched in two rounds: the second starts behind the first's optical depth
+    tail = transmittance(tau[1:3], rays[1:3], before=torch.full((2,), 0.1))
+    torch.testing.assert_close(tail, whole[1:3])
 
 
 def test_composite_gradients_match_finite_differences():

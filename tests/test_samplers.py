@@ -10,7 +10,7 @@ from framework.contracts import Rays
 from framework.discovery import load_plugins
 from framework.errors import ConfigError, InputError
 from framework.geometry.aabb import check_aabb, ray_aabb
-from framework.render import composite
+from framework.render import composite, transmittance
 
 load_plugins()
 
@@ -208,8 +208,15 @@ def test_occupancy_early_termination_drops_only_invisible_samples(grid):
     rays = camera_rays(12)
     smp = grid
     full = smp.sample(rays, training=False)
-    cut = smp.sample(rays, training=False, density_fn=sphere_density)
+    evaluated = []
+    counting = lambda x: evaluated.append(len(x)) or sphere_density(x)  # noqa: E731
+    cut = smp.sample(rays, training=False, density_fn=counting)
     assert len(cut) < 0.6 * len(full)
+    assert len(cut) <= sum(evaluated) < 0.8 * len(full)  # steps behind the surface: not evaluated
+    # the same samples as terminating on the transmittance of every step in one pass
+    tau = sphere_density(full.positions) * (full.t_ends - full.t_starts)
+    one_pass = transmittance(tau, full.ray_indices) >= smp.cfg.early_stop_eps
+    assert torch.equal(cut.t_starts, full.t_starts[one_pass])
     colour = lambda x: 0.5 + 0.5 * torch.sin(5 * x)  # noqa: E731
     a = composite(sphere_density(full.positions), colour(full.positions), full)
     b = composite(sphere_density(cut.positions), colour(cut.positions), cut)

@@ -15,7 +15,8 @@ around the occupied cells (rays that miss the head cost nothing), cut into
 steps of ``dt`` (``cone_angle > 0``: steps grow as ``t * cone_angle`` up to one cell, for far
 views), and steps whose midpoint lies in an empty cell are dropped. In evaluation, given a
 ``density_fn``, samples behind transmittance ``early_stop_eps`` are dropped too (they carry less
-than that of the pixel's weight). The grid is a buffer: ``state_dict()`` checkpoints it.
+than that of the pixel's weight); the density is evaluated front to back in rounds, only on rays
+still visible, so the steps behind a surface cost nothing. The grid is a buffer: ``state_dict()`` checkpoints it.
 """
 
 from __future__ import annotations
@@ -32,10 +33,12 @@ from framework.errors import ConfigError
 from framework.geometry.aabb import check_aabb, clip_rays
 from framework.io import atomic_path
 from framework.registry import ComponentConfig, register
-from framework.render import visible
+from framework.render import TAU_MAX, first_sample_index, transmittance
 
 #: candidate steps handled per batch while marching (bounds the marching intermediates).
 _MARCH_CHUNK = 1 << 22
+#: steps per ray evaluated per round of early termination.
+_TERMINATION_ROUND = 8
 
 
 def _no_samples(rays: Rays) -> Samples:
@@ -236,11 +239,34 @@ class OccupancySampler(Sampler):
         if not parts:
             return _no_samples(rays)
         pos, ts, te, rid = (torch.cat(p) for p in zip(*parts))
-        if not training and density_fn is not None and len(ts):
-            tau = self._densities(density_fn, pos) * (te - ts)
-            keep = visible(tau, rid, self.cfg.early_stop_eps)
+        if not training and density_fn is not None:
+            keep = self._visible(density_fn, pos, te - ts, rid, len(rays))
             pos, ts, te, rid = pos[keep], ts[keep], te[keep], rid[keep]
         return Samples(positions=pos, t_starts=ts, t_ends=te, ray_indices=rid, n_rays=len(rays))
+
+    @torch.no_grad()
+    def _visible(self, density_fn: DensityFn, pos: torch.Tensor, delta: torch.Tensor,
+                 rid: torch.Tensor, n_rays: int) -> torch.Tensor:
+        """Early ray termination, front to back: rounds of ``_TERMINATION_ROUND`` steps per ray,
+        the density evaluated only on rays still above ``early_stop_eps`` transmittance, so
+        the steps behind a surface are never evaluated. Returns the mask of samples to keep
+        (a prefix of each ray: the packing stays valid)."""
+        rank = torch.arange(len(rid), device=rid.device) - first_sample_index(rid)
+        rounds = torch.div(rank, _TERMINATION_ROUND, rounding_mode="floor")
+        order = torch.argsort(rounds, stable=True)  # by round, then by ray and t as before
+        sizes = torch.bincount(rounds).tolist() if len(rid) else []
+        depth = torch.zeros(n_rays, dtype=torch.float64, device=rid.device)  # optical depth so far
+        keep = torch.zeros(len(rid), dtype=torch.bool, device=rid.device)
+        limit = -math.log(self.cfg.early_stop_eps) if self.cfg.early_stop_eps > 0 else math.inf
+        for index in order.split(sizes):
+            index = index[depth[rid[index]] <= limit]  # rays still visible
+            if not len(index):
+                break  # a ray's steps are consecutive rounds: none can come back
+            r = rid[index]
+            tau = self._densities(density_fn, pos[index]) * delta[index]
+            keep[index[transmittance(tau, r, depth[r]) >= self.cfg.early_stop_eps]] = True
+            depth.index_add_(0, r, tau.clamp(max=TAU_MAX).double())
+        return keep
 
     # --- inspection -----------------------------------------------------------------------
     def export_points(self, path: "str | Path | None" = None):
