@@ -10,6 +10,8 @@ defaults:
   - data: synthetic
   - task: main
   - _self_
+  # last, so a preset's budgets override the defaults above (the command line still wins)
+  - preset: balanced
 
 hydra:
   help:
