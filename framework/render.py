@@ -15,6 +15,7 @@ with every ray), so it runs in float64, and ``tau`` is capped at ``TAU_MAX`` ins
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Dict, Optional, Union
 
 import torch
@@ -47,8 +48,10 @@ def exclusive_cumsum(values: torch.Tensor, ray_indices: torch.Tensor) -> torch.T
 
 
 def optical_thickness(sigma: torch.Tensor, samples: Samples) -> torch.Tensor:
-    """``tau_i = sigma_i (t_end_i - t_start_i)`` ``[M]``."""
-    return sigma * (samples.t_ends - samples.t_starts)
+    """``tau_i = sigma_i (t_end_i - t_start_i)`` ``[M]``; a zero-length interval is transparent
+    whatever its density (``inf * 0`` would be NaN)."""
+    delta = samples.t_ends - samples.t_starts
+    return torch.where(delta > 0, sigma * delta, torch.zeros_like(sigma))
 
 
 def transmittance(tau: torch.Tensor, ray_indices: torch.Tensor,
@@ -79,14 +82,18 @@ def composite(sigma: torch.Tensor, rgb: torch.Tensor, samples: Samples,
         raise InputError("composite: sigma contains NaN (the field produced an invalid density)")
     if m and (sigma < 0).any():
         raise InputError("composite: sigma must be >= 0 (apply the field's density activation)")
+    if sigma.dtype in (torch.float16, torch.bfloat16):  # too narrow for the sums, the depth
+        # quotient and its gradient (t / tiny overflows): composite in float32, return half
+        wide = replace(samples, t_starts=samples.t_starts.float(), t_ends=samples.t_ends.float())
+        out = composite(sigma.float(), rgb.float(), wide, background)
+        return {k: v.to(sigma.dtype) for k, v in out.items()}
     tau = optical_thickness(sigma, samples)
     alpha = -torch.expm1(-tau)
     weights = transmittance(tau, samples.ray_indices) * alpha
     opacity = _segment_sum(weights, samples.ray_indices, r)
     color = _segment_sum(weights[:, None] * rgb, samples.ray_indices, r)
     t_mid = 0.5 * (samples.t_starts + samples.t_ends)
-    floor = max(_DEPTH_EPS, torch.finfo(opacity.dtype).tiny)  # 1e-10 is 0 in float16
-    depth = _segment_sum(weights * t_mid, samples.ray_indices, r) / opacity.clamp(min=floor)
+    depth = _segment_sum(weights * t_mid, samples.ray_indices, r) / opacity.clamp(min=_DEPTH_EPS)
     bg = torch.as_tensor(background, dtype=color.dtype, device=color.device)
     if bg.ndim and bg.shape not in ((3,), (r, 3)):
         raise InputError(f"composite background: expected a float, [3] or [{r}, 3]; "

@@ -36,6 +36,19 @@ def float32_frequency_limit(radius: float) -> int:
     return max(0, math.ceil(math.log2(_FLOAT32_EXACT_BELOW / (math.pi * radius))))
 
 
+def octave_turns(x: torch.Tensor, num_frequencies: int) -> torch.Tensor:
+    """``2^k x mod 2`` for ``k < L``, ``[..., L]``, by repeated doubling.
+
+    Doubling and ``mod 2`` are exact in binary floating point, so the phases ``pi (2^k x mod 2)``
+    are exact for the given (rounded) ``x`` and never overflow: ``2^k x`` itself would reach inf
+    (and ``sin(inf) = NaN``) at ``k = 128`` in float32 or ``k = 16`` in float16.
+    """
+    turns = [torch.remainder(x, 2.0)]
+    for _ in range(num_frequencies - 1):
+        turns.append(torch.remainder(2.0 * turns[-1], 2.0))
+    return torch.stack(turns, dim=-1)
+
+
 @register("encoder", "fourier")
 class FourierEncoder(Encoder):
     """NeRF Fourier features, optional input pass-through and coarse-to-fine annealing."""
@@ -95,8 +108,7 @@ class FourierEncoder(Encoder):
         xs = x * self.cfg.input_scale
         parts = [xs] if self.cfg.include_input else []
         if self.num_frequencies:
-            octaves = 2.0 ** torch.arange(self.num_frequencies, device=x.device, dtype=x.dtype)
-            phase = (xs[:, :, None] * octaves) * math.pi  # [N, D, L]; 2^k is exact
+            phase = octave_turns(xs, self.num_frequencies) * math.pi  # [N, D, L]
             w = self.window().to(x.dtype)
             parts += [(torch.sin(phase) * w).flatten(1), (torch.cos(phase) * w).flatten(1)]
         return torch.cat(parts, dim=1)
