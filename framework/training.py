@@ -22,14 +22,15 @@ from framework import checkpoint
 from framework.config import TrainConfig
 from framework.contracts import Encoder
 from framework.data.dataset import Dataset
-from framework.errors import RoundtableError
+from framework.errors import InputError, RoundtableError
 from framework.geometry.cameras import pixel_rays
 from framework.graph import AvatarGraph
 from framework.io import atomic_path
 
 
 class TrainingDiverged(RoundtableError):
-    """The loss became NaN/inf: the run stops, the last good checkpoint stays intact."""
+    """The loss or the weights became NaN/inf: the run stops, the last good checkpoint stays
+    intact."""
 
 
 def psnr(mse: float) -> float:
@@ -104,6 +105,7 @@ class Trainer:
         gamma = self.opts.lr_final_ratio ** (1.0 / self.opts.steps)
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma)
         self.step = 0
+        self.first_step = 0  # of this run (after a resume): its inputs are not yet known good
 
     def normalise(self, codes: torch.Tensor) -> torch.Tensor:
         mean, std = self.code_mean.to(codes.device), self.code_std.to(codes.device)
@@ -142,22 +144,36 @@ class Trainer:
             if isinstance(module, Encoder):
                 module.set_step(self.step)
         rays, codes, target, mask = self.batcher.sample(opts.batch_rays)
-        out = graph.render_rays(rays, codes, training=True, background=self.background)
+        try:
+            out = graph.render_rays(rays, codes, training=True, background=self.background)
+        except InputError as err:
+            if self.step == self.first_step:  # a real input or config problem
+                raise
+            # the same inputs rendered fine before this run's first step: the weights now make
+            # the field's outputs non-finite (the compositor refuses them)
+            self.diverged(f"the field's outputs became invalid ({err})")
         photometric = F.mse_loss(out["rgb"], target)
         loss = photometric + opts.mask_weight * F.mse_loss(out["opacity"], mask) + out["aux_loss"]
         if not torch.isfinite(loss):
-            raise TrainingDiverged(
-                f"training diverged: the loss became {loss.item()} at step {self.step} "
-                f"(lr {self.scheduler.get_last_lr()[0]:.3g}); the last good checkpoint is "
-                f"{self.ckpt_path if self.ckpt_path.exists() else '(none written yet)'}; "
-                "lower train.lr or check the data")
+            self.diverged(f"the loss became {loss.item()}")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
+        # a finite loss can still take a step to inf weights (a huge lr): stop before they are
+        # checkpointed over the last good ones or rendered into NaN pixels
+        if not torch.stack([p.detach().abs().amax() for p in graph.parameters()]).isfinite().all():
+            self.diverged("the weights became NaN/inf after the optimiser step")
         self.scheduler.step()
         self.step += 1
         return {"loss": loss.item(), "psnr": psnr(photometric.item()),
                 "samples_per_ray": out["samples_per_ray"].mean().item()}
+
+    def diverged(self, what: str) -> None:
+        raise TrainingDiverged(
+            f"training diverged: {what} at step {self.step} "
+            f"(lr {self.scheduler.get_last_lr()[0]:.3g}); the last good checkpoint is "
+            f"{self.ckpt_path if self.ckpt_path.exists() else '(none written yet)'}; "
+            "lower train.lr or check the data")
 
     def run(self) -> Dict[str, float]:
         from tqdm import tqdm
@@ -166,6 +182,7 @@ class Trainer:
         if opts.resume:
             self.resume()
         start, begin = self.step, time.perf_counter()
+        self.first_step = start
         stats: Dict[str, float] = {}
         history = []
         bar = tqdm(total=opts.steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
