@@ -210,6 +210,34 @@ class ExportConfig:
 
 
 @dataclass
+class BakeConfig:
+    """The bake task's options (``bake.*``): a trained checkpoint -> a baked one."""
+
+    checkpoint: Optional[str] = None
+    #: file to write; null: ``<run dir>/baked.pt``.
+    output: Optional[str] = None
+    #: bake cells along each side of the scene box.
+    resolution: int = 128
+    #: rings of cells added around the occupied ones (the warp moves the head a little).
+    dilation: int = 1
+    #: fine-tuning steps of the baked tables + shading MLP on the training images (0: none).
+    steps: int = 200
+    batch_rays: int = 2048
+    lr: float = 1e-2
+    mask_weight: float = 0.1
+
+    def __post_init__(self) -> None:
+        from framework.errors import ConfigError
+
+        checks = {"resolution": 2 <= self.resolution <= 1024, "dilation": self.dilation >= 0,
+                  "steps": self.steps >= 0, "batch_rays": self.batch_rays >= 1,
+                  "lr": self.lr > 0, "mask_weight": self.mask_weight >= 0}
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise ConfigError(f"bake.{bad[0]}={getattr(self, bad[0])} is out of range")
+
+
+@dataclass
 class RoundtableConfig:
     seed: int = 0
     #: ``cpu``, ``cuda``, ``cuda:1``... ; ``auto`` takes CUDA when present.
@@ -228,6 +256,7 @@ class RoundtableConfig:
     render: RenderConfig = default(default_factory=RenderConfig)
     stream: StreamConfig = default(default_factory=StreamConfig)
     export: ExportConfig = default(default_factory=ExportConfig)
+    bake: BakeConfig = default(default_factory=BakeConfig)
     #: how render/evaluate/stream evaluate the model: ``torch`` or ``onnx`` (ONNX Runtime on
     #: ``onnx_model``, a directory written by ``task=export``; sampler and compositor stay torch).
     backend: str = "torch"

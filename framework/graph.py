@@ -127,14 +127,34 @@ class AvatarGraph(nn.Module):
             samples = self.sampler.sample(rays, training=training, density_fn=density_fn)
         idx = samples.ray_indices
         sample_codes = None if codes is None else codes[idx]
-        sigma, rgb, aux = self.radiance(samples.positions, rays.directions[idx], sample_codes)
-        with PROFILER.section("render.composite"):
-            out = composite(sigma, rgb, samples, background)
+        if getattr(self.field, "deferred", False) and self.backend is None:
+            out, aux = self._deferred(rays, codes, samples, sample_codes, background)
+        else:
+            sigma, rgb, aux = self.radiance(samples.positions, rays.directions[idx], sample_codes)
+            with PROFILER.section("render.composite"):
+                out = composite(sigma, rgb, samples, background)
         counts = torch.zeros(len(rays), device=rays.origins.device)
         counts.index_add_(0, idx, torch.ones_like(idx, dtype=counts.dtype))
         out["samples_per_ray"] = counts
         out["aux_loss"] = sum(aux.values()) if aux else torch.zeros((), device=counts.device)
         return out
+
+    def _deferred(self, rays: Rays, codes, samples, sample_codes, background):
+        """Deferred shading (a baked field): composite per-sample features like colour, then
+        shade once per ray on the opacity-normalised features."""
+        x_canonical, aux = self.canonical(samples.positions, sample_codes)
+        with PROFILER.section("model.encoding"):
+            sigma, features = self.field.lookup(x_canonical)
+        with PROFILER.section("render.composite"):
+            out = composite(sigma, features.new_zeros(len(sigma), 3), samples, 0.0)
+            acc = features.new_zeros(len(rays), features.shape[1]).index_add_(
+                0, samples.ray_indices, out["weights"][:, None] * features)
+            acc = acc / out["opacity"].clamp(min=1e-6)[:, None]
+        with PROFILER.section("model.field"):
+            color = self.field.shade(acc, rays.directions, codes)
+        bg = torch.as_tensor(background, dtype=color.dtype, device=color.device)
+        out["rgb"] = out["opacity"][:, None] * color + (1.0 - out["opacity"])[:, None] * bg
+        return out, aux
 
     @torch.no_grad()
     def render_view(self, K: torch.Tensor, camera_to_head: torch.Tensor, height: int, width: int,

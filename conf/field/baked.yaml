@@ -1,0 +1,6 @@
+# Baked sparse grid + per-ray shading MLP (written by task=bake). Schema: framework/bake.py
+defaults:
+  - /schema/field/baked@_here_
+  - /encoder@dir_encoder: sh
+  - /encoder@code_encoder: identity
+  - _self_

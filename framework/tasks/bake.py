@@ -1,0 +1,39 @@
+"""``task=bake``: a trained checkpoint -> a baked one (sparse grid + per-ray shading).
+
+The output is a checkpoint whose field is ``baked`` (``framework/bake.py``): give it to
+``render.checkpoint`` / ``evaluate.checkpoint`` / ``stream.checkpoint`` / ``bench.checkpoint``
+like any other.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from framework.bake import bake_checkpoint
+from framework.config import BakeConfig, device_of
+from framework.contracts import Task
+from framework.errors import ConfigError
+from framework.registry import register
+
+
+@register("task", "bake")
+class BakeTask(Task):
+    """Bake a trained avatar's canonical field into a sparse grid with deferred shading."""
+
+    def run(self, cfg, output_dir):
+        opts: BakeConfig = OmegaConf.to_object(cfg.bake)
+        if not opts.checkpoint:
+            raise ConfigError("task=bake needs bake.checkpoint=<checkpoint.pt>")
+        output = Path(opts.output or Path(output_dir) / "baked.pt")
+        report = bake_checkpoint(opts.checkpoint, output, resolution=opts.resolution,
+                                 dilation=opts.dilation, steps=opts.steps,
+                                 batch_rays=opts.batch_rays, lr=opts.lr,
+                                 mask_weight=opts.mask_weight, seed=cfg.seed,
+                                 device=device_of(cfg))
+        print(f"bake: {report.cells} cells, {report.vertices} stored vertices, distillation "
+              f"loss {report.loss_start:.5f} -> {report.loss_end:.5f} in {report.seconds:.1f} s; "
+              f"wrote {output}")
+        return {f"bake_{k}": float(v) for k, v in asdict(report).items()}
