@@ -44,10 +44,13 @@ BACKENDS = ("torch", "onnx")
 
 
 def weights_fingerprint(graph: nn.Module) -> str:
-    """sha256 over the graph's state dict (names, shapes, values): an export names the exact
-    weights it was made from, so it is never paired with another checkpoint by mistake."""
+    """sha256 over the exported modules' state (deformer and field: names, shapes, values; the
+    sampler stays in torch): an export names the exact weights it was made from, so it is never
+    paired with another checkpoint by mistake."""
     digest = hashlib.sha256()
-    for name, value in sorted(graph.state_dict().items()):
+    state = {**graph.deformer.state_dict(prefix="deformer."),
+             **graph.field.state_dict(prefix="field.")}
+    for name, value in sorted(state.items()):
         array = value.detach().cpu().contiguous()
         digest.update(f"{name}:{array.dtype}:{list(array.shape)}".encode())
         digest.update(array.numpy().tobytes() if array.dtype != torch.bfloat16

@@ -1,0 +1,123 @@
+"""ONNX Runtime vs PyTorch on CPU for a trained avatar: the field per sample count, and frames.
+
+For one checkpoint, side by side in one run (same threads, runs interleaved, median of
+``--repeats`` after a warm-up):
+
+* ``radiance N``: the model part of the graph (dq_grid blend + hash grid + MLPs) on N random
+  samples in the scene box, one code, per-frame work prepared (not timed);
+* ``frame SxS``: a full ``render_view`` of the middle seat (occupancy marching, early-termination
+  density pass, radiance, compositing; per-frame preparation included).
+
+The export is verified first (max abs diff on random samples, in the table's footer).
+
+    python bench/export.py --checkpoint /tmp/rt/tr32/checkpoint.pt
+    python bench/export.py --checkpoint ckpt.pt --sizes 65536 --repeats 3 --threads 1
+
+Writes ``bench/results/export.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def timed(fn, repeats: int):
+    """Median and min seconds of ``fn()`` over ``repeats`` calls after one warm-up."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), min(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--export-dir", help="reuse an export (default: export to a temp dir)")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[65536, 262144])
+    parser.add_argument("--view-size", type=int, nargs="+", default=[64, 128])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", default=str(RESULTS / "export.json"))
+    args = parser.parse_args()
+
+    from framework.avatar import load_avatar
+    from framework.export import OnnxRadiance, export_onnx, random_samples, verify
+    from framework.geometry.cameras import round_table_seats
+    from framework.io import write_json
+
+    torch.set_num_threads(args.threads)
+    avatar = load_avatar(args.checkpoint)
+    graph = avatar.graph
+    export_seconds = None
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(args.export_dir or tmp)
+        if not args.export_dir:
+            export_seconds = export_onnx(graph, root, verify_samples=65536)["export_seconds"]
+        onnx = OnnxRadiance(root, threads=args.threads)
+        onnx.check_matches(graph)
+        check = verify(graph, onnx, 65536, seed=7)
+        rows = []
+        for n in args.sizes:
+            s = random_samples(graph, n, seed=n)
+            codes = s["code"].expand(n, -1)
+            graph.prepare(s["code"])
+            onnx.prepare(s["code"])
+            with torch.no_grad():
+                t = timed(lambda: graph.radiance(s["x"], s["dirs"], codes), args.repeats)
+                o = timed(lambda: onnx.radiance(s["x"], s["dirs"], codes), args.repeats)
+            graph.unprepare()
+            onnx.unprepare()
+            rows.append({"case": f"radiance {n // 1024}k", "samples": n, "torch_ms": 1e3 * t[0],
+                         "onnx_ms": 1e3 * o[0], "torch_min_ms": 1e3 * t[1],
+                         "onnx_min_ms": 1e3 * o[1]})
+        code = avatar.normalise(torch.zeros(graph.code_dim))
+        for size in args.view_size:
+            K, c2h = (torch.as_tensor(m, dtype=torch.float32) for m in
+                      round_table_seats(6, 0.6, fov=30, image_size=(size, size))[2])
+
+            def frame():
+                return graph.render_view(K, c2h, size, size, code, avatar.background)
+
+            graph.use_radiance_backend(None)
+            spr = frame()["samples_per_ray"].mean().item()
+            t = timed(frame, args.repeats)
+            graph.use_radiance_backend(onnx)
+            o = timed(frame, args.repeats)
+            graph.use_radiance_backend(None)
+            rows.append({"case": f"frame {size}x{size}", "samples_per_ray": spr,
+                         "torch_ms": 1e3 * t[0], "onnx_ms": 1e3 * o[0],
+                         "torch_min_ms": 1e3 * t[1], "onnx_min_ms": 1e3 * o[1]})
+    for row in rows:
+        row["onnx_over_torch"] = row["onnx_ms"] / row["torch_ms"]
+
+    print(f"checkpoint {args.checkpoint}, {args.threads} threads, median of {args.repeats}")
+    print(f"{'case':<18}{'torch ms':>10}{'onnx ms':>10}{'onnx/torch':>12}")
+    for row in rows:
+        print(f"{row['case']:<18}{row['torch_ms']:10.1f}{row['onnx_ms']:10.1f}"
+              f"{row['onnx_over_torch']:12.2f}")
+    print(f"verification on 65536 random samples: max |d sigma| {check['sigma_max_abs_diff']:.2e} "
+          f"(max sigma {check['sigma_max']:.3g}), max |d rgb| {check['rgb_max_abs_diff']:.2e}")
+    write_json(args.out, {
+        "rows": rows, "verification": check, "export_seconds": export_seconds,
+        "checkpoint": str(args.checkpoint), "threads": args.threads, "repeats": args.repeats,
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                    "load_average": os.getloadavg(), "torch": torch.__version__,
+                    "onnxruntime": __import__("onnxruntime").__version__}})
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
