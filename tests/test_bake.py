@@ -1,0 +1,200 @@
+"""Baked field (framework/bake.py) and the fewer-rays render path (framework/realtime.py)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from framework.errors import ConfigError, InputError
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A tiny trained avatar and its bake (a few distillation steps)."""
+    from framework.bake import bake_checkpoint
+    from tests.tiny_avatar import train_tiny_avatar
+
+    root = tmp_path_factory.mktemp("bake")
+    checkpoint = train_tiny_avatar(root)
+    report = bake_checkpoint(checkpoint, root / "baked.pt", resolution=24, steps=4,
+                             batch_rays=128)
+    return checkpoint, root / "baked.pt", report
+
+
+def _field(resolution=4, feature_dim=2, code_dim=0):
+    from framework import registry
+    from framework.discovery import load_plugins
+
+    load_plugins()
+    aabb = torch.tensor([-1.0, -1.0, -1.0, 1.0, 1.0, 1.0])
+    return registry.build("field", {"name": "baked", "resolution": resolution,
+                                    "feature_dim": feature_dim, "color_hidden_dim": 4},
+                          where="field", aabb=aabb, code_dim=code_dim)
+
+
+def _view(avatar, size):
+    from framework.geometry.cameras import round_table_seats
+
+    K, c2h = round_table_seats(6, image_size=(size, size))[1]
+    return (torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(c2h, dtype=torch.float32),
+            avatar.normalise(torch.zeros(avatar.graph.code_dim)))
+
+
+def test_trilinear_lookup_reproduces_a_linear_field_exactly():
+    """Trilinear interpolation is exact for affine functions: store one at every vertex."""
+    field = _field(resolution=5, feature_dim=2)
+    n = field.res + 1
+    vertices = torch.arange(n ** 3)
+    p = field.vertex_points(vertices)
+    affine = lambda x: torch.stack([x @ torch.tensor([0.3, -1.2, 2.0]) + 0.5,  # noqa: E731
+                                    x[:, 0] - x[:, 2]], dim=1)
+    field.set_tables(vertices, torch.zeros(n ** 3), affine(p))
+    x = torch.rand(500, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    sigma, features = field.lookup(x)
+    torch.testing.assert_close(features, affine(x), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(sigma, torch.ones(500))  # trunc_exp(0)
+
+
+def test_unstored_space_is_empty_and_stored_cells_are_not():
+    field = _field(resolution=4)
+    n = field.res + 1
+    corner = torch.tensor([0, 1, n, n + 1, n * n, n * n + 1, n * n + n, n * n + n + 1])
+    field.set_tables(corner, torch.full((8,), 2.0), torch.ones(8, 2))
+    inside = torch.tensor([[-0.9, -0.9, -0.9]])  # in cell (0, 0, 0): all corners stored
+    outside = torch.tensor([[0.6, 0.6, 0.6]])  # a cell with no stored vertex
+    assert field.density(inside).item() == pytest.approx(math.exp(2.0), rel=1e-5)
+    assert field.density(outside).item() < 1e-10
+    assert field.lookup(outside)[1].abs().max().item() == 0.0
+
+
+def test_bad_config_and_shapes_fail_clearly():
+    with pytest.raises(ConfigError, match="bake_version"):
+        _field().Config(name="baked", bake_version=99)
+    with pytest.raises(ConfigError, match="resolution"):
+        _field().Config(name="baked", resolution=0)
+    field = _field()
+    with pytest.raises(InputError, match="baked field x"):
+        field.lookup(torch.zeros(4, 2))
+    with pytest.raises(InputError, match="NaN"):
+        field.density(torch.full((2, 3), float("nan")))
+    with pytest.raises(InputError, match="baked features"):
+        field.set_tables(torch.arange(3), torch.zeros(3), torch.zeros(3, 5))
+
+
+def test_bake_round_trip_loads_as_a_checkpoint(tiny):
+    from framework.avatar import load_avatar
+    from framework.bake import BakedField
+
+    checkpoint, baked_path, report = tiny
+    baked = load_avatar(baked_path)
+    assert isinstance(baked.graph.field, BakedField)
+    assert baked.graph.field.stored_vertices == report.vertices > 0
+    assert report.cells <= 24 ** 3
+    original = load_avatar(checkpoint)
+    # everything but the field is the trained avatar's
+    torch.testing.assert_close(baked.graph.sampler.occupied, original.graph.sampler.occupied)
+    torch.testing.assert_close(baked.expression_std, original.expression_std)
+
+
+def test_bad_bake_files_fail_clearly(tiny, tmp_path):
+    from framework import checkpoint as ckpt
+    from framework.avatar import load_avatar
+
+    _, baked_path, _ = tiny
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(baked_path.read_bytes()[:1000])
+    with pytest.raises(InputError, match="cannot be read"):
+        load_avatar(broken)
+    with pytest.raises(InputError, match="does not exist"):
+        load_avatar(tmp_path / "missing.pt")
+    saved = ckpt.load(baked_path)
+    saved["model_config"]["field"]["bake_version"] = 0
+    ckpt.save(tmp_path / "old.pt", {k: v for k, v in saved.items()
+                                    if k not in ("format", "version")})
+    with pytest.raises(ConfigError, match="bake_version=0"):
+        load_avatar(tmp_path / "old.pt")
+
+
+def test_baked_render_is_close_to_the_original(tiny):
+    """The bake (sampled from the field, barely fine-tuned) renders the trained avatar's image
+    within a PSNR bound; samples per ray are the same occupancy grid's."""
+    from framework.avatar import load_avatar
+
+    checkpoint, baked_path, _ = tiny
+    a, b = load_avatar(checkpoint), load_avatar(baked_path)
+    K, c2h, code = _view(a, 32)
+    ra = a.graph.render_view(K, c2h, 32, 32, code, a.background)
+    rb = b.graph.render_view(K, c2h, 32, 32, code, b.background)
+    mse = torch.mean((ra["rgb"] - rb["rgb"]) ** 2).item()
+    assert 10 * math.log10(1 / max(mse, 1e-12)) > 30.0
+    assert (rb["opacity"] - ra["opacity"]).abs().mean().item() < 0.02
+
+
+def test_bake_needs_a_bakeable_field():
+    from framework.bake import baked_config
+
+    with pytest.raises(ConfigError, match="bakes a 'nerf' field"):
+        baked_config({"name": "baked"}, 16)
+    with pytest.raises(ConfigError, match="density_code"):
+        baked_config({"name": "nerf", "density_code": True}, 16)
+
+
+def test_projected_bounds_culling_gives_the_identical_image(tiny):
+    """Rays outside the projected occupied box composite to the background anyway."""
+    from framework.avatar import load_avatar
+    from framework.realtime import projected_bounds, render_view_fast
+
+    checkpoint, baked_path, _ = tiny
+    for path in (checkpoint, baked_path):
+        avatar = load_avatar(path)
+        K, c2h, code = _view(avatar, 40)
+        full = avatar.graph.render_view(K, c2h, 40, 40, code, avatar.background)
+        culled = render_view_fast(avatar.graph, K, c2h, 40, 40, code, avatar.background)
+        for key in ("rgb", "opacity", "samples_per_ray"):
+            torch.testing.assert_close(culled[key], full[key], atol=1e-6, rtol=1e-5)
+    x0, y0, x1, y1 = projected_bounds(K, c2h, avatar.graph.sampler.occupied_box(), 40, 40)
+    assert 0 <= x0 < x1 <= 40 and 0 <= y0 < y1 <= 40 and (x1 - x0) * (y1 - y0) < 40 * 40
+
+
+def test_projected_bounds_extremes():
+    from framework.realtime import projected_bounds
+
+    K = torch.tensor([[50.0, 0, 50], [0, 50.0, 50], [0, 0, 1]])
+    box = torch.tensor([-0.1, -0.1, -0.1, 0.1, 0.1, 0.1])
+    eye = torch.eye(4)
+    eye[2, 3] = -1.0  # camera at z = -1 looking along +z at the box
+    x0, y0, x1, y1 = projected_bounds(K, eye, box, 100, 100)
+    # the near face at depth 0.9 spans 50 +- 50 * 0.1 / 0.9 pixels
+    assert (x0, y0) == (math.floor(50 - 5 / 0.9), math.floor(50 - 5 / 0.9))
+    assert (x1, y1) == (math.floor(50 + 5 / 0.9) + 1,) * 2
+    inside = torch.eye(4)  # camera inside the box: a corner is behind it, whole image
+    assert projected_bounds(K, inside, box, 100, 100) == (0, 0, 100, 100)
+    away = eye.clone()
+    away[0, 3] = 10.0  # the box far off to the side: off-screen
+    assert projected_bounds(K, away, box, 100, 100) is None
+
+
+def test_dilated_mask_and_scaled_render(tiny):
+    from framework.avatar import load_avatar
+    from framework.realtime import dilated_mask, render_view_fast
+
+    opacity = torch.zeros(9, 9)
+    opacity[4, 4] = 0.5
+    mask = dilated_mask(opacity, 2)
+    assert mask.sum().item() == 25 and mask[2:7, 2:7].all()
+    with pytest.raises(InputError, match="radius"):
+        dilated_mask(opacity, -1)
+    avatar = load_avatar(tiny[1])
+    K, c2h, code = _view(avatar, 32)
+    half = render_view_fast(avatar.graph, K, c2h, 32, 32, code, avatar.background, scale=2)
+    full = render_view_fast(avatar.graph, K, c2h, 32, 32, code, avatar.background)
+    assert half["rgb"].shape == (32, 32, 3)
+    assert half["samples_per_ray"].sum().item() < full["samples_per_ray"].sum().item()
+    empty = render_view_fast(avatar.graph, K, c2h, 32, 32, code, avatar.background,
+                             mask=torch.zeros(32, 32, dtype=torch.bool))
+    torch.testing.assert_close(empty["rgb"], avatar.background.expand(32, 32, 3))
+    with pytest.raises(InputError, match="mask"):
+        render_view_fast(avatar.graph, K, c2h, 32, 32, code, avatar.background,
+                         mask=torch.ones(8, 8, dtype=torch.bool))
