@@ -105,8 +105,11 @@ def _export(module: nn.Module, inputs: Dict[str, Optional[torch.Tensor]], output
             path: Path) -> None:
     """One ``torch.onnx.export(dynamo=True)`` of ``module(**inputs)`` (None: an absent input);
     every input but ``state`` and ``code`` has the dynamic sample axis 0. Written atomically."""
+    import logging
     import warnings
 
+    for name in ("onnx_ir", "onnxscript", "torch.onnx"):  # per-pass INFO lines under Hydra
+        logging.getLogger(name).setLevel(logging.WARNING)
     samples = torch.export.Dim("samples")
     names = [k for k, v in inputs.items() if v is not None]
     dynamic = {k: ({0: samples} if v is not None and k not in ("state", "code") else None)
@@ -284,6 +287,9 @@ class OnnxRadiance:
         options.intra_op_num_threads = threads or torch.get_num_threads()
         options.inter_op_num_threads = 1
         options.log_severity_level = 3
+        # no busy-waiting between calls: torch (sampler, compositor) runs in between, on the
+        # same cores, and spinning ONNX Runtime threads would steal them
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
 
         def session(name):
             file = self.root / name
