@@ -77,3 +77,14 @@ def write_sphere_dataset(path: "str | Path", size: int = 16, frames: int = 8,
                                    split="val" if i % 4 == 3 else "train"))
     return write_dataset(path, records, scene_aabb=BOX, face_model=model_file,
                          provenance={"source": "analytic sphere", "config": {}})
+
+
+#: Overrides for a model that trains in seconds on the sphere.
+TINY_MODEL = [
+    "deformer=none", "encoder.num_levels=4", "encoder.log2_table_size=12",
+    "encoder.base_resolution=8", "encoder.max_resolution=64", "sampler.resolution=32",
+    "sampler.num_steps=64", "sampler.warmup_steps=8", "sampler.update_every=8",
+    "field.hidden_dim=32", "field.color_hidden_dim=32", "train.batch_rays=256",
+    "train.lr=0.02", "train.log_every=50", "train.val_every=1000", "train.checkpoint_every=1000",
+    "train.max_seconds=0",
+]

@@ -13,12 +13,13 @@ from framework.errors import InputError
 from framework.evaluation import evaluate
 from framework.training import Trainer, TrainingDiverged, farthest_codes
 from tests.conftest import compose
-from tests.scenes import TINY_MODEL, sphere_dataset
+from tests.sphere_dataset import TINY_MODEL, write_sphere_dataset
 
 
 @pytest.fixture(scope="module")
 def sphere(tmp_path_factory) -> Dataset:
-    return Dataset.load(sphere_dataset(tmp_path_factory.mktemp("data") / "sphere"))
+    return Dataset.load(write_sphere_dataset(tmp_path_factory.mktemp("data") / "sphere",
+                                            size=24, frames=10))
 
 
 def make_cfg(dataset: Dataset, out: Path, *extra: str):
