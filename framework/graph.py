@@ -75,8 +75,10 @@ class AvatarGraph(nn.Module):
     def max_density(self, code_bank: Optional[torch.Tensor]):
         """``density_fn`` for the occupancy grid: the max over a bank of expression codes ``[K, C]``
         (the thesis' maximum occupancy over all expressions). A rigid scene needs one pass."""
+        code_free = self.deformer.rigid and not getattr(self.field, "density_code", False)
+
         def density_fn(x: torch.Tensor) -> torch.Tensor:
-            if code_bank is None or self.deformer.rigid:  # density depends on x alone then
+            if code_bank is None or code_free:  # density depends on x alone then: one pass
                 return self.density(x, None if code_bank is None else code_bank[0])
             return torch.stack([self.density(x, c) for c in code_bank]).amax(dim=0)
         return density_fn
