@@ -39,7 +39,7 @@ class TrainConfig:
     #: composite colour behind the avatar (targets are composited onto it through the mask).
     background: List[float] = default(default_factory=lambda: [0.0, 0.0, 0.0])
     #: expression codes whose maximum density the occupancy grid keeps.
-    occupancy_codes: int = 8
+    occupancy_codes: int = 4
     val_every: int = 250
     checkpoint_every: int = 250
     log_every: int = 10

@@ -61,11 +61,13 @@ class HashEncoder(Encoder):
 
     @dataclass
     class Config(ComponentConfig):
-        num_levels: int = 16
+        #: defaults are sized for a head on a CPU (a 0.3 m box, 224 px views: the finest level
+        #: is ~0.6 mm); conf/encoder/hash_large.yaml has Instant-NGP's GPU sizes.
+        num_levels: int = 8
         features_per_level: int = 2
-        log2_table_size: int = 19
+        log2_table_size: int = 16
         base_resolution: int = 16
-        max_resolution: int = 2048
+        max_resolution: int = 512
         #: points outside the unit cube: clamp onto it, or encode to zero.
         outside: str = "clamp"
         #: points per kernel call (bounds the [chunk, L, 8, F] intermediates).

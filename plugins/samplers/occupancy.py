@@ -54,13 +54,15 @@ class OccupancySampler(Sampler):
 
     @dataclass
     class Config(ComponentConfig):
-        resolution: int = 128
+        #: cells per axis; 64^3 over a head's box is ~5 mm cells, fine enough to skip the empty
+        #: space around a head, and one warm-up update costs 262k density evaluations, not 2M.
+        resolution: int = 64
         #: marching steps along the box diagonal: dt = diagonal / num_steps.
-        num_steps: int = 512
+        num_steps: int = 256
         #: > 0: steps grow as t * cone_angle (capped at one cell); 0: fixed steps.
         cone_angle: float = 0.0
         update_every: int = 16
-        warmup_steps: int = 256
+        warmup_steps: int = 64
         decay: float = 0.95
         threshold: float = 0.01
         #: after warm-up: this fraction of all cells, plus as many occupied cells, per update.
