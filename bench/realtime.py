@@ -41,7 +41,7 @@ def _p95(values: List[float]) -> float:
     return float(np.percentile(values, 95))
 
 
-def configurations(args, plain, baked) -> Dict[str, Callable]:
+def configurations(args, plain, baked, warped) -> Dict[str, Callable]:
     """name -> render(view, mask=None) -> outputs, each a (graph, render options) pair."""
     from framework.realtime import render_view_fast
 
@@ -59,7 +59,8 @@ def configurations(args, plain, baked) -> Dict[str, Callable]:
 
     out = {"baseline": unoptimised(plain), "cull": fast(plain, cull=True),
            "baked": unoptimised(baked), "baked+cull": fast(baked, cull=True),
-           "baked+cull+half-res": fast(baked, cull=True, scale=2)}
+           "baked+cull+warp-grid": fast(warped, cull=True),
+           "baked+cull+warp-grid+half-res": fast(warped, cull=True, scale=2)}
     if args.onnx:
         from framework.avatar import load_avatar
         from framework.export import use_backend
@@ -115,8 +116,9 @@ def live_frames(args, baked, dataset, frames: int) -> Dict[str, Dict[str, float]
     the previous frame's dilated opacity (PSNR of the masked views against the unmasked)."""
     from framework import registry
     from framework.geometry.cameras import round_table_seats
-    from framework.realtime import dilated_mask, render_view_fast
+    from framework.realtime import dilated_mask, render_view_fast, use_warp_grid
 
+    use_warp_grid(baked.graph)
     detect_ms: List[float] = []
     model = Path(args.landmark_model)
     if model.is_file() and Path(args.clip).is_file():
@@ -216,6 +218,7 @@ def main() -> None:
     from framework.avatar import load_avatar
     from framework.data.dataset import Dataset
     from framework.io import atomic_path, write_json
+    from framework.realtime import use_warp_grid
     from framework.tasks.bench import dataset_views
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -239,7 +242,9 @@ def main() -> None:
     dataset = Dataset.load(plain.dataset)
     views = dataset_views(dataset, plain.normalise, plain.background, args.size, "cpu")
     native = dataset_views(dataset, plain.normalise, plain.background, 0, "cpu")
-    renders = configurations(args, plain, baked)
+    warped = load_avatar(args.baked)
+    use_warp_grid(warped.graph)
+    renders = configurations(args, plain, baked, warped)
     timed = time_views(renders, views, args.frames)
     truth = quality_vs_truth(renders, native)
     base = timed["baseline"]["images"]
@@ -262,7 +267,7 @@ def main() -> None:
     print(f"{info['machine']}; load average {load[0]:.1f}; {len(views)} held-out views at "
           f"{args.size}^2 (held-out PSNR at {dataset.image_size[0]}^2)")
     print(table(rows))
-    print("\nlive frame (detect + pose + two seat views, baked):")
+    print("\nlive frame (detect + pose + two seat views, baked + cull + warp grid):")
     for mode in ("cull", "cull+mask"):
         r = live[mode]
         extra = f", PSNR vs unmasked {r['psnr_vs_unmasked']:.2f} dB" if "psnr_vs_unmasked" in r \

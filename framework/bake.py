@@ -42,6 +42,48 @@ EMPTY_DENSITY = -30.0
 _CORNERS = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
 
 
+def cell_vertices(cells: torch.Tensor, res: int) -> torch.Tensor:
+    """Flat ids (sorted, unique) of the 8 corner vertices of flat cell ids ``cells`` of a
+    ``res^3`` grid, on its ``(res+1)^3`` vertex lattice."""
+    r, n = res, res + 1
+    ijk = torch.stack([cells // r ** 2, (cells // r) % r, cells % r], 1)
+    corners = (ijk[:, None, :] + _CORNERS.to(ijk.device)).reshape(-1, 3)
+    return torch.unique((corners[:, 0] * n + corners[:, 1]) * n + corners[:, 2])
+
+
+def lattice_points(vertices: torch.Tensor, aabb: torch.Tensor, res: int) -> torch.Tensor:
+    """World points ``[N, 3]`` of flat vertex ids of the ``(res+1)^3`` lattice over ``aabb``."""
+    n = res + 1
+    ijk = torch.stack([vertices // n ** 2, (vertices // n) % n, vertices % n], 1)
+    lo, hi = aabb[:3], aabb[3:]
+    return lo + ijk.to(lo.dtype) / res * (hi - lo)
+
+
+def vertex_rows(vertices: torch.Tensor, res: int, device=None) -> torch.Tensor:
+    """``index [(res+1)^3]`` int32: vertex ``vertices[i]`` -> table row ``i + 1``, others 0."""
+    index = torch.zeros((res + 1) ** 3, dtype=torch.int32, device=device)
+    index[vertices.to(index.device)] = torch.arange(1, len(vertices) + 1, dtype=torch.int32,
+                                                    device=index.device)
+    return index
+
+
+def trilinear_corners(x: torch.Tensor, aabb: torch.Tensor, res: int, index: torch.Tensor
+                      ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Table rows ``[N, 8]`` (via ``index``) of each point's cell vertices and the trilinear
+    weights ``[N, 8]``; points outside ``aabb`` are clamped onto it."""
+    lo, hi = aabb[:3].to(x), aabb[3:].to(x)
+    u = ((x - lo) / (hi - lo) * res).clamp(0, res)
+    cell = u.floor().clamp(max=res - 1)
+    f = u - cell
+    corners = _CORNERS.to(x.device)
+    ijk = cell.long()[:, None, :] + corners  # [N, 8, 3]
+    n = res + 1
+    rows = index[(ijk[..., 0] * n + ijk[..., 1]) * n + ijk[..., 2]].long()
+    w = torch.where(corners.bool(), f[:, None, :], 1 - f[:, None, :]).prod(dim=2)
+    return rows, w
+
+
+
 @register("field", "baked")
 class BakedField(Field):
     """Sparse baked grid (density + features, trilinear) with a per-ray view-dependent MLP."""
@@ -103,10 +145,7 @@ class BakedField(Field):
 
     def vertex_points(self, vertices: torch.Tensor) -> torch.Tensor:
         """World points ``[N, 3]`` of flat lattice vertex ids."""
-        n = self.res + 1
-        ijk = torch.stack([vertices // n ** 2, (vertices // n) % n, vertices % n], 1)
-        lo, hi = self.aabb[:3], self.aabb[3:]
-        return lo + ijk.to(lo.dtype) / self.res * (hi - lo)
+        return lattice_points(vertices, self.aabb, self.res)
 
     def set_tables(self, vertices: torch.Tensor, density: torch.Tensor,
                    features: torch.Tensor) -> None:
@@ -114,10 +153,7 @@ class BakedField(Field):
         check_tensor("baked density", density, (vertices.shape[0],))
         check_tensor("baked features", features, (vertices.shape[0], self.cfg.feature_dim))
         device = self.index.device
-        index = torch.zeros_like(self.index)
-        index[vertices.to(device)] = torch.arange(1, len(vertices) + 1, dtype=index.dtype,
-                                                  device=device)
-        self.index.copy_(index)
+        self.index.copy_(vertex_rows(vertices, self.res, device))
         empty_f = features.new_zeros(1, features.shape[1])
         self.density_table = nn.Parameter(torch.cat([density.new_full((1,), EMPTY_DENSITY),
                                                      density]).to(device))
@@ -138,18 +174,8 @@ class BakedField(Field):
 
     # -- lookups
     def _corners(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-        """Table rows ``[N, 8]`` of each point's cell vertices and their trilinear weights."""
         check_tensor("baked field x", x, (None, 3))
-        lo, hi = self.aabb[:3].to(x), self.aabb[3:].to(x)
-        u = ((x - lo) / (hi - lo) * self.res).clamp(0, self.res)
-        cell = u.floor().clamp(max=self.res - 1)
-        f = u - cell
-        corners = _CORNERS.to(x.device)
-        ijk = cell.long()[:, None, :] + corners  # [N, 8, 3]
-        n = self.res + 1
-        rows = self.index[(ijk[..., 0] * n + ijk[..., 1]) * n + ijk[..., 2]].long()
-        w = torch.where(corners.bool(), f[:, None, :], 1 - f[:, None, :]).prod(dim=2)
-        return rows, w
+        return trilinear_corners(x, self.aabb, self.res, self.index)
 
     def _density(self, rows: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         from plugins.fields.nerf import trunc_exp
@@ -262,10 +288,7 @@ def bake_graph(graph, teacher_cfg: Dict[str, Any], codes: torch.Tensor, resoluti
     baked = build("field", cfg, where="field", aabb=graph.aabb, code_dim=graph.code_dim)
     baked.to(graph.aabb.device)
     cells = torch.nonzero(bake_cells(graph, resolution, codes, dilation)).squeeze(1)
-    r, n = resolution, resolution + 1
-    ijk = torch.stack([cells // r ** 2, (cells // r) % r, cells % r], 1)
-    corners = (ijk[:, None, :] + _CORNERS.to(ijk.device)).reshape(-1, 3)
-    vertices = torch.unique((corners[:, 0] * n + corners[:, 1]) * n + corners[:, 2])
+    vertices = cell_vertices(cells, resolution)
     density, features = _teacher_tables(graph.field, baked.vertex_points(vertices))
     baked.set_tables(vertices, density, features)
     baked.color_net.load_state_dict(graph.field.color_net.state_dict())
@@ -287,8 +310,10 @@ def distil(graph, batcher, background: torch.Tensor, steps: int, batch_rays: int
         p.requires_grad_(True)
     opt = torch.optim.Adam([{"params": params[:2], "lr": lr},
                             {"params": params[2:], "lr": lr * 0.1}], betas=(0.9, 0.99), eps=1e-15)
+    from tqdm import tqdm
+
     losses = []
-    for _ in range(steps):
+    for _ in tqdm(range(steps), desc="bake", unit="step", dynamic_ncols=True):
         rays, codes, target, mask = batcher.sample(batch_rays)
         out = graph.render_rays(rays, codes, training=True, background=background)
         photometric = F.mse_loss(out["rgb"], target)

@@ -11,6 +11,12 @@ still generates, clips, chunks and composites 50k rays. Here rays are cast only 
   (:func:`dilated_mask`): an approximation, whose cost is measured in ``bench/realtime.py``;
 
 and ``scale > 1`` renders ``H/scale x W/scale`` and upsamples bilinearly (quality measured).
+
+:class:`FrameWarpGrid` cuts the per-sample deformer work: once per frame it warps the vertices
+of the occupancy grid's occupied cells (every sample lies in one, the sampler drops the rest)
+and each sample then interpolates its canonical point trilinearly -- 8 gathers instead of the
+k-node blend, twice per sample (early termination and shading). An approximation of a smooth
+warp at the grid's cell size; its cost in PSNR is measured in ``bench/realtime.py``.
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ from typing import Dict, Optional, Tuple
 import torch
 import torch.nn.functional as F
 
-from framework.contracts import Rays, check_tensor
+from framework.contracts import Deformer, Rays, check_tensor
 from framework.errors import InputError
 
 
@@ -130,3 +136,50 @@ def render_view_fast(graph, K: torch.Tensor, camera_to_head: torch.Tensor, heigh
             graph.unprepare()
     return {"rgb": rgb.reshape(height, width, 3), "opacity": opacity.reshape(height, width),
             "depth": depth.reshape(height, width), "samples_per_ray": spr.reshape(height, width)}
+
+
+class FrameWarpGrid(Deformer):
+    """Wraps a deformer: after ``prepare(code)``, ``forward(x, None)`` interpolates the warp
+    sampled at the occupied cells' vertices of ``sampler``'s grid (``forward(x, codes)`` with
+    per-sample codes, e.g. training, is the wrapped deformer's own)."""
+
+    def __init__(self, deformer: Deformer, sampler):
+        from framework.bake import cell_vertices, lattice_points, vertex_rows
+
+        super().__init__()
+        if not hasattr(sampler, "occupied"):
+            raise InputError("the warp grid needs an occupancy sampler (its occupied cells)")
+        self.inner, self.rigid = deformer, deformer.rigid
+        self.res = sampler.res
+        self.register_buffer("aabb", sampler.aabb.clone(), persistent=False)
+        vertices = cell_vertices(torch.nonzero(sampler.occupied).squeeze(1), self.res)
+        self.register_buffer("index", vertex_rows(vertices, self.res, vertices.device),
+                             persistent=False)
+        self.register_buffer("points", lattice_points(vertices, self.aabb, self.res),
+                             persistent=False)
+        self.table: Optional[torch.Tensor] = None  # [V + 1, 3] canonical points, per frame
+
+    def prepare(self, code: torch.Tensor) -> None:
+        with torch.no_grad():
+            self.inner.prepare(code)
+            warped, _ = self.inner(self.points, None)
+            self.table = torch.cat([warped.new_zeros(1, 3), warped])
+
+    def forward(self, x: torch.Tensor, code: Optional[torch.Tensor]):
+        from framework.bake import trilinear_corners
+
+        if code is not None or self.table is None:
+            return self.inner(x, code)
+        check_tensor("warp grid x", x, (None, 3))
+        rows, w = trilinear_corners(x, self.aabb, self.res, self.index)
+        return torch.bmm(w[:, None, :], self.table[rows]).squeeze(1), {}
+
+
+def use_warp_grid(graph) -> None:
+    """Give ``graph`` a :class:`FrameWarpGrid` around its deformer (no-op when rigid)."""
+    if graph.deformer.rigid or isinstance(graph.deformer, FrameWarpGrid):
+        return
+    from framework.profiling import PROFILER
+
+    graph.deformer = FrameWarpGrid(graph.deformer, graph.sampler).to(graph.aabb.device)
+    PROFILER.time_module(graph.deformer, "model.deformation")

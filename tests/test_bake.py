@@ -198,3 +198,26 @@ def test_dilated_mask_and_scaled_render(tiny):
     with pytest.raises(InputError, match="mask"):
         render_view_fast(avatar.graph, K, c2h, 32, 32, code, avatar.background,
                          mask=torch.ones(8, 8, dtype=torch.bool))
+
+
+def test_frame_warp_grid_matches_the_deformer(tiny):
+    """Exact at the lattice vertices, close (well under a cell) inside the occupied cells, and
+    the wrapped deformer's own answer when codes are given per sample."""
+    from framework.avatar import load_avatar
+    from framework.realtime import FrameWarpGrid
+
+    avatar = load_avatar(tiny[0])
+    graph = avatar.graph
+    code = avatar.normalise(torch.zeros(graph.code_dim))
+    grid = FrameWarpGrid(graph.deformer, graph.sampler)
+    grid.prepare(code)
+    with torch.no_grad():
+        exact, _ = graph.deformer(grid.points, None)
+        torch.testing.assert_close(grid(grid.points, None)[0], exact, atol=1e-5, rtol=0)
+        cells = torch.nonzero(graph.sampler.occupied).squeeze(1)[:200]
+        x = graph.sampler.cell_points(cells, jitter=True)
+        cell = float((graph.aabb[3:] - graph.aabb[:3]).min()) / graph.sampler.res
+        error = (grid(x, None)[0] - graph.deformer(x, None)[0]).norm(dim=1).max().item()
+        assert error < 0.1 * cell
+        codes = code.expand(len(x), -1)
+        torch.testing.assert_close(grid(x, codes)[0], graph.deformer(x, codes)[0])
