@@ -213,6 +213,8 @@ def verify(graph, backend: "OnnxRadiance", n: int, seed: int) -> Dict[str, float
     """Max differences ONNX Runtime vs PyTorch on ``n`` random samples (radiance and density)."""
     s = random_samples(graph, n, seed)
     codes = s["code"].reshape(1, -1).expand(n, -1) if graph.code_dim else None
+    attached = graph.backend
+    graph.use_radiance_backend(None)  # the reference is the torch modules
     with torch.no_grad():
         graph.prepare(s["code"] if graph.code_dim else None)
         try:
@@ -220,6 +222,7 @@ def verify(graph, backend: "OnnxRadiance", n: int, seed: int) -> Dict[str, float
             density_t = graph.density(s["x"], s["code"] if graph.code_dim else None)
         finally:
             graph.unprepare()
+            graph.use_radiance_backend(attached)
     backend.prepare(s["code"] if graph.code_dim else None)
     try:
         sigma_o, rgb_o = backend.radiance(s["x"], s["dirs"], codes)
@@ -304,6 +307,8 @@ class OnnxRadiance:
         self._radiance = session("radiance.onnx")
         self._density = session("density.onnx")
         self._frame = session("frame.onnx") if self.manifest["frame_state"] else None
+        self._inputs = {id(s): {i.name for i in s.get_inputs()}
+                        for s in (self._radiance, self._density)}
         self._state: Optional[np.ndarray] = None
 
     def check_matches(self, graph) -> None:
@@ -364,7 +369,7 @@ class OnnxRadiance:
         n = like.shape[0]
         if n == 0:
             return tuple(like.new_zeros(s) for s in shapes)
-        names = [i.name for i in session.get_inputs()]
+        names = self._inputs[id(session)]
         parts = []
         with PROFILER.section("model.onnx"):
             for start in range(0, n, self.chunk):
