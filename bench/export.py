@@ -13,7 +13,7 @@ The export is verified first (max abs diff on random samples, in the table's foo
     python bench/export.py --checkpoint /tmp/rt/tr32/checkpoint.pt
     python bench/export.py --checkpoint ckpt.pt --sizes 65536 --repeats 3 --threads 1
 
-Writes ``bench/results/export.json``.
+Writes ``bench/results/export.json`` and ``export.png``.
 """
 
 from __future__ import annotations
@@ -116,7 +116,35 @@ def main() -> None:
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                     "load_average": os.getloadavg(), "torch": torch.__version__,
                     "onnxruntime": __import__("onnxruntime").__version__}})
-    print(f"wrote {args.out}")
+    plot(rows, Path(args.out).with_suffix(".png"), args.threads)
+    print(f"wrote {args.out} and {Path(args.out).with_suffix('.png')}")
+
+
+def plot(rows, path: Path, threads: int) -> None:
+    """Grouped bars: torch vs ONNX Runtime ms per case (log scale), ratio on top."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from framework.io import atomic_path
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    xs = range(len(rows))
+    ax.bar([x - 0.2 for x in xs], [r["torch_ms"] for r in rows], 0.4, label="PyTorch (eager)")
+    ax.bar([x + 0.2 for x in xs], [r["onnx_ms"] for r in rows], 0.4, label="ONNX Runtime")
+    for x, r in zip(xs, rows):
+        ax.annotate(f"{r['onnx_over_torch']:.2f}x", (x, max(r["torch_ms"], r["onnx_ms"])),
+                    ha="center", va="bottom", fontsize=8)
+    ax.set_xticks(list(xs), [r["case"] for r in rows])
+    ax.set_yscale("log")
+    ax.set_ylabel("ms (median)")
+    ax.set_title(f"ONNX Runtime vs PyTorch, CPU, {threads} threads")
+    ax.legend()
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
