@@ -1,7 +1,7 @@
 """ONNX Runtime vs PyTorch on CPU for a trained avatar: the field per sample count, and frames.
 
-For one checkpoint, side by side in one run (same threads, runs interleaved, median of
-``--repeats`` after a warm-up):
+For one checkpoint, side by side in one run (same threads, best and median of ``--repeats``
+after a warm-up; on a shared machine the best is the steadier number):
 
 * ``radiance N``: the model part of the graph (dq_grid blend + hash grid + MLPs) on N random
   samples in the scene box, one code, per-frame work prepared (not timed);
@@ -102,12 +102,16 @@ def main() -> None:
                          "torch_min_ms": 1e3 * t[1], "onnx_min_ms": 1e3 * o[1]})
     for row in rows:
         row["onnx_over_torch"] = row["onnx_ms"] / row["torch_ms"]
+        row["onnx_over_torch_min"] = row["onnx_min_ms"] / row["torch_min_ms"]
 
-    print(f"checkpoint {args.checkpoint}, {args.threads} threads, median of {args.repeats}")
-    print(f"{'case':<18}{'torch ms':>10}{'onnx ms':>10}{'onnx/torch':>12}")
+    print(f"checkpoint {args.checkpoint}, {args.threads} threads, {args.repeats} runs each "
+          f"(best and median), load average {os.getloadavg()[0]:.1f}")
+    print(f"{'case':<16}{'torch best':>11}{'onnx best':>11}{'ratio':>7}{'torch med':>11}"
+          f"{'onnx med':>10}{'ratio':>7}  ms")
     for row in rows:
-        print(f"{row['case']:<18}{row['torch_ms']:10.1f}{row['onnx_ms']:10.1f}"
-              f"{row['onnx_over_torch']:12.2f}")
+        print(f"{row['case']:<16}{row['torch_min_ms']:11.1f}{row['onnx_min_ms']:11.1f}"
+              f"{row['onnx_over_torch_min']:7.2f}{row['torch_ms']:11.1f}{row['onnx_ms']:10.1f}"
+              f"{row['onnx_over_torch']:7.2f}")
     print(f"verification on 65536 random samples: max |d sigma| {check['sigma_max_abs_diff']:.2e} "
           f"(max sigma {check['sigma_max']:.3g}), max |d rgb| {check['rgb_max_abs_diff']:.2e}")
     write_json(args.out, {
@@ -131,14 +135,16 @@ def plot(rows, path: Path, threads: int) -> None:
 
     fig, ax = plt.subplots(figsize=(7, 3.5))
     xs = range(len(rows))
-    ax.bar([x - 0.2 for x in xs], [r["torch_ms"] for r in rows], 0.4, label="PyTorch (eager)")
-    ax.bar([x + 0.2 for x in xs], [r["onnx_ms"] for r in rows], 0.4, label="ONNX Runtime")
+    ax.bar([x - 0.2 for x in xs], [r["torch_min_ms"] for r in rows], 0.4,
+           label="PyTorch (eager)")
+    ax.bar([x + 0.2 for x in xs], [r["onnx_min_ms"] for r in rows], 0.4, label="ONNX Runtime")
     for x, r in zip(xs, rows):
-        ax.annotate(f"{r['onnx_over_torch']:.2f}x", (x, max(r["torch_ms"], r["onnx_ms"])),
+        ax.annotate(f"{r['onnx_over_torch_min']:.2f}x",
+                    (x, max(r["torch_min_ms"], r["onnx_min_ms"])),
                     ha="center", va="bottom", fontsize=8)
     ax.set_xticks(list(xs), [r["case"] for r in rows])
     ax.set_yscale("log")
-    ax.set_ylabel("ms (median)")
+    ax.set_ylabel("ms (best of runs)")
     ax.set_title(f"ONNX Runtime vs PyTorch, CPU, {threads} threads")
     ax.legend()
     fig.tight_layout()
