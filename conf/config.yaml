@@ -45,4 +45,8 @@ hydra:
   job:
     config:
       override_dirname:
-        exclude_keys: [task]
+        # paths would become nested directories in a job's name
+        exclude_keys: [task, sweep_dir, data.source, data.dataset_dir, train.dataset,
+                       train.checkpoint, evaluate.checkpoint, evaluate.dataset,
+                       render.checkpoint, stream.checkpoint, stream.source, export.checkpoint,
+                       bake.checkpoint, bench.checkpoint, bench.dataset]

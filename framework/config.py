@@ -31,6 +31,9 @@ class TrainConfig:
     batch_rays: int = 2048
     #: share of each batch drawn from (dilated) foreground pixels; the rest uniformly.
     foreground_fraction: float = 0.75
+    #: frames each batch is drawn from (0: all): few distinct codes per step keep a node-based
+    #: deformer's per-code network evaluations cheap.
+    frames_per_batch: int = 8
     lr: float = 1e-2
     #: learning rate at the last step relative to ``lr`` (exponential decay).
     lr_final_ratio: float = 0.1
@@ -52,6 +55,7 @@ class TrainConfig:
         checks = {"steps": self.steps >= 1, "batch_rays": self.batch_rays >= 1,
                   "lr": self.lr > 0, "max_seconds": self.max_seconds >= 0,
                   "foreground_fraction": 0 <= self.foreground_fraction <= 1,
+                  "frames_per_batch": self.frames_per_batch >= 0,
                   "lr_final_ratio": 0 < self.lr_final_ratio <= 1,
                   "mask_weight": self.mask_weight >= 0, "occupancy_codes": self.occupancy_codes >= 1,
                   "val_every": self.val_every >= 1, "checkpoint_every": self.checkpoint_every >= 1,
@@ -220,16 +224,24 @@ class BakeConfig:
     resolution: int = 128
     #: rings of cells added around the occupied ones (the warp moves the head a little).
     dilation: int = 1
+    #: keep only cells where the trained density's optical thickness per marching step reaches
+    #: this somewhere (plus a ring around them); 0: keep every occupied cell.
+    min_thickness: float = 1e-3
     #: fine-tuning steps of the baked tables + shading MLP on the training images (0: none).
     steps: int = 200
     batch_rays: int = 2048
+    #: frames each distillation batch is drawn from (few codes: the deformer's node network
+    #: runs once per distinct code); 0: all.
+    frames_per_batch: int = 4
     lr: float = 1e-2
     mask_weight: float = 0.1
 
     def __post_init__(self) -> None:
         from framework.errors import ConfigError
 
-        checks = {"resolution": 2 <= self.resolution <= 1024, "dilation": self.dilation >= 0,
+        checks = {"frames_per_batch": self.frames_per_batch >= 0,
+                  "resolution": 2 <= self.resolution <= 1024, "dilation": self.dilation >= 0,
+                  "min_thickness": self.min_thickness >= 0,
                   "steps": self.steps >= 0, "batch_rays": self.batch_rays >= 1,
                   "lr": self.lr > 0, "mask_weight": self.mask_weight >= 0}
         bad = [k for k, ok in checks.items() if not ok]

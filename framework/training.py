@@ -51,28 +51,40 @@ def farthest_codes(codes: torch.Tensor, k: int) -> torch.Tensor:
 
 
 class RayBatcher:
-    """Draws training rays with their targets from the train frames of a dataset."""
+    """Draws training rays with their targets from the train frames of a dataset.
+
+    Each batch comes from ``frames_per_batch`` frames (0: all), so it holds few distinct
+    expression codes: a node-based deformer evaluates its node network once per distinct code,
+    and a batch over every frame would pay for all of them at every step.
+    """
 
     def __init__(self, data: Dict[str, torch.Tensor], codes: torch.Tensor, aabb: torch.Tensor,
-                 background: torch.Tensor, foreground_fraction: float, seed: int):
+                 background: torch.Tensor, foreground_fraction: float, frames_per_batch: int,
+                 seed: int):
         self.images, self.masks = data["images"], data["masks"]
         self.cameras, self.intrinsics, self.codes = data["cameras"], data["intrinsics"], codes
         self.aabb, self.background = aabb, background
         self.n_frames, self.height, self.width = self.masks.shape
+        self.frames_per_batch = min(frames_per_batch or self.n_frames, self.n_frames)
         grown = F.max_pool2d(self.masks[:, None], kernel_size=7, stride=1, padding=3)[:, 0]
-        self.foreground = torch.nonzero(grown.reshape(-1) > 0.5).squeeze(1)
-        self.foreground_fraction = foreground_fraction if len(self.foreground) else 0.0
+        flat = grown.reshape(self.n_frames, -1) > 0.5
+        self.fg_pixels = torch.nonzero(flat)[:, 1]  # foreground pixel ids, grouped by frame
+        self.fg_count = flat.sum(dim=1)
+        self.fg_offset = torch.cumsum(self.fg_count, 0) - self.fg_count
+        self.foreground_fraction = foreground_fraction
         self.generator = torch.Generator().manual_seed(seed)
 
     def sample(self, n: int):
-        n_fg = int(round(n * self.foreground_fraction))
         g = self.generator
-        flat = torch.cat([
-            self.foreground[torch.randint(len(self.foreground), (n_fg,), generator=g)]
-            if n_fg else torch.zeros(0, dtype=torch.long),
-            torch.randint(self.n_frames * self.height * self.width, (n - n_fg,), generator=g)])
-        frame = flat // (self.height * self.width)
-        pixel = flat % (self.height * self.width)
+        chosen = torch.randperm(self.n_frames, generator=g)[:self.frames_per_batch]
+        frame = chosen[torch.randint(len(chosen), (n,), generator=g)]
+        uniform = torch.randint(self.height * self.width, (n,), generator=g)
+        u = torch.rand(n, generator=g)
+        count = self.fg_count[frame]
+        from_fg = (torch.arange(n) < round(n * self.foreground_fraction)) & (count > 0)
+        fg_pick = self.fg_offset[frame] + (u * count).long().clamp(max=count.clamp(min=1) - 1)
+        pixel = torch.where(from_fg, self.fg_pixels[fg_pick.clamp(max=len(self.fg_pixels) - 1)]
+                            if len(self.fg_pixels) else uniform, uniform)
         row, col = pixel // self.width, pixel % self.width
         rays = pixel_rays(self.intrinsics[frame], self.cameras[frame], self.height, self.width,
                           pixels=torch.stack([col, row], dim=1), aabb=self.aabb)
@@ -98,7 +110,8 @@ class Trainer:
         train = dataset.tensors("train", device=device)
         self.codes = self.normalise(train["expressions"])
         self.batcher = RayBatcher(train, self.codes, self.aabb, self.background,
-                                  self.opts.foreground_fraction, cfg.seed)
+                                  self.opts.foreground_fraction, self.opts.frames_per_batch,
+                                  cfg.seed)
         self.code_bank = farthest_codes(self.codes, self.opts.occupancy_codes)
         self.optimizer = torch.optim.Adam(self.graph.parameters(), lr=self.opts.lr,
                                           betas=(0.9, 0.99), eps=1e-15)

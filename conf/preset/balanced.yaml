@@ -12,5 +12,5 @@ evaluate:
   max_frames: 6
   max_novel_views: 10
 render:
-  size: 96
-  turntable_frames: 24
+  size: 64
+  turntable_frames: 16

@@ -90,6 +90,8 @@ class OccupancySampler(Sampler):
     def __init__(self, cfg: Config, aabb):
         super().__init__()
         self.cfg = cfg
+        #: the step of the last grid update (None before the first): lets others follow the grid
+        self.last_update_step: Optional[int] = None
         box = check_aabb(aabb).float()
         self.register_buffer("aabb", box, persistent=False)
         extent = box[3:] - box[:3]
@@ -180,6 +182,7 @@ class OccupancySampler(Sampler):
         self.thickness[seen] = torch.maximum(self.thickness[seen] * self.cfg.decay, fresh[seen])
         self.occupied.copy_(self.thickness > min(self.cfg.threshold, float(self.thickness.mean())))
         self._forget_box()
+        self.last_update_step = step
 
     # --- marching -------------------------------------------------------------------------
     def _s_of_t(self, t: torch.Tensor) -> torch.Tensor:
