@@ -18,10 +18,11 @@ from __future__ import annotations
 import argparse
 import math
 import platform
-import time
 from pathlib import Path
 
 import torch
+
+from timing import timed
 
 from framework import registry
 from framework.contracts import Rays
@@ -29,20 +30,13 @@ from framework.discovery import load_plugins
 from framework.io import atomic_path, write_json
 from framework.render import composite
 
+
+def least(fn, repeats: int) -> float:
+    return timed(fn, repeats)[1]
+
+
 AABB = torch.tensor([-1.0, -1.0, -1.0, 1.0, 1.0, 1.0])
 RADIUS, EDGE = 0.5, 0.005
-
-
-def timed(fn, repeats: int) -> float:
-    """Least wall time of ``fn()`` over ``repeats`` calls, in seconds, after one warm-up call:
-    on a shared machine the least-disturbed run is the most repeatable number."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 # --- 1. encoders -------------------------------------------------------------------------
@@ -73,7 +67,7 @@ def bench_encoders(n: int, repeats: int, compile_hash: bool):
             enc.zero_grad(set_to_none=True)
             enc(xg).sum().backward()
 
-        t_fwd, t_bwd = timed(forward, repeats), timed(forward_backward, repeats)
+        t_fwd, t_bwd = least(forward, repeats), least(forward_backward, repeats)
         rows.append({"encoder": label, "out_dim": enc.out_dim,
                      "params": sum(p.numel() for p in enc.parameters()),
                      "fwd_ms": 1e3 * t_fwd, "fwd_bwd_ms": 1e3 * t_bwd,
@@ -136,20 +130,20 @@ def bench_samplers(size: int, repeats: int, grid_resolution: int, warmup_updates
     rows, images, counts = [], {}, {}
     for label, sampler, early in cases:
         samples, image = render(sampler, rays, early)
-        t_sample = timed(lambda: sampler.sample(rays, training=False,
+        t_sample = least(lambda: sampler.sample(rays, training=False,
                                                 density_fn=sphere_density if early else None),
                          repeats)
-        t_render = timed(lambda: render(sampler, rays, early), repeats)
+        t_render = least(lambda: render(sampler, rays, early), repeats)
         with torch.no_grad():  # what a real field costs on these samples
             dirs = rays.directions[samples.ray_indices]
-            t_field = timed(lambda: field(samples.positions, dirs), repeats)
+            t_field = least(lambda: field(samples.positions, dirs), repeats)
             t_pass, evaluated = 0.0, samples.positions[:0]
             if early:  # early termination first evaluates the density front to back
                 seen = []
                 sampler.sample(rays, training=False,
                                density_fn=lambda x: seen.append(x) or sphere_density(x))
                 evaluated = torch.cat(seen)
-                t_pass = timed(lambda: field.density(evaluated), repeats)
+                t_pass = least(lambda: field.density(evaluated), repeats)
         per_ray = torch.bincount(samples.ray_indices, minlength=len(rays))
         rows.append({"sampler": label, "samples_per_ray": len(samples) / len(rays),
                      "max_per_ray": int(per_ray.max()), "sample_ms": 1e3 * t_sample,
