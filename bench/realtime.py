@@ -97,7 +97,7 @@ def time_views(renders: Dict[str, Callable], views, frames: int) -> Dict[str, Di
     try:
         for name, render in renders.items():
             PROFILER.frames.clear()
-            for view in views[:min(3, len(views))]:
+            for view in views[:min(2, len(views))]:
                 with PROFILER.frame():
                     render(view)
             results[name]["profile"] = {k: v["mean_ms"] for k, v in PROFILER.summary().items()}

@@ -280,16 +280,45 @@ def _teacher_tables(teacher, points: torch.Tensor, chunk: int = 65536):
     return torch.cat(dens), torch.cat(feats)
 
 
+def _cell_centres(cells: torch.Tensor, aabb: torch.Tensor, res: int) -> torch.Tensor:
+    ijk = torch.stack([cells // res ** 2, (cells // res) % res, cells % res], 1)
+    return aabb[:3] + (ijk.to(aabb.dtype) + 0.5) / res * (aabb[3:] - aabb[:3])
+
+
+def _step(graph, resolution: int) -> float:
+    """The marching step the baked grid will be sampled at (the sampler's, else a cell)."""
+    step = getattr(graph.sampler, "step_size", None)
+    return float(step) if step else float((graph.aabb[3:] - graph.aabb[:3]).min()) / resolution
+
+
 def bake_graph(graph, teacher_cfg: Dict[str, Any], codes: torch.Tensor, resolution: int,
-               dilation: int = 1) -> Tuple[BakedField, int]:
+               dilation: int = 1, min_thickness: float = 0.0) -> Tuple[BakedField, int]:
     """A :class:`BakedField` sampled from ``graph``'s trained field (config ``teacher_cfg``)
-    over its occupied space, and the number of occupied bake cells."""
+    over its occupied space, and the number of occupied bake cells. ``min_thickness > 0``
+    keeps only cells where some vertex's optical thickness per marching step reaches it
+    (plus one ring of cells around them)."""
     cfg = baked_config(teacher_cfg, resolution)
     baked = build("field", cfg, where="field", aabb=graph.aabb, code_dim=graph.code_dim)
     baked.to(graph.aabb.device)
-    cells = torch.nonzero(bake_cells(graph, resolution, codes, dilation)).squeeze(1)
+    occupied = bake_cells(graph, resolution, codes, dilation)
+    cells = torch.nonzero(occupied).squeeze(1)
     vertices = cell_vertices(cells, resolution)
     density, features = _teacher_tables(graph.field, baked.vertex_points(vertices))
+    if min_thickness > 0:  # drop cells the trained density leaves empty, keep a ring around
+        rows = vertex_rows(vertices, resolution, density.device)
+        corner_rows, _ = trilinear_corners(_cell_centres(cells, graph.aabb, resolution),
+                                           graph.aabb, resolution, rows)
+        sigma = torch.exp(torch.cat([density.new_full((1,), EMPTY_DENSITY), density]).clamp(
+            max=15))
+        dense = sigma[corner_rows].amax(1) * _step(graph, resolution) >= min_thickness
+        keep = torch.zeros_like(occupied)
+        keep[cells[dense]] = True
+        grown = F.max_pool3d(keep.reshape(1, 1, *(resolution,) * 3).float(), 3, stride=1,
+                             padding=1).reshape(-1) > 0
+        cells = torch.nonzero(grown & occupied).squeeze(1)
+        kept = cell_vertices(cells, resolution)
+        pick = rows[kept].long() - 1
+        vertices, density, features = kept, density[pick], features[pick]
     baked.set_tables(vertices, density, features)
     baked.color_net.load_state_dict(graph.field.color_net.state_dict())
     for name in ("dir_encoder", "code_encoder"):
@@ -334,6 +363,7 @@ def distil(graph, batcher, background: torch.Tensor, steps: int, batch_rays: int
 def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path", resolution: int = 128,
                     dilation: int = 1, steps: int = 200, batch_rays: int = 2048,
                     lr: float = 1e-2, mask_weight: float = 0.1, occupancy_codes: int = 8,
+                    min_thickness: float = 1e-3, frames_per_batch: int = 4,
                     seed: int = 0, device: str = "cpu") -> BakeReport:
     """Bake a trained checkpoint into ``output`` (a checkpoint whose field is ``baked``)."""
     from framework import checkpoint
@@ -349,10 +379,13 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path", resolut
     train = dataset.tensors("train", device=device)
     codes = avatar.normalise(train["expressions"])
     graph.field, cells = bake_graph(graph, saved["model_config"]["field"],
-                                    farthest_codes(codes, occupancy_codes), resolution, dilation)
+                                    farthest_codes(codes, occupancy_codes), resolution, dilation,
+                                    min_thickness)
     loss0 = loss1 = float("nan")
     if steps:
-        batcher = RayBatcher(train, codes, graph.aabb, avatar.background, 0.75, seed)
+        batcher = RayBatcher(train, codes, graph.aabb, avatar.background,
+                             foreground_fraction=0.75, frames_per_batch=frames_per_batch,
+                             seed=seed)
         loss0, loss1 = distil(graph, batcher, avatar.background, steps, batch_rays, lr,
                               mask_weight)
     model_config = {**saved["model_config"], "field": asdict(graph.field.cfg)}

@@ -221,3 +221,18 @@ def test_frame_warp_grid_matches_the_deformer(tiny):
         assert error < 0.1 * cell
         codes = code.expand(len(x), -1)
         torch.testing.assert_close(grid(x, codes)[0], graph.deformer(x, codes)[0])
+
+
+def test_min_thickness_prunes_cells_the_field_leaves_empty(tiny):
+    from framework import checkpoint as ckpt
+    from framework.avatar import load_avatar
+    from framework.bake import bake_graph
+
+    avatar = load_avatar(tiny[0])
+    teacher_cfg = ckpt.load(tiny[0])["model_config"]["field"]
+    codes = avatar.normalise(torch.zeros(1, avatar.graph.code_dim))
+    _, every = bake_graph(avatar.graph, teacher_cfg, codes, 12, min_thickness=0.0)
+    _, some = bake_graph(avatar.graph, teacher_cfg, codes, 12, min_thickness=0.05)
+    empty, none = bake_graph(avatar.graph, teacher_cfg, codes, 12, min_thickness=1e9)
+    assert every >= some and none == 0 and empty.stored_vertices == 0
+    assert empty.density(torch.zeros(5, 3)).max().item() < 1e-10

@@ -29,8 +29,10 @@ class BakeTask(Task):
             raise ConfigError("task=bake needs bake.checkpoint=<checkpoint.pt>")
         output = Path(opts.output or Path(output_dir) / "baked.pt")
         report = bake_checkpoint(opts.checkpoint, output, resolution=opts.resolution,
-                                 dilation=opts.dilation, steps=opts.steps,
-                                 batch_rays=opts.batch_rays, lr=opts.lr,
+                                 dilation=opts.dilation, min_thickness=opts.min_thickness,
+                                 steps=opts.steps,
+                                 batch_rays=opts.batch_rays,
+                                 frames_per_batch=opts.frames_per_batch, lr=opts.lr,
                                  mask_weight=opts.mask_weight, seed=cfg.seed,
                                  device=device_of(cfg))
         print(f"bake: {report.cells} cells, {report.vertices} stored vertices, distillation "
