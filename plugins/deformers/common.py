@@ -218,7 +218,12 @@ def unique_codes(code: torch.Tensor) -> "tuple[torch.Tensor, torch.Tensor]":
     n = code.shape[0]
     if n == 0 or bool((code == code[:1]).all()):
         return code[:1], torch.zeros(n, dtype=torch.long, device=code.device)
-    _, inverse = torch.unique(code, dim=0, return_inverse=True)
+    # Rows -> 1-D keys by a fixed random projection (float64): equal rows give equal keys
+    # exactly, distinct rows collide with negligible probability, and sorting N scalars is far
+    # cheaper than torch.unique(dim=0), which copies row by row (~0.4 s for 55k rows).
+    projection = torch.randn(code.shape[1], generator=torch.Generator().manual_seed(0),
+                             dtype=torch.float64).to(code.device)
+    _, inverse = torch.unique(code.detach().double() @ projection, return_inverse=True)
     first = torch.full((int(inverse.max()) + 1,), n, dtype=torch.long, device=code.device)
     first = first.scatter_reduce(0, inverse, torch.arange(n, device=code.device), "amin")
     return code[first], inverse
