@@ -11,9 +11,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from dataclasses import field as default
-from typing import Any, List, Optional
+from typing import Any, Dict, List, Optional
 
 from omegaconf import DictConfig
+
+from framework.errors import ConfigError
+
+
+def require_in_range(section: str, values: Any, checks: Dict[str, bool]) -> None:
+    """Raise a ConfigError naming the first failed check as ``<section>.<key>=<value>``."""
+    bad = [k for k, ok in checks.items() if not ok]
+    if bad:
+        raise ConfigError(f"{section}.{bad[0]}={getattr(values, bad[0])} is out of range")
 
 
 @dataclass
@@ -50,8 +59,6 @@ class TrainConfig:
     chunk: int = 16384
 
     def __post_init__(self) -> None:
-        from framework.errors import ConfigError
-
         checks = {"steps": self.steps >= 1, "batch_rays": self.batch_rays >= 1,
                   "lr": self.lr > 0, "max_seconds": self.max_seconds >= 0,
                   "foreground_fraction": 0 <= self.foreground_fraction <= 1,
@@ -61,9 +68,7 @@ class TrainConfig:
                   "val_every": self.val_every >= 1, "checkpoint_every": self.checkpoint_every >= 1,
                   "log_every": self.log_every >= 1, "chunk": self.chunk >= 1,
                   "background": len(self.background) == 3}
-        bad = [k for k, ok in checks.items() if not ok]
-        if bad:
-            raise ConfigError(f"train.{bad[0]}={getattr(self, bad[0])} is out of range")
+        require_in_range("train", self, checks)
 
 
 @dataclass
@@ -129,15 +134,11 @@ class BenchConfig:
     chunk: int = 16384
 
     def __post_init__(self) -> None:
-        from framework.errors import ConfigError
-
         checks = {"frames": self.frames >= 1, "warmup": self.warmup >= 0, "size": self.size >= 0,
                   "overhead_rounds": self.overhead_rounds >= 0, "chunk": self.chunk >= 1,
                   "code_dim": self.code_dim >= 0, "aabb": len(self.aabb) == 6 and all(
                       hi > lo for lo, hi in zip(self.aabb[:3], self.aabb[3:]))}
-        bad = [k for k, ok in checks.items() if not ok]
-        if bad:
-            raise ConfigError(f"bench.{bad[0]}={getattr(self, bad[0])} is out of range")
+        require_in_range("bench", self, checks)
 
 
 @dataclass
@@ -179,17 +180,13 @@ class StreamConfig:
     chunk: int = 16384
 
     def __post_init__(self) -> None:
-        from framework.errors import ConfigError
-
         checks = {"size": 8 <= self.size <= 4096, "stride": self.stride >= 1,
                   "max_frames": self.max_frames is None or self.max_frames >= 1,
                   "chunk": self.chunk >= 1,
                   "min_detection_confidence": 0 <= self.min_detection_confidence <= 1,
                   "min_presence_confidence": 0 <= self.min_presence_confidence <= 1,
                   "views": all(v >= 1 for v in self.views)}
-        bad = [k for k, ok in checks.items() if not ok]
-        if bad:
-            raise ConfigError(f"stream.{bad[0]}={getattr(self, bad[0])} is out of range")
+        require_in_range("stream", self, checks)
 
 
 @dataclass
@@ -205,8 +202,6 @@ class ExportConfig:
     tolerance: float = 1e-3
 
     def __post_init__(self) -> None:
-        from framework.errors import ConfigError
-
         if self.verify_samples < 1:
             raise ConfigError(f"export.verify_samples={self.verify_samples}: must be >= 1")
         if not self.tolerance > 0:
@@ -237,16 +232,12 @@ class BakeConfig:
     mask_weight: float = 0.1
 
     def __post_init__(self) -> None:
-        from framework.errors import ConfigError
-
         checks = {"frames_per_batch": self.frames_per_batch >= 0,
                   "resolution": 2 <= self.resolution <= 1024, "dilation": self.dilation >= 0,
                   "min_thickness": self.min_thickness >= 0,
                   "steps": self.steps >= 0, "batch_rays": self.batch_rays >= 1,
                   "lr": self.lr > 0, "mask_weight": self.mask_weight >= 0}
-        bad = [k for k, ok in checks.items() if not ok]
-        if bad:
-            raise ConfigError(f"bake.{bad[0]}={getattr(self, bad[0])} is out of range")
+        require_in_range("bake", self, checks)
 
 
 @dataclass
