@@ -197,7 +197,7 @@ class Task(ABC):
         pass
 
     def __init__(self, cfg: "Task.Config"):
-        self.task_cfg = cfg
+        self.cfg = cfg
 
     @abstractmethod
     def run(self, cfg, output_dir) -> Dict[str, float]:

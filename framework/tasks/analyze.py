@@ -216,9 +216,6 @@ class AnalyzeTask(Task):
             if bad:
                 raise ConfigError(f"task.{bad[0]}={getattr(self, bad[0])} is out of range")
 
-    def __init__(self, cfg: Config):
-        self.cfg = cfg
-
     def run(self, cfg, output_dir):
         from framework.data.dataset import Dataset
 

@@ -58,9 +58,6 @@ class PreprocessTask(Task):
             if self.novel_every < 0:
                 raise ConfigError(f"task.novel_every={self.novel_every}: must be >= 0")
 
-    def __init__(self, cfg: Config):
-        self.cfg = cfg
-
     def run(self, cfg, output_dir) -> Dict[str, float]:
         from omegaconf import OmegaConf
 

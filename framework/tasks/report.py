@@ -265,9 +265,6 @@ class ReportTask(Task):
             if not self.quality:
                 raise ConfigError("task.quality: name at least one quality metric")
 
-    def __init__(self, cfg: Config):
-        self.cfg = cfg
-
     def run(self, cfg, output_dir):
         if not cfg.get("sweep_dir"):
             raise ConfigError("task=report needs sweep_dir=<multirun directory>")
