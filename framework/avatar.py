@@ -15,7 +15,7 @@ import torch
 from omegaconf import OmegaConf
 
 from framework import checkpoint
-from framework.errors import InputError
+from framework.errors import ConfigError, InputError
 from framework.graph import AvatarGraph
 
 
@@ -56,3 +56,22 @@ def load_avatar(path: "str | Path", device: str = "cpu") -> Avatar:
                   background=saved["background"].to(device),
                   face_model=saved.get("face_model", {}), dataset=saved.get("dataset"),
                   step=int(saved["step"]), path=Path(path))
+
+
+def checkpoint_of(cfg, section: str) -> str:
+    """The ``<section>.checkpoint`` a task needs, or a one-line error saying how to give it."""
+    path = cfg[section].checkpoint
+    if not path:
+        raise ConfigError(f"task={cfg.task.name} needs {section}.checkpoint=<checkpoint.pt>")
+    return str(path)
+
+
+def load_for_inference(path: "str | Path", cfg) -> Avatar:
+    """``load_avatar`` on the configured device, with the configured radiance backend
+    (``backend=onnx onnx_model=<export dir>`` swaps in ONNX Runtime)."""
+    from framework.config import device_of
+    from framework.export import use_backend
+
+    avatar = load_avatar(path, device_of(cfg))
+    use_backend(avatar, cfg.backend, cfg.onnx_model)
+    return avatar

@@ -12,10 +12,10 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from framework.avatar import checkpoint_of
 from framework.bake import bake_checkpoint
 from framework.config import BakeConfig, device_of
 from framework.contracts import Task
-from framework.errors import ConfigError
 from framework.registry import register
 
 
@@ -25,8 +25,7 @@ class BakeTask(Task):
 
     def run(self, cfg, output_dir):
         opts: BakeConfig = OmegaConf.to_object(cfg.bake)
-        if not opts.checkpoint:
-            raise ConfigError("task=bake needs bake.checkpoint=<checkpoint.pt>")
+        checkpoint_of(cfg, "bake")
         output = Path(opts.output or Path(output_dir) / "baked.pt")
         report = bake_checkpoint(opts.checkpoint, output, resolution=opts.resolution,
                                  dilation=opts.dilation, min_thickness=opts.min_thickness,

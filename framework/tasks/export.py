@@ -9,7 +9,6 @@ from pathlib import Path
 
 from framework.config import device_of
 from framework.contracts import Task
-from framework.errors import ConfigError
 from framework.registry import register
 
 
@@ -20,13 +19,11 @@ class ExportTask(Task):
     def run(self, cfg, output_dir):
         from omegaconf import OmegaConf
 
-        from framework.avatar import load_avatar
+        from framework.avatar import checkpoint_of, load_avatar
         from framework.export import export_onnx
 
         opts = OmegaConf.to_object(cfg.export)
-        if not opts.checkpoint:
-            raise ConfigError("task=export needs export.checkpoint=<checkpoint.pt>")
-        avatar = load_avatar(opts.checkpoint, device_of(cfg))
+        avatar = load_avatar(checkpoint_of(cfg, "export"), device_of(cfg))
         out = Path(opts.output) if opts.output else Path(output_dir) / "onnx"
         metrics = export_onnx(avatar.graph, out, opts.verify_samples, seed=cfg.seed,
                               tolerance=opts.tolerance, source=str(opts.checkpoint))

@@ -16,7 +16,6 @@ from typing import List, Tuple
 import numpy as np
 import torch
 
-from framework.config import device_of
 from framework.contracts import Task
 from framework.errors import ConfigError, InputError
 from framework.registry import register
@@ -86,15 +85,10 @@ class RenderTask(Task):
     """Render the seats of a virtual round table, a turntable and optional paths to PNG/MP4."""
 
     def run(self, cfg, output_dir):
-        from framework.avatar import load_avatar
-        from framework.export import use_backend
+        from framework.avatar import checkpoint_of, load_for_inference
 
-        opts = cfg.render
-        if not opts.checkpoint:
-            raise ConfigError("task=render needs render.checkpoint=<checkpoint.pt>")
-        avatar = load_avatar(opts.checkpoint, device_of(cfg))
-        use_backend(avatar, cfg.backend, cfg.onnx_model)
-        return render_all(avatar, opts, Path(output_dir))
+        avatar = load_for_inference(checkpoint_of(cfg, "render"), cfg)
+        return render_all(avatar, cfg.render, Path(output_dir))
 
 
 def render_all(avatar, opts, output_dir: Path):

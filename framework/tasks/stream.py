@@ -12,7 +12,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Dict
 
-from framework.config import device_of
 from framework.contracts import Task
 from framework.errors import ConfigError
 from framework.registry import register
@@ -25,15 +24,12 @@ class StreamTask(Task):
     def run(self, cfg, output_dir) -> Dict[str, float]:
         from omegaconf import OmegaConf
 
-        from framework.avatar import load_avatar
-        from framework.export import use_backend
+        from framework.avatar import checkpoint_of, load_for_inference
 
         opts = OmegaConf.to_object(cfg.stream)
-        if not opts.checkpoint:
-            raise ConfigError("task=stream needs stream.checkpoint=<checkpoint.pt>")
+        checkpoint = checkpoint_of(cfg, "stream")
         frames, detector, intrinsics, live, fps = open_source(cfg, opts)
-        avatar = load_avatar(opts.checkpoint, device_of(cfg))
-        use_backend(avatar, cfg.backend, cfg.onnx_model)
+        avatar = load_for_inference(checkpoint, cfg)
         return stream(avatar, cfg, opts, frames, detector, intrinsics, live, fps,
                       Path(output_dir))
 
