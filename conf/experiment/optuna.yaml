@@ -12,6 +12,10 @@ defaults:
 
 objectives: [psnr_val, ms_per_frame]
 
+# jobs that share the data preprocess it once (framework/data/cache.py)
+data:
+  cache_dir: ${hydra:sweep.dir}/datasets
+
 hydra:
   sweeper:
     direction: [maximize, minimize]

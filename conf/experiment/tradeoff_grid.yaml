@@ -7,6 +7,10 @@ defaults:
   - override /preset: fast
   - _self_
 
+# jobs that share the data preprocess it once (framework/data/cache.py)
+data:
+  cache_dir: ${hydra:sweep.dir}/datasets
+
 hydra:
   sweeper:
     params:

@@ -31,6 +31,9 @@ class DataConfig:
     val_fraction: float = 0.15
     #: where the dataset is written; null: ``<run output dir>/dataset``.
     dataset_dir: Optional[str] = None
+    #: the main job reuses a dataset preprocessed before from the same inputs, kept here
+    #: (``framework/data/cache.py``); null: always preprocess. The sweeps set it.
+    cache_dir: Optional[str] = None
 
     def __post_init__(self) -> None:
         if not 16 <= self.image_size <= 4096:

@@ -34,10 +34,7 @@ class MainTask(Task):
         if cfg.train.dataset:
             dataset_dir = Path(cfg.train.dataset)
         else:
-            preprocess = registry.build("task", {"name": "preprocess"})
-            metrics.update({f"preprocess_{k}": v for k, v in
-                            preprocess.run(cfg, stages["preprocess"]).items()})
-            dataset_dir = Path(cfg.data.dataset_dir or stages["preprocess"] / "dataset")
+            dataset_dir = self._preprocess(cfg, stages["preprocess"], metrics)
         dataset = Dataset.load(dataset_dir)
         with open_dict(cfg):
             cfg.train.dataset = str(dataset_dir)
@@ -49,6 +46,32 @@ class MainTask(Task):
         metrics.update(render_all(avatar, cfg.render, stages["render"]))
         print(headline(metrics, output_dir))
         return metrics
+
+    @staticmethod
+    def _preprocess(cfg, stage_dir: Path, metrics) -> Path:
+        """Run the preprocess task, or reuse its dataset from ``data.cache_dir``."""
+        preprocess = registry.build("task", {"name": "preprocess"})
+
+        def build(dataset_dir: Path) -> None:
+            with open_dict(cfg):
+                cfg.data.dataset_dir = str(dataset_dir)
+            metrics.update({f"preprocess_{k}": v for k, v in
+                            preprocess.run(cfg, stage_dir).items()})
+
+        cache_dir = cfg.data.get("cache_dir")
+        if not cache_dir:
+            build(Path(cfg.data.dataset_dir or stage_dir / "dataset"))
+            return Path(cfg.data.dataset_dir)
+        from framework.data.cache import cached_dataset, dataset_key
+
+        key = dataset_key(cfg.data, cfg.get("pose"), preprocess.cfg)
+        dataset_dir, hit = cached_dataset(Path(cache_dir), key, build)
+        with open_dict(cfg):
+            cfg.data.dataset_dir = str(dataset_dir)
+        metrics["preprocess_cache_hit"] = float(hit)
+        if hit:
+            print(f"preprocess: reusing {dataset_dir} (data.cache_dir)")
+        return dataset_dir
 
 
 def headline(metrics, output_dir: Path) -> str:
