@@ -30,13 +30,16 @@ def test_nested_timers_are_exclusive_and_add_up_to_the_frame():
     p = Profiler(enabled=True)
     module = torch.nn.Identity()
     p.time_module(module, "model.encoding")
+    before = time.perf_counter()
     with p.frame():
         with p.section("render.raymarching"):
             time.sleep(0.01)
             with p.section("model.field"):  # nested: charged to the field, not the sampler
                 time.sleep(0.01)
                 module(torch.zeros(1))
+    wall_ms = 1000 * (time.perf_counter() - before)
     frame = p.frames[-1]
+    assert 20.0 <= frame["total"] <= wall_ms  # the frame's timer lies inside the wall clock
     assert frame["render.raymarching"] >= 10.0 and frame["model.canonical"] >= 10.0
     parts = sum(v for k, v in frame.items() if k != "total")
     assert parts == pytest.approx(frame["total"], rel=1e-9)
