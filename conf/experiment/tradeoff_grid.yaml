@@ -7,6 +7,14 @@ defaults:
   - override /preset: fast
   - _self_
 
+# A fixed step budget, not the preset's 60 s: with a time budget a job that meets a busy
+# minute of the machine trains fewer steps, so its quality measured the machine, not the
+# components (seen on the first run here: 2x fewer steps for identical configs). Steps make
+# quality deterministic; what a component costs to train is the train_seconds column.
+train:
+  steps: 200
+  max_seconds: 0
+
 # jobs that share the data preprocess it once (framework/data/cache.py)
 data:
   cache_dir: ${hydra:sweep.dir}/datasets
