@@ -4,7 +4,9 @@ One synthetic dataset (task=preprocess), task=analyze on it, then the same train
 (task=main on that dataset, same budget) twice: with the default config and with the recommended
 preset (``--config-dir <analyze run> preset=recommended``). Prints a side-by-side table (PSNR on
 held-out frames and novel views, ms/frame, samples/ray, train seconds, parameters) and writes
-JSON. Both jobs use the base preset's budgets (``--base``) so only the components differ.
+JSON. Both jobs use the base preset's budgets (``--base``) so only the components differ. The
+two avatars are then re-timed interleaved in one process (``ms_per_frame_interleaved``: the
+comparison to trust; each job's own ``ms_per_frame`` was taken at a different moment).
 
     python bench/analyze_recommendation.py --frames 24 --size 32 --steps 150   # ~10 min, 2 cores
 """
@@ -21,8 +23,8 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-KEYS = ("psnr_val", "psnr_novel", "ssim_val", "ms_per_frame", "samples_per_ray", "train_seconds",
-        "parameters")
+KEYS = ("psnr_val", "psnr_novel", "ssim_val", "ms_per_frame_interleaved", "ms_per_frame",
+        "samples_per_ray", "train_seconds", "parameters", "peak_memory_mb")
 
 
 def run(args, label: str, log: Path) -> None:
@@ -61,6 +63,12 @@ def main() -> None:
         run([*extra, "task=main", f"train.dataset={dataset}", *budget,
              f"hydra.run.dir={out}/{label}"], label, out / f"{label}.log")
         results[label] = json.loads((out / label / "metrics.json").read_text())
+    from framework.evaluation import interleaved_ms_per_frame  # both avatars, side by side
+
+    retimed = interleaved_ms_per_frame({j: out / j / "train" / "checkpoint.pt" for j in jobs},
+                                       rounds=5, frames=3)
+    for label, ms in retimed.items():
+        results[label]["ms_per_frame_interleaved"] = ms
     recommended = (out / "analyze" / "preset" / "recommended.yaml").read_text()
     print(f"\nrecommended preset:\n{recommended}")
     print(f"| metric | {' | '.join(results)} |\n|---|" + "---|" * len(results))

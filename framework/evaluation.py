@@ -7,16 +7,16 @@ of the same frames from other round-table seats. Metric keys are stable (see doc
 
 from __future__ import annotations
 
-import resource
 import time
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Mapping, Tuple
 
 import numpy as np
 import torch
 
 from framework.avatar import Avatar
 from framework.data.dataset import Dataset
+from framework.memory import peak_memory_mb
 from framework.training import write_png
 
 
@@ -42,16 +42,50 @@ def side_by_side(render: Dict[str, torch.Tensor], truth: torch.Tensor) -> torch.
     return torch.cat([truth, render["rgb"], error, depth[..., None].expand(-1, -1, 3)], dim=1)
 
 
-def peak_memory_mb(device: torch.device) -> float:
-    if device.type == "cuda":
-        return torch.cuda.max_memory_allocated(device) / 2**20
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
 def _summarise(prefix: str, rows: List[Dict[str, float]]) -> Dict[str, float]:
     if not rows:
         return {}
     return {f"{k}_{prefix}": float(np.mean([r[k] for r in rows])) for k in rows[0]}
+
+
+def render_held_out(avatar: Avatar, val: Dict[str, torch.Tensor], i: int,
+                    size: Tuple[int, int], chunk: int) -> Dict[str, torch.Tensor]:
+    """Held-out frame ``i`` of ``val`` (``Dataset.tensors("val")``) with its own camera and code."""
+    return avatar.graph.render_view(val["intrinsics"][i], val["cameras"][i], size[0], size[1],
+                                    avatar.normalise(val["expressions"][i]), avatar.background,
+                                    chunk=chunk)
+
+
+def interleaved_ms_per_frame(checkpoints: Mapping[str, Path], rounds: int, frames: int,
+                             device: str = "cpu", chunk: int = 16384) -> Dict[str, float]:
+    """Median ms per held-out frame of each checkpoint, all timed round-robin in one process.
+
+    Why: a sweep's jobs run one after another, so each job's own timing meets a different
+    moment of a shared machine; interleaving frame by frame spreads the load's drift over every
+    configuration alike, so the ratios between them hold. Each avatar renders its own dataset's
+    first ``frames`` held-out frames at the dataset's size, after one untimed warm-up render.
+    """
+    from framework.avatar import load_avatar
+
+    avatars = {name: load_avatar(path, device) for name, path in checkpoints.items()}
+    sets: Dict[str, Dict] = {}
+    for avatar in avatars.values():
+        if str(avatar.dataset) not in sets:
+            dataset = Dataset.load(avatar.dataset)
+            sets[str(avatar.dataset)] = {"val": dataset.tensors("val", device=device),
+                                         "size": dataset.image_size}
+    seconds: Dict[str, List[float]] = {name: [] for name in avatars}
+    for name, avatar in avatars.items():
+        data = sets[str(avatar.dataset)]
+        render_held_out(avatar, data["val"], 0, data["size"], chunk)
+    for _ in range(rounds):
+        for name, avatar in avatars.items():
+            data = sets[str(avatar.dataset)]
+            for i in range(min(frames, len(data["val"]["images"]))):
+                start = time.perf_counter()
+                render_held_out(avatar, data["val"], i, data["size"], chunk)
+                seconds[name].append(time.perf_counter() - start)
+    return {name: 1000.0 * float(np.median(s)) for name, s in seconds.items()}
 
 
 def evaluate(avatar: Avatar, dataset: Dataset, output_dir: Path, max_frames: int = 0,
@@ -61,11 +95,11 @@ def evaluate(avatar: Avatar, dataset: Dataset, output_dir: Path, max_frames: int
     n = len(val["images"]) if not max_frames else min(max_frames, len(val["images"]))
     height, width = dataset.image_size
     rows, seconds, spr = [], [], []
+    if n:  # one untimed render first: lazy allocations and per-frame set-up are not the cost
+        render_held_out(avatar, val, 0, (height, width), chunk)
     for i in range(n):
-        code = avatar.normalise(val["expressions"][i])
         start = time.perf_counter()
-        out = graph.render_view(val["intrinsics"][i], val["cameras"][i], height, width, code, bg,
-                                chunk=chunk)
+        out = render_held_out(avatar, val, i, (height, width), chunk)
         seconds.append(time.perf_counter() - start)
         spr.append(out["samples_per_ray"].mean().item())
         mask = val["masks"][i]

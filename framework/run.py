@@ -80,6 +80,9 @@ def run_task(cfg: DictConfig) -> Any:
     """Run the configured task in Hydra's output dir; returns the sweeper's objectives, if any."""
     from hydra.core.hydra_config import HydraConfig
 
+    from framework.config import device_of
+    from framework.memory import reset_peak_memory
+
     report = load_plugins()  # again: joblib workers are fresh processes
     missing = sorted(OmegaConf.missing_keys(cfg))
     if missing:
@@ -91,6 +94,7 @@ def run_task(cfg: DictConfig) -> Any:
     write_text(output_dir / "resolved_config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
     write_json(output_dir / "versions.json", report.versions)
     task = registry.build("task", cfg.task, where="task")
+    reset_peak_memory(device_of(cfg))  # this job's peak, not the sweep process's
     metrics = task.run(cfg, output_dir) or {}
     write_json(output_dir / "metrics.json", metrics)
     if not cfg.objectives:

@@ -84,6 +84,15 @@ def test_bench_jobs_get_a_side_by_side_table(tmp_path):
     assert not (tmp_path / "out" / "frontier.png").exists()  # no quality metric: no plot
 
 
+def test_a_report_run_inside_the_sweep_is_not_a_failed_job(sweep):
+    own = sweep / "report-run"
+    (own / ".hydra").mkdir(parents=True)
+    (own / ".hydra" / "overrides.yaml").write_text("- task=report\n")
+    write_report(sweep, own)
+    assert "report-run" not in (own / "report.md").read_text()
+    assert "3_enc=broken" in (own / "report.md").read_text()  # a real failure still shows
+
+
 def test_report_errors_are_clear(tmp_path):
     with pytest.raises(InputError, match="not a directory"):
         collect(tmp_path / "missing")
@@ -102,3 +111,28 @@ def test_the_issue_command_line(sweep, tmp_path):
     assert "Pareto-optimal for psnr_val" in result.stdout
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["jobs"] == 3 and (tmp_path / "run" / "frontier.png").is_file()
+
+
+@pytest.mark.slow
+def test_retime_times_trained_jobs_side_by_side_and_keeps_their_own_timing(tmp_path):
+    import shutil
+
+    from tests.tiny_avatar import train_tiny_avatar
+
+    checkpoint = train_tiny_avatar(tmp_path / "avatar")
+    root = tmp_path / "multirun"
+    for name, ms in (("0_deformer=none", 1e6), ("1_deformer=dq_grid", 2e6)):
+        job = _job(root, name, [name.split("_", 1)[1]], {"psnr_val": 20.0, "ms_per_frame": ms})
+        (job / "train").mkdir()
+        shutil.copy(checkpoint, job / "train" / "checkpoint.pt")
+    _job(root, "2_untrained", ["deformer=offset"], {"psnr_val": 1.0, "ms_per_frame": 5.0})
+    write_report(root, tmp_path / "report", retime_rounds=2, retime_frames=1)
+    rows = {r["job"]: r["metrics"] for r in
+            json.loads((tmp_path / "report" / "report.json").read_text())}
+    for name, own in (("0_deformer=none", 1e6), ("1_deformer=dq_grid", 2e6)):
+        assert rows[name]["ms_per_frame_job"] == own  # the job's own number is kept
+        assert 0 < rows[name]["ms_per_frame"] < own  # replaced by a real re-timing
+    assert rows["2_untrained"]["ms_per_frame"] == 5.0 and "ms_per_frame_job" not in \
+        rows["2_untrained"]  # no checkpoint: nothing to re-time
+    assert "re-timed after the sweep, the 2 checkpoints" in \
+        (tmp_path / "report" / "report.md").read_text()

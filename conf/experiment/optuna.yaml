@@ -44,4 +44,5 @@ hydra:
   callbacks:
     report:
       _target_: framework.tasks.report.ReportCallback
+      retime_rounds: 3  # every checkpoint re-timed side by side once the sweep ends
       quality: [psnr_val]

@@ -8,6 +8,10 @@ cheap, and strictly one of them) joined by the frontier, each point labelled by 
 that set it apart from the other jobs. Bench jobs (``task=bench``) are also compared side by side
 in Table-4.1 form (``bench_table.md``, one column per configuration).
 
+A sequential sweep times each job at a different moment of a shared machine, so
+``task.retime_rounds=N`` (the sweep configs set 3) first re-times every trained job's checkpoint
+round-robin in one process and plots that; each job's own timing stays as ``ms_per_frame_job``.
+
 ``hydra.callbacks.report`` (:class:`ReportCallback`, set by the sweep configs in
 ``conf/experiment/``) writes the same report into ``<sweep dir>/report`` when a sweep ends.
 """
@@ -31,8 +35,8 @@ from framework.io import atomic_path, write_json, write_text
 from framework.registry import ComponentConfig, register
 
 #: columns of the Markdown table after the label (when some job reports them).
-_COLUMNS = ("psnr_val", "psnr_novel", "ssim_val", "ssim_novel", "ms_per_frame", "samples_per_ray",
-            "train_seconds", "parameters", "peak_memory_mb")
+_COLUMNS = ("psnr_val", "psnr_novel", "ssim_val", "ssim_novel", "ms_per_frame", "ms_per_frame_job",
+            "samples_per_ray", "train_seconds", "parameters", "peak_memory_mb")
 
 
 @dataclass
@@ -54,17 +58,25 @@ def _read_yaml(path: Path) -> Any:
         raise InputError(f"{path} cannot be read: {err}") from None
 
 
-def collect(sweep_dir: "str | Path") -> tuple[List[Job], List[Path]]:
+def collect(sweep_dir: "str | Path", exclude: "str | Path | None" = None
+            ) -> tuple[List[Job], List[Path]]:
     """The finished jobs under ``sweep_dir`` (directories with a ``metrics.json``; nested stage
-    directories of a job are not jobs) and the job directories without metrics (failed)."""
+    directories of a job are not jobs) and the job directories without metrics (failed).
+    ``exclude``: a directory that is not a job (the report's own run, when it is written
+    inside the sweep)."""
     root = Path(sweep_dir)
+    skip = Path(exclude).resolve() if exclude is not None else None
+
+    def ours(path: Path) -> bool:
+        return skip is not None and (path.resolve() == skip or skip in path.resolve().parents)
+
     if not root.is_dir():
         raise InputError(f"sweep_dir {root} is not a directory (give the multirun directory "
                          "that holds the jobs, e.g. multirun/2025-01-01/12-00-00.000000)")
     jobs: List[Job] = []
     for path in sorted(root.rglob("metrics.json"), key=lambda p: (len(p.parts), p)):
         job_dir = path.parent  # shallowest first, so a job's own stage directories are skipped
-        if any(j.path in job_dir.parents for j in jobs):
+        if ours(job_dir) or any(j.path in job_dir.parents for j in jobs):
             continue
         try:
             metrics = json.loads(path.read_text())
@@ -78,7 +90,8 @@ def collect(sweep_dir: "str | Path") -> tuple[List[Job], List[Path]]:
         jobs.append(Job(job_dir, overrides, {k: v for k, v in metrics.items()
                                              if isinstance(v, (int, float))}))
     failed = sorted(p.parent.parent for p in root.rglob(".hydra/overrides.yaml")
-                    if not (p.parent.parent / "metrics.json").is_file())
+                    if not (p.parent.parent / "metrics.json").is_file()
+                    and not ours(p.parent.parent))
     jobs.sort(key=lambda j: j.path)
     if not jobs:
         raise InputError(f"no finished jobs (metrics.json) under {root}"
@@ -216,21 +229,50 @@ class Report:
         return True
 
 
+def _checkpoint(job: Job) -> Optional[Path]:
+    for path in (job.path / "train" / "checkpoint.pt", job.path / "checkpoint.pt"):
+        if path.is_file():
+            return path
+    return None
+
+
+def retime(jobs: List[Job], rounds: int, frames: int) -> str:
+    """Replace each trained job's ``ms_per_frame`` by an interleaved re-timing of its checkpoint
+    (``evaluation.interleaved_ms_per_frame``); its own timing moves to ``ms_per_frame_job``.
+    Returns the sentence the report prints about it."""
+    from framework.evaluation import interleaved_ms_per_frame
+
+    trained = {str(j.path): c for j in jobs if (c := _checkpoint(j)) is not None}
+    if not trained:
+        return ""
+    ms = interleaved_ms_per_frame(trained, rounds, frames)
+    for job in jobs:
+        if str(job.path) in ms:
+            job.metrics["ms_per_frame_job"] = job.metrics.get("ms_per_frame", math.nan)
+            job.metrics["ms_per_frame"] = ms[str(job.path)]
+    return (f"ms_per_frame: re-timed after the sweep, the {len(ms)} checkpoints interleaved in "
+            f"one process ({rounds} rounds x {frames} held-out frames each, median); "
+            "ms_per_frame_job is each job's own timing, taken at a different moment.")
+
+
 def write_report(sweep_dir: "str | Path", out_dir: "str | Path",
                  quality: Sequence[str] = ("psnr_val", "psnr_novel"),
-                 cost: str = "ms_per_frame") -> Dict[str, float]:
+                 cost: str = "ms_per_frame", retime_rounds: int = 0,
+                 retime_frames: int = 3) -> Dict[str, float]:
     """Collect ``sweep_dir`` and write report.md/.csv/.json, frontier.png (and bench_table.md
-    for bench jobs) into ``out_dir``; print the tables; returns summary metrics."""
+    for bench jobs) into ``out_dir``; print the tables; returns summary metrics.
+    ``retime_rounds > 0``: re-time the trained jobs side by side first (:func:`retime`)."""
     from framework.tasks.bench import format_table
 
-    jobs, failed = collect(sweep_dir)
+    jobs, failed = collect(sweep_dir, exclude=out_dir)
+    note = retime(jobs, retime_rounds, retime_frames) if retime_rounds > 0 else ""
     report = Report(jobs, failed, list(quality), cost)
     out = Path(out_dir)
     title = f"{Path(sweep_dir).resolve()} ({len(jobs)} jobs)"
     table = report.markdown()
     frontier = report.frontier_text()
     plotted = report.plot(out / "frontier.png", title)
-    write_text(out / "report.md", f"# Sweep report: {title}\n\n{table}\n\n{frontier}\n"
+    write_text(out / "report.md", f"# Sweep report: {title}\n\n{table}\n\n{note}\n\n{frontier}\n"
                + ("\n![frontier](frontier.png)\n" if plotted else ""))
     write_text(out / "report.csv", report.csv())
     write_json(out / "report.json", [{"job": j.path.name, "label": j.label,
@@ -238,6 +280,8 @@ def write_report(sweep_dir: "str | Path", out_dir: "str | Path",
                                       **{f"pareto_{q}": report.front[q][i] for q in quality}}
                                      for i, j in enumerate(jobs)])
     print(table)
+    if note:
+        print(note)
     if frontier:
         print(frontier)
     bench_jobs = [j for j in jobs if any(k.startswith("bench.") for k in j.metrics)]
@@ -260,29 +304,40 @@ class ReportTask(Task):
         quality: List[str] = default(default_factory=lambda: ["psnr_val", "psnr_novel"])
         #: cost metric (lower is better) on the x axis.
         cost: str = "ms_per_frame"
+        #: > 0: re-time every trained job's checkpoint interleaved with the others, this many
+        #: rounds, before reporting (the honest ms/frame comparison of a sequential sweep).
+        retime_rounds: int = 0
+        #: held-out frames per job and round when re-timing.
+        retime_frames: int = 3
 
         def __post_init__(self) -> None:
             if not self.quality:
                 raise ConfigError("task.quality: name at least one quality metric")
+            if self.retime_rounds < 0 or self.retime_frames < 1:
+                raise ConfigError(f"task.retime_rounds={self.retime_rounds} must be >= 0 and "
+                                  f"task.retime_frames={self.retime_frames} >= 1")
 
     def run(self, cfg, output_dir):
         if not cfg.get("sweep_dir"):
             raise ConfigError("task=report needs sweep_dir=<multirun directory>")
-        return write_report(cfg.sweep_dir, output_dir, self.cfg.quality, self.cfg.cost)
+        return write_report(cfg.sweep_dir, output_dir, self.cfg.quality, self.cfg.cost,
+                            self.cfg.retime_rounds, self.cfg.retime_frames)
 
 
 class ReportCallback(Callback):
     """Hydra callback: when a multirun ends, write its report into ``<sweep dir>/report``."""
 
-    def __init__(self, quality: Optional[List[str]] = None, cost: str = "ms_per_frame"):
+    def __init__(self, quality: Optional[List[str]] = None, cost: str = "ms_per_frame",
+                 retime_rounds: int = 0, retime_frames: int = 3):
         self.quality = list(quality or ("psnr_val", "psnr_novel"))
         self.cost = cost
+        self.retime = (retime_rounds, retime_frames)
 
     def on_multirun_end(self, config, **kwargs: Any) -> None:
         from framework.errors import RoundtableError
 
         sweep_dir = Path(config.hydra.sweep.dir)
         try:
-            write_report(sweep_dir, sweep_dir / "report", self.quality, self.cost)
+            write_report(sweep_dir, sweep_dir / "report", self.quality, self.cost, *self.retime)
         except RoundtableError as err:  # a sweep whose jobs all failed still ends cleanly
             print(f"roundtable: report: {err}")

@@ -1,0 +1,51 @@
+"""Peak memory of one job, not of the process that happens to run it.
+
+Why: Hydra's basic launcher runs a sweep's jobs one after another in one process, and the
+process-wide high-water mark (``ru_maxrss``) never goes down, so every job after a big one would
+report the big one's peak. ``run_task`` calls :func:`reset_peak_memory` before each job: on CUDA
+the allocator's peak is reset; on Linux the kernel's RSS high-water mark (``VmHWM``) is reset by
+writing ``5`` to ``/proc/self/clear_refs`` (Linux >= 4.0). Elsewhere the process-wide maximum is
+all there is, and :func:`peak_memory_is_per_job` says so.
+"""
+
+from __future__ import annotations
+
+import resource
+from pathlib import Path
+
+import torch
+
+_CLEAR_REFS = Path("/proc/self/clear_refs")
+_STATUS = Path("/proc/self/status")
+_per_job = False
+
+
+def reset_peak_memory(device: "torch.device | str" = "cpu") -> None:
+    """Start a new peak: what :func:`peak_memory_mb` reports from now on."""
+    global _per_job
+    device = torch.device(device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+        _per_job = True
+        return
+    try:
+        _CLEAR_REFS.write_text("5")
+        _per_job = True
+    except OSError:
+        _per_job = False
+
+
+def peak_memory_is_per_job(device: "torch.device | str" = "cpu") -> bool:
+    return torch.device(device).type == "cuda" or _per_job
+
+
+def peak_memory_mb(device: "torch.device | str" = "cpu") -> float:
+    """Peak memory in MiB since the last reset (CUDA: allocated tensors; CPU: resident set)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**20
+    if _per_job:
+        for line in _STATUS.read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
