@@ -2,7 +2,8 @@
 
 Self-reenactment: a held-out frame is rendered with its own camera and expression code and
 compared with the (masked) photo. On the synthetic data the novel views are ground-truth renders
-of the same frames from other round-table seats. Metric keys are stable (see docs/metrics.md).
+of the same frames from other round-table seats. Metric keys are stable: ``task=report`` and
+the sweepers' ``objectives`` read them by name.
 """
 
 from __future__ import annotations

@@ -75,6 +75,8 @@ def test_task_writes_a_preset_that_runs_back(sphere, tmp_path):
     job = OmegaConf.create(result.stdout)
     assert job.deformer.name == "dq_grid" and job.sampler.name == "occupancy"
     assert job.deformer.resolution == preset.deformer.resolution
+    region = analysis["motion"]["moving_region_aabb"]
+    assert list(job.deformer.region) == pytest.approx(region, abs=1e-4)  # nodes only there
     base = OmegaConf.load(REPO / "conf" / "preset" / "balanced.yaml")
     assert job.train.steps == base.train.steps  # the base preset's budgets are kept
 

@@ -327,3 +327,41 @@ def test_yaml_composes_builds_and_starts_at_identity(name):
     d = build("deformer", cfg.deformer, aabb=torch.tensor(AABB), code_dim=C)
     x = points(20)
     assert torch.equal(d(x, codes(20))[0], x)
+
+
+REGION = [0.2, -0.8, -0.6, 1.0, 0.8, 0.6]  # the +x part of the box moves, the rest is still
+
+
+def test_dq_grid_region_keeps_nodes_within_reach_of_it_only():
+    d = make("dq_grid", resolution=8, region=REGION)
+    g = d.node_positions()
+    reach = float(d.spacing)  # neighbourhood 2: one spacing
+    assert 0 < d.num_active_nodes < d.active.numel()
+    assert bool((g[:, 0] >= REGION[0] - reach - 1e-6).all())
+    d.set_active_nodes(points(400))  # points everywhere: still only the region's nodes
+    assert bool((d.node_positions()[:, 0] >= REGION[0] - reach - 1e-6).all())
+
+
+@pytest.mark.parametrize("mixed_codes", [False, True])
+def test_dq_grid_region_blends_only_near_nodes_and_matches_the_full_blend(mixed_codes):
+    d = make("dq_grid", dtype=torch.float64, resolution=8, region=REGION, perturb=0.3)
+    x = points(300, dtype=torch.float64).requires_grad_(True)
+    c = torch.randn(300, C, dtype=torch.float64, generator=torch.Generator().manual_seed(3)) \
+        if mixed_codes else codes(300, dtype=torch.float64)
+    restricted, _ = d(x, c)
+    grad_restricted, = torch.autograd.grad(restricted.square().sum(), x)
+    d.cfg.region = None  # same active nodes, blend computed for every point
+    full, _ = d(x, c)
+    grad_full, = torch.autograd.grad(full.square().sum(), x)
+    assert torch.allclose(restricted, full, atol=1e-12)
+    assert torch.allclose(grad_restricted, grad_full, atol=1e-10)
+    still = x[:, 0] < REGION[0] - 2.5 * float(d.spacing)  # out of every active node's reach
+    assert bool(still.any()) and torch.equal(restricted[still], x[still])
+    assert not torch.allclose(restricted[~still], x[~still])
+
+
+def test_dq_grid_region_must_be_a_box():
+    for bad in ([0.0, 0.0, 0.0, 1.0, 1.0], [0.0, 0.0, 0.0, -1.0, 1.0, 1.0],
+                [0.0, 0.0, 0.0, math.nan, 1.0, 1.0]):
+        with pytest.raises(ConfigError, match="deformer.region"):
+            make("dq_grid", region=bad)

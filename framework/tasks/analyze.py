@@ -12,7 +12,8 @@ On a dataset (``task.dataset``, else ``train.dataset``) and optionally a checkpo
   node lattice whose interpolated node displacements reproduce each landmark's motion within
   ``motion_mm`` RMS (a least-squares fit over the clip: what a lattice can represent there);
   if none up to ``max_node_resolution`` nodes per side can, the per-sample ``offset`` MLP. The
-  box of the moving landmarks (grown by a node spacing) is where nodes are needed.
+  box of the moving landmarks (grown by a node spacing) is where nodes are needed: the preset
+  passes it as ``deformer.region``, so nodes exist and the blend is computed only there.
 * **Expression codes**: each dimension's largest effect on any landmark over the clip (its code
   range times its basis' largest landmark displacement), in mm; dimensions below ``code_mm``
   never visibly vary and could be dropped (reported; the model keeps the dataset's code size).
@@ -44,6 +45,8 @@ class Recommendation:
     sampler: str
     node_resolution: Optional[int]
     reasons: List[str]
+    #: the box of the moving part (dq_grid's ``region``): nodes and blending only there
+    node_region: Optional[List[float]] = None
 
     def yaml(self, source: str, base_preset: str) -> str:
         """The preset: ``base_preset``'s budgets with the recommended components."""
@@ -54,6 +57,8 @@ class Recommendation:
                   f"  - override /sampler: {self.sampler}", "  - _self_"]
         if self.node_resolution is not None:
             lines += ["deformer:", f"  resolution: {self.node_resolution}"]
+            if self.node_region is not None:
+                lines += [f"  region: [{', '.join(f'{v:.4f}' for v in self.node_region)}]"]
         return "\n".join(lines) + "\n"
 
 
@@ -179,7 +184,8 @@ def recommend(occupancy: Dict[str, Any], motion: Dict[str, Any],
     if motion["droppable_code_dims"]:
         reasons.append(f"code dims {motion['droppable_code_dims']} move no landmark by "
                        "more than the threshold: they could be dropped")
-    return Recommendation(deformer, sampler, resolution, reasons)
+    region = motion.get("moving_region_aabb") if deformer == "dq_grid" else None
+    return Recommendation(deformer, sampler, resolution, reasons, region)
 
 
 @register("task", "analyze")

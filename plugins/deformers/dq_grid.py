@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Optional, Sequence, Tuple
+from typing import Any, List, Optional, Sequence, Tuple
 
 import torch
 
@@ -68,6 +68,10 @@ class DualQuaternionGridDeformer(LearnedDeformer):
         activation_margin: int = 1
         #: per-node rotation output: "axis_angle" (3 numbers) or "quaternion" (4, normalised)
         rotation: str = "axis_angle"
+        #: head-frame box [xmin, ymin, zmin, xmax, ymax, zmax] of the part that moves (task=analyze
+        #: writes it): nodes outside it are never active, and the blend is computed only for
+        #: points with a node within reach; null: the whole scene box.
+        region: Optional[List[float]] = None
 
         def __post_init__(self) -> None:
             super().__post_init__()
@@ -88,6 +92,12 @@ class DualQuaternionGridDeformer(LearnedDeformer):
             if self.rotation not in ("axis_angle", "quaternion"):
                 raise ConfigError(f"deformer.rotation must be 'axis_angle' or 'quaternion', "
                                   f"got '{self.rotation}'")
+            if self.region is not None:
+                box = [float(v) for v in self.region]
+                if len(box) != 6 or not all(math.isfinite(v) for v in box) or \
+                        not all(box[i + 3] > box[i] for i in range(3)):
+                    raise ConfigError(f"deformer.region={self.region}: give a box [xmin, ymin, "
+                                      "zmin, xmax, ymax, zmax] of finite numbers, max > min")
 
     def __init__(self, cfg: Config, aabb: Any, code_dim: int):
         super().__init__(cfg, aabb, code_dim)
@@ -99,6 +109,8 @@ class DualQuaternionGridDeformer(LearnedDeformer):
         self.register_buffer("origin", centre - (torch.tensor(dims) - 1) * spacing / 2)
         self.register_buffer("spacing", torch.tensor(spacing))
         self.register_buffer("active", torch.ones(self.dims, dtype=torch.bool))
+        self.register_buffer("_in_region", torch.ones(self.dims, dtype=torch.bool),
+                             persistent=False)
         n = cfg.neighbourhood
         grid = torch.stack(torch.meshgrid(*[torch.arange(n)] * 3, indexing="ij"), -1)
         strides = torch.tensor([dims[1] * dims[2], dims[2], 1])
@@ -113,6 +125,14 @@ class DualQuaternionGridDeformer(LearnedDeformer):
         self.mlp = ConditionedMLP(cfg, code_dim, out_dim=6 if cfg.rotation == "axis_angle" else 7)
         self._active_version = 0
         self._cache: Optional[Tuple[tuple, torch.Tensor]] = None
+        if cfg.region is not None:
+            lo, hi = torch.tensor(cfg.region[:3]), torch.tensor(cfg.region[3:])
+            cells = torch.stack(torch.meshgrid(*[torch.arange(d) for d in dims], indexing="ij"),
+                                -1)
+            g = self.origin + cells.to(self.origin.dtype) * self.spacing
+            reach = _REACH[n] * spacing  # a node that can reach into the region counts
+            self._in_region.copy_(((g >= lo - reach) & (g <= hi + reach)).all(-1))
+            self.active.copy_(self._in_region)
         self._refresh_index()
         self.register_load_state_dict_post_hook(lambda module, _keys: module._refresh_index())
 
@@ -148,7 +168,7 @@ class DualQuaternionGridDeformer(LearnedDeformer):
             if m:
                 mask = torch.nn.functional.max_pool3d(mask[None, None].float(), 2 * m + 1,
                                                       stride=1, padding=m)[0, 0] > 0
-        self.active.copy_(mask)
+        self.active.copy_(mask & self._in_region)
         self._refresh_index()
 
     def _refresh_index(self) -> None:
@@ -227,9 +247,11 @@ class DualQuaternionGridDeformer(LearnedDeformer):
         flat = (base * self._strides).sum(1, keepdim=True) + self._offset_flat
         return flat, d2.clamp_min(0)
 
-    def neighbours(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-        """Active slots ``[N, k]`` (0 where unused) and blend weights ``[N, k]`` (0 = unused)."""
-        flat, d2 = self._candidates(x)
+    def neighbours(self, x: torch.Tensor, candidates: Optional[Tuple[torch.Tensor, torch.Tensor]]
+                   = None) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Active slots ``[N, k]`` (0 where unused) and blend weights ``[N, k]`` (0 = unused);
+        ``candidates``: ``_candidates(x)`` when the caller has them already."""
+        flat, d2 = self._candidates(x) if candidates is None else candidates
         slot = self._slot[flat]
         d2 = torch.where(slot >= 0, d2, torch.full_like(d2, math.inf))
         cut = _REACH[self.cfg.neighbourhood] ** 2
@@ -248,19 +270,40 @@ class DualQuaternionGridDeformer(LearnedDeformer):
             return x
         if code is None:
             return self.warp_with_state(x, self._prepared_table())
-        slot, weights = self.neighbours(x)
         codes, which = unique_codes(code)
-        table = self.node_transforms(codes)
-        dq = _rows(table[0], slot) if table.shape[0] == 1 \
-            else _rows(table.flatten(0, 1), which[:, None] * table.shape[1] + slot)
-        return dq_transform_points(dq_blend(dq, weights), x)
+        return self._blend(x, self.node_transforms(codes), which)
 
     def warp_with_state(self, x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """Blend the node transforms ``state [A, 8]`` (from :meth:`frame_state`) at ``x``."""
         if x.shape[0] == 0 or self.num_active_nodes == 0:
             return x
-        slot, weights = self.neighbours(x)
-        return dq_transform_points(dq_blend(_rows(state, slot), weights), x)
+        return self._blend(x, state[None], None)
+
+    def _blend(self, x: torch.Tensor, table: torch.Tensor, which: Optional[torch.Tensor]
+               ) -> torch.Tensor:
+        """DQ blend of the node transforms ``table [U, A, 8]`` (``which [N]``: each point's
+        code, when U > 1) at ``x``. With a ``region``, only the points that have an active
+        node within reach are blended (the others keep their position), so the cost follows
+        the moving part, not the whole head."""
+        rows, candidates = None, None
+        if self.cfg.region is not None and not torch.compiler.is_compiling():
+            # (exported/compiled graphs take the full path: same result, no data-dependent shape)
+            flat, d2 = self._candidates(x)
+            has = (self._slot[flat] >= 0).any(1)
+            if not bool(has.all()):
+                rows = has.nonzero().flatten()
+                candidates = (flat.index_select(0, rows), d2.index_select(0, rows))
+                x_all, x = x, x.index_select(0, rows)
+            else:
+                candidates = (flat, d2)
+        slot, weights = self.neighbours(x, candidates)
+        if table.shape[0] == 1:
+            dq = _rows(table[0], slot)
+        else:
+            code_of = which if rows is None else which.index_select(0, rows)
+            dq = _rows(table.flatten(0, 1), code_of[:, None] * table.shape[1] + slot)
+        moved = dq_transform_points(dq_blend(dq, weights), x)
+        return moved if rows is None else x_all.index_copy(0, rows, moved)
 
 
 def _rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
