@@ -9,7 +9,8 @@ from omegaconf import OmegaConf
 from framework import registry
 from framework.data.dataset import Dataset
 from framework.errors import ConfigError
-from framework.tasks.analyze import lattice_resolution, motion_analysis, recommend
+from framework.tasks.analyze import (detail_analysis, lattice_resolution, motion_analysis,
+                                     recommend)
 from tests.conftest import REPO, compose, run_cli
 from tests.sphere_dataset import AMPLITUDE_M, BOX, MOVING, codes, write_sphere_dataset
 
@@ -49,6 +50,18 @@ def test_lattice_fits_linear_motion_with_two_nodes_and_gives_up_on_a_tear():
     assert resolution == 9 and error > 1.0
 
 
+def test_detail_caps_the_hash_levels_at_two_cells_per_pixel(sphere):
+    dataset = Dataset.load(sphere)
+    f = 0.5 * 16 / np.tan(np.radians(15.0))  # 16 px, 30 deg field of view
+    detail = detail_analysis(dataset, 16, 8, 512)
+    assert detail["pixels_across_box"] == pytest.approx(f * 0.3 / 0.6, rel=1e-6)  # box / 0.6 m
+    assert detail["finest_supervised_resolution"] == 30  # ceil(2 x 14.93)
+    # levels 16, 26 | 43, 70, ...: two are supervised, one more resolves the pixel itself
+    assert detail["hash_levels_default"][:3] == [16, 26, 43]
+    assert detail["hash_levels_recommended"] == [3, 43]
+    assert "hash_levels_recommended" not in detail_analysis(dataset, 4, 4, 16)  # fine already
+
+
 def test_recommendation_branches():
     occ = {"occupied_fraction_hull": 0.9}
     still = {"max_motion_mm": 0.3, "motion_threshold_mm": 1.0, "droppable_code_dims": []}
@@ -77,6 +90,9 @@ def test_task_writes_a_preset_that_runs_back(sphere, tmp_path):
     assert job.deformer.resolution == preset.deformer.resolution
     region = analysis["motion"]["moving_region_aabb"]
     assert list(job.deformer.region) == pytest.approx(region, abs=1e-4)  # nodes only there
+    levels, finest = analysis["detail"]["hash_levels_recommended"]
+    assert (job.encoder.name, job.encoder.num_levels, job.encoder.max_resolution) == \
+        ("hash", levels, finest)
     base = OmegaConf.load(REPO / "conf" / "preset" / "balanced.yaml")
     assert job.train.steps == base.train.steps  # the base preset's budgets are kept
 

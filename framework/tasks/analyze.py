@@ -14,6 +14,11 @@ On a dataset (``task.dataset``, else ``train.dataset``) and optionally a checkpo
   if none up to ``max_node_resolution`` nodes per side can, the per-sample ``offset`` MLP. The
   box of the moving landmarks (grown by a node spacing) is where nodes are needed: the preset
   passes it as ``deformer.region``, so nodes exist and the blend is computed only there.
+* **Detail**: how many pixels the scene box spans in the training views (focal length x box
+  side / camera distance, median over frames). A grid finer than two cells per pixel cannot be
+  supervised by these images, so when the hash encoder's finest level (``hash_max_resolution``)
+  is finer than that, the preset caps it there and drops the levels above (same growth factor
+  per level): fewer levels, less encoding per sample.
 * **Expression codes**: each dimension's largest effect on any landmark over the clip (its code
   range times its basis' largest landmark displacement), in mm; dimensions below ``code_mm``
   never visibly vary and could be dropped (reported; the model keeps the dataset's code size).
@@ -29,7 +34,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -47,6 +52,8 @@ class Recommendation:
     reasons: List[str]
     #: the box of the moving part (dq_grid's ``region``): nodes and blending only there
     node_region: Optional[List[float]] = None
+    #: hash levels and finest resolution sized to the images' detail (None: keep the encoder)
+    hash_levels: Optional[Tuple[int, int]] = None
 
     def yaml(self, source: str, base_preset: str) -> str:
         """The preset: ``base_preset``'s budgets with the recommended components."""
@@ -54,7 +61,13 @@ class Recommendation:
                  f"# Recommended by task=analyze for {source} ({time.strftime('%Y-%m-%d')}):"]
         lines += [f"#   {r}" for r in self.reasons]
         lines += ["defaults:", f"  - {base_preset}", f"  - override /deformer: {self.deformer}",
-                  f"  - override /sampler: {self.sampler}", "  - _self_"]
+                  f"  - override /sampler: {self.sampler}"]
+        if self.hash_levels is not None:
+            lines += ["  - override /encoder: hash"]
+        lines += ["  - _self_"]
+        if self.hash_levels is not None:
+            lines += ["encoder:", f"  num_levels: {self.hash_levels[0]}",
+                      f"  max_resolution: {self.hash_levels[1]}"]
         if self.node_resolution is not None:
             lines += ["deformer:", f"  resolution: {self.node_resolution}"]
             if self.node_region is not None:
@@ -149,8 +162,31 @@ def lattice_resolution(points: np.ndarray, shift: np.ndarray, box: np.ndarray, t
     return max_resolution + 1, error
 
 
+def detail_analysis(dataset, base_resolution: int, num_levels: int, max_resolution: int
+                    ) -> Dict[str, Any]:
+    """Pixels across the scene box in the training views, and the hash levels they support."""
+    from plugins.encoders.hash import level_resolutions
+
+    box = np.asarray(dataset.scene_aabb, np.float64)
+    centre, side = (box[:3] + box[3:]) / 2, float((box[3:] - box[:3]).max())
+    K, cameras = dataset.intrinsics("train"), dataset.cameras("train")
+    distance = np.linalg.norm(cameras[:, :3, 3] - centre, axis=1)
+    pixels = float(np.median(K[:, 0, 0] * side / np.maximum(distance, 1e-9)))
+    finest = max(base_resolution + 1, math.ceil(2 * pixels))  # two cells per pixel
+    levels = level_resolutions(num_levels, base_resolution, max_resolution)
+    kept = [r for r in levels if r <= finest]
+    out = {"pixels_across_box": pixels, "finest_supervised_resolution": finest,
+           "hash_levels_default": levels}
+    if len(kept) < num_levels:
+        # the kept levels keep the default's growth factor; the cap is the last one kept (or
+        # the next above the finest supervised one, so a level still resolves a pixel)
+        n = min(num_levels, len(kept) + 1)
+        out["hash_levels_recommended"] = [n, int(levels[n - 1])]
+    return out
+
+
 def recommend(occupancy: Dict[str, Any], motion: Dict[str, Any],
-              occupancy_below: float) -> Recommendation:
+              occupancy_below: float, detail: Optional[Dict[str, Any]] = None) -> Recommendation:
     reasons = []
     # both overestimate (the hull its concavities, an early grid its floaters): take the tighter
     fraction = min(occupancy["occupied_fraction_hull"],
@@ -185,7 +221,15 @@ def recommend(occupancy: Dict[str, Any], motion: Dict[str, Any],
         reasons.append(f"code dims {motion['droppable_code_dims']} move no landmark by "
                        "more than the threshold: they could be dropped")
     region = motion.get("moving_region_aabb") if deformer == "dq_grid" else None
-    return Recommendation(deformer, sampler, resolution, reasons, region)
+    hash_levels = None
+    if detail and "hash_levels_recommended" in detail:
+        hash_levels = tuple(detail["hash_levels_recommended"])
+        reasons.append(f"the box spans {detail['pixels_across_box']:.0f} pixels in the training "
+                       f"views: hash levels finer than {detail['finest_supervised_resolution']} "
+                       f"cells are unsupervised; {hash_levels[0]} levels up to {hash_levels[1]} "
+                       f"instead of {len(detail['hash_levels_default'])} up to "
+                       f"{detail['hash_levels_default'][-1]}")
+    return Recommendation(deformer, sampler, resolution, reasons, region, hash_levels)
 
 
 @register("task", "analyze")
@@ -237,13 +281,19 @@ class AnalyzeTask(Task):
             avatar = load_avatar(opts.checkpoint, "cpu")
         occupancy = occupancy_analysis(dataset, opts.resolution, opts.tolerance, avatar)
         motion = motion_analysis(dataset, opts.motion_mm, opts.code_mm, opts.max_node_resolution)
-        rec = recommend(occupancy, motion, opts.occupancy_below)
+        detail = None
+        encoder = cfg.get("encoder")
+        if encoder is not None and encoder.get("name") == "hash":
+            detail = detail_analysis(dataset, int(encoder.base_resolution),
+                                     int(encoder.num_levels), int(encoder.max_resolution))
+        rec = recommend(occupancy, motion, opts.occupancy_below, detail)
         out = Path(output_dir)
         preset = out / "preset" / "recommended.yaml"
         write_text(preset, rec.yaml(str(dataset.root), opts.base_preset))
         command = f"python -m framework.run --config-dir {out.resolve()} preset=recommended"
         write_json(out / "analysis.json", {
             "dataset": str(dataset.root), "occupancy": occupancy, "motion": motion,
+            "detail": detail,
             "recommendation": {"deformer": rec.deformer, "sampler": rec.sampler,
                                "node_resolution": rec.node_resolution, "reasons": rec.reasons,
                                "preset": str(preset), "command": command}})
