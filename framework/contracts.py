@@ -120,13 +120,19 @@ class Samples:
     t_ends: torch.Tensor  # [M]
     ray_indices: torch.Tensor  # [M] int64
     n_rays: int
+    #: ``[M, F]`` what a feature-returning ``density_fn`` gave for these samples (see
+    #: ``DensityFn``), so the shading pass does not evaluate the field's geometry again; None
+    #: when the sampler ran no such query.
+    features: Optional[torch.Tensor] = None
 
     def __len__(self) -> int:
         return self.positions.shape[0]
 
 
-#: ``density_fn(x [N,3]) -> sigma [N]`` (max over training expressions for non-rigid scenes).
-DensityFn = Callable[[torch.Tensor], torch.Tensor]
+#: ``density_fn(x [N,3]) -> sigma [N]`` (max over training expressions for non-rigid scenes),
+#: or ``-> (sigma [N], features [N, F])`` at inference: a sampler that evaluates it on samples it
+#: keeps returns those rows as ``Samples.features``.
+DensityFn = Callable[[torch.Tensor], "torch.Tensor | Tuple[torch.Tensor, torch.Tensor]"]
 
 
 class Sampler(nn.Module, ABC):

@@ -124,13 +124,20 @@ class AvatarGraph(nn.Module):
             raise ConfigError("the radiance backend is inference-only; train with backend=torch")
         density_fn = None
         if not training and early_stop_code is not None:
-            density_fn = lambda x: self.density(x, early_stop_code)  # noqa: E731
+            density_fn = self._early_stop_query(early_stop_code)
         with PROFILER.section("render.raymarching"):
             samples = self.sampler.sample(rays, training=training, density_fn=density_fn)
         idx = samples.ray_indices
         sample_codes = None if codes is None else codes[idx]
         if getattr(self.field, "deferred", False) and self.backend is None:
             out, aux = self._deferred(rays, codes, samples, sample_codes, background)
+        elif samples.features is not None:  # geometry from the early-termination pass
+            with PROFILER.section("model.field"):
+                rgb = self.field.color(samples.features[:, 1:], rays.directions[idx],
+                                       sample_codes)
+            aux = {}
+            with PROFILER.section("render.composite"):
+                out = composite(samples.features[:, 0], rgb, samples, background)
         else:
             sigma, rgb, aux = self.radiance(samples.positions, rays.directions[idx], sample_codes)
             with PROFILER.section("render.composite"):
@@ -140,6 +147,23 @@ class AvatarGraph(nn.Module):
         out["samples_per_ray"] = counts
         out["aux_loss"] = sum(aux.values()) if aux else torch.zeros((), device=counts.device)
         return out
+
+    def _early_stop_query(self, code: torch.Tensor):
+        """The sampler's ``density_fn`` for early termination under one code ``[C]``. With a
+        field that splits ``geometry`` from ``color`` it also returns ``[sigma, geometry
+        features]`` per sample, so the samples kept are shaded without deforming and encoding
+        them a second time (the occupancy path's largest waste otherwise)."""
+        if self.backend is not None or getattr(self.field, "deferred", False) or \
+                not hasattr(self.field, "geometry"):
+            return lambda x: self.density(x, code)
+
+        def query(x: torch.Tensor):
+            codes = code.reshape(1, -1).expand(x.shape[0], -1)
+            x_canonical, _ = self.canonical(x, codes)
+            with PROFILER.section("model.field"):
+                sigma, geometry = self.field.geometry(x_canonical, codes)
+            return sigma, torch.cat([sigma[:, None], geometry], dim=1)
+        return query
 
     def _deferred(self, rays: Rays, codes, samples, sample_codes, background):
         """Deferred shading (a baked field): composite per-sample features like colour, then

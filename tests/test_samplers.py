@@ -289,3 +289,42 @@ def test_occupancy_rejects_a_bad_density_fn_and_bad_config():
         sampler("occupancy", decay=1.5)
     with pytest.raises(ConfigError, match="num_samples"):
         sampler("uniform", num_samples=0)
+
+
+# ------------------------------------------- early termination hands its geometry to shading
+
+@pytest.fixture(scope="module")
+def tiny_avatar(tmp_path_factory):
+    from framework.avatar import load_avatar
+    from tests.tiny_avatar import train_tiny_avatar
+
+    return load_avatar(train_tiny_avatar(tmp_path_factory.mktemp("tiny")), "cpu")
+
+
+def test_shading_reuses_the_early_termination_geometry(tiny_avatar):
+    from framework.data.dataset import Dataset
+
+    graph, bg = tiny_avatar.graph, tiny_avatar.background
+    val = Dataset.load(tiny_avatar.dataset).tensors("val")
+    code = tiny_avatar.normalise(val["expressions"][0])
+    encoded = []
+    hook = graph.field.pos_encoder.register_forward_hook(
+        lambda _m, args, _out: encoded.append(args[0].shape[0]))
+
+    def render():
+        encoded.clear()
+        out = graph.render_view(val["intrinsics"][0], val["cameras"][0], 24, 24, code, bg)
+        return out, sum(encoded)
+
+    try:
+        reused, n_reused = render()
+        graph._early_stop_query = lambda c: (lambda x: graph.density(x, c))  # density only
+        twice, n_twice = render()
+    finally:
+        del graph._early_stop_query
+        hook.remove()
+    assert torch.equal(reused["samples_per_ray"], twice["samples_per_ray"])
+    for key in ("rgb", "opacity", "depth"):
+        assert torch.allclose(reused[key], twice[key], atol=1e-5), key
+    kept = int(twice["samples_per_ray"].sum())
+    assert kept > 0 and n_twice - n_reused == kept  # every kept sample encoded once, not twice

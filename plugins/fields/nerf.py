@@ -148,14 +148,31 @@ class NerfField(Field):
     def density(self, x: torch.Tensor, code: Optional[torch.Tensor] = None) -> torch.Tensor:
         return self._geometry(x, code)[0]
 
+    def geometry(self, x: torch.Tensor, code: Optional[torch.Tensor] = None
+                 ) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Density ``[N]`` and the colour head's geometry input ``[N, geo_feat_dim]``: with
+        :meth:`color`, ``forward`` in two halves, so a renderer can shade samples whose
+        geometry its early-termination pass already computed (no second encoding)."""
+        sigma, geo, _ = self._geometry(x, code)
+        return sigma, geo
+
+    def color(self, geo: torch.Tensor, dirs: torch.Tensor,
+              code: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """RGB ``[N, 3]`` from :meth:`geometry`'s features, view directions and the code."""
+        enc_code = self._code(code, geo.shape[0]) if self.color_code else None
+        return self._color(geo, dirs, enc_code)
+
     def forward(self, x: torch.Tensor, dirs: torch.Tensor,
                 code: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor]:
         sigma, geo, enc_code = self._geometry(x, code)
-        check_tensor("field dirs", dirs, (x.shape[0], 3))
+        return sigma, self._color(geo, dirs, enc_code)
+
+    def _color(self, geo: torch.Tensor, dirs: torch.Tensor, enc_code: Optional[torch.Tensor]
+               ) -> torch.Tensor:
+        check_tensor("field dirs", dirs, (geo.shape[0], 3))
         parts = [geo]
         if self.dir_encoder is not None:
             parts.append(self.dir_encoder(dirs))
         if self.color_code:
             parts.append(enc_code)
-        rgb = torch.sigmoid(self.color_net(torch.cat(parts, dim=1)))
-        return sigma, rgb
+        return torch.sigmoid(self.color_net(torch.cat(parts, dim=1)))

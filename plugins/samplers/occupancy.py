@@ -153,12 +153,25 @@ class OccupancySampler(Sampler):
 
     @torch.no_grad()
     def _densities(self, density_fn: DensityFn, x: torch.Tensor) -> torch.Tensor:
-        out = []
+        return self._query(density_fn, x)[0]
+
+    @torch.no_grad()
+    def _query(self, density_fn: DensityFn, x: torch.Tensor
+               ) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
+        """``density_fn`` over ``x`` in chunks: sigma ``[N]`` and, if it returns them, its
+        features ``[N, F]`` (else None)."""
+        sigmas, features = [], []
         for chunk in x.split(self.cfg.chunk_size):
-            sigma = density_fn(chunk)
+            out = density_fn(chunk)
+            sigma, feature = out if isinstance(out, tuple) else (out, None)
             check_tensor("density_fn output", sigma, (chunk.shape[0],))
-            out.append(sigma.to(x.dtype))
-        return torch.cat(out) if out else x.new_zeros(0)
+            sigmas.append(sigma.to(x.dtype))
+            if feature is not None:
+                check_tensor("density_fn features", feature, (chunk.shape[0], None))
+                features.append(feature)
+        if not sigmas:
+            return x.new_zeros(0), None
+        return torch.cat(sigmas), (torch.cat(features) if features else None)
 
     @torch.no_grad()
     def update(self, step: int, density_fn: DensityFn) -> None:
@@ -244,18 +257,23 @@ class OccupancySampler(Sampler):
         if not parts:
             return _no_samples(rays)
         pos, ts, te, rid = (torch.cat(p) for p in zip(*parts))
+        features = None
         if not training and density_fn is not None:
-            keep = self._visible(density_fn, pos, te - ts, rid, len(rays))
+            keep, features = self._visible(density_fn, pos, te - ts, rid, len(rays))
             pos, ts, te, rid = pos[keep], ts[keep], te[keep], rid[keep]
-        return Samples(positions=pos, t_starts=ts, t_ends=te, ray_indices=rid, n_rays=len(rays))
+            features = None if features is None else features[keep]
+        return Samples(positions=pos, t_starts=ts, t_ends=te, ray_indices=rid, n_rays=len(rays),
+                       features=features)
 
     @torch.no_grad()
     def _visible(self, density_fn: DensityFn, pos: torch.Tensor, delta: torch.Tensor,
-                 rid: torch.Tensor, n_rays: int) -> torch.Tensor:
+                 rid: torch.Tensor, n_rays: int) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
         """Early ray termination, front to back: rounds of ``_TERMINATION_ROUND`` steps per ray,
         the density evaluated only on rays still above ``early_stop_eps`` transmittance, so
         the steps behind a surface are never evaluated. Returns the mask of samples to keep
-        (a prefix of each ray: the packing stays valid)."""
+        (a prefix of each ray: the packing stays valid) and, when ``density_fn`` returns
+        features, those of every sample (rows of samples never evaluated are undefined; every
+        kept sample was evaluated)."""
         rank = torch.arange(len(rid), device=rid.device) - first_sample_index(rid)
         rounds = torch.div(rank, _TERMINATION_ROUND, rounding_mode="floor")
         order = torch.argsort(rounds, stable=True)  # by round, then by ray and t as before
@@ -263,15 +281,21 @@ class OccupancySampler(Sampler):
         depth = torch.zeros(n_rays, dtype=torch.float64, device=rid.device)  # optical depth so far
         keep = torch.zeros(len(rid), dtype=torch.bool, device=rid.device)
         limit = -math.log(self.cfg.early_stop_eps) if self.cfg.early_stop_eps > 0 else math.inf
+        features = None
         for index in order.split(sizes):
             index = index[depth[rid[index]] <= limit]  # rays still visible
             if not len(index):
                 break  # a ray's steps are consecutive rounds: none can come back
             r = rid[index]
-            tau = self._densities(density_fn, pos[index]) * delta[index]
+            sigma, feature = self._query(density_fn, pos[index])
+            if feature is not None:
+                if features is None:
+                    features = feature.new_empty(len(rid), feature.shape[1])
+                features[index] = feature
+            tau = sigma * delta[index]
             keep[index[transmittance(tau, r, depth[r]) >= self.cfg.early_stop_eps]] = True
             depth.index_add_(0, r, tau.clamp(max=TAU_MAX).double())
-        return keep
+        return keep, features
 
     # --- inspection -----------------------------------------------------------------------
     def export_points(self, path: "str | Path | None" = None):
