@@ -11,6 +11,7 @@ from framework.data.dataset import Dataset
 from framework.errors import ConfigError
 from framework.tasks.analyze import (detail_analysis, lattice_resolution, motion_analysis,
                                      recommend)
+from plugins.encoders.hash import level_resolutions
 from tests.conftest import REPO, compose, run_cli
 from tests.sphere_dataset import AMPLITUDE_M, BOX, MOVING, codes, write_sphere_dataset
 
@@ -53,13 +54,13 @@ def test_lattice_fits_linear_motion_with_two_nodes_and_gives_up_on_a_tear():
 def test_detail_caps_the_hash_levels_at_two_cells_per_pixel(sphere):
     dataset = Dataset.load(sphere)
     f = 0.5 * 16 / np.tan(np.radians(15.0))  # 16 px, 30 deg field of view
-    detail = detail_analysis(dataset, 16, 8, 512)
+    detail = detail_analysis(dataset, level_resolutions(8, 16, 512))
     assert detail["pixels_across_box"] == pytest.approx(f * 0.3 / 0.6, rel=1e-6)  # box / 0.6 m
     assert detail["finest_supervised_resolution"] == 30  # ceil(2 x 14.93)
     # levels 16, 26 | 43, 70, ...: two are supervised, one more resolves the pixel itself
     assert detail["hash_levels_default"][:3] == [16, 26, 43]
     assert detail["hash_levels_recommended"] == [3, 43]
-    assert "hash_levels_recommended" not in detail_analysis(dataset, 4, 4, 16)  # fine already
+    assert "hash_levels_recommended" not in detail_analysis(dataset, [4, 8, 16])  # fine already
 
 
 def test_recommendation_branches():

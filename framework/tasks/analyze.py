@@ -16,9 +16,9 @@ On a dataset (``task.dataset``, else ``train.dataset``) and optionally a checkpo
   passes it as ``deformer.region``, so nodes exist and the blend is computed only there.
 * **Detail**: how many pixels the scene box spans in the training views (focal length x box
   side / camera distance, median over frames). A grid finer than two cells per pixel cannot be
-  supervised by these images, so when the hash encoder's finest level (``hash_max_resolution``)
-  is finer than that, the preset caps it there and drops the levels above (same growth factor
-  per level): fewer levels, less encoding per sample.
+  supervised by these images, so when the hash encoder's finest level is finer than that, the
+  preset drops the levels above it (same growth factor per level): fewer levels, less encoding
+  per sample.
 * **Expression codes**: each dimension's largest effect on any landmark over the clip (its code
   range times its basis' largest landmark displacement), in mm; dimensions below ``code_mm``
   never visibly vary and could be dropped (reported; the model keeps the dataset's code size).
@@ -162,26 +162,24 @@ def lattice_resolution(points: np.ndarray, shift: np.ndarray, box: np.ndarray, t
     return max_resolution + 1, error
 
 
-def detail_analysis(dataset, base_resolution: int, num_levels: int, max_resolution: int
-                    ) -> Dict[str, Any]:
-    """Pixels across the scene box in the training views, and the hash levels they support."""
-    from plugins.encoders.hash import level_resolutions
-
+def detail_analysis(dataset, levels: List[int]) -> Dict[str, Any]:
+    """Pixels across the scene box in the training views, and which of a multiresolution
+    encoder's ``levels`` (cells per box side, coarse to fine) they can supervise."""
     box = np.asarray(dataset.scene_aabb, np.float64)
     centre, side = (box[:3] + box[3:]) / 2, float((box[3:] - box[:3]).max())
     K, cameras = dataset.intrinsics("train"), dataset.cameras("train")
     distance = np.linalg.norm(cameras[:, :3, 3] - centre, axis=1)
     pixels = float(np.median(K[:, 0, 0] * side / np.maximum(distance, 1e-9)))
-    finest = max(base_resolution + 1, math.ceil(2 * pixels))  # two cells per pixel
-    levels = level_resolutions(num_levels, base_resolution, max_resolution)
+    levels = [int(r) for r in levels]
+    finest = max(levels[0] + 1, math.ceil(2 * pixels))  # two cells per pixel
     kept = [r for r in levels if r <= finest]
     out = {"pixels_across_box": pixels, "finest_supervised_resolution": finest,
            "hash_levels_default": levels}
-    if len(kept) < num_levels:
-        # the kept levels keep the default's growth factor; the cap is the last one kept (or
-        # the next above the finest supervised one, so a level still resolves a pixel)
-        n = min(num_levels, len(kept) + 1)
-        out["hash_levels_recommended"] = [n, int(levels[n - 1])]
+    if len(kept) < len(levels):
+        # the kept levels keep the default's growth factor; the cap is the next level above the
+        # finest supervised one, so one level still resolves a pixel
+        n = min(len(levels), len(kept) + 1)
+        out["hash_levels_recommended"] = [n, levels[n - 1]]
     return out
 
 
@@ -282,10 +280,11 @@ class AnalyzeTask(Task):
         occupancy = occupancy_analysis(dataset, opts.resolution, opts.tolerance, avatar)
         motion = motion_analysis(dataset, opts.motion_mm, opts.code_mm, opts.max_node_resolution)
         detail = None
-        encoder = cfg.get("encoder")
-        if encoder is not None and encoder.get("name") == "hash":
-            detail = detail_analysis(dataset, int(encoder.base_resolution),
-                                     int(encoder.num_levels), int(encoder.max_resolution))
+        if cfg.get("encoder") is not None and cfg.encoder.get("name") == "hash":
+            from framework import registry  # the configured grid's own level resolutions
+
+            grid = registry.build("encoder", cfg.encoder, where="encoder", in_dim=3)
+            detail = detail_analysis(dataset, grid.resolutions)
         rec = recommend(occupancy, motion, opts.occupancy_below, detail)
         out = Path(output_dir)
         preset = out / "preset" / "recommended.yaml"

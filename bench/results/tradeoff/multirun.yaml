@@ -2,7 +2,7 @@ hydra:
   run:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S.%f}_${hydra.job.override_dirname}
   sweep:
-    dir: /work/sweep-tradeoff
+    dir: /work/sweep-tradeoff2
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   launcher:
     _target_: hydra._internal.core_plugins.basic_launcher.BasicLauncher
@@ -114,10 +114,11 @@ hydra:
   callbacks:
     report:
       _target_: framework.tasks.report.ReportCallback
+      retime_rounds: 3
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.sweep.dir=/work/sweep-tradeoff
+    - hydra.sweep.dir=/work/sweep-tradeoff2
     - hydra.mode=MULTIRUN
     task:
     - +experiment=tradeoff
@@ -253,6 +254,7 @@ deformer:
   radius: 0.5
   activation_margin: 1
   rotation: axis_angle
+  region: null
 sampler:
   name: occupancy
   resolution: 64
