@@ -62,6 +62,15 @@ def test_miss_builds_once_then_hits_and_a_failed_build_leaves_nothing(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["k1"]  # no partial entry, no temp
 
 
+def test_a_cache_dir_that_cannot_be_created_fails_clearly(tmp_path):
+    from framework.errors import InputError
+
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    with pytest.raises(InputError, match="data.cache_dir=.*cannot be used"):
+        cached_dataset(blocker / "cache", "k", _fake_dataset)
+
+
 def test_losing_a_race_keeps_the_winners_entry(tmp_path):
     def build_while_another_job_finishes(path):
         _fake_dataset(tmp_path / "k")  # the other job's rename lands first

@@ -26,6 +26,7 @@ from typing import Any, Callable, Dict
 from omegaconf import DictConfig, OmegaConf
 
 from framework.data.dataset import VERSION
+from framework.errors import InputError
 
 
 def _plain(node: Any) -> Any:
@@ -61,7 +62,11 @@ def cached_dataset(cache_dir: Path, key: str, build: Callable[[Path], None]) -> 
     entry = Path(cache_dir) / key
     if (entry / "dataset.json").is_file():
         return entry, True
-    entry.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        entry.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"data.cache_dir={cache_dir} cannot be used: {err.strerror or err}; "
+                         "point it at a writable directory (or null: no cache)") from None
     tmp = entry.with_name(f".{key}.building-{uuid.uuid4().hex[:8]}")
     try:
         build(tmp)
