@@ -69,22 +69,23 @@ def interleaved_ms_per_frame(checkpoints: Mapping[str, Path], rounds: int, frame
     from framework.avatar import load_avatar
 
     avatars = {name: load_avatar(path, device) for name, path in checkpoints.items()}
-    sets: Dict[str, Dict] = {}
+    loaded: Dict[str, Tuple[Dict, Tuple[int, int]]] = {}  # one load per distinct dataset
     for avatar in avatars.values():
-        if str(avatar.dataset) not in sets:
+        if str(avatar.dataset) not in loaded:
             dataset = Dataset.load(avatar.dataset)
-            sets[str(avatar.dataset)] = {"val": dataset.tensors("val", device=device),
-                                         "size": dataset.image_size}
+            loaded[str(avatar.dataset)] = (dataset.tensors("val", device=device),
+                                           dataset.image_size)
+    views = {name: loaded[str(avatar.dataset)] for name, avatar in avatars.items()}
     seconds: Dict[str, List[float]] = {name: [] for name in avatars}
-    for name, avatar in avatars.items():
-        data = sets[str(avatar.dataset)]
-        render_held_out(avatar, data["val"], 0, data["size"], chunk)
+    for name, avatar in avatars.items():  # untimed warm-up
+        val, size = views[name]
+        render_held_out(avatar, val, 0, size, chunk)
     for _ in range(rounds):
         for name, avatar in avatars.items():
-            data = sets[str(avatar.dataset)]
-            for i in range(min(frames, len(data["val"]["images"]))):
+            val, size = views[name]
+            for i in range(min(frames, len(val["images"]))):
                 start = time.perf_counter()
-                render_held_out(avatar, data["val"], i, data["size"], chunk)
+                render_held_out(avatar, val, i, size, chunk)
                 seconds[name].append(time.perf_counter() - start)
     return {name: 1000.0 * float(np.median(s)) for name, s in seconds.items()}
 

@@ -38,6 +38,7 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
+from framework.config import require_in_range
 from framework.contracts import Task
 from framework.errors import ConfigError, InputError
 from framework.io import write_json, write_text
@@ -260,9 +261,7 @@ class AnalyzeTask(Task):
                       "motion_mm": self.motion_mm >= 0, "code_mm": self.code_mm >= 0,
                       "max_node_resolution": self.max_node_resolution >= 2,
                       "occupancy_below": 0 < self.occupancy_below <= 1}
-            bad = [k for k, ok in checks.items() if not ok]
-            if bad:
-                raise ConfigError(f"task.{bad[0]}={getattr(self, bad[0])} is out of range")
+            require_in_range("task", self, checks)
 
     def run(self, cfg, output_dir):
         from framework.data.dataset import Dataset

@@ -29,6 +29,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 from hydra.experimental.callback import Callback
 
+from framework.config import require_in_range
 from framework.contracts import Task
 from framework.errors import ConfigError, InputError
 from framework.io import atomic_path, write_json, write_text
@@ -313,9 +314,8 @@ class ReportTask(Task):
         def __post_init__(self) -> None:
             if not self.quality:
                 raise ConfigError("task.quality: name at least one quality metric")
-            if self.retime_rounds < 0 or self.retime_frames < 1:
-                raise ConfigError(f"task.retime_rounds={self.retime_rounds} must be >= 0 and "
-                                  f"task.retime_frames={self.retime_frames} >= 1")
+            require_in_range("task", self, {"retime_rounds": self.retime_rounds >= 0,
+                                            "retime_frames": self.retime_frames >= 1})
 
     def run(self, cfg, output_dir):
         if not cfg.get("sweep_dir"):
