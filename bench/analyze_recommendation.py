@@ -63,7 +63,7 @@ def main() -> None:
         run([*extra, "task=main", f"train.dataset={dataset}", *budget,
              f"hydra.run.dir={out}/{label}"], label, out / f"{label}.log")
         results[label] = json.loads((out / label / "metrics.json").read_text())
-    from framework.evaluation import interleaved_ms_per_frame  # both avatars, side by side
+    from framework.inference.evaluation import interleaved_ms_per_frame  # both avatars, side by side
 
     retimed = interleaved_ms_per_frame({j: out / j / "train" / "checkpoint.pt" for j in jobs},
                                        rounds=5, frames=3)

@@ -35,13 +35,13 @@ def main() -> None:
     parser.add_argument("--out", default=str(ROOT / "bench" / "results"))
     args = parser.parse_args()
 
-    from framework import registry
+    from framework.core import registry
     from framework.data.landmarks import LandmarkTrack
     from framework.data.landmarks.mediapipe import MediaPipeLandmarks
     from framework.data.masks import SelfieSegmenter
     from framework.data.video import read_frames
-    from framework.discovery import load_plugins
-    from framework.io import write_json
+    from framework.core.discovery import load_plugins
+    from framework.core.io import write_json
     from plugins.pose.landmark import camera_matrix
 
     load_plugins()

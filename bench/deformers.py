@@ -27,9 +27,9 @@ from pathlib import Path
 
 import torch
 
-from framework.discovery import load_plugins
-from framework.io import atomic_path, write_json
-from framework.registry import build
+from framework.core.discovery import load_plugins
+from framework.core.io import atomic_path, write_json
+from framework.core.registry import build
 
 AABB = torch.tensor([-0.12, -0.16, -0.14, 0.12, 0.14, 0.14])  # a head box in metres
 RESULTS = Path(__file__).parent / "results"

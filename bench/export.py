@@ -41,10 +41,10 @@ def main() -> None:
     parser.add_argument("--out", default=str(RESULTS / "export.json"))
     args = parser.parse_args()
 
-    from framework.avatar import load_avatar
-    from framework.export import OnnxRadiance, export_onnx, random_samples, verify
+    from framework.inference.avatar import load_avatar
+    from framework.inference.onnx_export import OnnxRadiance, export_onnx, random_samples, verify
     from framework.geometry.cameras import round_table_seats
-    from framework.io import write_json
+    from framework.core.io import write_json
 
     torch.set_num_threads(args.threads)
     avatar = load_avatar(args.checkpoint)
@@ -119,7 +119,7 @@ def plot(rows, path: Path, threads: int) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from framework.io import atomic_path
+    from framework.core.io import atomic_path
 
     fig, ax = plt.subplots(figsize=(7, 3.5))
     xs = range(len(rows))

@@ -24,11 +24,11 @@ import torch
 
 from timing import timed
 
-from framework import registry
-from framework.contracts import Rays
-from framework.discovery import load_plugins
-from framework.io import atomic_path, write_json
-from framework.render import composite
+from framework.core import registry
+from framework.core.contracts import Rays
+from framework.core.discovery import load_plugins
+from framework.core.io import atomic_path, write_json
+from framework.rendering.compositing import composite
 
 
 def least(fn, repeats: int) -> float:

@@ -27,7 +27,7 @@ from typing import Callable, Dict, List
 import numpy as np
 import torch
 
-from framework.profiling import CATEGORIES, PROFILER
+from framework.core.profiling import CATEGORIES, PROFILER
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -43,7 +43,7 @@ def _p95(values: List[float]) -> float:
 
 def configurations(args, plain, baked, warped) -> Dict[str, Callable]:
     """name -> render(view, mask=None) -> outputs, each a (graph, render options) pair."""
-    from framework.realtime import render_view_fast
+    from framework.inference.acceleration import render_view_fast
 
     def fast(avatar, **opts):
         def render(view, mask=None):
@@ -62,14 +62,14 @@ def configurations(args, plain, baked, warped) -> Dict[str, Callable]:
            "baked+cull+warp-grid": fast(warped, cull=True),
            "baked+cull+warp-grid+half-res": fast(warped, cull=True, scale=2)}
     if args.onnx:
-        from framework.avatar import load_avatar
-        from framework.export import use_backend
+        from framework.inference.avatar import load_avatar
+        from framework.inference.onnx_export import use_backend
 
         onnx = load_avatar(args.checkpoint)
         use_backend(onnx, "onnx", args.onnx)
         out["onnx+cull"] = fast(onnx, cull=True)
     if args.compile:
-        from framework.avatar import load_avatar
+        from framework.inference.avatar import load_avatar
 
         compiled = load_avatar(args.baked)
         field = compiled.graph.field
@@ -114,9 +114,9 @@ def quality_vs_truth(renders: Dict[str, Callable], native_views) -> Dict[str, fl
 def live_frames(args, baked, dataset, frames: int) -> Dict[str, Dict[str, float]]:
     """detect + pose + two seat views per frame; the seat views plain-culled or also masked by
     the previous frame's dilated opacity (PSNR of the masked views against the unmasked)."""
-    from framework import registry
+    from framework.core import registry
     from framework.geometry.cameras import round_table_seats
-    from framework.realtime import dilated_mask, render_view_fast, use_warp_grid
+    from framework.inference.acceleration import dilated_mask, render_view_fast, use_warp_grid
 
     use_warp_grid(baked.graph)
     detect_ms: List[float] = []
@@ -215,10 +215,10 @@ def plot(rows: Dict[str, Dict], path: Path, title: str) -> None:
 
 
 def main() -> None:
-    from framework.avatar import load_avatar
+    from framework.inference.avatar import load_avatar
     from framework.data.dataset import Dataset
-    from framework.io import atomic_path, write_json
-    from framework.realtime import use_warp_grid
+    from framework.core.io import atomic_path, write_json
+    from framework.inference.acceleration import use_warp_grid
     from framework.tasks.bench import dataset_views
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

@@ -1,4 +1,4 @@
-# Roundtable's primary config. Each group below is one registry kind (see framework/registry.py);
+# Roundtable's primary config. Each group below is one registry kind (see framework/core/registry.py);
 # `python -m framework.run --help` lists every option, third-party ones included.
 defaults:
   - roundtable_schema

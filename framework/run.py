@@ -13,10 +13,10 @@ from typing import Any, List
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from framework import registry
-from framework.discovery import load_plugins
-from framework.errors import ConfigError, RoundtableError
-from framework.io import write_json, write_text
+from framework.core import registry
+from framework.core.discovery import load_plugins
+from framework.core.errors import ConfigError, RoundtableError
+from framework.core.io import write_json, write_text
 
 #: Installed (and checked-out) configs; ``conf`` is shipped as a package for non-editable installs.
 CONFIG_PATH = "pkg://conf"
@@ -80,8 +80,8 @@ def run_task(cfg: DictConfig) -> Any:
     """Run the configured task in Hydra's output dir; returns the sweeper's objectives, if any."""
     from hydra.core.hydra_config import HydraConfig
 
-    from framework.config import device_of
-    from framework.memory import reset_peak_memory
+    from framework.core.config import device_of
+    from framework.core.memory import reset_peak_memory
 
     report = load_plugins()  # again: joblib workers are fresh processes
     missing = sorted(OmegaConf.missing_keys(cfg))

@@ -30,7 +30,7 @@ def compose(overrides: List[str] = ()):
     from hydra import compose as hydra_compose
     from hydra import initialize_config_module
 
-    from framework.discovery import load_plugins
+    from framework.core.discovery import load_plugins
 
     load_plugins()
     with initialize_config_module("conf", version_base="1.3"):

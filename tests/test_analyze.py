@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from framework import registry
+from framework.core import registry
 from framework.data.dataset import Dataset
-from framework.errors import ConfigError
+from framework.core.errors import ConfigError
 from framework.tasks.analyze import (detail_analysis, lattice_resolution, motion_analysis,
                                      recommend)
 from plugins.encoders.hash import level_resolutions

@@ -1,4 +1,4 @@
-"""Baked field (framework/bake.py) and the fewer-rays render path (framework/realtime.py)."""
+"""Baked field (framework/training/bake.py) and the fewer-rays render path (framework/inference/acceleration.py)."""
 
 from __future__ import annotations
 
@@ -7,13 +7,13 @@ import math
 import pytest
 import torch
 
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """A tiny trained avatar and its bake (a few distillation steps)."""
-    from framework.bake import bake_checkpoint
+    from framework.training.bake import bake_checkpoint
     from tests.tiny_avatar import train_tiny_avatar
 
     root = tmp_path_factory.mktemp("bake")
@@ -24,8 +24,8 @@ def tiny(tmp_path_factory):
 
 
 def _field(resolution=4, feature_dim=2, code_dim=0):
-    from framework import registry
-    from framework.discovery import load_plugins
+    from framework.core import registry
+    from framework.core.discovery import load_plugins
 
     load_plugins()
     aabb = torch.tensor([-1.0, -1.0, -1.0, 1.0, 1.0, 1.0])
@@ -84,8 +84,8 @@ def test_bad_config_and_shapes_fail_clearly():
 
 
 def test_bake_round_trip_loads_as_a_checkpoint(tiny):
-    from framework.avatar import load_avatar
-    from framework.bake import BakedField
+    from framework.inference.avatar import load_avatar
+    from framework.training.bake import BakedField
 
     checkpoint, baked_path, report = tiny
     baked = load_avatar(baked_path)
@@ -99,8 +99,8 @@ def test_bake_round_trip_loads_as_a_checkpoint(tiny):
 
 
 def test_bad_bake_files_fail_clearly(tiny, tmp_path):
-    from framework import checkpoint as ckpt
-    from framework.avatar import load_avatar
+    from framework.core import checkpoint as ckpt
+    from framework.inference.avatar import load_avatar
 
     _, baked_path, _ = tiny
     broken = tmp_path / "broken.pt"
@@ -120,7 +120,7 @@ def test_bad_bake_files_fail_clearly(tiny, tmp_path):
 def test_baked_render_is_close_to_the_original(tiny):
     """The bake (sampled from the field, barely fine-tuned) renders the trained avatar's image
     within a PSNR bound; samples per ray are the same occupancy grid's."""
-    from framework.avatar import load_avatar
+    from framework.inference.avatar import load_avatar
 
     checkpoint, baked_path, _ = tiny
     a, b = load_avatar(checkpoint), load_avatar(baked_path)
@@ -133,7 +133,7 @@ def test_baked_render_is_close_to_the_original(tiny):
 
 
 def test_bake_needs_a_bakeable_field():
-    from framework.bake import baked_config
+    from framework.training.bake import baked_config
 
     with pytest.raises(ConfigError, match="bakes a 'nerf' field"):
         baked_config({"name": "baked"}, 16)
@@ -143,8 +143,8 @@ def test_bake_needs_a_bakeable_field():
 
 def test_projected_bounds_culling_gives_the_identical_image(tiny):
     """Rays outside the projected occupied box composite to the background anyway."""
-    from framework.avatar import load_avatar
-    from framework.realtime import projected_bounds, render_view_fast
+    from framework.inference.avatar import load_avatar
+    from framework.inference.acceleration import projected_bounds, render_view_fast
 
     checkpoint, baked_path, _ = tiny
     for path in (checkpoint, baked_path):
@@ -159,7 +159,7 @@ def test_projected_bounds_culling_gives_the_identical_image(tiny):
 
 
 def test_projected_bounds_extremes():
-    from framework.realtime import projected_bounds
+    from framework.inference.acceleration import projected_bounds
 
     K = torch.tensor([[50.0, 0, 50], [0, 50.0, 50], [0, 0, 1]])
     box = torch.tensor([-0.1, -0.1, -0.1, 0.1, 0.1, 0.1])
@@ -177,8 +177,8 @@ def test_projected_bounds_extremes():
 
 
 def test_dilated_mask_and_scaled_render(tiny):
-    from framework.avatar import load_avatar
-    from framework.realtime import dilated_mask, render_view_fast
+    from framework.inference.avatar import load_avatar
+    from framework.inference.acceleration import dilated_mask, render_view_fast
 
     opacity = torch.zeros(9, 9)
     opacity[4, 4] = 0.5
@@ -203,8 +203,8 @@ def test_dilated_mask_and_scaled_render(tiny):
 def test_frame_warp_grid_matches_the_deformer(tiny):
     """Exact at the lattice vertices, close (well under a cell) inside the occupied cells, and
     the wrapped deformer's own answer when codes are given per sample."""
-    from framework.avatar import load_avatar
-    from framework.realtime import FrameWarpGrid
+    from framework.inference.avatar import load_avatar
+    from framework.inference.acceleration import FrameWarpGrid
 
     avatar = load_avatar(tiny[0])
     graph = avatar.graph
@@ -224,9 +224,9 @@ def test_frame_warp_grid_matches_the_deformer(tiny):
 
 
 def test_min_thickness_prunes_cells_the_field_leaves_empty(tiny):
-    from framework import checkpoint as ckpt
-    from framework.avatar import load_avatar
-    from framework.bake import bake_graph
+    from framework.core import checkpoint as ckpt
+    from framework.inference.avatar import load_avatar
+    from framework.training.bake import bake_graph
 
     avatar = load_avatar(tiny[0])
     teacher_cfg = ckpt.load(tiny[0])["model_config"]["field"]

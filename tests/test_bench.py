@@ -6,11 +6,11 @@ import time
 import pytest
 import torch
 
-from framework import registry
-from framework.carving import carve, voxel_centres
+from framework.core import registry
+from framework.geometry.carving import carve, voxel_centres
 from framework.data.dataset import Dataset
-from framework.errors import ConfigError
-from framework.profiling import CATEGORIES, Profiler
+from framework.core.errors import ConfigError
+from framework.core.profiling import CATEGORIES, Profiler
 from framework.tasks.bench import format_table
 from tests.conftest import compose
 from tests.sphere_dataset import BOX, RADIUS, write_sphere_dataset

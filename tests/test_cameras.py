@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from framework.errors import InputError
+from framework.core.errors import InputError
 from framework.geometry.cameras import (crop_intrinsics, intrinsics_from_fov, look_at,
                                         opencv_to_opengl, pixel_rays, project_points,
                                         resize_intrinsics, round_table_seats)

@@ -9,8 +9,8 @@ from tests.conftest import run_cli
 
 
 def test_help_lists_every_group_with_its_options(tmp_path):
-    from framework import registry
-    from framework.discovery import load_plugins
+    from framework.core import registry
+    from framework.core.discovery import load_plugins
 
     load_plugins()
     out = run_cli("--help", cwd=tmp_path)

@@ -8,7 +8,7 @@ import torch
 
 from framework.data.dataset import (Dataset, FrameRecord, NovelViewRecord, held_out_split,
                                     write_dataset)
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 from framework.geometry.cameras import intrinsics_from_fov, look_at
 
 H, W, C, L = 16, 20, 3, 5

@@ -63,7 +63,7 @@ def test_miss_builds_once_then_hits_and_a_failed_build_leaves_nothing(tmp_path):
 
 
 def test_a_cache_dir_that_cannot_be_created_fails_clearly(tmp_path):
-    from framework.errors import InputError
+    from framework.core.errors import InputError
 
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")

@@ -10,9 +10,9 @@ import plugins.encoders.identity  # noqa: F401  (registers the encoder the defor
 import plugins.deformers.dq_grid  # noqa: F401
 import plugins.deformers.none  # noqa: F401
 import plugins.deformers.offset  # noqa: F401
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 from framework.geometry.dual_quaternion import dq_transform_points
-from framework.registry import build
+from framework.core.registry import build
 from plugins.deformers.common import divergence
 
 AABB = [-1.0, -0.8, -0.6, 1.0, 0.8, 0.6]
@@ -314,7 +314,7 @@ def test_bad_boxes_raise_config_errors(aabb):
 def test_yaml_composes_builds_and_starts_at_identity(name):
     from hydra import compose, initialize_config_module
 
-    from framework.discovery import load_plugins
+    from framework.core.discovery import load_plugins
 
     load_plugins()
     with initialize_config_module("conf", version_base="1.3"):

@@ -7,7 +7,7 @@ import torch
 from kornia.geometry.conversions import (axis_angle_to_quaternion,
                                          axis_angle_to_rotation_matrix)
 
-from framework.errors import InputError
+from framework.core.errors import InputError
 from framework.geometry.dual_quaternion import (dq_blend, dq_conjugate, dq_from_matrix,
                                                 dq_from_rotation_translation, dq_identity,
                                                 dq_mul, dq_normalize, dq_to_matrix,

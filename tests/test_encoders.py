@@ -8,9 +8,9 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
-from framework import registry
-from framework.discovery import load_plugins
-from framework.errors import ConfigError, InputError
+from framework.core import registry
+from framework.core.discovery import load_plugins
+from framework.core.errors import ConfigError, InputError
 from plugins.encoders.fourier import float32_frequency_limit
 from plugins.encoders.hash import PRIMES, level_resolutions
 

@@ -5,9 +5,9 @@ import json
 import pytest
 import torch
 
-from framework import registry
-from framework.errors import ConfigError, InputError
-from framework.export import OnnxRadiance, read_manifest, use_backend
+from framework.core import registry
+from framework.core.errors import ConfigError, InputError
+from framework.inference.onnx_export import OnnxRadiance, read_manifest, use_backend
 from tests.conftest import compose
 from tests.tiny_avatar import MODEL, train_tiny_avatar
 
@@ -53,7 +53,7 @@ def exported(tmp_path_factory):
 
 
 def _avatar(checkpoint):
-    from framework.avatar import load_avatar
+    from framework.inference.avatar import load_avatar
 
     return load_avatar(checkpoint)
 
@@ -133,8 +133,8 @@ def test_export_of_other_weights_is_refused(exported):
 @pytest.mark.slow
 def test_deformer_without_frame_state_exports_codes_per_sample(tmp_path):
     """``offset`` has no per-frame state: its warp is exported per sample, codes as input."""
-    from framework.export import export_onnx
-    from framework.graph import AvatarGraph
+    from framework.inference.onnx_export import export_onnx
+    from framework.rendering.graph import AvatarGraph
 
     cfg = compose([o for o in MODEL if not o.startswith("deformer.")]
                   + ["deformer=offset", "deformer.width=16"])

@@ -6,9 +6,9 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
-from framework import registry
-from framework.discovery import load_plugins
-from framework.errors import ConfigError, InputError
+from framework.core import registry
+from framework.core.discovery import load_plugins
+from framework.core.errors import ConfigError, InputError
 from plugins.fields.nerf import TRUNC_EXP_MAX, trunc_exp
 from tests.conftest import compose
 

@@ -8,7 +8,7 @@ import pytest
 
 from framework.data.landmarks import LandmarkLayout, LandmarkResult, LandmarkTrack, smooth_tracks
 from framework.data.landmarks.mediapipe import (Roi, blazeface_anchors, decode_detections, warp)
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 BUNDLE = DATA / "face_landmarker.task"

@@ -7,7 +7,7 @@ import pytest
 
 from framework.data.crop import CropBox, crop_boxes, crop_image, crop_intrinsics_for
 from framework.data.masks import SelfieSegmenter, hull_mask, mask_iou
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 from framework.geometry.cameras import intrinsics_from_fov, project_points
 from framework.geometry.rigid import make_rigid
 

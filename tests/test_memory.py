@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from framework.memory import peak_memory_is_per_job, peak_memory_mb, reset_peak_memory
+from framework.core.memory import peak_memory_is_per_job, peak_memory_mb, reset_peak_memory
 
 
 def test_reset_forgets_an_earlier_jobs_peak():

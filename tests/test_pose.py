@@ -7,10 +7,10 @@ basis on the others) gives exact ground truth without any data file.
 import numpy as np
 import pytest
 
-from framework import registry
+from framework.core import registry
 from framework.data.face_model import FaceModel
 from framework.data.landmarks import LandmarkLayout, LandmarkTrack
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 from framework.geometry.cameras import intrinsics_from_fov, project_points
 from framework.geometry.correction import correct_observations, correct_poses, lift_landmarks
 from framework.geometry.rigid import invert_rigid, make_rigid, rotation_angle_deg

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from framework import registry
-from framework.discovery import load_plugins
-from framework.errors import ConfigError, InputError
+from framework.core import registry
+from framework.core.discovery import load_plugins
+from framework.core.errors import ConfigError, InputError
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 needs_data = pytest.mark.skipif(not (DATA / "face_landmarker.task").exists(),

@@ -5,10 +5,10 @@ from dataclasses import dataclass
 import pytest
 from omegaconf import OmegaConf
 
-from framework import registry
-from framework.contracts import Encoder
-from framework.errors import ConfigError, RegistryError
-from framework.registry import ComponentConfig, register
+from framework.core import registry
+from framework.core.contracts import Encoder
+from framework.core.errors import ConfigError, RegistryError
+from framework.core.registry import ComponentConfig, register
 
 
 def _make(name: str, module: str = "tests.fake"):
@@ -67,7 +67,7 @@ def test_reregistering_the_same_class_is_idempotent(scratch_name):
 
 
 def test_unknown_name_lists_choices():
-    from framework.discovery import load_plugins
+    from framework.core.discovery import load_plugins
 
     load_plugins()
     with pytest.raises(RegistryError, match=r"encoder 'hsh' is not registered; choices: .*identity"):

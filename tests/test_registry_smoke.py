@@ -6,9 +6,9 @@ Parametrised over the registry, so a new plugin is tested without anyone writing
 import pytest
 import torch
 
-from framework import registry
-from framework.contracts import Rays
-from framework.discovery import load_plugins
+from framework.core import registry
+from framework.core.contracts import Rays
+from framework.core.discovery import load_plugins
 from tests.conftest import compose
 
 load_plugins()

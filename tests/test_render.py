@@ -4,9 +4,9 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
-from framework.contracts import Samples
-from framework.errors import InputError
-from framework.render import composite, exclusive_cumsum, first_sample_index, transmittance
+from framework.core.contracts import Samples
+from framework.core.errors import InputError
+from framework.rendering.compositing import composite, exclusive_cumsum, first_sample_index, transmittance
 
 
 def packed(counts, dtype=torch.float64, seed=0):

@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from framework import registry
-from framework.errors import ConfigError, InputError
+from framework.core import registry
+from framework.core.errors import ConfigError, InputError
 from framework.tasks.report import collect, pareto_front, write_report
 from tests.conftest import compose, run_cli
 

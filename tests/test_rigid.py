@@ -5,7 +5,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from framework.errors import InputError
+from framework.core.errors import InputError
 from framework.geometry.rigid import (invert_rigid, is_rigid, kabsch, make_rigid,
                                       rotation_angle_deg, transform_points)
 

@@ -5,12 +5,12 @@ import math
 import pytest
 import torch
 
-from framework import registry
-from framework.contracts import Rays
-from framework.discovery import load_plugins
-from framework.errors import ConfigError, InputError
+from framework.core import registry
+from framework.core.contracts import Rays
+from framework.core.discovery import load_plugins
+from framework.core.errors import ConfigError, InputError
 from framework.geometry.aabb import check_aabb, ray_aabb
-from framework.render import composite, transmittance
+from framework.rendering.compositing import composite, transmittance
 
 load_plugins()
 
@@ -295,7 +295,7 @@ def test_occupancy_rejects_a_bad_density_fn_and_bad_config():
 
 @pytest.fixture(scope="module")
 def tiny_avatar(tmp_path_factory):
-    from framework.avatar import load_avatar
+    from framework.inference.avatar import load_avatar
     from tests.tiny_avatar import train_tiny_avatar
 
     return load_avatar(train_tiny_avatar(tmp_path_factory.mktemp("tiny")), "cpu")

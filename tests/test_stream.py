@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from framework import registry
-from framework.errors import ConfigError, InputError
-from framework.live import LiveStream, head_motion, schedule
+from framework.core import registry
+from framework.core.errors import ConfigError, InputError
+from framework.inference.live import LiveStream, head_motion, schedule
 from tests.conftest import compose, shared_file
 from tests.tiny_avatar import DATA, train_tiny_avatar
 
@@ -61,7 +61,7 @@ def clip():
 
 
 def _runner(avatar_path, clip, detector=None, **options):
-    from framework.avatar import load_avatar
+    from framework.inference.avatar import load_avatar
     from framework.data.face_model import FaceModel
     from framework.data.landmarks import LandmarkResult
     from framework.tasks.stream import live_pose, seat_cameras
@@ -185,7 +185,7 @@ def test_stream_on_the_real_clip(tmp_path):
     from omegaconf import open_dict
 
     from framework.data.dataset import Dataset
-    from framework.training import Trainer
+    from framework.training.trainer import Trainer
     from tests.tiny_avatar import MODEL
 
     clip = shared_file("single_face.mp4")

@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from framework import registry
-from framework.discovery import load_plugins
+from framework.core import registry
+from framework.core.discovery import load_plugins
 from tests.conftest import REPO, run_cli
 from tests.sphere_dataset import write_sphere_dataset
 

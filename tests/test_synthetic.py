@@ -9,7 +9,7 @@ from framework.data.config import resolve_data_config
 from framework.data.raycast import Raycaster, render
 from framework.data.synthetic import SyntheticConfig, generate_clip, motion
 from framework.data.synthetic_head import SyntheticHead
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 from framework.geometry.cameras import intrinsics_from_fov, look_at, project_points
 from framework.geometry.rigid import invert_rigid, rotation_angle_deg
 

@@ -43,8 +43,8 @@ def test_plugin_runs_by_name_with_its_schema(installed_example, tmp_path):
 
 
 def test_plugin_encoder_computes_features(installed_example):
-    code = ("import torch; from framework.discovery import load_plugins; "
-            "from framework.registry import build; load_plugins(); "
+    code = ("import torch; from framework.core.discovery import load_plugins; "
+            "from framework.core.registry import build; load_plugins(); "
             "e = build('encoder', {'name': 'gaussian_fourier', 'num_features': 8}, in_dim=3); "
             "y = e(torch.rand(5, 3)); assert y.shape == (5, 19), y.shape; "
             "assert torch.allclose(y[:, 3:11] ** 2 + y[:, 11:] ** 2, torch.ones(5, 8)); print('ok')")

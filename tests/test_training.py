@@ -6,12 +6,12 @@ import pytest
 import torch
 from omegaconf import open_dict
 
-from framework import checkpoint
-from framework.avatar import load_avatar
+from framework.core import checkpoint
+from framework.inference.avatar import load_avatar
 from framework.data.dataset import Dataset
-from framework.errors import InputError
-from framework.evaluation import evaluate
-from framework.training import Trainer, TrainingDiverged, farthest_codes
+from framework.core.errors import InputError
+from framework.inference.evaluation import evaluate
+from framework.training.trainer import Trainer, TrainingDiverged, farthest_codes
 from tests.conftest import compose
 from tests.sphere_dataset import TINY_MODEL, write_sphere_dataset
 
@@ -72,7 +72,7 @@ def test_nan_loss_stops_cleanly_and_keeps_the_checkpoint(sphere, tmp_path, monke
         value = real_mse(a, b, *args, **kwargs)
         return value * float("nan") if trainer.step >= 12 else value
 
-    monkeypatch.setattr("framework.training.F.mse_loss", poisoned)
+    monkeypatch.setattr("framework.training.trainer.F.mse_loss", poisoned)
     with pytest.raises(TrainingDiverged, match="loss became nan at step 12"):
         trainer.run()
     saved = checkpoint.load(trainer.ckpt_path)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from framework.data.video import VideoSource, read_frames
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

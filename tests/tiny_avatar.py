@@ -22,9 +22,9 @@ def train_tiny_avatar(root: Path, model: List[str] = ()) -> Path:
     """Preprocess + train under ``root``; returns the checkpoint path."""
     from omegaconf import open_dict
 
-    from framework import registry
+    from framework.core import registry
     from framework.data.dataset import Dataset
-    from framework.training import Trainer
+    from framework.training.trainer import Trainer
     from tests.conftest import compose
 
     cfg = compose(DATA + MODEL + list(model) + [

@@ -1,5 +1,5 @@
 # Bake a trained avatar: python -m framework.run task=bake bake.checkpoint=<checkpoint.pt>
-# Options: bake.* (framework/config.py BakeConfig). The output loads wherever a checkpoint does.
+# Options: bake.* (framework/core/config.py BakeConfig). The output loads wherever a checkpoint does.
 defaults:
   - /schema/task/bake@_here_
   - _self_

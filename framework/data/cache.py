@@ -26,7 +26,7 @@ from typing import Any, Callable, Dict
 from omegaconf import DictConfig, OmegaConf
 
 from framework.data.dataset import VERSION
-from framework.errors import InputError
+from framework.core.errors import InputError
 
 
 def _plain(node: Any) -> Any:

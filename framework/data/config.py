@@ -14,7 +14,7 @@ from typing import Any, Callable, Dict, Mapping, Optional, Type, TypeVar
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from framework.errors import ConfigError
+from framework.core.errors import ConfigError
 
 T = TypeVar("T", bound="DataConfig")
 

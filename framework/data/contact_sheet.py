@@ -12,7 +12,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from framework.io import atomic_path
+from framework.core.io import atomic_path
 
 
 def _frustum_lines(camera_to_head: np.ndarray, K: np.ndarray, size: Sequence[int],

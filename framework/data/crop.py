@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from framework.data.landmarks.base import smooth_tracks
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 
 
 @dataclass

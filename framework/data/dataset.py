@@ -21,7 +21,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 
 FORMAT = "roundtable-dataset"
 VERSION = 1

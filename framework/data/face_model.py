@@ -35,8 +35,8 @@ from typing import Any, Mapping, Optional
 
 import numpy as np
 
-from framework.errors import ConfigError, InputError
-from framework.io import atomic_path
+from framework.core.errors import ConfigError, InputError
+from framework.core.io import atomic_path
 
 FORMAT = "roundtable-face-model"
 VERSION = 1

@@ -12,7 +12,7 @@ from typing import Dict, Tuple
 
 import numpy as np
 
-from framework.errors import InputError
+from framework.core.errors import InputError
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from typing import Sequence, Tuple
 
 import numpy as np
 
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 
 
 class SelfieSegmenter:

@@ -13,7 +13,7 @@ from typing import Sequence, Tuple
 
 import numpy as np
 
-from framework.errors import InputError
+from framework.core.errors import InputError
 from framework.geometry.cameras import pixel_rays
 
 

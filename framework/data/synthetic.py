@@ -16,7 +16,7 @@ from typing import List, Tuple
 import numpy as np
 
 from framework.data.config import DataConfig, data_schema
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 
 
 @data_schema("synthetic")

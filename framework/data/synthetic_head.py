@@ -29,7 +29,7 @@ import numpy as np
 
 from framework.data.landmark_set import LandmarkSet
 from framework.data.raycast import ColouredMesh, vertex_normals
-from framework.errors import InputError
+from framework.core.errors import InputError
 
 EXPRESSIONS = ("jaw", "smile", "blink", "brow")
 

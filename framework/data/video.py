@@ -14,7 +14,7 @@ from typing import Iterator, List, Optional, Union
 import numpy as np
 
 from framework.data.config import DataConfig, data_schema
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")

@@ -7,8 +7,8 @@ from typing import Iterable
 
 import numpy as np
 
-from framework.errors import RoundtableError
-from framework.io import atomic_path
+from framework.core.errors import RoundtableError
+from framework.core.io import atomic_path
 
 
 def write_mp4(path: "str | Path", frames: Iterable[np.ndarray], fps: float) -> int:

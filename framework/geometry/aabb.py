@@ -10,7 +10,7 @@ from typing import Tuple
 
 import torch
 
-from framework.errors import ConfigError
+from framework.core.errors import ConfigError
 
 
 def check_aabb(aabb) -> torch.Tensor:

@@ -8,7 +8,7 @@ from typing import Optional, Tuple
 import numpy as np
 import torch
 
-from framework.errors import InputError
+from framework.core.errors import InputError
 
 
 def tensor(x, like: Optional[torch.Tensor] = None) -> torch.Tensor:

@@ -13,8 +13,8 @@ from typing import List, Sequence, Tuple
 import numpy as np
 import torch
 
-from framework.contracts import Rays
-from framework.errors import InputError
+from framework.core.contracts import Rays
+from framework.core.errors import InputError
 from framework.geometry.aabb import check_aabb, ray_aabb
 from framework.geometry.arrays import check_shape, same_kind, tensor
 

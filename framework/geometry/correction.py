@@ -22,7 +22,7 @@ from typing import Optional
 
 import numpy as np
 
-from framework.errors import InputError
+from framework.core.errors import InputError
 from framework.geometry.rigid import invert_rigid, kabsch, transform_points
 
 
@@ -90,7 +90,7 @@ def plot_residuals(path: "str | Path", frame_ids, before, after) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from framework.io import atomic_path
+    from framework.core.io import atomic_path
 
     fig, ax = plt.subplots(figsize=(7, 3), dpi=100)
     ax.plot(frame_ids, 1e3 * np.asarray(before), label=f"before (mean {1e3 * np.mean(before):.2f} mm)")

@@ -14,7 +14,7 @@ from typing import Tuple
 
 import torch
 
-from framework.errors import InputError
+from framework.core.errors import InputError
 
 
 def _check_last(name: str, value: torch.Tensor, size: int) -> None:

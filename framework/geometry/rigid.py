@@ -13,7 +13,7 @@ from typing import Tuple
 import numpy as np
 import torch
 
-from framework.errors import InputError
+from framework.core.errors import InputError
 from framework.geometry.arrays import check_shape, same_kind, tensor
 
 #: a point set whose second singular value is below this share of its first is collinear.

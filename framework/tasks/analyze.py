@@ -3,7 +3,7 @@
 On a dataset (``task.dataset``, else ``train.dataset``) and optionally a checkpoint:
 
 * **Occupancy**: the share of the scene box the head occupies in the head frame: the visual hull
-  carved from the training masks (``framework/carving.py``, an upper bound), and, with a
+  carved from the training masks (``framework/geometry/carving.py``, an upper bound), and, with a
   checkpoint, its learned occupancy grid. An occupancy grid skips the rest of the box: below
   ``occupancy_below`` the occupancy sampler is recommended, else uniform sampling.
 * **Deformation**, from the face model: each landmark's displacement over the clip is the
@@ -38,11 +38,11 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from framework.config import require_in_range
-from framework.contracts import Task
-from framework.errors import ConfigError, InputError
-from framework.io import write_json, write_text
-from framework.registry import ComponentConfig, register
+from framework.core.config import require_in_range
+from framework.core.contracts import Task
+from framework.core.errors import ConfigError, InputError
+from framework.core.io import write_json, write_text
+from framework.core.registry import ComponentConfig, register
 
 
 @dataclass
@@ -78,7 +78,7 @@ class Recommendation:
 
 def occupancy_analysis(dataset, resolution: int, tolerance: float,
                        avatar=None) -> Dict[str, Any]:
-    from framework.carving import carve
+    from framework.geometry.carving import carve
 
     hull = carve(dataset, resolution, tolerance=tolerance)
     out = {"occupied_fraction_hull": float(hull.double().mean()), "carving_resolution": resolution}
@@ -273,14 +273,14 @@ class AnalyzeTask(Task):
         dataset = Dataset.load(path)
         avatar = None
         if opts.checkpoint:
-            from framework.avatar import load_avatar
+            from framework.inference.avatar import load_avatar
 
             avatar = load_avatar(opts.checkpoint, "cpu")
         occupancy = occupancy_analysis(dataset, opts.resolution, opts.tolerance, avatar)
         motion = motion_analysis(dataset, opts.motion_mm, opts.code_mm, opts.max_node_resolution)
         detail = None
         if cfg.get("encoder") is not None and cfg.encoder.get("name") == "hash":
-            from framework import registry  # the configured grid's own level resolutions
+            from framework.core import registry  # the configured grid's own level resolutions
 
             grid = registry.build("encoder", cfg.encoder, where="encoder", in_dim=3)
             detail = detail_analysis(dataset, grid.resolutions)

@@ -1,6 +1,6 @@
 """``task=bake``: a trained checkpoint -> a baked one (sparse grid + per-ray shading).
 
-The output is a checkpoint whose field is ``baked`` (``framework/bake.py``): give it to
+The output is a checkpoint whose field is ``baked`` (``framework/training/bake.py``): give it to
 ``render.checkpoint`` / ``evaluate.checkpoint`` / ``stream.checkpoint`` / ``bench.checkpoint``
 like any other.
 """
@@ -12,11 +12,11 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from framework.avatar import checkpoint_of
-from framework.bake import bake_checkpoint
-from framework.config import BakeConfig, device_of
-from framework.contracts import Task
-from framework.registry import register
+from framework.inference.avatar import checkpoint_of
+from framework.training.bake import bake_checkpoint
+from framework.core.config import BakeConfig, device_of
+from framework.core.contracts import Task
+from framework.core.registry import register
 
 
 @register("task", "bake")

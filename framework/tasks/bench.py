@@ -6,7 +6,7 @@ Renders ``bench.frames`` views with ``PROFILER`` on and reports, per category (`
 over frames) and the share of the frame, plus samples per ray and rays per second. The graph is a
 checkpoint's (``bench.checkpoint``) or, without one, an untrained graph built from the config, so
 a sweep over components can time them without training: its occupancy grid is then carved from
-the dataset's masks (the head's visual hull, see ``framework/carving.py``), or left all occupied
+the dataset's masks (the head's visual hull, see ``framework/geometry/carving.py``), or left all occupied
 (the worst case) when there is no dataset.
 
 Timer overhead, measured every run (``bench.overhead_rounds``), two ways:
@@ -37,12 +37,12 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from framework.config import BenchConfig, device_of
-from framework.contracts import Task
-from framework.errors import InputError
-from framework.io import write_json
-from framework.profiling import CATEGORIES, PROFILER, Profiler
-from framework.registry import register
+from framework.core.config import BenchConfig, device_of
+from framework.core.contracts import Task
+from framework.core.errors import InputError
+from framework.core.io import write_json
+from framework.core.profiling import CATEGORIES, PROFILER, Profiler
+from framework.core.registry import register
 
 
 @dataclass
@@ -90,7 +90,7 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
     from framework.data.dataset import Dataset
 
     if opts.checkpoint:
-        from framework.avatar import load_avatar
+        from framework.inference.avatar import load_avatar
 
         avatar = load_avatar(opts.checkpoint, device)
         graph, background, normalise = avatar.graph, avatar.background, avatar.normalise
@@ -101,7 +101,7 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
         dataset = Dataset.load(path) if path else None
         what = f"checkpoint {opts.checkpoint} (step {avatar.step})"
     else:
-        from framework.graph import AvatarGraph
+        from framework.rendering.graph import AvatarGraph
 
         dataset = Dataset.load(opts.dataset) if opts.dataset else None
         aabb = dataset.scene_aabb if dataset is not None else opts.aabb
@@ -130,7 +130,7 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
 def carve_occupancy(graph, dataset) -> None:
     """Give an untrained graph's occupancy grid (if its sampler has one) the head's visual hull
     from the dataset's masks, and put a node-lattice deformer's nodes there, as training would."""
-    from framework.carving import carve
+    from framework.geometry.carving import carve
 
     sampler = graph.sampler
     if not hasattr(sampler, "occupied"):
@@ -173,7 +173,7 @@ def seat_views(code_dim: int, size: int, device) -> List[View]:
 
 
 def _pose_estimator(dataset):
-    from framework import registry
+    from framework.core import registry
 
     if dataset is None or dataset.face_model_path is None:
         raise InputError("bench.pose=true needs a dataset with a face model (bench.dataset=...)")
@@ -197,7 +197,7 @@ def render(setup: Setup, view: View, chunk: int) -> Dict[str, torch.Tensor]:
 def bench(setup: Setup, opts: BenchConfig) -> Dict[str, float]:
     """Timed frames -> flat metrics: ``bench.<category>.{ms,std_ms,share}``, ``ms_per_frame``,
     ``samples_per_ray``, ``rays_per_s``, ``psnr_val`` (when the truth is known), overheads."""
-    from framework.training import psnr
+    from framework.training.trainer import psnr
 
     views = setup.views
     for k in range(opts.warmup):

@@ -1,7 +1,7 @@
 """``task=evaluate``: PSNR/SSIM/L1 on held-out frames (and novel views), ms per frame, memory."""
 
-from framework.contracts import Task
-from framework.registry import register
+from framework.core.contracts import Task
+from framework.core.registry import register
 
 
 @register("task", "evaluate")
@@ -9,9 +9,9 @@ class EvaluateTask(Task):
     """Evaluate ``evaluate.checkpoint`` on its dataset's held-out frames and novel views."""
 
     def run(self, cfg, output_dir):
-        from framework.avatar import checkpoint_of, load_for_inference
+        from framework.inference.avatar import checkpoint_of, load_for_inference
         from framework.data.dataset import Dataset
-        from framework.evaluation import evaluate
+        from framework.inference.evaluation import evaluate
 
         opts = cfg.evaluate
         avatar = load_for_inference(checkpoint_of(cfg, "evaluate"), cfg)

@@ -1,15 +1,15 @@
 """``task=export``: a checkpoint's radiance function as ONNX, verified against PyTorch.
 
 Writes ``<export.output or run dir/onnx>/`` (radiance.onnx, density.onnx, frame.onnx for a
-deformer with per-frame work, export.json; see framework/export.py). Render, evaluate and stream
+deformer with per-frame work, export.json; see framework/inference/onnx_export.py). Render, evaluate and stream
 then take ``backend=onnx onnx_model=<that directory>``.
 """
 
 from pathlib import Path
 
-from framework.config import device_of
-from framework.contracts import Task
-from framework.registry import register
+from framework.core.config import device_of
+from framework.core.contracts import Task
+from framework.core.registry import register
 
 
 @register("task", "export")
@@ -19,8 +19,8 @@ class ExportTask(Task):
     def run(self, cfg, output_dir):
         from omegaconf import OmegaConf
 
-        from framework.avatar import checkpoint_of, load_avatar
-        from framework.export import export_onnx
+        from framework.inference.avatar import checkpoint_of, load_avatar
+        from framework.inference.onnx_export import export_onnx
 
         opts = OmegaConf.to_object(cfg.export)
         avatar = load_avatar(checkpoint_of(cfg, "export"), device_of(cfg))

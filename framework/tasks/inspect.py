@@ -4,9 +4,9 @@ A cheap job (no training) that a sweep can run to check that every combination c
 builds: it resolves every configured component slot against its schema and writes the choices.
 """
 
-from framework import registry
-from framework.contracts import Task
-from framework.registry import register
+from framework.core import registry
+from framework.core.contracts import Task
+from framework.core.registry import register
 
 _SLOTS = ("encoder", "deformer", "sampler", "field", "pose")
 

@@ -9,10 +9,10 @@ from pathlib import Path
 
 from omegaconf import open_dict
 
-from framework import registry
-from framework.config import device_of
-from framework.contracts import Task
-from framework.registry import register
+from framework.core import registry
+from framework.core.config import device_of
+from framework.core.contracts import Task
+from framework.core.registry import register
 
 
 @register("task", "main")
@@ -20,11 +20,11 @@ class MainTask(Task):
     """Preprocess -> train -> evaluate -> render, in one run directory."""
 
     def run(self, cfg, output_dir):
-        from framework.avatar import load_avatar
+        from framework.inference.avatar import load_avatar
         from framework.data.dataset import Dataset
-        from framework.evaluation import evaluate
+        from framework.inference.evaluation import evaluate
         from framework.tasks.render import render_all
-        from framework.training import Trainer
+        from framework.training.trainer import Trainer
 
         output_dir = Path(output_dir)
         stages = {name: output_dir / name for name in ("preprocess", "train", "evaluate", "render")}

@@ -20,10 +20,10 @@ from typing import Callable, Dict, List
 import numpy as np
 
 import framework.data.video  # noqa: F401  (stores schema/data/video before Hydra composes)
-from framework import registry
-from framework.contracts import Task
-from framework.errors import ConfigError
-from framework.registry import ComponentConfig, register
+from framework.core import registry
+from framework.core.contracts import Task
+from framework.core.errors import ConfigError
+from framework.core.registry import ComponentConfig, register
 
 if importlib.util.find_spec("framework.data.synthetic") is not None:
     import framework.data.synthetic  # noqa: F401  (schema/data/synthetic)

@@ -16,9 +16,9 @@ from typing import List, Tuple
 import numpy as np
 import torch
 
-from framework.contracts import Task
-from framework.errors import ConfigError, InputError
-from framework.registry import register
+from framework.core.contracts import Task
+from framework.core.errors import ConfigError, InputError
+from framework.core.registry import register
 
 
 def _codes_from_dataset(avatar, frames: List[int]) -> List[torch.Tensor]:
@@ -85,7 +85,7 @@ class RenderTask(Task):
     """Render the seats of a virtual round table, a turntable and optional paths to PNG/MP4."""
 
     def run(self, cfg, output_dir):
-        from framework.avatar import checkpoint_of, load_for_inference
+        from framework.inference.avatar import checkpoint_of, load_for_inference
 
         avatar = load_for_inference(checkpoint_of(cfg, "render"), cfg)
         return render_all(avatar, cfg.render, Path(output_dir))
@@ -94,7 +94,7 @@ class RenderTask(Task):
 def render_all(avatar, opts, output_dir: Path):
     from framework.data.video_writer import write_mp4
     from framework.geometry.cameras import round_table_seats
-    from framework.training import write_png
+    from framework.training.trainer import write_png
 
     dim = avatar.graph.code_dim
     code = (_code_from_file(opts.expression_file, dim) if opts.expression_file

@@ -29,11 +29,11 @@ from typing import Any, Dict, List, Optional, Sequence
 
 from hydra.experimental.callback import Callback
 
-from framework.config import require_in_range
-from framework.contracts import Task
-from framework.errors import ConfigError, InputError
-from framework.io import atomic_path, write_json, write_text
-from framework.registry import ComponentConfig, register
+from framework.core.config import require_in_range
+from framework.core.contracts import Task
+from framework.core.errors import ConfigError, InputError
+from framework.core.io import atomic_path, write_json, write_text
+from framework.core.registry import ComponentConfig, register
 
 #: columns of the Markdown table after the label (when some job reports them).
 _COLUMNS = ("psnr_val", "psnr_novel", "ssim_val", "ssim_novel", "ms_per_frame", "ms_per_frame_job",
@@ -241,7 +241,7 @@ def retime(jobs: List[Job], rounds: int, frames: int) -> str:
     """Replace each trained job's ``ms_per_frame`` by an interleaved re-timing of its checkpoint
     (``evaluation.interleaved_ms_per_frame``); its own timing moves to ``ms_per_frame_job``.
     Returns the sentence the report prints about it."""
-    from framework.evaluation import interleaved_ms_per_frame
+    from framework.inference.evaluation import interleaved_ms_per_frame
 
     trained = {str(j.path): c for j in jobs if (c := _checkpoint(j)) is not None}
     if not trained:
@@ -334,7 +334,7 @@ class ReportCallback(Callback):
         self.retime = (retime_rounds, retime_frames)
 
     def on_multirun_end(self, config, **kwargs: Any) -> None:
-        from framework.errors import RoundtableError
+        from framework.core.errors import RoundtableError
 
         sweep_dir = Path(config.hydra.sweep.dir)
         try:

@@ -2,7 +2,7 @@
 
 Per frame: landmarks (MediaPipe on LiteRT; the synthetic landmark source for a synthetic clip)
 -> ``pose=landmark`` with the checkpoint's face model -> raw code -> normalised code and head
-pose -> the round table's seat views (framework/live.py). Writes ``stream.mp4`` (input | views),
+pose -> the round table's seat views (framework/inference/live.py). Writes ``stream.mp4`` (input | views),
 ``stream_frames.json`` (per-frame status and stage ms) and the latency percentiles (metrics.json),
 and prints the latency table.
 """
@@ -12,9 +12,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Dict
 
-from framework.contracts import Task
-from framework.errors import ConfigError
-from framework.registry import register
+from framework.core.contracts import Task
+from framework.core.errors import ConfigError
+from framework.core.registry import register
 
 
 @register("task", "stream")
@@ -24,7 +24,7 @@ class StreamTask(Task):
     def run(self, cfg, output_dir) -> Dict[str, float]:
         from omegaconf import OmegaConf
 
-        from framework.avatar import checkpoint_of, load_for_inference
+        from framework.inference.avatar import checkpoint_of, load_for_inference
 
         opts = OmegaConf.to_object(cfg.stream)
         checkpoint = checkpoint_of(cfg, "stream")
@@ -69,7 +69,7 @@ def live_pose(cfg, face_model):
     """``pose=landmark`` with the checkpoint's face model; the camera fields (``fov_deg``,
     ``intrinsics``, ``expression_ridge``) are read from the ``pose`` section whichever
     estimator it names (training typically used ``threedmm``)."""
-    from framework import registry
+    from framework.core import registry
 
     pose = cfg.get("pose")
     fields = {k: pose[k] for k in ("fov_deg", "intrinsics", "expression_ridge")
@@ -95,8 +95,8 @@ def seat_cameras(render_opts, views, size):
 def stream(avatar, cfg, opts, frames, detector, intrinsics, live_camera, fps, output_dir):
     from framework.data.face_model import FaceModel
     from framework.data.video_writer import write_mp4
-    from framework.io import write_json
-    from framework.live import LiveStream
+    from framework.core.io import write_json
+    from framework.inference.live import LiveStream
 
     if not avatar.face_model:
         raise ConfigError(f"checkpoint {avatar.path} carries no face model; the live pose "

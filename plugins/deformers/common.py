@@ -12,9 +12,9 @@ from typing import Any, Callable, Optional, Sequence
 import torch
 from torch import nn
 
-from framework.contracts import AuxLosses, Deformer, check_tensor
-from framework.errors import ConfigError, InputError
-from framework.registry import ComponentConfig, build
+from framework.core.contracts import AuxLosses, Deformer, check_tensor
+from framework.core.errors import ConfigError, InputError
+from framework.core.registry import ComponentConfig, build
 
 #: A warp ``(x [N,3], code [N,C] | None) -> x_canonical [N,3]``; None means the prepared code.
 Warp = Callable[[torch.Tensor, Optional[torch.Tensor]], torch.Tensor]

@@ -14,10 +14,10 @@ from typing import Any, List, Optional, Sequence, Tuple
 
 import torch
 
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 from framework.geometry.dual_quaternion import (dq_blend, dq_from_rotation_translation,
                                                 dq_transform_points, quat_rotate)
-from framework.registry import register
+from framework.core.registry import register
 from plugins.deformers.common import (ConditionedMLP, LearnedDeformer, LearnedDeformerConfig,
                                       as_points, unique_codes)
 

@@ -5,8 +5,8 @@ from typing import Any, Optional
 
 import torch
 
-from framework.contracts import Deformer
-from framework.registry import ComponentConfig, register
+from framework.core.contracts import Deformer
+from framework.core.registry import ComponentConfig, register
 from plugins.deformers.common import check_points
 
 

@@ -5,7 +5,7 @@ from typing import Any, Optional
 
 import torch
 
-from framework.registry import register
+from framework.core.registry import register
 from plugins.deformers.common import ConditionedMLP, LearnedDeformer, LearnedDeformerConfig
 
 

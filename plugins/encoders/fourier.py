@@ -20,9 +20,9 @@ from dataclasses import dataclass
 
 import torch
 
-from framework.contracts import Encoder
-from framework.errors import ConfigError
-from framework.registry import ComponentConfig, register
+from framework.core.contracts import Encoder
+from framework.core.errors import ConfigError
+from framework.core.registry import ComponentConfig, register
 
 #: float32 has a 24-bit significand: integers (and phases, in radians) are exact below 2^24.
 _FLOAT32_EXACT_BELOW = 2.0 ** 24

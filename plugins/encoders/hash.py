@@ -29,9 +29,9 @@ from typing import List
 import torch
 from torch import nn
 
-from framework.contracts import Encoder
-from framework.errors import ConfigError
-from framework.registry import ComponentConfig, register
+from framework.core.contracts import Encoder
+from framework.core.errors import ConfigError
+from framework.core.registry import ComponentConfig, register
 
 PRIMES = (1, 2654435761, 805459861)
 _OUTSIDE = ("clamp", "zero")

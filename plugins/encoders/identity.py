@@ -4,8 +4,8 @@ from dataclasses import dataclass
 
 import torch
 
-from framework.contracts import Encoder
-from framework.registry import ComponentConfig, register
+from framework.core.contracts import Encoder
+from framework.core.registry import ComponentConfig, register
 
 
 @register("encoder", "identity")

@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import torch
 
-from framework.contracts import Encoder
-from framework.errors import ConfigError
-from framework.registry import ComponentConfig, register
+from framework.core.contracts import Encoder
+from framework.core.errors import ConfigError
+from framework.core.registry import ComponentConfig, register
 
 MAX_DEGREE = 4
 

@@ -21,10 +21,10 @@ from typing import Any, Optional, Tuple
 import torch
 from torch import nn
 
-from framework.contracts import Encoder, Field, check_tensor
-from framework.errors import ConfigError, InputError
+from framework.core.contracts import Encoder, Field, check_tensor
+from framework.core.errors import ConfigError, InputError
 from framework.geometry.aabb import check_aabb, normalize
-from framework.registry import ComponentConfig, build, register
+from framework.core.registry import ComponentConfig, build, register
 
 #: exp(15) ~ 3.3e6 per scene unit: opaque at any practical step size, far from float32 overflow.
 TRUNC_EXP_MAX = 15.0

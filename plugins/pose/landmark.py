@@ -15,10 +15,10 @@ from typing import List, Optional
 
 import numpy as np
 
-from framework.contracts import FaceObservation, PoseEstimator
+from framework.core.contracts import FaceObservation, PoseEstimator
 from framework.data.face_model import FaceModel
-from framework.errors import ConfigError, InputError
-from framework.registry import ComponentConfig, register
+from framework.core.errors import ConfigError, InputError
+from framework.core.registry import ComponentConfig, register
 
 
 @dataclass

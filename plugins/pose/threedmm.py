@@ -22,10 +22,10 @@ from typing import List, Optional
 import numpy as np
 import torch
 
-from framework.contracts import FaceObservation, PoseEstimator
+from framework.core.contracts import FaceObservation, PoseEstimator
 from framework.data.face_model import FaceModel
-from framework.errors import ConfigError, InputError
-from framework.registry import register
+from framework.core.errors import ConfigError, InputError
+from framework.core.registry import register
 from plugins.pose.landmark import (PoseConfig, camera_matrix, check_landmarks, load_face_model,
                                    observation, solve_expression, solve_pnp)
 

@@ -28,12 +28,12 @@ from typing import Optional, Tuple
 
 import torch
 
-from framework.contracts import DensityFn, Rays, Sampler, Samples, check_tensor
-from framework.errors import ConfigError
+from framework.core.contracts import DensityFn, Rays, Sampler, Samples, check_tensor
+from framework.core.errors import ConfigError
 from framework.geometry.aabb import check_aabb, clip_rays
-from framework.io import atomic_path
-from framework.registry import ComponentConfig, register
-from framework.render import TAU_MAX, first_sample_index, transmittance
+from framework.core.io import atomic_path
+from framework.core.registry import ComponentConfig, register
+from framework.rendering.compositing import TAU_MAX, first_sample_index, transmittance
 
 #: candidate steps handled per batch while marching (bounds the marching intermediates).
 _MARCH_CHUNK = 1 << 22

@@ -13,10 +13,10 @@ from typing import Optional
 
 import torch
 
-from framework.contracts import DensityFn, Rays, Sampler, Samples
-from framework.errors import ConfigError
+from framework.core.contracts import DensityFn, Rays, Sampler, Samples
+from framework.core.errors import ConfigError
 from framework.geometry.aabb import check_aabb, clip_rays
-from framework.registry import ComponentConfig, register
+from framework.core.registry import ComponentConfig, register
 
 
 @register("sampler", "uniform")

@@ -7,8 +7,8 @@ import pytest
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from framework import registry
-from framework.discovery import load_plugins
+from framework.core import registry
+from framework.core.discovery import load_plugins
 from framework.geometry.dual_quaternion import (dq_blend, dq_from_matrix, dq_to_matrix,
                                                 dq_transform_points)
 

@@ -5,8 +5,8 @@ import warnings
 import pytest
 import torch
 
-from framework import registry
-from framework.discovery import load_plugins
+from framework.core import registry
+from framework.core.discovery import load_plugins
 from plugins.encoders.fourier import float32_frequency_limit
 
 load_plugins()

@@ -6,8 +6,8 @@ import itertools
 import pytest
 import torch
 
-from framework import registry
-from framework.discovery import load_plugins
+from framework.core import registry
+from framework.core.discovery import load_plugins
 
 load_plugins()
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from framework.errors import InputError
+from framework.core.errors import InputError
 from framework.geometry.rigid import COLLINEAR_TOL, kabsch, make_rigid, transform_points
 
 RNG = np.random.default_rng(3)

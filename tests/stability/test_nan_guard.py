@@ -5,9 +5,9 @@ import pytest
 import torch
 from omegaconf import open_dict
 
-from framework import checkpoint
+from framework.core import checkpoint
 from framework.data.dataset import Dataset
-from framework.training import Trainer, TrainingDiverged
+from framework.training.trainer import Trainer, TrainingDiverged
 from tests.conftest import compose
 from tests.sphere_dataset import write_sphere_dataset
 

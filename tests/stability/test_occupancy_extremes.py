@@ -3,9 +3,9 @@
 
 import torch
 
-from framework.contracts import Rays
+from framework.core.contracts import Rays
 from framework.geometry.cameras import intrinsics_from_fov, look_at
-from framework.graph import AvatarGraph
+from framework.rendering.graph import AvatarGraph
 from tests.conftest import compose
 
 AABB = torch.tensor([-0.15, -0.15, -0.15, 0.15, 0.15, 0.15])

@@ -6,8 +6,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from framework import registry
-from framework.discovery import load_plugins
+from framework.core import registry
+from framework.core.discovery import load_plugins
 
 load_plugins()
 

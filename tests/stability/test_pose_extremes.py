@@ -4,7 +4,7 @@
 import numpy as np
 import pytest
 
-from framework import registry
+from framework.core import registry
 from framework.geometry.cameras import project_points
 from framework.geometry.rigid import is_rigid, make_rigid, rotation_angle_deg
 from tests.test_pose import K, _face_model, _rotation

@@ -6,8 +6,8 @@ import itertools
 import pytest
 import torch
 
-from framework.contracts import Samples
-from framework.render import composite
+from framework.core.contracts import Samples
+from framework.rendering.compositing import composite
 
 SIGMAS = (0.0, 1e-8, 1e6, 1e30)
 DELTAS = (0.0, 1e-12, 1e3)

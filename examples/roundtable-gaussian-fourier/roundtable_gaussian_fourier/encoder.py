@@ -9,9 +9,9 @@ from dataclasses import dataclass
 
 import torch
 
-from framework.contracts import Encoder
-from framework.errors import ConfigError
-from framework.registry import ComponentConfig, register
+from framework.core.contracts import Encoder
+from framework.core.errors import ConfigError
+from framework.core.registry import ComponentConfig, register
 
 
 @register("encoder", "gaussian_fourier")

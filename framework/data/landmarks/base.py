@@ -8,7 +8,7 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 
 
 @dataclass

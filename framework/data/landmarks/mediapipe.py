@@ -29,7 +29,7 @@ from typing import Optional
 import numpy as np
 
 from framework.data.landmarks.base import LandmarkLayout, LandmarkResult, LandmarkSource
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 
 DETECTOR = "face_detector.tflite"
 GEOMETRY = "geometry_pipeline_metadata_landmarks.binarypb"

@@ -18,7 +18,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from framework.errors import ConfigError, InputError
+from framework.core.errors import ConfigError, InputError
 
 
 def voxel_centres(aabb, resolution: int) -> torch.Tensor:

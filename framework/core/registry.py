@@ -29,7 +29,7 @@ from typing import Any, Callable, Dict, List, Mapping, Type
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from framework.errors import ConfigError, RegistryError
+from framework.core.errors import ConfigError, RegistryError
 
 #: The kinds of component. Each is a Hydra config group of the same name.
 KINDS = ("encoder", "deformer", "sampler", "field", "pose", "task")
@@ -77,7 +77,7 @@ def register(kind: str, name: str) -> Callable[[Type[Any]], Type[Any]]:
                             "@dataclass Config (its schema)")
         if not issubclass(config_cls, ComponentConfig):
             raise TypeError(f"{cls.__qualname__}.Config must subclass "
-                            "framework.registry.ComponentConfig")
+                            "framework.core.registry.ComponentConfig")
         provider = f"{cls.__module__}.{cls.__qualname__}"
         old = table.get(name)
         if old is not None and old.provider != provider:

@@ -16,11 +16,11 @@ from typing import Dict, Optional
 import torch
 from torch import nn
 
-from framework import registry
-from framework.contracts import Rays, check_tensor
-from framework.errors import ConfigError
-from framework.profiling import PROFILER
-from framework.render import composite
+from framework.core import registry
+from framework.core.contracts import Rays, check_tensor
+from framework.core.errors import ConfigError
+from framework.core.profiling import PROFILER
+from framework.rendering.compositing import composite
 
 
 class AvatarGraph(nn.Module):
@@ -45,7 +45,7 @@ class AvatarGraph(nn.Module):
     def use_radiance_backend(self, backend) -> None:
         """Evaluate ``radiance``/``density`` (and per-frame preparation) with ``backend`` -- an
         object with ``prepare(code)``, ``unprepare()``, ``radiance(x, dirs, codes) -> (sigma,
-        rgb)`` and ``density(x, codes)``, e.g. ONNX Runtime (``framework/export.py``) -- instead
+        rgb)`` and ``density(x, codes)``, e.g. ONNX Runtime (``framework/inference/onnx_export.py``) -- instead
         of the torch modules; sampler and compositor stay in torch. None: back to torch."""
         self.backend = backend
 

@@ -15,7 +15,7 @@ Which cells: the occupancy grid lives in observed space; the baked grid in canon
 occupied cells' points (several jittered points per cell) are warped by the deformer under the
 training codes, the bake cells they land in are marked, then dilated by ``dilation`` cells.
 
-A bake is a checkpoint (``framework/checkpoint.py`` format) whose field slot is ``baked``, so
+A bake is a checkpoint (``framework/core/checkpoint.py`` format) whose field slot is ``baked``, so
 ``render/evaluate/stream/bench`` load it exactly like the trained checkpoint. ``bake_version``
 in the field config is checked when it is built: a file of another layout fails naming both.
 """
@@ -31,9 +31,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from framework.contracts import Encoder, Field, check_tensor
-from framework.errors import ConfigError, InputError
-from framework.registry import ComponentConfig, build, register
+from framework.core.contracts import Encoder, Field, check_tensor
+from framework.core.errors import ConfigError, InputError
+from framework.core.registry import ComponentConfig, build, register
 
 #: layout of the baked tables; bump when it changes.
 BAKE_VERSION = 1
@@ -366,9 +366,9 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path", resolut
                     min_thickness: float = 1e-3, frames_per_batch: int = 4,
                     seed: int = 0, device: str = "cpu") -> BakeReport:
     """Bake a trained checkpoint into ``output`` (a checkpoint whose field is ``baked``)."""
-    from framework import checkpoint
-    from framework.avatar import load_avatar
-    from framework.training import RayBatcher, farthest_codes, load_dataset
+    from framework.core import checkpoint
+    from framework.inference.avatar import load_avatar
+    from framework.training.trainer import RayBatcher, farthest_codes, load_dataset
 
     start = time.perf_counter()
     torch.manual_seed(seed)

@@ -27,8 +27,8 @@ from typing import Dict, Optional, Tuple
 import torch
 import torch.nn.functional as F
 
-from framework.contracts import Deformer, Rays, check_tensor
-from framework.errors import InputError
+from framework.core.contracts import Deformer, Rays, check_tensor
+from framework.core.errors import InputError
 
 
 def projected_bounds(K: torch.Tensor, camera_to_head: torch.Tensor, box: torch.Tensor,
@@ -144,7 +144,7 @@ class FrameWarpGrid(Deformer):
     per-sample codes, e.g. training, is the wrapped deformer's own)."""
 
     def __init__(self, deformer: Deformer, sampler):
-        from framework.bake import cell_vertices, lattice_points, vertex_rows
+        from framework.training.bake import cell_vertices, lattice_points, vertex_rows
 
         super().__init__()
         if not hasattr(sampler, "occupied"):
@@ -166,7 +166,7 @@ class FrameWarpGrid(Deformer):
             self.table = torch.cat([warped.new_zeros(1, 3), warped])
 
     def forward(self, x: torch.Tensor, code: Optional[torch.Tensor]):
-        from framework.bake import trilinear_corners
+        from framework.training.bake import trilinear_corners
 
         if code is not None or self.table is None:
             return self.inner(x, code)
@@ -179,7 +179,7 @@ def use_warp_grid(graph) -> None:
     """Give ``graph`` a :class:`FrameWarpGrid` around its deformer (no-op when rigid)."""
     if graph.deformer.rigid or isinstance(graph.deformer, FrameWarpGrid):
         return
-    from framework.profiling import PROFILER
+    from framework.core.profiling import PROFILER
 
     graph.deformer = FrameWarpGrid(graph.deformer, graph.sampler).to(graph.aabb.device)
     PROFILER.time_module(graph.deformer, "model.deformation")

@@ -1,6 +1,6 @@
 """The trained radiance function as ONNX, and an ONNX Runtime backend with the graph's interface.
 
-What is exported is the model part of :class:`~framework.graph.AvatarGraph` -- deformer,
+What is exported is the model part of :class:`~framework.rendering.graph.AvatarGraph` -- deformer,
 encoders and field MLPs -- as ``radiance(x [M,3], dirs [M,3], codes [M,C]) -> (sigma [M],
 rgb [M,3])`` (and ``density(x, codes) -> sigma``, its colour-free part), with a dynamic sample axis
 (``torch.onnx.export(..., dynamo=True)``; the legacy exporter fails on the hash grid's
@@ -32,10 +32,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from framework.contracts import check_tensor
-from framework.errors import ConfigError, InputError, RoundtableError
-from framework.io import atomic_path, write_json
-from framework.profiling import PROFILER
+from framework.core.contracts import check_tensor
+from framework.core.errors import ConfigError, InputError, RoundtableError
+from framework.core.io import atomic_path, write_json
+from framework.core.profiling import PROFILER
 
 FORMAT = "roundtable-onnx-export"
 VERSION = 1

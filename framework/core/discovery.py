@@ -64,7 +64,7 @@ def load_plugins() -> LoadReport:
     global _report
     if _report is not None:
         return _report
-    from framework.config import register_schema
+    from framework.core.config import register_schema
 
     report = LoadReport()
     register_schema()

@@ -18,14 +18,14 @@ import torch
 import torch.nn.functional as F
 from omegaconf import OmegaConf
 
-from framework import checkpoint
-from framework.config import TrainConfig
-from framework.contracts import Encoder
+from framework.core import checkpoint
+from framework.core.config import TrainConfig
+from framework.core.contracts import Encoder
 from framework.data.dataset import Dataset
-from framework.errors import InputError, RoundtableError
+from framework.core.errors import InputError, RoundtableError
 from framework.geometry.cameras import pixel_rays
-from framework.graph import AvatarGraph
-from framework.io import atomic_path
+from framework.rendering.graph import AvatarGraph
+from framework.core.io import atomic_path
 
 
 class TrainingDiverged(RoundtableError):

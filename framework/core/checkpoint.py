@@ -16,8 +16,8 @@ from typing import Any, Dict
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from framework.errors import InputError
-from framework.io import atomic_path
+from framework.core.errors import InputError
+from framework.core.io import atomic_path
 
 FORMAT = "roundtable-checkpoint"
 VERSION = 1

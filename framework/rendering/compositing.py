@@ -20,8 +20,8 @@ from typing import Dict, Optional, Union
 
 import torch
 
-from framework.contracts import Samples, check_tensor
-from framework.errors import InputError
+from framework.core.contracts import Samples, check_tensor
+from framework.core.errors import InputError
 
 #: optical thickness beyond which a sample is fully opaque for the transmittance behind it.
 TAU_MAX = 80.0

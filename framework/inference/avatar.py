@@ -14,9 +14,9 @@ from typing import Dict, Optional
 import torch
 from omegaconf import OmegaConf
 
-from framework import checkpoint
-from framework.errors import ConfigError, InputError
-from framework.graph import AvatarGraph
+from framework.core import checkpoint
+from framework.core.errors import ConfigError, InputError
+from framework.rendering.graph import AvatarGraph
 
 
 @dataclass
@@ -40,7 +40,7 @@ class Avatar:
 
 
 def load_avatar(path: "str | Path", device: str = "cpu") -> Avatar:
-    from framework.discovery import load_plugins
+    from framework.core.discovery import load_plugins
 
     load_plugins()
     saved = checkpoint.load(path)
@@ -69,8 +69,8 @@ def checkpoint_of(cfg, section: str) -> str:
 def load_for_inference(path: "str | Path", cfg) -> Avatar:
     """``load_avatar`` on the configured device, with the configured radiance backend
     (``backend=onnx onnx_model=<export dir>`` swaps in ONNX Runtime)."""
-    from framework.config import device_of
-    from framework.export import use_backend
+    from framework.core.config import device_of
+    from framework.inference.onnx_export import use_backend
 
     avatar = load_avatar(path, device_of(cfg))
     use_backend(avatar, cfg.backend, cfg.onnx_model)

@@ -2,7 +2,7 @@
 
 Component slots (``encoder``, ``deformer``, ``sampler``, ``field``, ``pose``, ``task``, ``data``)
 are typed ``Any`` here: each option brings its own schema from the registry (see
-``framework/registry.py``), which avoids Hydra's "X is not a subclass of Y" merge errors when a
+``framework/core/registry.py``), which avoids Hydra's "X is not a subclass of Y" merge errors when a
 slot switches between options. Sections that belong to a stage of the pipeline are typed here, so
 ``train.steps=abc`` fails at composition naming the key.
 """
@@ -15,7 +15,7 @@ from typing import Any, Dict, List, Optional
 
 from omegaconf import DictConfig
 
-from framework.errors import ConfigError
+from framework.core.errors import ConfigError
 
 
 def require_in_range(section: str, values: Any, checks: Dict[str, bool]) -> None:
@@ -191,7 +191,7 @@ class StreamConfig:
 
 @dataclass
 class ExportConfig:
-    """The export task's options (``export.*``): the trained field as ONNX (framework/export.py)."""
+    """The export task's options (``export.*``): the trained field as ONNX (framework/inference/onnx_export.py)."""
 
     checkpoint: Optional[str] = None
     #: directory to write; null: ``<run dir>/onnx``.

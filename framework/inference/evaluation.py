@@ -15,10 +15,10 @@ from typing import Dict, List, Mapping, Tuple
 import numpy as np
 import torch
 
-from framework.avatar import Avatar
+from framework.inference.avatar import Avatar
 from framework.data.dataset import Dataset
-from framework.memory import peak_memory_mb
-from framework.training import write_png
+from framework.core.memory import peak_memory_mb
+from framework.training.trainer import write_png
 
 
 def image_metrics(render: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor
@@ -66,7 +66,7 @@ def interleaved_ms_per_frame(checkpoints: Mapping[str, Path], rounds: int, frame
     configuration alike, so the ratios between them hold. Each avatar renders its own dataset's
     first ``frames`` held-out frames at the dataset's size, after one untimed warm-up render.
     """
-    from framework.avatar import load_avatar
+    from framework.inference.avatar import load_avatar
 
     avatars = {name: load_avatar(path, device) for name, path in checkpoints.items()}
     loaded: Dict[str, Tuple[Dict, Tuple[int, int]]] = {}  # one load per distinct dataset

@@ -15,8 +15,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from framework.errors import InputError
-from framework.registry import ComponentConfig
+from framework.core.errors import InputError
+from framework.core.registry import ComponentConfig
 
 
 def check_tensor(name: str, x: torch.Tensor, shape: Tuple[Optional[int], ...],

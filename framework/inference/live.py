@@ -24,10 +24,10 @@ from typing import Callable, Dict, Iterable, Iterator, List, Optional
 import numpy as np
 import torch
 
-from framework.errors import InputError
-from framework.profiling import PROFILER
+from framework.core.errors import InputError
+from framework.core.profiling import PROFILER
 
-#: stages reported per frame (ms), besides the render categories of framework/profiling.py
+#: stages reported per frame (ms), besides the render categories of framework/core/profiling.py
 STAGES = ("detect", "pose", "render", "total", "latency")
 PERCENTILES = (50, 95, 99)
 
