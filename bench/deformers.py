@@ -4,8 +4,8 @@ Times, per configuration and sample count (best of ``--repeats`` after one warm-
 
 * ``fwd``: ``forward(x, code)`` without gradients, one expression code for all points;
 * ``fwd+bwd``: the same with gradients, plus the backward pass of ``out.sum()`` (training);
-* ``live``: the inference path, ``prepare(code)`` then ``forward(x, None)`` under no_grad
-  (for dq_grid the node network runs once in ``prepare``; ``prepare`` is included).
+* ``live``: the inference path, ``frame_state(code)`` then ``warp_with_state(x, state)`` under
+  no_grad (for dq_grid the node network runs once per frame; the state is included).
 
 Points are uniform in an ellipsoid filling the head box (a stand-in for occupied space), and
 dq_grid's nodes are activated from points of that ellipsoid, as the occupancy grid would.
@@ -92,9 +92,11 @@ def measure(deformer, x: torch.Tensor, code: torch.Tensor, repeats: int, sync) -
 
     def live():
         with torch.no_grad():
-            if not deformer.rigid:
-                deformer.prepare(code)
-            deformer(x, None)
+            state = None if deformer.rigid else deformer.frame_state(code)
+            if state is None:
+                deformer(x, codes)
+            else:
+                deformer.warp_with_state(x, state)
         sync()
 
     return {"fwd_ms": best_ms(forward, repeats),

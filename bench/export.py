@@ -41,6 +41,7 @@ def main() -> None:
     parser.add_argument("--out", default=str(RESULTS / "export.json"))
     args = parser.parse_args()
 
+    from framework.core.config import InferenceConfig
     from framework.inference.avatar import load_avatar
     from framework.inference.onnx_export import OnnxRadiance, export_onnx, random_samples, verify
     from framework.geometry.cameras import round_table_seats
@@ -61,13 +62,10 @@ def main() -> None:
         for n in args.sizes:
             s = random_samples(graph, n, seed=n)
             codes = s["code"].expand(n, -1)
-            graph.prepare(s["code"])
-            onnx.prepare(s["code"])
+            frame, state = graph.prepare(s["code"]), onnx.frame_state(s["code"])
             with torch.no_grad():
-                t = timed(lambda: graph.radiance(s["x"], s["dirs"], codes), args.repeats)
-                o = timed(lambda: onnx.radiance(s["x"], s["dirs"], codes), args.repeats)
-            graph.unprepare()
-            onnx.unprepare()
+                t = timed(lambda: graph.radiance(s["x"], s["dirs"], codes, frame), args.repeats)
+                o = timed(lambda: onnx.radiance(s["x"], s["dirs"], codes, state), args.repeats)
             rows.append({"case": f"radiance {n // 1024}k", "samples": n, "torch_ms": 1e3 * t[0],
                          "onnx_ms": 1e3 * o[0], "torch_min_ms": 1e3 * t[1],
                          "onnx_min_ms": 1e3 * o[1]})
@@ -77,7 +75,8 @@ def main() -> None:
                       round_table_seats(6, 0.6, fov=30, image_size=(size, size))[2])
 
             def frame():
-                return graph.render_view(K, c2h, size, size, code, avatar.background)
+                renderer = avatar.renderer(InferenceConfig())
+                return renderer.render_view(K, c2h, size, size, renderer.prepare(code))
 
             graph.use_radiance_backend(None)
             spr = frame()["samples_per_ray"].mean().item()

@@ -1,12 +1,16 @@
-"""Real-time inference on CPU (issue 8): the baseline render and each optimisation, side by side.
+"""Real-time inference on CPU: the baseline render and each acceleration, side by side.
 
 One run, one trained avatar (and its bake, ``task=bake``), the dataset's held-out cameras at
-``--size`` (224): per configuration the ms per view (median, p95; configurations interleaved
-frame by frame so the shared machine's load drifts over all of them alike), samples per pixel,
-the Table-4.1 profile (``PROFILER.frame()``), PSNR against the baseline's render at ``--size``,
-and PSNR against the held-out truth at the dataset's own size. Then the live frame: detect
-(MediaPipe on a real clip) + pose (``landmark`` on the dataset's landmarks) + two seat views,
-with and without the previous frame's dilated mask, p50/p95.
+``--size`` (224). Every configuration is the product's own renderer
+(framework/rendering/renderer.py) with one set of ``inference.*`` options -- the options a user
+passes to render/evaluate/stream/bench -- so each row is a path users run. Per configuration:
+ms per view (median, p95; configurations interleaved view by view so the machine's load drifts
+over all of them alike), samples per pixel, the Table-4.1 profile (``PROFILER.frame()``), PSNR
+against the baseline's render at ``--size``, and PSNR against the held-out truth at the
+dataset's own size. Then the live frame through ``task=stream`` itself (the real
+``LiveStream``: detect -> pose -> two seat views at ``--size``), with and without the previous
+frame's mask (``inference.mask_radius``), p50/p95, plus MediaPipe's detect time on the real
+clip (the synthetic clip's landmarks cost nothing to "detect").
 
     python bench/realtime.py --checkpoint run/checkpoint.pt --baked bake/baked.pt \
         [--onnx export/onnx] [--compile] [--size 224] [--frames 8]
@@ -17,9 +21,11 @@ Writes bench/results/realtime.json and realtime.png (ms per view, stacked by cat
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import statistics
+import tempfile
 import time
 from pathlib import Path
 from typing import Callable, Dict, List
@@ -41,33 +47,31 @@ def _p95(values: List[float]) -> float:
     return float(np.percentile(values, 95))
 
 
-def configurations(args, plain, baked, warped) -> Dict[str, Callable]:
-    """name -> render(view, mask=None) -> outputs, each a (graph, render options) pair."""
-    from framework.inference.acceleration import render_view_fast
+def configurations(args, plain, baked) -> Dict[str, Callable]:
+    """name -> render(view, mask=None) -> outputs: the product's renderer, one option set each."""
+    from framework.core.config import InferenceConfig
 
-    def fast(avatar, **opts):
+    def renderer(avatar, **options):
+        r = avatar.renderer(InferenceConfig(**options))
+
         def render(view, mask=None):
-            return render_view_fast(avatar.graph, view.K, view.camera_to_head, view.height,
-                                    view.width, view.code, avatar.background, mask=mask, **opts)
+            return r.render_view(view.K, view.camera_to_head, view.height, view.width,
+                                 r.prepare(view.code), mask=mask)
         return render
 
-    def unoptimised(avatar):
-        def render(view, mask=None):
-            return avatar.graph.render_view(view.K, view.camera_to_head, view.height, view.width,
-                                            view.code, avatar.background)
-        return render
-
-    out = {"baseline": unoptimised(plain), "cull": fast(plain, cull=True),
-           "baked": unoptimised(baked), "baked+cull": fast(baked, cull=True),
-           "baked+cull+warp-grid": fast(warped, cull=True),
-           "baked+cull+warp-grid+half-res": fast(warped, cull=True, scale=2)}
+    off = {"cull": False, "warp_grid": False}
+    out = {"baseline": renderer(plain, **off), "cull": renderer(plain, warp_grid=False),
+           "cull+warp-grid": renderer(plain),
+           "baked": renderer(baked, **off), "baked+cull": renderer(baked, warp_grid=False),
+           "baked+cull+warp-grid": renderer(baked),
+           "baked+cull+warp-grid+half-res": renderer(baked, scale=2)}
     if args.onnx:
         from framework.inference.avatar import load_avatar
         from framework.inference.onnx_export import use_backend
 
         onnx = load_avatar(args.checkpoint)
-        use_backend(onnx, "onnx", args.onnx)
-        out["onnx+cull"] = fast(onnx, cull=True)
+        use_backend(onnx, InferenceConfig(backend="onnx", onnx_model=args.onnx))
+        out["onnx+cull"] = renderer(onnx)
     if args.compile:
         from framework.inference.avatar import load_avatar
 
@@ -75,7 +79,7 @@ def configurations(args, plain, baked, warped) -> Dict[str, Callable]:
         field = compiled.graph.field
         field.lookup = torch.compile(field.lookup, dynamic=True)
         field.density = torch.compile(field.density, dynamic=True)
-        out["baked+cull+compile"] = fast(compiled, cull=True)
+        out["baked+cull+warp-grid+compile"] = renderer(compiled)
     return out
 
 
@@ -111,68 +115,56 @@ def quality_vs_truth(renders: Dict[str, Callable], native_views) -> Dict[str, fl
             for name, render in renders.items()}
 
 
-def live_frames(args, baked, dataset, frames: int) -> Dict[str, Dict[str, float]]:
-    """detect + pose + two seat views per frame; the seat views plain-culled or also masked by
-    the previous frame's dilated opacity (PSNR of the masked views against the unmasked)."""
+def mediapipe_detect_ms(args, frames: int) -> List[float]:
+    """MediaPipe FaceLandmarker (LiteRT) per frame of the real clip, after one warm-up."""
+    model, clip = Path(args.landmark_model), Path(args.clip)
+    if not (model.is_file() and clip.is_file()):
+        return []
+    from framework.data.landmarks.mediapipe import MediaPipeLandmarks
+    from framework.data.video import VideoSource
+
+    landmarker = MediaPipeLandmarks(model, 0.5, 0.5, blendshapes=False)
+    images = [f.image for f in VideoSource(str(clip), max_frames=frames + 1)]
+    landmarker.detect(images[0])
+    times = []
+    for image in images[1:]:
+        start = time.perf_counter()
+        landmarker.detect(image)
+        times.append(1000 * (time.perf_counter() - start))
+    return times
+
+
+def live_frames(args, frames: int) -> Dict[str, Dict[str, float]]:
+    """The live frame through ``task=stream`` on the baked avatar's synthetic clip (two seat
+    views at ``--size``, every frame processed), without and with the previous frame's mask;
+    MediaPipe's detect time on the real clip is added per frame (``frame_ms_*``)."""
+    from hydra import compose, initialize_config_module
+
     from framework.core import registry
-    from framework.geometry.cameras import round_table_seats
-    from framework.inference.acceleration import dilated_mask, render_view_fast, use_warp_grid
+    from framework.core.discovery import load_plugins
 
-    use_warp_grid(baked.graph)
-    detect_ms: List[float] = []
-    model = Path(args.landmark_model)
-    if model.is_file() and Path(args.clip).is_file():
-        from framework.data.landmarks.mediapipe import MediaPipeLandmarks
-        from framework.data.video import VideoSource
-
-        landmarker = MediaPipeLandmarks(model, 0.5, 0.5, blendshapes=False)
-        images = [f.image for f in VideoSource(args.clip, max_frames=frames + 1)]
-        landmarker.detect(images[0])
-        for image in images[1:]:
-            start = time.perf_counter()
-            landmarker.detect(image)
-            detect_ms.append(1000 * (time.perf_counter() - start))
-    pose = registry.build("pose", {"name": "landmark"}, where="pose",
-                          face_model=str(dataset.face_model_path))
-    landmarks, Ks = dataset.landmarks(), dataset.intrinsics()
-    seats = round_table_seats(6, 0.6, 0.0, fov=30.0, image_size=(args.size, args.size))
-    seats = [seats[1], seats[3]]
-    g, bg, device = baked.graph, baked.background, baked.device
-    cams = [(torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(c, dtype=torch.float32))
-            for K, c in seats]
-    rows: Dict[str, Dict[str, List[float]]] = {m: {"pose": [], "views": []}
-                                              for m in ("cull", "cull+mask")}
-    masks: List = [None, None]
-    psnrs: List[float] = []
-    n = min(frames, len(landmarks))
-    for i in range(n):
-        for mode in rows:
-            start = time.perf_counter()
-            obs = pose.estimate(landmarks[i], Ks[i].astype(np.float64))
-            code = baked.normalise(torch.as_tensor(np.asarray(obs.expression), dtype=torch.float32))
-            rows[mode]["pose"].append(1000 * (time.perf_counter() - start))
-            start = time.perf_counter()
-            outs = [render_view_fast(g, K, c2h, args.size, args.size, code.to(device), bg,
-                                     mask=masks[s] if mode == "cull+mask" else None)
-                    for s, (K, c2h) in enumerate(cams)]
-            rows[mode]["views"].append(1000 * (time.perf_counter() - start))
-            if mode == "cull":
-                reference = [o["rgb"] for o in outs]
-            else:
-                psnrs += [_psnr(o["rgb"], r) for o, r in zip(outs, reference)]
-                masks = [dilated_mask(o["opacity"], args.mask_radius) for o in outs]
-    detect = detect_ms or [0.0]
-    result = {}
-    for mode, r in rows.items():
-        total = [detect[i % len(detect)] + p + v for i, (p, v) in enumerate(zip(r["pose"],
-                                                                               r["views"]))]
-        result[mode] = {"detect_ms_median": statistics.median(detect),
-                        "pose_ms_median": statistics.median(r["pose"]),
-                        "two_views_ms_median": statistics.median(r["views"]),
-                        "frame_ms_median": statistics.median(total), "frame_ms_p95": _p95(total)}
-    result["cull+mask"]["psnr_vs_unmasked"] = float(np.mean(psnrs[2:])) if len(psnrs) > 2 \
-        else float("nan")  # the first frame has no mask yet
-    result["detect_measured"] = bool(detect_ms)
+    load_plugins()
+    detect = mediapipe_detect_ms(args, frames)
+    result: Dict[str, Dict[str, float]] = {}
+    for mode, radius in (("cull+warp-grid", 0), ("cull+warp-grid+mask", args.mask_radius)):
+        overrides = ["task=stream", f"stream.checkpoint={args.baked}", "stream.size="
+                     f"{args.size}", "stream.views=[2,4]", f"stream.max_frames={frames}",
+                     "stream.realtime=false", "stream.write_video=false",
+                     f"inference.mask_radius={radius}", *args.data]
+        with initialize_config_module("conf", version_base="1.3"):
+            cfg = compose("config", overrides=overrides)
+        with tempfile.TemporaryDirectory() as tmp:
+            stats = registry.build("task", cfg.task).run(cfg, Path(tmp))
+            log = json.loads((Path(tmp) / "stream_frames.json").read_text())
+        row = {k: v for k, v in stats.items() if k.endswith(("_p50", "_p95"))}
+        if detect:  # each processed frame plus one measured MediaPipe detect, in turn
+            totals = [f["ms"]["total"] + detect[i % len(detect)]
+                      for i, f in enumerate(x for x in log if x["ms"])]
+            row["detect_mediapipe_ms_median"] = statistics.median(detect)
+            row["frame_ms_p50"] = float(np.percentile(totals, 50))
+            row["frame_ms_p95"] = _p95(totals)
+        result[mode] = row
+    result["detect_measured"] = bool(detect)
     return result
 
 
@@ -218,7 +210,6 @@ def main() -> None:
     from framework.inference.avatar import load_avatar
     from framework.data.dataset import Dataset
     from framework.core.io import atomic_path, write_json
-    from framework.inference.acceleration import use_warp_grid
     from framework.tasks.bench import dataset_views
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -234,6 +225,9 @@ def main() -> None:
     shared = Path(__file__).resolve().parents[2] / "shared" / "data"
     parser.add_argument("--landmark-model", default=str(shared / "face_landmarker.task"))
     parser.add_argument("--clip", default=str(shared / "single_face.mp4"))
+    parser.add_argument("--data", nargs="*", default=[],
+                        help="overrides that regenerate the avatar's synthetic clip for the "
+                             "live frame (default: the main job's data=synthetic)")
     parser.add_argument("--out", default=str(RESULTS / "realtime"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -242,9 +236,7 @@ def main() -> None:
     dataset = Dataset.load(plain.dataset)
     views = dataset_views(dataset, plain.normalise, plain.background, args.size, "cpu")
     native = dataset_views(dataset, plain.normalise, plain.background, 0, "cpu")
-    warped = load_avatar(args.baked)
-    use_warp_grid(warped.graph)
-    renders = configurations(args, plain, baked, warped)
+    renders = configurations(args, plain, baked)
     timed = time_views(renders, views, args.frames)
     truth = quality_vs_truth(renders, native)
     base = timed["baseline"]["images"]
@@ -255,7 +247,7 @@ def main() -> None:
                       "psnr_vs_baseline": float(np.mean([_psnr(a, b) for a, b in
                                                          zip(r["images"], base)])),
                       "psnr_held_out": truth[name], "profile": r["profile"]}
-    live = live_frames(args, baked, dataset, args.live_frames)
+    live = live_frames(args, args.live_frames)
     load = os.getloadavg()
     info = {"machine": f"{os.cpu_count()} CPU cores, torch {torch.__version__}, "
                        f"{args.threads} threads", "date": time.strftime("%Y-%m-%d %H:%M UTC",
@@ -267,14 +259,16 @@ def main() -> None:
     print(f"{info['machine']}; load average {load[0]:.1f}; {len(views)} held-out views at "
           f"{args.size}^2 (held-out PSNR at {dataset.image_size[0]}^2)")
     print(table(rows))
-    print("\nlive frame (detect + pose + two seat views, baked + cull + warp grid):")
-    for mode in ("cull", "cull+mask"):
-        r = live[mode]
-        extra = f", PSNR vs unmasked {r['psnr_vs_unmasked']:.2f} dB" if "psnr_vs_unmasked" in r \
-            else ""
-        print(f"  {mode}: detect {r['detect_ms_median']:.1f} + pose {r['pose_ms_median']:.1f} + "
-              f"views {r['two_views_ms_median']:.1f} ms; frame median "
-              f"{r['frame_ms_median']:.1f}, p95 {r['frame_ms_p95']:.1f} ms{extra}")
+    print("\nlive frame through task=stream (baked; detect + pose + two seat views):")
+    for mode, r in live.items():
+        if not isinstance(r, dict):
+            continue
+        extra = (f"; with MediaPipe detect {r['detect_mediapipe_ms_median']:.1f} ms: frame "
+                 f"p50 {r['frame_ms_p50']:.1f}, p95 {r['frame_ms_p95']:.1f} ms"
+                 if "frame_ms_p95" in r else "")
+        print(f"  {mode}: pose p50 {r.get('pose_ms_p50', 0):.1f}, render p50 "
+              f"{r['render_ms_p50']:.1f} / p95 {r['render_ms_p95']:.1f}, total p95 "
+              f"{r['total_ms_p95']:.1f} ms{extra}")
     out = Path(args.out)
     write_json(out.with_suffix(".json"), {"info": info, "views": rows, "live": live})
     with atomic_path(out.with_suffix(".png")) as tmp:

@@ -1,4 +1,4 @@
-"""Baked field (framework/training/bake.py) and the fewer-rays render path (framework/inference/acceleration.py)."""
+"""The baked field (plugins/fields/baked.py) and baking (framework/training/bake.py)."""
 
 from __future__ import annotations
 
@@ -32,6 +32,13 @@ def _field(resolution=4, feature_dim=2, code_dim=0):
     return registry.build("field", {"name": "baked", "resolution": resolution,
                                     "feature_dim": feature_dim, "color_hidden_dim": 4},
                           where="field", aabb=aabb, code_dim=code_dim)
+
+
+def render(avatar, K, c2h, size, code, **options):
+    from framework.core.config import InferenceConfig
+
+    renderer = avatar.renderer(InferenceConfig(**options))
+    return renderer.render_view(K, c2h, size, size, renderer.prepare(code))
 
 
 def _view(avatar, size):
@@ -85,7 +92,7 @@ def test_bad_config_and_shapes_fail_clearly():
 
 def test_bake_round_trip_loads_as_a_checkpoint(tiny):
     from framework.inference.avatar import load_avatar
-    from framework.training.bake import BakedField
+    from plugins.fields.baked import BakedField
 
     checkpoint, baked_path, report = tiny
     baked = load_avatar(baked_path)
@@ -125,114 +132,41 @@ def test_baked_render_is_close_to_the_original(tiny):
     checkpoint, baked_path, _ = tiny
     a, b = load_avatar(checkpoint), load_avatar(baked_path)
     K, c2h, code = _view(a, 32)
-    ra = a.graph.render_view(K, c2h, 32, 32, code, a.background)
-    rb = b.graph.render_view(K, c2h, 32, 32, code, b.background)
+    ra, rb = (render(x, K, c2h, 32, code) for x in (a, b))
     mse = torch.mean((ra["rgb"] - rb["rgb"]) ** 2).item()
     assert 10 * math.log10(1 / max(mse, 1e-12)) > 30.0
     assert (rb["opacity"] - ra["opacity"]).abs().mean().item() < 0.02
 
 
-def test_bake_needs_a_bakeable_field():
-    from framework.training.bake import baked_config
-
-    with pytest.raises(ConfigError, match="bakes a 'nerf' field"):
-        baked_config({"name": "baked"}, 16)
-    with pytest.raises(ConfigError, match="density_code"):
-        baked_config({"name": "nerf", "density_code": True}, 16)
-
-
-def test_projected_bounds_culling_gives_the_identical_image(tiny):
-    """Rays outside the projected occupied box composite to the background anyway."""
+def test_bake_needs_a_bakeable_field(tiny):
+    """Only a SplitField with a code-free density bakes; the colour head is shared, not copied."""
     from framework.inference.avatar import load_avatar
-    from framework.inference.acceleration import projected_bounds, render_view_fast
-
-    checkpoint, baked_path, _ = tiny
-    for path in (checkpoint, baked_path):
-        avatar = load_avatar(path)
-        K, c2h, code = _view(avatar, 40)
-        full = avatar.graph.render_view(K, c2h, 40, 40, code, avatar.background)
-        culled = render_view_fast(avatar.graph, K, c2h, 40, 40, code, avatar.background)
-        for key in ("rgb", "opacity", "samples_per_ray"):
-            torch.testing.assert_close(culled[key], full[key], atol=1e-6, rtol=1e-5)
-    x0, y0, x1, y1 = projected_bounds(K, c2h, avatar.graph.sampler.occupied_box(), 40, 40)
-    assert 0 <= x0 < x1 <= 40 and 0 <= y0 < y1 <= 40 and (x1 - x0) * (y1 - y0) < 40 * 40
-
-
-def test_projected_bounds_extremes():
-    from framework.inference.acceleration import projected_bounds
-
-    K = torch.tensor([[50.0, 0, 50], [0, 50.0, 50], [0, 0, 1]])
-    box = torch.tensor([-0.1, -0.1, -0.1, 0.1, 0.1, 0.1])
-    eye = torch.eye(4)
-    eye[2, 3] = -1.0  # camera at z = -1 looking along +z at the box
-    x0, y0, x1, y1 = projected_bounds(K, eye, box, 100, 100)
-    # the near face at depth 0.9 spans 50 +- 50 * 0.1 / 0.9 pixels
-    assert (x0, y0) == (math.floor(50 - 5 / 0.9), math.floor(50 - 5 / 0.9))
-    assert (x1, y1) == (math.floor(50 + 5 / 0.9) + 1,) * 2
-    inside = torch.eye(4)  # camera inside the box: a corner is behind it, whole image
-    assert projected_bounds(K, inside, box, 100, 100) == (0, 0, 100, 100)
-    away = eye.clone()
-    away[0, 3] = 10.0  # the box far off to the side: off-screen
-    assert projected_bounds(K, away, box, 100, 100) is None
-
-
-def test_dilated_mask_and_scaled_render(tiny):
-    from framework.inference.avatar import load_avatar
-    from framework.inference.acceleration import dilated_mask, render_view_fast
-
-    opacity = torch.zeros(9, 9)
-    opacity[4, 4] = 0.5
-    mask = dilated_mask(opacity, 2)
-    assert mask.sum().item() == 25 and mask[2:7, 2:7].all()
-    with pytest.raises(InputError, match="radius"):
-        dilated_mask(opacity, -1)
-    avatar = load_avatar(tiny[1])
-    K, c2h, code = _view(avatar, 32)
-    half = render_view_fast(avatar.graph, K, c2h, 32, 32, code, avatar.background, scale=2)
-    full = render_view_fast(avatar.graph, K, c2h, 32, 32, code, avatar.background)
-    assert half["rgb"].shape == (32, 32, 3)
-    assert half["samples_per_ray"].sum().item() < full["samples_per_ray"].sum().item()
-    empty = render_view_fast(avatar.graph, K, c2h, 32, 32, code, avatar.background,
-                             mask=torch.zeros(32, 32, dtype=torch.bool))
-    torch.testing.assert_close(empty["rgb"], avatar.background.expand(32, 32, 3))
-    with pytest.raises(InputError, match="mask"):
-        render_view_fast(avatar.graph, K, c2h, 32, 32, code, avatar.background,
-                         mask=torch.ones(8, 8, dtype=torch.bool))
-
-
-def test_frame_warp_grid_matches_the_deformer(tiny):
-    """Exact at the lattice vertices, close (well under a cell) inside the occupied cells, and
-    the wrapped deformer's own answer when codes are given per sample."""
-    from framework.inference.avatar import load_avatar
-    from framework.inference.acceleration import FrameWarpGrid
+    from framework.training.bake import bake_graph
+    from plugins.fields.baked import BakedField
 
     avatar = load_avatar(tiny[0])
-    graph = avatar.graph
-    code = avatar.normalise(torch.zeros(graph.code_dim))
-    grid = FrameWarpGrid(graph.deformer, graph.sampler)
-    grid.prepare(code)
-    with torch.no_grad():
-        exact, _ = graph.deformer(grid.points, None)
-        torch.testing.assert_close(grid(grid.points, None)[0], exact, atol=1e-5, rtol=0)
-        cells = torch.nonzero(graph.sampler.occupied).squeeze(1)[:200]
-        x = graph.sampler.cell_points(cells, jitter=True)
-        cell = float((graph.aabb[3:] - graph.aabb[:3]).min()) / graph.sampler.res
-        error = (grid(x, None)[0] - graph.deformer(x, None)[0]).norm(dim=1).max().item()
-        assert error < 0.1 * cell
-        codes = code.expand(len(x), -1)
-        torch.testing.assert_close(grid(x, codes)[0], graph.deformer(x, codes)[0])
+    graph, codes = avatar.graph, torch.zeros(1, avatar.graph.code_dim)
+    baked, _ = bake_graph(graph, codes, 8)
+    assert baked.color_head is graph.field.color_head
+    with pytest.raises(ConfigError, match="geometry/colour split"):
+        graph.field = baked
+        bake_graph(graph, codes, 8)
+    teacher = load_avatar(tiny[0]).graph.field
+    teacher.density_depends_on_code = True
+    with pytest.raises(ConfigError, match="density_code"):
+        BakedField.create_from(teacher, graph.aabb, graph.code_dim, 8, torch.arange(4))
+
+
 
 
 def test_min_thickness_prunes_cells_the_field_leaves_empty(tiny):
-    from framework.core import checkpoint as ckpt
     from framework.inference.avatar import load_avatar
     from framework.training.bake import bake_graph
 
     avatar = load_avatar(tiny[0])
-    teacher_cfg = ckpt.load(tiny[0])["model_config"]["field"]
     codes = avatar.normalise(torch.zeros(1, avatar.graph.code_dim))
-    _, every = bake_graph(avatar.graph, teacher_cfg, codes, 12, min_thickness=0.0)
-    _, some = bake_graph(avatar.graph, teacher_cfg, codes, 12, min_thickness=0.05)
-    empty, none = bake_graph(avatar.graph, teacher_cfg, codes, 12, min_thickness=1e9)
+    _, every = bake_graph(avatar.graph, codes, 12, min_thickness=0.0)
+    _, some = bake_graph(avatar.graph, codes, 12, min_thickness=0.05)
+    empty, none = bake_graph(avatar.graph, codes, 12, min_thickness=1e9)
     assert every >= some and none == 0 and empty.stored_vertices == 0
     assert empty.density(torch.zeros(5, 3)).max().item() < 1e-10

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from framework.core import registry
-from framework.geometry.carving import carve, voxel_centres
+from framework.geometry import grid
+from framework.geometry.carving import carve
 from framework.data.dataset import Dataset
 from framework.core.errors import ConfigError
 from framework.core.profiling import CATEGORIES, Profiler
@@ -66,7 +67,7 @@ def test_disabled_profiler_records_nothing_and_bare_restores_hooks():
 def test_carving_keeps_the_sphere_and_removes_what_no_silhouette_covers(sphere):
     data = Dataset.load(sphere)
     hull = carve(data, 24)
-    x = voxel_centres(BOX, 24).reshape(-1, 3)
+    x = grid.cell_points(torch.arange(24 ** 3), torch.as_tensor(BOX, dtype=torch.float64), 24)
     inside = x.norm(dim=1) < RADIUS
     assert hull.reshape(-1)[inside].all()  # conservative: never carves the object
     sphere_share = float(inside.double().mean())
@@ -80,7 +81,7 @@ def test_carving_from_all_around_is_tighter(tmp_path):
     arc = carve(Dataset.load(write_sphere_dataset(tmp_path / "arc", frames=8)), 16)
     ring = carve(Dataset.load(write_sphere_dataset(tmp_path / "ring", frames=8,
                                                    arc_degrees=360)), 16)
-    x = voxel_centres(BOX, 16).reshape(-1, 3)
+    x = grid.cell_points(torch.arange(16 ** 3), torch.as_tensor(BOX, dtype=torch.float64), 16)
     assert ring.reshape(-1)[x.norm(dim=1) < RADIUS].all() and ring.sum() < arc.sum()
 
 

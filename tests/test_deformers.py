@@ -77,19 +77,17 @@ def test_gradients_reach_the_network(name):
 
 
 @pytest.mark.parametrize("name", ["offset", "dq_grid"])
-def test_prepared_code_matches_per_point_code(name):
+def test_frame_state_matches_per_point_code(name):
+    """The per-frame path (state once, then the warp per point) is the per-point warp."""
     d = make(name, perturb=0.1)
     x, c = points(100), codes(100)
     expected, _ = d(x, c)
     with torch.no_grad():
-        d.prepare(c[0])
-        got, _ = d(x, None)
+        state = d.frame_state(c[0])
+        got = d.warp_with_state(x, state)
     assert torch.allclose(got, expected, atol=1e-6)
-    got_grad, _ = d(x)  # with gradients on: evaluated afresh from the prepared code
-    assert torch.allclose(got_grad, expected, atol=1e-6) and got_grad.requires_grad
-    state = d.frame_state(c[0])  # the export path: per-frame work as an explicit tensor
-    if state is not None:
-        assert torch.allclose(d.warp_with_state(x, state), expected, atol=1e-6)
+    state = d.frame_state(c[0])  # with gradients on the state stays differentiable
+    assert d.warp_with_state(x, state).requires_grad
 
 
 @pytest.mark.parametrize("name", ["offset", "dq_grid"])
@@ -103,18 +101,6 @@ def test_mixed_codes_in_one_batch(name):
     b, _ = d(x[60:], cb)
     assert torch.allclose(mixed, torch.cat((a, b)), atol=1e-6)
     assert not torch.allclose(a, d(x[:60], cb)[0], atol=1e-4)  # the code matters
-
-
-def test_dq_grid_cache_follows_weight_changes():
-    d = make("dq_grid", perturb=0.1)
-    x, c = points(50), codes(50)
-    with torch.no_grad():
-        d.prepare(c[0])
-        before, _ = d(x)
-        d.mlp.out.bias.add_(0.05)  # an optimiser step changes the weights in place
-        after, _ = d(x)
-    assert not torch.allclose(before, after)
-    assert torch.allclose(after, d(x, c)[0], atol=1e-6)
 
 
 def test_dq_grid_k1_is_the_nearest_nodes_transform():
@@ -272,10 +258,10 @@ def test_bad_inputs_raise_input_errors(name):
         d(torch.full((10, 3), math.nan), c)
     with pytest.raises(InputError, match="NaN"):
         d(x, torch.full((10, C), math.nan))
-    with pytest.raises(InputError, match="prepare"):
+    with pytest.raises(InputError, match="needs an expression code per point"):
         d(x, None)
-    with pytest.raises(InputError, match=r"prepare: one expression code: expected shape \[4\]"):
-        d.prepare(c)
+    with pytest.raises(InputError, match=r"frame_state: one expression code: expected shape \[4\]"):
+        d.frame_state(c)
     with pytest.raises(InputError, match=r"expected shape \[\*, 3\]"):
         build("deformer", "none", aabb=AABB, code_dim=C)(torch.zeros(3))
 

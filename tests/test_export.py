@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from framework.core import registry
+from framework.core.config import InferenceConfig
 from framework.core.errors import ConfigError, InputError
 from framework.inference.onnx_export import OnnxRadiance, read_manifest, use_backend
 from tests.conftest import compose
@@ -26,9 +27,9 @@ def test_bad_export_paths_fail_clearly(tmp_path):
     with pytest.raises(InputError, match="version 99"):
         read_manifest(tmp_path)
     with pytest.raises(ConfigError, match="not one of torch, onnx"):
-        use_backend(None, "tensorrt")
-    with pytest.raises(ConfigError, match="backend=onnx needs onnx_model"):
-        use_backend(None, "onnx", None)
+        InferenceConfig(backend="tensorrt")
+    with pytest.raises(ConfigError, match="backend=onnx needs inference.onnx_model"):
+        use_backend(None, InferenceConfig(backend="onnx"))
 
 
 def test_export_config_is_checked(tmp_path):
@@ -77,23 +78,19 @@ def test_export_matches_pytorch(exported):
         dirs = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1)
         codes = code.expand(n, -1)
         with torch.no_grad():
-            graph.prepare(code)
-            sigma, rgb, _ = graph.radiance(x, dirs, codes)
-            graph.unprepare()
-        backend.prepare(code)
-        sigma_o, rgb_o = backend.radiance(x, dirs, codes)
+            sigma, rgb, _ = graph.radiance(x, dirs, codes, graph.prepare(code))
+        state = backend.frame_state(code)
+        sigma_o, rgb_o = backend.radiance(x, dirs, codes, state)
         assert sigma_o.shape == (n,) and rgb_o.shape == (n, 3)
         torch.testing.assert_close(sigma_o, sigma, atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(rgb_o, rgb, atol=1e-5, rtol=0)
-        torch.testing.assert_close(backend.density(x, codes), sigma_o, atol=1e-6, rtol=1e-6)
-    # unprepared with one code per batch: the backend prepares itself; mixed codes are refused
-    backend.unprepare()
-    torch.testing.assert_close(backend.radiance(x, dirs, codes)[0], sigma_o, atol=0, rtol=0)
-    backend.unprepare()
-    with pytest.raises(InputError, match="several expression codes"):
-        backend.radiance(x, dirs, torch.randn(17, graph.code_dim, generator=g))
+        torch.testing.assert_close(backend.density(x, codes, state), sigma_o, atol=1e-6,
+                                   rtol=1e-6)
+    # the per-sample graphs take the frame's state: without it the call is refused
+    with pytest.raises(InputError, match="frame_state"):
+        backend.radiance(x, dirs, codes, None)
     with pytest.raises(InputError, match="NaN"):
-        backend.radiance(x * float("nan"), dirs, codes)
+        backend.radiance(x * float("nan"), dirs, codes, state)
 
 
 @pytest.mark.slow
@@ -105,18 +102,22 @@ def test_onnx_render_path_gives_the_torch_image(exported):
     K, c2h = (torch.as_tensor(m, dtype=torch.float32)
               for m in round_table_seats(6, 0.6, fov=30, image_size=(20, 20))[2])
     code = avatar.normalise(torch.zeros(avatar.graph.code_dim))
-    torch_view = avatar.graph.render_view(K, c2h, 20, 20, code, avatar.background)
-    use_backend(avatar, "onnx", str(onnx_dir))
-    onnx_view = avatar.graph.render_view(K, c2h, 20, 20, code, avatar.background)
+    def view():
+        renderer = avatar.renderer(InferenceConfig())
+        return renderer.render_view(K, c2h, 20, 20, renderer.prepare(code))
+
+    torch_view = view()
+    use_backend(avatar, InferenceConfig(backend="onnx", onnx_model=str(onnx_dir)))
+    onnx_view = view()
     assert torch_view["opacity"].max() > 0.01  # something is there to compare
     torch.testing.assert_close(onnx_view["rgb"], torch_view["rgb"], atol=1e-4, rtol=0)
     torch.testing.assert_close(onnx_view["samples_per_ray"], torch_view["samples_per_ray"])
-    with pytest.raises(ConfigError, match="inference-only"):
+    with pytest.raises(ConfigError, match="no radiance backend"):
         from framework.geometry.cameras import pixel_rays
 
         rays = pixel_rays(K, c2h, 2, 2, aabb=avatar.graph.aabb)
         avatar.graph.render_rays(rays, code.expand(4, -1), True, avatar.background)
-    use_backend(avatar, "torch")
+    use_backend(avatar, InferenceConfig())
     assert avatar.graph.backend is None
 
 
@@ -127,12 +128,13 @@ def test_export_of_other_weights_is_refused(exported):
     with torch.no_grad():
         next(avatar.graph.field.parameters()).add_(1e-3)
     with pytest.raises(InputError, match="made from other weights"):
-        use_backend(avatar, "onnx", str(onnx_dir))
+        use_backend(avatar, InferenceConfig(backend="onnx", onnx_model=str(onnx_dir)))
 
 
 @pytest.mark.slow
-def test_deformer_without_frame_state_exports_codes_per_sample(tmp_path):
-    """``offset`` has no per-frame state: its warp is exported per sample, codes as input."""
+def test_offset_deformer_exports_its_frame_state(tmp_path):
+    """``offset``'s per-frame state (its code's first-layer features) is exported as its own
+    graph, like dq_grid's node transforms; the per-sample graph matches PyTorch."""
     from framework.inference.onnx_export import export_onnx
     from framework.rendering.graph import AvatarGraph
 
@@ -143,5 +145,5 @@ def test_deformer_without_frame_state_exports_codes_per_sample(tmp_path):
     with torch.no_grad():  # a deformation that is not the identity
         graph.deformer.mlp.out.weight.normal_(0, 0.1)
     report = export_onnx(graph, tmp_path, verify_samples=2048)
-    assert not (tmp_path / "frame.onnx").exists()
+    assert (tmp_path / "frame.onnx").exists()
     assert report["rgb_max_abs_diff"] < 1e-5 and report["sigma_max_rel_diff"] < 1e-5

@@ -9,7 +9,7 @@ from torch.autograd import gradcheck
 from framework.core import registry
 from framework.core.discovery import load_plugins
 from framework.core.errors import ConfigError, InputError
-from plugins.fields.nerf import TRUNC_EXP_MAX, trunc_exp
+from plugins.fields.heads import TRUNC_EXP_MAX, trunc_exp
 from tests.conftest import compose
 
 load_plugins()
@@ -41,7 +41,7 @@ def test_composes_from_yaml_and_swaps_a_nested_slot():
     assert cfg.field.dir_encoder.name == "fourier" and cfg.field.code_encoder.name == "identity"
     pos = registry.build("encoder", cfg.encoder, in_dim=3)
     field = registry.build("field", cfg.field, pos_encoder=pos, aabb=AABB, code_dim=C)
-    assert field.dir_encoder.out_dim == 3 * (1 + 2 * 2)
+    assert field.color_head.dir_encoder.out_dim == 3 * (1 + 2 * 2)
     x, d = points()
     sigma, rgb = field(x, d, torch.randn(9, C))
     assert sigma.shape == (9,) and rgb.shape == (9, 3)
@@ -76,14 +76,14 @@ def test_code_and_direction_conditioning():
     blind = make(small(color_code=False, density_code=True, dir_encoder=None))
     s1, rgb1 = blind(x, d, c1)
     s2, rgb2 = blind(x, -d, c2)
-    assert blind.color_net[0].in_features == 7  # colour sees geometry features only
+    assert blind.color_head.net[0].in_features == 7  # colour sees geometry features only
     torch.testing.assert_close(rgb1, blind(x, -d, c1)[1])  # so it ignores the direction
     assert not torch.allclose(s1, s2)  # density sees the code (NeRFace-style)
 
 
 def test_oneblob_code_encoder_sets_the_colour_input_width():
     field = make(small(code_encoder={"name": "oneblob", "bins": 5}))
-    assert field.color_net[0].in_features == 7 + 9 + C * 5
+    assert field.color_head.net[0].in_features == 7 + 9 + C * 5
 
 
 def test_code_errors_name_the_cause():

@@ -117,3 +117,26 @@ def test_registration_requires_a_schema():
 
     with pytest.raises(TypeError, match="nested @dataclass Config"):
         register("encoder", "zz_no_config")(NoConfig)
+
+
+def test_register_checks_the_kind_base_class_and_abstract_methods(scratch_name):
+    """A class that is not its kind's contract fails where it is declared, not later."""
+    from dataclasses import dataclass
+
+    from framework.core.contracts import Field
+
+    class NotAnEncoder:
+        @dataclass
+        class Config(ComponentConfig):
+            pass
+
+    with pytest.raises(TypeError, match="must subclass framework.core.contracts.Encoder"):
+        register("encoder", scratch_name)(NotAnEncoder)
+
+    class HalfAField(Field):  # no forward / density
+        @dataclass
+        class Config(ComponentConfig):
+            pass
+
+    with pytest.raises(TypeError, match="does not implement density, forward"):
+        register("field", scratch_name)(HalfAField)

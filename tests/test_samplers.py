@@ -304,7 +304,10 @@ def tiny_avatar(tmp_path_factory):
 def test_shading_reuses_the_early_termination_geometry(tiny_avatar):
     from framework.data.dataset import Dataset
 
-    graph, bg = tiny_avatar.graph, tiny_avatar.background
+    from framework.core.config import InferenceConfig
+
+    graph = tiny_avatar.graph
+    renderer = tiny_avatar.renderer(InferenceConfig(warp_grid=False))
     val = Dataset.load(tiny_avatar.dataset).tensors("val")
     code = tiny_avatar.normalise(val["expressions"][0])
     encoded = []
@@ -313,12 +316,13 @@ def test_shading_reuses_the_early_termination_geometry(tiny_avatar):
 
     def render():
         encoded.clear()
-        out = graph.render_view(val["intrinsics"][0], val["cameras"][0], 24, 24, code, bg)
+        out = renderer.render_view(val["intrinsics"][0], val["cameras"][0], 24, 24,
+                                   renderer.prepare(code))
         return out, sum(encoded)
 
     try:
         reused, n_reused = render()
-        graph._early_stop_query = lambda c: (lambda x: graph.density(x, c))  # density only
+        graph._early_stop_query = lambda f: (lambda x: graph.density(x, f.code, f))  # density
         twice, n_twice = render()
     finally:
         del graph._early_stop_query

@@ -66,12 +66,15 @@ def _runner(avatar_path, clip, detector=None, **options):
     from framework.data.landmarks import LandmarkResult
     from framework.tasks.stream import live_pose, seat_cameras
 
+    from framework.core.config import InferenceConfig
+
     cfg = compose(DATA)
     avatar = load_avatar(avatar_path)
     pose = live_pose(cfg, FaceModel.from_arrays(avatar.face_model))
     detector = detector or (lambda f: LandmarkResult(clip.observed_landmarks_2d[f.index], 1.0))
-    return LiveStream(avatar, pose, detector, seat_cameras(cfg.render, [3], 12), 12,
-                      intrinsics=clip.intrinsics, **options)
+    return LiveStream(avatar, avatar.renderer(InferenceConfig()), pose, detector,
+                      seat_cameras(cfg.render, [3], 12), 12, intrinsics=clip.intrinsics,
+                      **options)
 
 
 def _frames(clip, fps=30.0):
@@ -207,3 +210,30 @@ def test_stream_on_the_real_clip(tmp_path):
     assert metrics["frames"] == metrics["rendered_frames"] == 6
     assert metrics["no_face_frames"] == 0  # a face in every frame of this clip
     assert metrics["detect_ms_p50"] > 1.0 and metrics["pose_ms_p50"] > 0
+
+
+def test_stream_and_bench_render_with_the_same_renderer_and_options(avatar_path, tmp_path,
+                                                                    monkeypatch):
+    """What task=bench measures is what task=stream runs: both call the one Renderer's
+    render_view, with the options of the shared inference.* section, the live mask included."""
+    from framework.rendering.renderer import Renderer
+
+    calls = []
+    original = Renderer.render_view
+
+    def spy(self, K, c2h, height, width, frame, mask=None):
+        calls.append((self.options, self.active))
+        return original(self, K, c2h, height, width, frame, mask)
+
+    monkeypatch.setattr(Renderer, "render_view", spy)
+    options = ["inference.scale=2", "inference.mask_radius=3", "inference.cull=false"]
+    _stream(DATA + ["data.num_frames=2", "task=stream", f"stream.checkpoint={avatar_path}",
+                    "stream.size=16", "stream.views=[2]", "stream.realtime=false",
+                    "stream.write_video=false", *options], tmp_path / "stream")
+    streamed, calls[:] = list(calls), []
+    _stream(DATA + ["task=bench", f"bench.checkpoint={avatar_path}", "bench.frames=1",
+                    "bench.overhead_rounds=0", *options], tmp_path / "bench")
+    assert streamed and calls
+    assert {repr(c) for c in streamed} == {repr(c) for c in calls}
+    used = streamed[0][0]
+    assert (used.scale, used.mask_radius, used.cull) == (2, 3, False)

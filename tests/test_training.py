@@ -30,14 +30,21 @@ def make_cfg(dataset: Dataset, out: Path, *extra: str):
     return cfg
 
 
+def _evaluate(checkpoint, dataset, out):
+    from framework.core.config import InferenceConfig
+
+    avatar = load_avatar(checkpoint)
+    return evaluate(avatar, avatar.renderer(InferenceConfig()), dataset, out)
+
+
 def test_training_beats_an_untrained_field_on_held_out_frames(sphere, tmp_path):
     cfg = make_cfg(sphere, tmp_path, "train.steps=150")
     trainer = Trainer(cfg, sphere, tmp_path, "cpu")
     trainer.save()
-    untrained = evaluate(load_avatar(trainer.ckpt_path), sphere, tmp_path / "before")
+    untrained = _evaluate(trainer.ckpt_path, sphere, tmp_path / "before")
     first = trainer.train_step()["loss"]
     metrics = trainer.run()
-    trained = evaluate(load_avatar(trainer.ckpt_path), sphere, tmp_path / "after")
+    trained = _evaluate(trainer.ckpt_path, sphere, tmp_path / "after")
     assert metrics["train_steps"] == 150
     assert metrics["train_loss"] < 0.5 * first
     assert trained["psnr_val"] > untrained["psnr_val"] + 5

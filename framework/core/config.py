@@ -71,6 +71,42 @@ class TrainConfig:
         require_in_range("train", self, checks)
 
 
+#: radiance backends: the torch modules, or ONNX Runtime on an export (task=export)
+BACKENDS = ("torch", "onnx")
+
+
+@dataclass
+class InferenceConfig:
+    """How every inference task renders a view (``inference.*``): evaluate, render, stream,
+    bench, view and serve -- and ``bench/realtime.py`` -- read this one section, so what a
+    benchmark measures is what a user runs (framework/rendering/renderer.py)."""
+
+    #: cast rays only inside the projection of the occupied box (exact: the same image).
+    cull: bool = True
+    #: sample a non-rigid avatar's warp once per frame at the occupied cells' vertices and
+    #: interpolate it per sample (an approximation at the occupancy grid's cell size).
+    warp_grid: bool = True
+    #: render at 1/scale of the resolution and upsample bilinearly.
+    scale: int = 1
+    #: live views: cast rays only within this many pixels of the previous frame's opacity
+    #: (0: every pixel of the culled view).
+    mask_radius: int = 0
+    #: ``torch`` (the graph's modules) or ``onnx`` (ONNX Runtime on ``onnx_model``, a directory
+    #: written by ``task=export``; sampler and compositor stay torch).
+    backend: str = "torch"
+    onnx_model: Optional[str] = None
+    #: rays per chunk (bounds the memory of one render call).
+    chunk: int = 16384
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"inference.backend={self.backend!r} is not one of "
+                              f"{', '.join(BACKENDS)}")
+        checks = {"scale": 1 <= self.scale <= 16, "mask_radius": self.mask_radius >= 0,
+                  "chunk": 1 <= self.chunk <= 1 << 22}
+        require_in_range("inference", self, checks)
+
+
 @dataclass
 class EvaluateConfig:
     """The evaluate task's options (``evaluate.*``)."""
@@ -81,7 +117,6 @@ class EvaluateConfig:
     #: held-out frames / novel views to evaluate (0: all).
     max_frames: int = 0
     max_novel_views: int = 0
-    chunk: int = 16384
 
 
 @dataclass
@@ -106,7 +141,6 @@ class RenderConfig:
     expression_frame: int = 0
     expression_file: Optional[str] = None
     interpolate_frames: List[int] = default(default_factory=list)
-    chunk: int = 16384
 
 
 @dataclass
@@ -131,11 +165,10 @@ class BenchConfig:
     overhead_rounds: int = 5
     #: time the live pose estimator (``pose=landmark`` on the dataset's landmarks) per frame.
     pose: bool = False
-    chunk: int = 16384
 
     def __post_init__(self) -> None:
         checks = {"frames": self.frames >= 1, "warmup": self.warmup >= 0, "size": self.size >= 0,
-                  "overhead_rounds": self.overhead_rounds >= 0, "chunk": self.chunk >= 1,
+                  "overhead_rounds": self.overhead_rounds >= 0,
                   "code_dim": self.code_dim >= 0, "aabb": len(self.aabb) == 6 and all(
                       hi > lo for lo, hi in zip(self.aabb[:3], self.aabb[3:]))}
         require_in_range("bench", self, checks)
@@ -177,12 +210,10 @@ class StreamConfig:
     window: bool = False
     #: write stream.mp4 (input | seat views).
     write_video: bool = True
-    chunk: int = 16384
 
     def __post_init__(self) -> None:
         checks = {"size": 8 <= self.size <= 4096, "stride": self.stride >= 1,
                   "max_frames": self.max_frames is None or self.max_frames >= 1,
-                  "chunk": self.chunk >= 1,
                   "min_detection_confidence": 0 <= self.min_detection_confidence <= 1,
                   "min_presence_confidence": 0 <= self.min_presence_confidence <= 1,
                   "views": all(v >= 1 for v in self.views)}
@@ -260,10 +291,7 @@ class RoundtableConfig:
     stream: StreamConfig = default(default_factory=StreamConfig)
     export: ExportConfig = default(default_factory=ExportConfig)
     bake: BakeConfig = default(default_factory=BakeConfig)
-    #: how render/evaluate/stream evaluate the model: ``torch`` or ``onnx`` (ONNX Runtime on
-    #: ``onnx_model``, a directory written by ``task=export``; sampler and compositor stay torch).
-    backend: str = "torch"
-    onnx_model: Optional[str] = None
+    inference: InferenceConfig = default(default_factory=InferenceConfig)
     bench: BenchConfig = default(default_factory=BenchConfig)
     #: ``task=report``: the multirun directory whose jobs are collected.
     sweep_dir: Optional[str] = None
@@ -274,6 +302,15 @@ def register_schema() -> None:
     from hydra.core.config_store import ConfigStore
 
     ConfigStore.instance().store(name="roundtable_schema", node=RoundtableConfig)
+
+
+def inference_options(cfg: DictConfig) -> InferenceConfig:
+    """The ``inference.*`` section as its dataclass (checked); defaults where a config (e.g. a
+    checkpoint's model config) has none."""
+    from omegaconf import OmegaConf
+
+    node = cfg.get("inference") if cfg is not None else None
+    return InferenceConfig() if node is None else OmegaConf.to_object(node)
 
 
 def device_of(cfg: DictConfig) -> str:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Callable, Dict, Optional, Sequence, Tuple
+from typing import Any, Callable, ClassVar, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -63,25 +63,54 @@ class Deformer(nn.Module, ABC):
     """``forward(x [N,3], code [N,C]) -> (x_canonical [N,3], aux)`` maps observed to canonical.
 
     ``rigid`` is True for the identity (``none``) deformer, so the graph can skip it entirely.
-    ``prepare(code [C])`` lets a deformer do per-frame work once (e.g. evaluate its node network)
-    before many per-sample calls with the same code; the default does nothing.
+    Per-frame work is stateless: ``frame_state(code [C])`` computes it once (e.g. dq_grid's node
+    transforms) and ``warp_with_state(x, state)`` applies it; the renderer keeps the state in its
+    immutable ``FrameContext``, so nothing per-frame lives on the module.
     """
 
     rigid: bool = False
 
-    def prepare(self, code: torch.Tensor) -> None:
-        """Cache per-frame work for one expression code; default: nothing to cache."""
-
     def frame_state(self, code: torch.Tensor) -> Optional[torch.Tensor]:
-        """The per-frame work of ``prepare(code [C])`` as one tensor that
-        :meth:`warp_with_state` applies, or None when there is none (``forward(x, codes)`` is
-        then already per-sample). It lets an exported per-sample graph (ONNX) take the frame's
-        work as an input instead of redoing it on every call."""
+        """The per-frame work for one code ``[C]`` as one tensor that :meth:`warp_with_state`
+        applies, or None when there is none (``forward(x, codes)`` is then already per-sample).
+        It also lets an exported per-sample graph (ONNX) take the frame's work as an input."""
         return None
 
     def warp_with_state(self, x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """``x [N,3] -> x_canonical [N,3]`` under a :meth:`frame_state` result."""
         raise NotImplementedError(f"{type(self).__name__} has no per-frame state")
+
+    def on_grid_update(self, grid: "OccupancyGrid") -> None:
+        """Follow the sampler's occupancy grid after it changed (dq_grid keeps its nodes in
+        occupied cells). Default: nothing to follow."""
+
+
+class OccupancyGrid(ABC):
+    """What a sampler with an occupancy grid shares with the rest of the graph (the deformer's
+    nodes, baking, the warp grid, culling, carving an untrained graph).
+
+    ``res`` cells per side over ``aabb [6]`` (framework/geometry/grid.py conventions);
+    ``occupied [res^3]`` bool; ``step_size`` the marching step; ``last_update_step`` the training
+    step of the last refresh (None before the first).
+    """
+
+    res: int
+    aabb: torch.Tensor
+    occupied: torch.Tensor
+    step_size: float
+    last_update_step: Optional[int]
+
+    @abstractmethod
+    def occupied_cell_centers(self) -> torch.Tensor:
+        """Centres ``[K, 3]`` of the occupied cells."""
+
+    @abstractmethod
+    def occupied_box(self) -> Optional[torch.Tensor]:
+        """The tightest box ``[6]`` around the occupied cells; None when none is occupied."""
+
+    @abstractmethod
+    def set_occupied(self, occupied: torch.Tensor) -> None:
+        """Replace the grid by a known occupancy ``[res^3]`` (e.g. a visual hull)."""
 
 
 @dataclass
@@ -150,13 +179,116 @@ class Sampler(nn.Module, ABC):
     def update(self, step: int, density_fn: DensityFn) -> None:
         """Refresh internal state from the field's density; stateless samplers ignore it."""
 
+    def occupancy_grid(self) -> Optional[OccupancyGrid]:
+        """The sampler's occupancy grid, or None (uniform sampling has none)."""
+        return None
+
+
+#: how a field turns samples into colour (``Field.shading``)
+SHADINGS = ("per_sample", "deferred")
+
 
 class Field(nn.Module, ABC):
     """Canonical radiance field: ``forward(x [M,3], dirs [M,3], code [M,C] | None)``
-    ``-> (sigma [M], rgb [M,3])``; ``density(x, code)`` returns sigma alone (for occupancy)."""
+    ``-> (sigma [M], rgb [M,3])``; ``density(x, code)`` returns sigma alone (for occupancy).
+
+    ``shading`` declares how the graph shades it: ``per_sample`` (``forward`` per sample, then
+    composite colours) or ``deferred`` (a :class:`DeferredField`: composite features, shade once
+    per ray). ``density_depends_on_code`` tells the occupancy update whether the density needs
+    one pass per training expression.
+    """
+
+    shading: ClassVar[str] = "per_sample"
+    density_depends_on_code: bool = False
+
+    @abstractmethod
+    def forward(self, x: torch.Tensor, dirs: torch.Tensor, code: Optional[torch.Tensor] = None
+                ) -> Tuple[torch.Tensor, torch.Tensor]:
+        ...
 
     @abstractmethod
     def density(self, x: torch.Tensor, code: Optional[torch.Tensor] = None) -> torch.Tensor:
+        ...
+
+    def after_optimizer_step(self) -> None:
+        """Restore invariants an optimiser step may break (a baked field's empty row)."""
+
+
+class SplitField(Field):
+    """A per-sample field in two halves, so a renderer can shade the samples whose geometry its
+    early-termination pass already computed (no second encoding), and a baked field can be
+    made from it: ``raw_geometry`` (pre-activation density + colour-head features), the
+    ``activation`` that maps raw density to sigma, and the shared ``color_head``."""
+
+    #: ``color_head(geo [N, F], dirs [N, 3], code [N, C] | None) -> rgb [N, 3]``
+    color_head: nn.Module
+    #: name of the density activation (``plugins/fields/heads.py`` ACTIVATIONS)
+    activation: str
+
+    @abstractmethod
+    def raw_geometry(self, x: torch.Tensor, code: Optional[torch.Tensor] = None
+                     ) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Raw (pre-activation) density ``[N]`` and the colour head's input ``[N, F]``."""
+
+    @abstractmethod
+    def density_activation(self, raw: torch.Tensor) -> torch.Tensor:
+        """Raw density -> sigma (the ``activation`` by name)."""
+
+    def geometry(self, x: torch.Tensor, code: Optional[torch.Tensor] = None
+                 ) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Density ``[N]`` and the colour head's input ``[N, F]``."""
+        raw, geo = self.raw_geometry(x, code)
+        return self.density_activation(raw), geo
+
+    def color(self, geo: torch.Tensor, dirs: torch.Tensor,
+              code: Optional[torch.Tensor] = None) -> torch.Tensor:
+        return self.color_head(geo, dirs, code)
+
+    def density(self, x: torch.Tensor, code: Optional[torch.Tensor] = None) -> torch.Tensor:
+        return self.geometry(x, code)[0]
+
+    def forward(self, x: torch.Tensor, dirs: torch.Tensor, code: Optional[torch.Tensor] = None
+                ) -> Tuple[torch.Tensor, torch.Tensor]:
+        sigma, geo = self.geometry(x, code)
+        return sigma, self.color(geo, dirs, code)
+
+
+class DeferredField(Field):
+    """Deferred shading (a baked grid): ``lookup(x) -> (sigma [N], features [N, F])`` per
+    sample; the graph composites the features like colour and calls ``shade(features [R, F],
+    dirs [R, 3], code [R, C] | None) -> rgb [R, 3]`` once per ray."""
+
+    shading: ClassVar[str] = "deferred"
+
+    @abstractmethod
+    def lookup(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        ...
+
+    @abstractmethod
+    def shade(self, features: torch.Tensor, dirs: torch.Tensor,
+              code: Optional[torch.Tensor] = None) -> torch.Tensor:
+        ...
+
+
+class RadianceBackend(ABC):
+    """Evaluates the graph's model outside torch (ONNX Runtime, framework/inference/
+    onnx_export.py); sampler and compositor stay torch. Stateless per call: the frame's work
+    comes from ``frame_state(code [C] | None)`` and is passed back in."""
+
+    code_dim: int
+
+    @abstractmethod
+    def frame_state(self, code: Optional[torch.Tensor]) -> Any:
+        ...
+
+    @abstractmethod
+    def radiance(self, x: torch.Tensor, dirs: torch.Tensor, codes: Optional[torch.Tensor],
+                 state: Any) -> Tuple[torch.Tensor, torch.Tensor]:
+        ...
+
+    @abstractmethod
+    def density(self, x: torch.Tensor, codes: Optional[torch.Tensor], state: Any
+                ) -> torch.Tensor:
         ...
 
 
@@ -208,3 +340,8 @@ class Task(ABC):
     @abstractmethod
     def run(self, cfg, output_dir) -> Dict[str, float]:
         ...
+
+
+#: the base class every registered component of a kind must subclass (checked by register())
+KIND_BASES = {"encoder": Encoder, "deformer": Deformer, "sampler": Sampler, "field": Field,
+              "pose": PoseEstimator, "task": Task}

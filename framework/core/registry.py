@@ -78,6 +78,19 @@ def register(kind: str, name: str) -> Callable[[Type[Any]], Type[Any]]:
         if not issubclass(config_cls, ComponentConfig):
             raise TypeError(f"{cls.__qualname__}.Config must subclass "
                             "framework.core.registry.ComponentConfig")
+        # the kind's contract, checked here so a wrong class fails where it is declared, not
+        # as an AttributeError when a graph first calls a method it lacks (imported here:
+        # framework.core.contracts itself imports this module for ComponentConfig)
+        from framework.core.contracts import KIND_BASES
+
+        base = KIND_BASES[kind]
+        if not issubclass(cls, base):
+            raise TypeError(f"{cls.__qualname__}: a registered {kind} must subclass "
+                            f"{base.__module__}.{base.__qualname__}")
+        missing = sorted(getattr(cls, "__abstractmethods__", ()))
+        if missing:
+            raise TypeError(f"{cls.__qualname__}: registered as {kind} '{name}' but does not "
+                            f"implement {', '.join(missing)}")
         provider = f"{cls.__module__}.{cls.__qualname__}"
         old = table.get(name)
         if old is not None and old.provider != provider:

@@ -7,8 +7,8 @@ narrow range of angles, the depth direction are not carved). Masks are dilated b
 projected voxel radius first, so a voxel the head only partly fills is never carved away.
 
 ``task=analyze`` uses it to say how much an occupancy grid saves; ``task=bench`` to give an
-untrained graph the occupancy a trained one would have. Indexing matches the occupancy sampler:
-``[ix, iy, iz]``, flattened ``(ix * R + iy) * R + iz``.
+untrained graph the occupancy a trained one would have. Indexing: framework/geometry/grid.py, as
+the occupancy sampler's.
 """
 
 from __future__ import annotations
@@ -19,14 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from framework.core.errors import ConfigError, InputError
-
-
-def voxel_centres(aabb, resolution: int) -> torch.Tensor:
-    """Centres ``[R, R, R, 3]`` of the grid's voxels (float64), ``[ix, iy, iz]`` indexing."""
-    box = torch.as_tensor(aabb, dtype=torch.float64).reshape(6)
-    axes = [box[a] + (torch.arange(resolution, dtype=torch.float64) + 0.5) / resolution
-            * (box[a + 3] - box[a]) for a in range(3)]
-    return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1)
+from framework.geometry import grid
 
 
 def carve(dataset, resolution: int = 64, split: str = "train", tolerance: float = 0.05,
@@ -46,7 +39,7 @@ def carve(dataset, resolution: int = 64, split: str = "train", tolerance: float 
     masks = torch.from_numpy(dataset.masks(split))
     H, W = dataset.image_size
     box = torch.as_tensor(dataset.scene_aabb, dtype=torch.float64)
-    centres = voxel_centres(box, resolution).reshape(-1, 3)
+    centres = grid.cell_points(torch.arange(resolution ** 3), box, resolution)
     half_diagonal = float((box[3:] - box[:3]).norm()) / resolution / 2
     seen = torch.zeros(len(centres), dtype=torch.int32)
     inside = torch.zeros(len(centres), dtype=torch.int32)

@@ -15,8 +15,10 @@ import torch
 from omegaconf import OmegaConf
 
 from framework.core import checkpoint
+from framework.core.config import InferenceConfig, inference_options
 from framework.core.errors import ConfigError, InputError
 from framework.rendering.graph import AvatarGraph
+from framework.rendering.renderer import Renderer
 
 
 @dataclass
@@ -37,6 +39,10 @@ class Avatar:
     @property
     def device(self) -> torch.device:
         return self.graph.aabb.device
+
+    def renderer(self, options: InferenceConfig) -> Renderer:
+        """The one view renderer (framework/rendering/renderer.py) with ``options``."""
+        return Renderer(self.graph, self.background, options)
 
 
 def load_avatar(path: "str | Path", device: str = "cpu") -> Avatar:
@@ -66,12 +72,14 @@ def checkpoint_of(cfg, section: str) -> str:
     return str(path)
 
 
-def load_for_inference(path: "str | Path", cfg) -> Avatar:
-    """``load_avatar`` on the configured device, with the configured radiance backend
-    (``backend=onnx onnx_model=<export dir>`` swaps in ONNX Runtime)."""
+def load_for_inference(path: "str | Path", cfg) -> "tuple[Avatar, Renderer]":
+    """``load_avatar`` on the configured device with the configured radiance backend
+    (``inference.backend=onnx inference.onnx_model=<export dir>`` swaps in ONNX Runtime), and
+    its renderer with the ``inference.*`` options: what every inference task renders with."""
     from framework.core.config import device_of
     from framework.inference.onnx_export import use_backend
 
+    options = inference_options(cfg)
     avatar = load_avatar(path, device_of(cfg))
-    use_backend(avatar, cfg.backend, cfg.onnx_model)
-    return avatar
+    use_backend(avatar, options)
+    return avatar, avatar.renderer(options)

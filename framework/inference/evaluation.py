@@ -10,15 +10,17 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Dict, List, Mapping, Tuple
+from typing import Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
 import torch
 
-from framework.inference.avatar import Avatar
-from framework.data.dataset import Dataset
+from framework.core.config import InferenceConfig
+from framework.core.images import write_png
 from framework.core.memory import peak_memory_mb
-from framework.training.trainer import write_png
+from framework.data.dataset import Dataset
+from framework.inference.avatar import Avatar
+from framework.rendering.renderer import Renderer
 
 
 def image_metrics(render: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor
@@ -49,16 +51,16 @@ def _summarise(prefix: str, rows: List[Dict[str, float]]) -> Dict[str, float]:
     return {f"{k}_{prefix}": float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
-def render_held_out(avatar: Avatar, val: Dict[str, torch.Tensor], i: int,
-                    size: Tuple[int, int], chunk: int) -> Dict[str, torch.Tensor]:
+def render_held_out(avatar: Avatar, renderer: Renderer, val: Dict[str, torch.Tensor], i: int,
+                    size: Tuple[int, int]) -> Dict[str, torch.Tensor]:
     """Held-out frame ``i`` of ``val`` (``Dataset.tensors("val")``) with its own camera and code."""
-    return avatar.graph.render_view(val["intrinsics"][i], val["cameras"][i], size[0], size[1],
-                                    avatar.normalise(val["expressions"][i]), avatar.background,
-                                    chunk=chunk)
+    frame = renderer.prepare(avatar.normalise(val["expressions"][i]))
+    return renderer.render_view(val["intrinsics"][i], val["cameras"][i], size[0], size[1], frame)
 
 
 def interleaved_ms_per_frame(checkpoints: Mapping[str, Path], rounds: int, frames: int,
-                             device: str = "cpu", chunk: int = 16384) -> Dict[str, float]:
+                             device: str = "cpu", options: Optional[InferenceConfig] = None
+                             ) -> Dict[str, float]:
     """Median ms per held-out frame of each checkpoint, all timed round-robin in one process.
 
     Why: a sweep's jobs run one after another, so each job's own timing meets a different
@@ -69,6 +71,7 @@ def interleaved_ms_per_frame(checkpoints: Mapping[str, Path], rounds: int, frame
     from framework.inference.avatar import load_avatar
 
     avatars = {name: load_avatar(path, device) for name, path in checkpoints.items()}
+    renderers = {name: a.renderer(options or InferenceConfig()) for name, a in avatars.items()}
     loaded: Dict[str, Tuple[Dict, Tuple[int, int]]] = {}  # one load per distinct dataset
     for avatar in avatars.values():
         if str(avatar.dataset) not in loaded:
@@ -79,29 +82,29 @@ def interleaved_ms_per_frame(checkpoints: Mapping[str, Path], rounds: int, frame
     seconds: Dict[str, List[float]] = {name: [] for name in avatars}
     for name, avatar in avatars.items():  # untimed warm-up
         val, size = views[name]
-        render_held_out(avatar, val, 0, size, chunk)
+        render_held_out(avatar, renderers[name], val, 0, size)
     for _ in range(rounds):
         for name, avatar in avatars.items():
             val, size = views[name]
             for i in range(min(frames, len(val["images"]))):
                 start = time.perf_counter()
-                render_held_out(avatar, val, i, size, chunk)
+                render_held_out(avatar, renderers[name], val, i, size)
                 seconds[name].append(time.perf_counter() - start)
     return {name: 1000.0 * float(np.median(s)) for name, s in seconds.items()}
 
 
-def evaluate(avatar: Avatar, dataset: Dataset, output_dir: Path, max_frames: int = 0,
-             max_novel: int = 0, chunk: int = 16384) -> Dict[str, float]:
-    graph, bg, device = avatar.graph, avatar.background, avatar.device
+def evaluate(avatar: Avatar, renderer: Renderer, dataset: Dataset, output_dir: Path,
+             max_frames: int = 0, max_novel: int = 0) -> Dict[str, float]:
+    bg, device = avatar.background, avatar.device
     val = dataset.tensors("val", device=device)
     n = len(val["images"]) if not max_frames else min(max_frames, len(val["images"]))
     height, width = dataset.image_size
     rows, seconds, spr = [], [], []
     if n:  # one untimed render first: lazy allocations and per-frame set-up are not the cost
-        render_held_out(avatar, val, 0, (height, width), chunk)
+        render_held_out(avatar, renderer, val, 0, (height, width))
     for i in range(n):
         start = time.perf_counter()
-        out = render_held_out(avatar, val, i, (height, width), chunk)
+        out = render_held_out(avatar, renderer, val, i, (height, width))
         seconds.append(time.perf_counter() - start)
         spr.append(out["samples_per_ray"].mean().item())
         mask = val["masks"][i]
@@ -118,9 +121,9 @@ def evaluate(avatar: Avatar, dataset: Dataset, output_dir: Path, max_frames: int
     novel_rows = []
     for k, view in enumerate(novel):
         code = avatar.normalise(all_codes[ids[view.frame]])
-        out = graph.render_view(torch.from_numpy(view.intrinsics).float().to(device),
-                                torch.from_numpy(view.camera_to_head).float().to(device),
-                                height, width, code, bg, chunk=chunk)
+        out = renderer.render_view(torch.from_numpy(view.intrinsics).float().to(device),
+                                   torch.from_numpy(view.camera_to_head).float().to(device),
+                                   height, width, renderer.prepare(code))
         mask = torch.from_numpy(view.mask).float().to(device) / 255.0
         image = torch.from_numpy(view.image).float().to(device) / 255.0
         truth = image * mask[..., None] + bg * (1 - mask[..., None])

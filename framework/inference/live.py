@@ -26,6 +26,9 @@ import torch
 
 from framework.core.errors import InputError
 from framework.core.profiling import PROFILER
+from framework.geometry.cameras import resize_intrinsics
+from framework.geometry.rigid import invert_rigid
+from framework.rendering.culling import dilated_mask
 
 #: stages reported per frame (ms), besides the render categories of framework/core/profiling.py
 STAGES = ("detect", "pose", "render", "total", "latency")
@@ -112,20 +115,23 @@ class LiveStream:
     """Runs the live path over ``frames`` (``framework.data.video.Frame``), yielding one output
     image ``[H, W, 3]`` uint8 per input frame: input | own view | seat views.
 
-    ``seats`` are ``(K, camera_to_table)`` of the views, all ``size`` x ``size``; ``intrinsics``
-    is the source camera's ``K`` (None: the pose estimator's from its fov and the image size).
+    ``renderer`` is the avatar's one view renderer (framework/rendering/renderer.py, options from
+    ``inference.*``); with ``inference.mask_radius > 0`` each seat view casts rays only near the
+    previous frame's opacity of that seat. ``seats`` are ``(K, camera_to_table)`` of the views,
+    all ``size`` x ``size``; ``intrinsics`` is the source camera's ``K`` (None: the pose
+    estimator's from its fov and the image size).
     """
 
-    def __init__(self, avatar, pose, detector: Detector, seats, size: int,
+    def __init__(self, avatar, renderer, pose, detector: Detector, seats, size: int,
                  intrinsics: Optional[np.ndarray] = None, own_view: bool = False,
                  follow_head: bool = True, realtime: bool = True, drop_late: bool = True,
-                 live_camera: bool = False, chunk: int = 16384):
-        self.avatar, self.pose, self.detector = avatar, pose, detector
+                 live_camera: bool = False):
+        self.avatar, self.renderer, self.pose, self.detector = avatar, renderer, pose, detector
         self.seats, self.size, self.K = seats, size, intrinsics
         self.own_view, self.follow_head = own_view, follow_head
         self.realtime, self.drop_late, self.live_camera = realtime, drop_late, live_camera
-        self.chunk = chunk
         self.stats = LiveStats()
+        self._masks: List[Optional[torch.Tensor]] = [None] * len(seats)
         self.code = avatar.normalise(torch.zeros(avatar.graph.code_dim))  # neutral, until a face
         self.head_to_camera: Optional[np.ndarray] = None
         self._reference: Optional[np.ndarray] = None  # translation of the first face
@@ -161,39 +167,36 @@ class LiveStream:
         device = self.avatar.device
         c2h = camera_to_table
         if self.follow_head and self.head_to_camera is not None:
-            from framework.geometry.rigid import invert_rigid
-
             c2h = invert_rigid(head_motion(self.head_to_camera, self._reference)) @ c2h
         return (torch.as_tensor(K, dtype=torch.float32, device=device),
                 torch.as_tensor(c2h, dtype=torch.float32, device=device), height, width)
 
     def _render(self, image_shape) -> List[np.ndarray]:
-        graph, bg = self.avatar.graph, self.avatar.background
-        cameras = [self._camera(K, c2t, self.size, self.size) for K, c2t in self.seats]
+        renderer, radius = self.renderer, self.renderer.options.mask_radius
+        frame = renderer.prepare(self.code)
         views = []
         if self.own_view:
-            views.append(self._own_view(image_shape))
-        for K, c2h, h, w in cameras:
-            out = graph.render_view(K, c2h, h, w, self.code, bg, chunk=self.chunk)
+            views.append(self._own_view(image_shape, frame))
+        for s, (K, c2t) in enumerate(self.seats):
+            out = renderer.render_view(*self._camera(K, c2t, self.size, self.size), frame,
+                                       mask=self._masks[s])
+            if radius:
+                self._masks[s] = dilated_mask(out["opacity"], radius)
             views.append(_u8(out["rgb"]))
         return views
 
-    def _own_view(self, image_shape) -> np.ndarray:
+    def _own_view(self, image_shape, frame) -> np.ndarray:
         """The subject's webcam re-rendered at the panel height (background before a face)."""
-        from framework.geometry.cameras import resize_intrinsics
-        from framework.geometry.rigid import invert_rigid
-
         h, w = image_shape[:2]
         height, width = self.size, max(1, round(w * self.size / h))
         if self.head_to_camera is None:
             return np.broadcast_to(_u8(self.avatar.background), (height, width, 3)).copy()
         K = resize_intrinsics(self._webcam_K, width / w, height / h)
         device = self.avatar.device
-        out = self.avatar.graph.render_view(
+        out = self.renderer.render_view(
             torch.as_tensor(K, dtype=torch.float32, device=device),
             torch.as_tensor(invert_rigid(self.head_to_camera), dtype=torch.float32,
-                            device=device), height, width, self.code, self.avatar.background,
-            chunk=self.chunk)
+                            device=device), height, width, frame)
         return _u8(out["rgb"])
 
     def _process(self, frame, fresh: bool) -> str:
@@ -246,6 +249,7 @@ class LiveStream:
         self._process(frame, fresh=True)
         PROFILER.frames.pop()
         self.code, self.head_to_camera, self._reference, self._webcam_K = code, None, None, None
+        self._masks = [None] * len(self.seats)
 
     def compose(self, image: np.ndarray, status: str) -> np.ndarray:
         """Input (resized to the view height, with its status) | views, side by side, padded

@@ -12,8 +12,9 @@ Per-frame deformer work (``dq_grid``'s node network) is exported as its own grap
 that state as an input. Why not code-in-graph: a frame is rendered in many sample chunks (and an
 early-termination density pass), so a node network inside the per-sample graph would run once
 per call instead of once per frame, and "one code for the whole batch?" is a data-dependent
-branch that ``torch.export`` cannot trace. Deformers without per-frame state (``offset``, ``none``)
-export the per-sample warp with the codes as input.
+branch that ``torch.export`` cannot trace. ``offset``'s state is its code's first-layer
+features; a deformer without per-frame state (``none``) exports the per-sample warp with the codes
+as input.
 
 An export is a directory: ``radiance.onnx``, ``density.onnx``, optionally ``frame.onnx``, and
 ``export.json`` (format, the avatar's code size and scene box, a fingerprint of the weights it
@@ -32,7 +33,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from framework.core.contracts import check_tensor
+from framework.core.config import InferenceConfig
+from framework.core.contracts import RadianceBackend, check_tensor
 from framework.core.errors import ConfigError, InputError, RoundtableError
 from framework.core.io import atomic_path, write_json
 from framework.core.profiling import PROFILER
@@ -40,7 +42,6 @@ from framework.core.profiling import PROFILER
 FORMAT = "roundtable-onnx-export"
 VERSION = 1
 MANIFEST = "export.json"
-BACKENDS = ("torch", "onnx")
 
 
 def weights_fingerprint(graph: nn.Module) -> str:
@@ -212,23 +213,20 @@ def export_onnx(graph, out_dir: "str | Path", verify_samples: int = 65536, seed:
 def verify(graph, backend: "OnnxRadiance", n: int, seed: int) -> Dict[str, float]:
     """Max differences ONNX Runtime vs PyTorch on ``n`` random samples (radiance and density)."""
     s = random_samples(graph, n, seed)
-    codes = s["code"].reshape(1, -1).expand(n, -1) if graph.code_dim else None
+    code = s["code"] if graph.code_dim else None
+    codes = code.reshape(1, -1).expand(n, -1) if graph.code_dim else None
     attached = graph.backend
     graph.use_radiance_backend(None)  # the reference is the torch modules
-    with torch.no_grad():
-        graph.prepare(s["code"] if graph.code_dim else None)
-        try:
-            sigma_t, rgb_t, _ = graph.radiance(s["x"], s["dirs"], codes)
-            density_t = graph.density(s["x"], s["code"] if graph.code_dim else None)
-        finally:
-            graph.unprepare()
-            graph.use_radiance_backend(attached)
-    backend.prepare(s["code"] if graph.code_dim else None)
     try:
-        sigma_o, rgb_o = backend.radiance(s["x"], s["dirs"], codes)
-        density_o = backend.density(s["x"], codes)
+        with torch.no_grad():
+            frame = graph.prepare(code)
+            sigma_t, rgb_t, _ = graph.radiance(s["x"], s["dirs"], codes, frame)
+            density_t = graph.density(s["x"], code, frame)
     finally:
-        backend.unprepare()
+        graph.use_radiance_backend(attached)
+    state = backend.frame_state(code)
+    sigma_o, rgb_o = backend.radiance(s["x"], s["dirs"], codes, state)
+    density_o = backend.density(s["x"], codes, state)
     rel = lambda a, b: float(((a - b).abs() / b.abs().clamp(min=1.0)).max())  # noqa: E731
     return {"samples": n,
             "sigma_max_abs_diff": float((sigma_o - sigma_t).abs().max()),
@@ -268,9 +266,10 @@ def read_manifest(path: "str | Path") -> Tuple[Path, Dict]:
     return root, manifest
 
 
-class OnnxRadiance:
-    """ONNX Runtime in place of the graph's torch modules: ``prepare(code [C])``, ``unprepare()``,
-    ``radiance(x, dirs, codes) -> (sigma, rgb)`` and ``density(x, codes) -> sigma``.
+class OnnxRadiance(RadianceBackend):
+    """ONNX Runtime in place of the graph's torch modules: ``frame_state(code [C])`` (the
+    per-frame graph, once), ``radiance(x, dirs, codes, state) -> (sigma, rgb)`` and
+    ``density(x, codes, state) -> sigma``.
 
     Tensors cross to ONNX Runtime as float32 numpy arrays and come back on the input's device and
     dtype. ``threads`` (0: torch's thread count, so comparisons are like for like) sets its
@@ -309,7 +308,6 @@ class OnnxRadiance:
         self._frame = session("frame.onnx") if self.manifest["frame_state"] else None
         self._inputs = {id(s): {i.name for i in s.get_inputs()}
                         for s in (self._radiance, self._density)}
-        self._state: Optional[np.ndarray] = None
 
     def check_matches(self, graph) -> None:
         """Refuse to stand in for a graph with other weights (a stale or foreign export)."""
@@ -319,53 +317,46 @@ class OnnxRadiance:
                              "export it again with task=export")
 
     # -- per frame
-    def prepare(self, code: Optional[torch.Tensor]) -> None:
-        """Run the per-frame graph once for one code ``[C]`` (nothing to do without one)."""
-        self._state = None
+    def frame_state(self, code: Optional[torch.Tensor]) -> Optional[np.ndarray]:
+        """Run the per-frame graph once for one code ``[C]`` (None: nothing per frame)."""
         if self._frame is None or code is None:
-            return
+            return None
         check_tensor("onnx backend: one expression code", code, (self.code_dim,))
         with PROFILER.section("model.onnx"):
-            self._state = self._frame.run(None, {"code": _numpy(code.reshape(1, -1))})[0]
-
-    def unprepare(self) -> None:
-        self._state = None
+            return self._frame.run(None, {"code": _numpy(code.reshape(1, -1))})[0]
 
     # -- per sample
-    def radiance(self, x: torch.Tensor, dirs: torch.Tensor, codes: Optional[torch.Tensor]):
+    def radiance(self, x: torch.Tensor, dirs: torch.Tensor, codes: Optional[torch.Tensor],
+                 state: Optional[np.ndarray]):
         check_tensor("onnx backend x", x, (None, 3))
         check_tensor("onnx backend dirs", dirs, (x.shape[0], 3))
-        feeds = self._feeds(x, codes)
+        feeds = self._feeds(x, codes, state)
         feeds["dirs"] = dirs
-        sigma, rgb = self._run(self._radiance, feeds, x, (x.shape[0],), (x.shape[0], 3))
+        sigma, rgb = self._run(self._radiance, feeds, x, state, (x.shape[0],), (x.shape[0], 3))
         return sigma, rgb
 
-    def density(self, x: torch.Tensor, codes: Optional[torch.Tensor]) -> torch.Tensor:
+    def density(self, x: torch.Tensor, codes: Optional[torch.Tensor],
+                state: Optional[np.ndarray]) -> torch.Tensor:
         check_tensor("onnx backend x", x, (None, 3))
-        feeds = self._feeds(x, codes)
+        feeds = self._feeds(x, codes, state)
         feeds["dirs"] = x  # if the graph kept dirs, it reads only its shape (see the export)
-        return self._run(self._density, feeds, x, (x.shape[0],))[0]
+        return self._run(self._density, feeds, x, state, (x.shape[0],))[0]
 
-    def _feeds(self, x: torch.Tensor, codes: Optional[torch.Tensor]) -> Dict[str, torch.Tensor]:
+    def _feeds(self, x: torch.Tensor, codes: Optional[torch.Tensor],
+               state: Optional[np.ndarray]) -> Dict[str, torch.Tensor]:
         feeds = {"x": x}
         if self.code_dim:
             if codes is None:
                 raise InputError(f"onnx backend needs expression codes [N, {self.code_dim}]")
             check_tensor("onnx backend codes", codes, (x.shape[0], self.code_dim))
             feeds["codes"] = codes
-        if self._frame is not None and self._state is None and self.code_dim:
-            self._state_for(codes)
+        if self._frame is not None and state is None and self.code_dim:
+            raise InputError("onnx backend: this export takes the frame's state; pass "
+                             "frame_state(code) of the frame's code")
         return feeds
 
-    def _state_for(self, codes: torch.Tensor) -> None:
-        """Unprepared call: the per-frame state of the batch's one code (one frame per call)."""
-        if len(codes) and not bool((codes == codes[:1]).all()):
-            raise InputError("onnx backend: a batch with several expression codes needs one "
-                             "call per code (prepare(code) per frame)")
-        if len(codes):
-            self.prepare(codes[0])
-
-    def _run(self, session, feeds: Dict[str, torch.Tensor], like: torch.Tensor, *shapes):
+    def _run(self, session, feeds: Dict[str, torch.Tensor], like: torch.Tensor,
+             state: Optional[np.ndarray], *shapes):
         n = like.shape[0]
         if n == 0:
             return tuple(like.new_zeros(s) for s in shapes)
@@ -376,7 +367,7 @@ class OnnxRadiance:
                 sl = slice(start, start + self.chunk)
                 inputs = {k: _numpy(v[sl]) for k, v in feeds.items() if k in names}
                 if "state" in names:
-                    inputs["state"] = self._state
+                    inputs["state"] = state
                 parts.append(session.run(None, inputs))
         return tuple(torch.from_numpy(np.concatenate([p[i] for p in parts]))
                      .to(device=like.device, dtype=like.dtype) for i in range(len(shapes)))
@@ -386,18 +377,17 @@ def _numpy(t: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().to("cpu", torch.float32).numpy())
 
 
-def use_backend(avatar, backend: str = "torch", onnx_model: Optional[str] = None,
-                threads: int = 0) -> None:
-    """Select how ``avatar.graph`` evaluates its model: ``torch`` (its own modules) or ``onnx``
-    (ONNX Runtime on the export in ``onnx_model``, checked to hold the same weights)."""
-    if backend not in BACKENDS:
-        raise ConfigError(f"backend={backend!r} is not one of {', '.join(BACKENDS)}")
-    if backend == "torch":
+def use_backend(avatar, options: InferenceConfig, threads: int = 0) -> None:
+    """Select how ``avatar.graph`` evaluates its model (``inference.backend``): ``torch`` (its
+    own modules) or ``onnx`` (ONNX Runtime on the export in ``inference.onnx_model``, checked to
+    hold the same weights)."""
+    if options.backend == "torch":
         avatar.graph.use_radiance_backend(None)
         return
-    if not onnx_model:
-        raise ConfigError("backend=onnx needs onnx_model=<directory written by task=export>")
-    onnx = OnnxRadiance(onnx_model, threads=threads)
+    if not options.onnx_model:
+        raise ConfigError("inference.backend=onnx needs inference.onnx_model=<directory "
+                          "written by task=export>")
+    onnx = OnnxRadiance(options.onnx_model, threads=threads)
     if onnx.code_dim != avatar.graph.code_dim:
         raise InputError(f"ONNX export {onnx.root} takes {onnx.code_dim}-channel codes; the "
                          f"checkpoint has {avatar.graph.code_dim}")

@@ -2,8 +2,11 @@
 
 One :class:`AvatarGraph` serves both graphs: the train graph (stratified sampling, regulariser
 terms, occupancy updates) and the inference graph (deterministic sampling with early termination,
-a deformer prepared once per frame). The graph names no concrete plugin: it builds whatever the
-config's ``encoder``, ``deformer``, ``field`` and ``sampler`` slots name.
+per-frame work done once in :meth:`AvatarGraph.prepare`). The graph names no concrete plugin: it
+builds whatever the config's ``encoder``, ``deformer``, ``field`` and ``sampler`` slots name,
+and branches only on what the components declare (framework/core/contracts.py): the field's
+``shading`` and whether it is a :class:`SplitField`, the sampler's ``occupancy_grid()``, the
+deformer's ``rigid``.
 
 Data's way through it: rays (+ one expression code per ray) -> sampler -> packed samples ->
 deformer(x, code) -> canonical x -> field (encoder + MLP heads) -> compositor -> pixels.
@@ -11,16 +14,40 @@ deformer(x, code) -> canonical x -> field (encoder + MLP heads) -> compositor ->
 
 from __future__ import annotations
 
-from typing import Dict, Optional
+from dataclasses import dataclass
+from typing import Any, Dict, Optional
 
 import torch
 from torch import nn
 
 from framework.core import registry
-from framework.core.contracts import Rays, check_tensor
+from framework.core.contracts import (SHADINGS, DeferredField, RadianceBackend, Rays,
+                                      SplitField, check_tensor)
 from framework.core.errors import ConfigError
 from framework.core.profiling import PROFILER
 from framework.rendering.compositing import composite
+from framework.rendering.warp_grid import FrameWarp, WarpLattice
+
+
+@dataclass(frozen=True)
+class FrameContext:
+    """Everything per frame an inference render needs, made once by :meth:`AvatarGraph.prepare`
+    and passed to every render call of the frame (never stored on a module, so two frames or
+    two threads cannot see each other's state).
+
+    ``code [C]`` (None when the model has no code), the deformer's ``frame_state`` (None when
+    it has none or is rigid), the frame's sampled warp grid (None unless asked for), and the
+    radiance backend's per-frame state (None without a backend).
+    """
+
+    code: Optional[torch.Tensor]
+    deformer_state: Optional[torch.Tensor] = None
+    warp: Optional[FrameWarp] = None
+    backend_state: Any = None
+
+    def codes(self, n: int) -> Optional[torch.Tensor]:
+        """The frame's code for ``n`` rays or samples ``[n, C]`` (a view, no copy)."""
+        return None if self.code is None else self.code.reshape(1, -1).expand(n, -1)
 
 
 class AvatarGraph(nn.Module):
@@ -36,46 +63,62 @@ class AvatarGraph(nn.Module):
         self.field = registry.build("field", cfg.field, where="field", pos_encoder=pos_encoder,
                                     aabb=self.aabb, code_dim=code_dim)
         self.sampler = registry.build("sampler", cfg.sampler, where="sampler", aabb=self.aabb)
+        self._check_capabilities()
         PROFILER.time_module(pos_encoder, "model.encoding")
         PROFILER.time_module(self.field, "model.field")
         PROFILER.time_module(self.deformer, "model.deformation")
-        self._prepared = False
-        self.backend = None
+        self.backend: Optional[RadianceBackend] = None
 
-    def use_radiance_backend(self, backend) -> None:
-        """Evaluate ``radiance``/``density`` (and per-frame preparation) with ``backend`` -- an
-        object with ``prepare(code)``, ``unprepare()``, ``radiance(x, dirs, codes) -> (sigma,
-        rgb)`` and ``density(x, codes)``, e.g. ONNX Runtime (``framework/inference/onnx_export.py``) -- instead
-        of the torch modules; sampler and compositor stay in torch. None: back to torch."""
+    def _check_capabilities(self) -> None:
+        """What the components declare must be consistent; one line naming what is missing."""
+        field = self.field
+        if field.shading not in SHADINGS:
+            raise ConfigError(f"field '{type(field).__name__}' declares shading "
+                              f"'{field.shading}'; the graph shades {', '.join(SHADINGS)}")
+        if field.shading == "deferred" and not isinstance(field, DeferredField):
+            raise ConfigError(f"field '{type(field).__name__}' declares deferred shading but is "
+                              "not a DeferredField (lookup + shade)")
+
+    def use_radiance_backend(self, backend: Optional[RadianceBackend]) -> None:
+        """Evaluate ``radiance``/``density`` (and per-frame preparation) with ``backend``, e.g.
+        ONNX Runtime (``framework/inference/onnx_export.py``), instead of the torch modules;
+        sampler and compositor stay in torch, and shading is per sample. None: back to torch."""
         self.backend = backend
 
     # -- per-sample evaluation
-    def canonical(self, x: torch.Tensor, codes: Optional[torch.Tensor]):
+    def canonical(self, x: torch.Tensor, codes: Optional[torch.Tensor],
+                  frame: Optional[FrameContext] = None):
         """Observed points -> canonical points and regulariser terms (identity when rigid)."""
         if self.deformer.rigid:
             return x, {}
-        return self.deformer(x, None if self._prepared else codes)
+        if frame is not None and frame.warp is not None:
+            return frame.warp.apply(x), {}
+        if frame is not None and frame.deformer_state is not None:
+            return self.deformer.warp_with_state(x, frame.deformer_state), {}
+        return self.deformer(x, codes)
 
-    def radiance(self, x: torch.Tensor, dirs: torch.Tensor, codes: Optional[torch.Tensor]):
+    def radiance(self, x: torch.Tensor, dirs: torch.Tensor, codes: Optional[torch.Tensor],
+                 frame: Optional[FrameContext] = None):
         if self.backend is not None:
-            return (*self.backend.radiance(x, dirs, codes), {})
-        x_canonical, aux = self.canonical(x, codes)
+            return (*self.backend.radiance(x, dirs, codes, frame.backend_state), {})
+        x_canonical, aux = self.canonical(x, codes, frame)
         sigma, rgb = self.field(x_canonical, dirs, codes)
         return sigma, rgb, aux
 
-    def density(self, x: torch.Tensor, code: Optional[torch.Tensor]) -> torch.Tensor:
+    def density(self, x: torch.Tensor, code: Optional[torch.Tensor],
+                frame: Optional[FrameContext] = None) -> torch.Tensor:
         """Density at observed points under one expression code ``[C]`` (or None)."""
         codes = None if code is None else code.reshape(1, -1).expand(x.shape[0], -1)
         if self.backend is not None:
-            return self.backend.density(x, codes)
-        x_canonical, _ = self.canonical(x, codes)
+            return self.backend.density(x, codes, None if frame is None else frame.backend_state)
+        x_canonical, _ = self.canonical(x, codes, frame)
         with PROFILER.section("model.field"):  # a method, not a forward: no hook sees it
             return self.field.density(x_canonical, codes)
 
     def max_density(self, code_bank: Optional[torch.Tensor]):
         """``density_fn`` for the occupancy grid: the max over a bank of expression codes ``[K, C]``
         (the thesis' maximum occupancy over all expressions). A rigid scene needs one pass."""
-        code_free = self.deformer.rigid and not getattr(self.field, "density_code", False)
+        code_free = self.deformer.rigid and not self.field.density_depends_on_code
 
         def density_fn(x: torch.Tensor) -> torch.Tensor:
             if code_bank is None or code_free:  # density depends on x alone then: one pass
@@ -84,53 +127,57 @@ class AvatarGraph(nn.Module):
         return density_fn
 
     def after_occupancy_update(self, step: int) -> None:
-        """Let the deformer follow the occupancy grid: deformation nodes live only in occupied
-        cells (``dq_grid``). Called every training step; cheap unless the grid just changed."""
-        place = getattr(self.deformer, "set_active_nodes", None)
-        cells = getattr(self.sampler, "occupied_cell_centers", None)
-        if place is None or cells is None or getattr(self.sampler, "last_update_step", None) != step:
-            return
-        place(cells())
+        """Let the deformer follow the occupancy grid (``Deformer.on_grid_update``) when it
+        changed at this step. Called every training step; cheap unless the grid just changed."""
+        occupancy = self.sampler.occupancy_grid()
+        if occupancy is not None and occupancy.last_update_step == step:
+            self.deformer.on_grid_update(occupancy)
 
     # -- per-frame preparation (inference)
-    def prepare(self, code: Optional[torch.Tensor]) -> None:
-        """Do per-frame deformer work once (e.g. dq_grid's node network) for one code ``[C]``."""
+    @torch.no_grad()
+    def prepare(self, code: Optional[torch.Tensor],
+                warp_lattice: Optional[WarpLattice] = None) -> FrameContext:
+        """The frame's context for one code ``[C]`` (None without codes): the deformer's (or the
+        backend's) per-frame work done once, and with ``warp_lattice`` the frame's warp grid."""
+        if code is not None:
+            check_tensor("frame code", code, (self.code_dim,))
+        elif self.code_dim:
+            raise ConfigError(f"this avatar needs an expression code [{self.code_dim}]")
         if self.backend is not None:
-            self.backend.prepare(code)
-            return
+            return FrameContext(code, backend_state=self.backend.frame_state(code))
         if self.deformer.rigid or code is None:
-            return
-        self.deformer.prepare(code)
-        self._prepared = True
-
-    def unprepare(self) -> None:
-        self._prepared = False
-        if self.backend is not None:
-            self.backend.unprepare()
+            return FrameContext(code)
+        state = self.deformer.frame_state(code)
+        frame = FrameContext(code, deformer_state=state)
+        if warp_lattice is None:
+            return frame
+        with PROFILER.section("model.deformation"):
+            warp = warp_lattice.sample(
+                lambda x: self.canonical(x, frame.codes(len(x)), frame)[0])
+        return FrameContext(code, deformer_state=state, warp=warp)
 
     # -- rays to pixels
     def render_rays(self, rays: Rays, codes: Optional[torch.Tensor], training: bool,
-                    background: torch.Tensor, early_stop_code: Optional[torch.Tensor] = None
+                    background: torch.Tensor, frame: Optional[FrameContext] = None
                     ) -> Dict[str, torch.Tensor]:
         """Composite ``rays`` with one code per ray ``codes [R, C]`` (or None).
 
         Returns rgb [R,3], opacity [R], depth [R], samples per ray [R] and summed regulariser
-        terms ``aux_loss`` (0 when there are none). ``early_stop_code`` lets the sampler drop
-        samples behind opaque ones at inference (one frame, one code).
+        terms ``aux_loss`` (0 when there are none). At inference ``frame`` (one frame, one
+        code) supplies the per-frame work and lets the sampler drop samples behind opaque ones.
         """
         if codes is not None:
             check_tensor("codes", codes, (len(rays), self.code_dim))
-        if training and self.backend is not None:
-            raise ConfigError("the radiance backend is inference-only; train with backend=torch")
-        density_fn = None
-        if not training and early_stop_code is not None:
-            density_fn = self._early_stop_query(early_stop_code)
+        if training and (self.backend is not None or frame is not None):
+            raise ConfigError("training renders with the torch modules and per-ray codes "
+                              "(no radiance backend, no frame context)")
+        density_fn = None if frame is None else self._early_stop_query(frame)
         with PROFILER.section("render.raymarching"):
             samples = self.sampler.sample(rays, training=training, density_fn=density_fn)
         idx = samples.ray_indices
         sample_codes = None if codes is None else codes[idx]
-        if getattr(self.field, "deferred", False) and self.backend is None:
-            out, aux = self._deferred(rays, codes, samples, sample_codes, background)
+        if self.field.shading == "deferred" and self.backend is None:
+            out, aux = self._deferred(rays, codes, samples, sample_codes, background, frame)
         elif samples.features is not None:  # geometry from the early-termination pass
             with PROFILER.section("model.field"):
                 rgb = self.field.color(samples.features[:, 1:], rays.directions[idx],
@@ -139,7 +186,8 @@ class AvatarGraph(nn.Module):
             with PROFILER.section("render.composite"):
                 out = composite(samples.features[:, 0], rgb, samples, background)
         else:
-            sigma, rgb, aux = self.radiance(samples.positions, rays.directions[idx], sample_codes)
+            sigma, rgb, aux = self.radiance(samples.positions, rays.directions[idx],
+                                            sample_codes, frame)
             with PROFILER.section("render.composite"):
                 out = composite(sigma, rgb, samples, background)
         counts = torch.zeros(len(rays), device=rays.origins.device)
@@ -148,27 +196,27 @@ class AvatarGraph(nn.Module):
         out["aux_loss"] = sum(aux.values()) if aux else torch.zeros((), device=counts.device)
         return out
 
-    def _early_stop_query(self, code: torch.Tensor):
-        """The sampler's ``density_fn`` for early termination under one code ``[C]``. With a
-        field that splits ``geometry`` from ``color`` it also returns ``[sigma, geometry
-        features]`` per sample, so the samples kept are shaded without deforming and encoding
-        them a second time (the occupancy path's largest waste otherwise)."""
-        if self.backend is not None or getattr(self.field, "deferred", False) or \
-                not hasattr(self.field, "geometry"):
-            return lambda x: self.density(x, code)
+    def _early_stop_query(self, frame: FrameContext):
+        """The sampler's ``density_fn`` for early termination in one frame. With a
+        :class:`SplitField` it also returns ``[sigma, geometry features]`` per sample, so the
+        samples kept are shaded without deforming and encoding them a second time (the
+        occupancy path's largest waste otherwise)."""
+        if self.backend is not None or self.field.shading == "deferred" or \
+                not isinstance(self.field, SplitField):
+            return lambda x: self.density(x, frame.code, frame)
 
         def query(x: torch.Tensor):
-            codes = code.reshape(1, -1).expand(x.shape[0], -1)
-            x_canonical, _ = self.canonical(x, codes)
+            codes = frame.codes(x.shape[0])
+            x_canonical, _ = self.canonical(x, codes, frame)
             with PROFILER.section("model.field"):
                 sigma, geometry = self.field.geometry(x_canonical, codes)
             return sigma, torch.cat([sigma[:, None], geometry], dim=1)
         return query
 
-    def _deferred(self, rays: Rays, codes, samples, sample_codes, background):
+    def _deferred(self, rays: Rays, codes, samples, sample_codes, background, frame):
         """Deferred shading (a baked field): composite per-sample features like colour, then
         shade once per ray on the opacity-normalised features."""
-        x_canonical, aux = self.canonical(samples.positions, sample_codes)
+        x_canonical, aux = self.canonical(samples.positions, sample_codes, frame)
         with PROFILER.section("model.encoding"):
             sigma, features = self.field.lookup(x_canonical)
         with PROFILER.section("render.composite"):
@@ -181,30 +229,3 @@ class AvatarGraph(nn.Module):
         bg = torch.as_tensor(background, dtype=color.dtype, device=color.device)
         out["rgb"] = out["opacity"][:, None] * color + (1.0 - out["opacity"])[:, None] * bg
         return out, aux
-
-    @torch.no_grad()
-    def render_view(self, K: torch.Tensor, camera_to_head: torch.Tensor, height: int, width: int,
-                    code: Optional[torch.Tensor], background: torch.Tensor,
-                    chunk: int = 16384) -> Dict[str, torch.Tensor]:
-        """Render one image ``[H, W, 3]`` (+ opacity, depth, samples per ray ``[H, W]``) from a
-        camera, with per-frame work (deformer preparation) done once for its code."""
-        from framework.geometry.cameras import pixel_rays
-
-        rays = pixel_rays(K, camera_to_head, height, width, aabb=self.aabb)
-        self.prepare(code)
-        try:
-            parts = []
-            for start in range(0, len(rays), chunk):
-                sl = slice(start, start + chunk)
-                batch = Rays(rays.origins[sl], rays.directions[sl], rays.near[sl], rays.far[sl])
-                codes = None if code is None else code.reshape(1, -1).expand(len(batch), -1)
-                parts.append(self.render_rays(batch, codes, training=False,
-                                              background=background, early_stop_code=code))
-        finally:
-            self.unprepare()
-        keys = ("rgb", "opacity", "depth", "samples_per_ray")
-        out = {k: torch.cat([p[k] for p in parts]) for k in keys}
-        out["rgb"] = out["rgb"].reshape(height, width, 3)
-        for k in keys[1:]:
-            out[k] = out[k].reshape(height, width)
-        return out

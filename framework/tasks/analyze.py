@@ -82,9 +82,9 @@ def occupancy_analysis(dataset, resolution: int, tolerance: float,
 
     hull = carve(dataset, resolution, tolerance=tolerance)
     out = {"occupied_fraction_hull": float(hull.double().mean()), "carving_resolution": resolution}
-    sampler = getattr(avatar.graph, "sampler", None) if avatar is not None else None
-    if sampler is not None and hasattr(sampler, "occupied_fraction"):
-        out["occupied_fraction_checkpoint"] = sampler.occupied_fraction
+    occupancy = avatar.graph.sampler.occupancy_grid() if avatar is not None else None
+    if occupancy is not None:
+        out["occupied_fraction_checkpoint"] = float(occupancy.occupied.float().mean())
     return out
 
 

@@ -37,12 +37,13 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from framework.core.config import BenchConfig, device_of
+from framework.core.config import BenchConfig, device_of, inference_options
 from framework.core.contracts import Task
 from framework.core.errors import InputError
 from framework.core.io import write_json
 from framework.core.profiling import CATEGORIES, PROFILER, Profiler
 from framework.core.registry import register
+from framework.rendering.renderer import Renderer
 
 
 @dataclass
@@ -60,8 +61,7 @@ class View:
 
 @dataclass
 class Setup:
-    graph: torch.nn.Module
-    background: torch.Tensor
+    renderer: Renderer
     views: List[View]
     normalise: Callable[[torch.Tensor], torch.Tensor]
     estimator: object = None
@@ -90,9 +90,9 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
     from framework.data.dataset import Dataset
 
     if opts.checkpoint:
-        from framework.inference.avatar import load_avatar
+        from framework.inference.avatar import load_for_inference
 
-        avatar = load_avatar(opts.checkpoint, device)
+        avatar, renderer = load_for_inference(opts.checkpoint, cfg)
         graph, background, normalise = avatar.graph, avatar.background, avatar.normalise
         path = opts.dataset or avatar.dataset
         if path and not opts.dataset and not Path(path).is_dir():
@@ -118,13 +118,15 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
         else:
             normalise = lambda c: c  # noqa: E731
             what = "untrained graph, no dataset (occupancy grid all occupied: worst case)"
+        renderer = Renderer(graph, background, inference_options(cfg))
     views = (dataset_views(dataset, normalise, background, opts.size, device)
              if dataset is not None else seat_views(graph.code_dim, opts.size or 64, device))
     estimator = None
     if opts.pose:
         estimator = _pose_estimator(dataset)
-    return Setup(graph, background, views, normalise, estimator,
-                 f"{what}; {len(views)} distinct views of {views[0].height}x{views[0].width}")
+    return Setup(renderer, views, normalise, estimator,
+                 f"{what}; {len(views)} distinct views of {views[0].height}x{views[0].width}; "
+                 f"renderer {renderer.active}")
 
 
 def carve_occupancy(graph, dataset) -> None:
@@ -132,14 +134,13 @@ def carve_occupancy(graph, dataset) -> None:
     from the dataset's masks, and put a node-lattice deformer's nodes there, as training would."""
     from framework.geometry.carving import carve
 
-    sampler = graph.sampler
-    if not hasattr(sampler, "occupied"):
+    occupancy = graph.sampler.occupancy_grid()
+    if occupancy is None:
         return
-    occupied = carve(dataset, sampler.res).reshape(-1).to(sampler.occupied.device)
-    sampler.load_state_dict({"occupied": occupied, "thickness": occupied.float()}, strict=False)
-    place = getattr(graph.deformer, "set_active_nodes", None)
-    if place is not None and occupied.any():
-        place(sampler.occupied_cell_centers())
+    occupied = carve(dataset, occupancy.res).reshape(-1)
+    occupancy.set_occupied(occupied)
+    if occupied.any():
+        graph.deformer.on_grid_update(occupancy)
 
 
 def dataset_views(dataset, normalise, background, size: int, device) -> List[View]:
@@ -183,25 +184,26 @@ def _pose_estimator(dataset):
 
 # -------------------------------------------------------------------------------- timing
 
-def render(setup: Setup, view: View, chunk: int) -> Dict[str, torch.Tensor]:
+def render(setup: Setup, view: View) -> Dict[str, torch.Tensor]:
     code = view.code
     if setup.estimator is not None:
         with PROFILER.section("pose"):
             obs = setup.estimator.estimate(view.landmarks, view.K.cpu().double().numpy())
             if obs is not None:
                 code = setup.normalise(torch.as_tensor(obs.expression, dtype=torch.float32))
-    return setup.graph.render_view(view.K, view.camera_to_head, view.height, view.width, code,
-                                   setup.background, chunk=chunk)
+    renderer = setup.renderer
+    return renderer.render_view(view.K, view.camera_to_head, view.height, view.width,
+                                renderer.prepare(code))
 
 
 def bench(setup: Setup, opts: BenchConfig) -> Dict[str, float]:
     """Timed frames -> flat metrics: ``bench.<category>.{ms,std_ms,share}``, ``ms_per_frame``,
     ``samples_per_ray``, ``rays_per_s``, ``psnr_val`` (when the truth is known), overheads."""
-    from framework.training.trainer import psnr
+    from framework.core.images import psnr
 
     views = setup.views
     for k in range(opts.warmup):
-        render(setup, views[k % len(views)], opts.chunk)
+        render(setup, views[k % len(views)])
     PROFILER.frames.clear()
     PROFILER.frame_calls.clear()
     spr, psnrs, pixels = [], [], 0
@@ -210,7 +212,7 @@ def bench(setup: Setup, opts: BenchConfig) -> Dict[str, float]:
         for k in range(opts.frames):
             view = views[k % len(views)]
             with PROFILER.frame():
-                out = render(setup, view, opts.chunk)
+                out = render(setup, view)
             spr.append(out["samples_per_ray"].mean().item())
             pixels += view.height * view.width
             if view.truth is not None:
@@ -230,7 +232,7 @@ def bench(setup: Setup, opts: BenchConfig) -> Dict[str, float]:
         "samples_per_ray": float(np.mean(spr)), "rays_per_s": pixels / total_s,
         "frames": opts.frames, "image_size": views[0].height,
         "timed_calls_per_frame": float(np.mean(PROFILER.frame_calls)),
-        "parameters": sum(p.numel() for p in setup.graph.parameters())})
+        "parameters": sum(p.numel() for p in setup.renderer.graph.parameters())})
     if psnrs:
         metrics["psnr_val"] = float(np.mean(psnrs))
     if opts.overhead_rounds:
@@ -248,7 +250,7 @@ def _render_all(setup: Setup, opts: BenchConfig, arm: str) -> float:
             start = time.perf_counter()
             for view in views:
                 with PROFILER.frame():
-                    render(setup, view, opts.chunk)
+                    render(setup, view)
             return time.perf_counter() - start
         finally:
             PROFILER.enabled = False

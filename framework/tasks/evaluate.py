@@ -14,7 +14,7 @@ class EvaluateTask(Task):
         from framework.inference.evaluation import evaluate
 
         opts = cfg.evaluate
-        avatar = load_for_inference(checkpoint_of(cfg, "evaluate"), cfg)
+        avatar, renderer = load_for_inference(checkpoint_of(cfg, "evaluate"), cfg)
         dataset = Dataset.load(opts.dataset or avatar.dataset)
-        return evaluate(avatar, dataset, output_dir, opts.max_frames, opts.max_novel_views,
-                        opts.chunk)
+        return evaluate(avatar, renderer, dataset, output_dir, opts.max_frames,
+                        opts.max_novel_views)

@@ -20,7 +20,7 @@ class MainTask(Task):
     """Preprocess -> train -> evaluate -> render, in one run directory."""
 
     def run(self, cfg, output_dir):
-        from framework.inference.avatar import load_avatar
+        from framework.inference.avatar import load_for_inference
         from framework.data.dataset import Dataset
         from framework.inference.evaluation import evaluate
         from framework.tasks.render import render_all
@@ -40,10 +40,10 @@ class MainTask(Task):
             cfg.train.dataset = str(dataset_dir)
         trainer = Trainer(cfg, dataset, stages["train"], device_of(cfg))
         metrics.update(trainer.run())
-        avatar = load_avatar(trainer.ckpt_path, device_of(cfg))
-        metrics.update(evaluate(avatar, dataset, stages["evaluate"], cfg.evaluate.max_frames,
-                                cfg.evaluate.max_novel_views, cfg.evaluate.chunk))
-        metrics.update(render_all(avatar, cfg.render, stages["render"]))
+        avatar, renderer = load_for_inference(trainer.ckpt_path, cfg)
+        metrics.update(evaluate(avatar, renderer, dataset, stages["evaluate"],
+                                cfg.evaluate.max_frames, cfg.evaluate.max_novel_views))
+        metrics.update(render_all(avatar, renderer, cfg.render, stages["render"]))
         print(headline(metrics, output_dir))
         return metrics
 

@@ -87,14 +87,14 @@ class RenderTask(Task):
     def run(self, cfg, output_dir):
         from framework.inference.avatar import checkpoint_of, load_for_inference
 
-        avatar = load_for_inference(checkpoint_of(cfg, "render"), cfg)
-        return render_all(avatar, cfg.render, Path(output_dir))
+        avatar, renderer = load_for_inference(checkpoint_of(cfg, "render"), cfg)
+        return render_all(avatar, renderer, cfg.render, Path(output_dir))
 
 
-def render_all(avatar, opts, output_dir: Path):
+def render_all(avatar, renderer, opts, output_dir: Path):
     from framework.data.video_writer import write_mp4
     from framework.geometry.cameras import round_table_seats
-    from framework.training.trainer import write_png
+    from framework.core.images import write_png
 
     dim = avatar.graph.code_dim
     code = (_code_from_file(opts.expression_file, dim) if opts.expression_file
@@ -102,10 +102,12 @@ def render_all(avatar, opts, output_dir: Path):
     code = avatar.normalise(code)
     device, size = avatar.device, opts.size
 
-    def view(K, c2h, c=code):
-        out = avatar.graph.render_view(torch.as_tensor(K, dtype=torch.float32, device=device),
-                                       torch.as_tensor(c2h, dtype=torch.float32, device=device),
-                                       size, size, c, avatar.background, chunk=opts.chunk)
+    frame = renderer.prepare(code)
+
+    def view(K, c2h, c=None):
+        out = renderer.render_view(torch.as_tensor(K, dtype=torch.float32, device=device),
+                                   torch.as_tensor(c2h, dtype=torch.float32, device=device),
+                                   size, size, frame if c is None else renderer.prepare(c))
         return out["rgb"]
 
     def u8(image):

@@ -29,8 +29,8 @@ class StreamTask(Task):
         opts = OmegaConf.to_object(cfg.stream)
         checkpoint = checkpoint_of(cfg, "stream")
         frames, detector, intrinsics, live, fps = open_source(cfg, opts)
-        avatar = load_for_inference(checkpoint, cfg)
-        return stream(avatar, cfg, opts, frames, detector, intrinsics, live, fps,
+        avatar, renderer = load_for_inference(checkpoint, cfg)
+        return stream(avatar, renderer, cfg, opts, frames, detector, intrinsics, live, fps,
                       Path(output_dir))
 
 
@@ -92,7 +92,8 @@ def seat_cameras(render_opts, views, size):
     return [seats[v - 1] for v in views] if views else seats
 
 
-def stream(avatar, cfg, opts, frames, detector, intrinsics, live_camera, fps, output_dir):
+def stream(avatar, renderer, cfg, opts, frames, detector, intrinsics, live_camera, fps,
+           output_dir):
     from framework.data.face_model import FaceModel
     from framework.data.video_writer import write_mp4
     from framework.core.io import write_json
@@ -102,11 +103,11 @@ def stream(avatar, cfg, opts, frames, detector, intrinsics, live_camera, fps, ou
         raise ConfigError(f"checkpoint {avatar.path} carries no face model; the live pose "
                           "needs one (train on a dataset written by task=preprocess)")
     face_model = FaceModel.from_arrays(avatar.face_model, where=f"{avatar.path} face model")
-    runner = LiveStream(avatar, live_pose(cfg, face_model), detector,
+    runner = LiveStream(avatar, renderer, live_pose(cfg, face_model), detector,
                         seat_cameras(cfg.render, opts.views, opts.size), opts.size,
                         intrinsics=intrinsics, own_view=opts.own_view,
                         follow_head=opts.head_motion, realtime=opts.realtime,
-                        drop_late=opts.drop_late, live_camera=live_camera, chunk=opts.chunk)
+                        drop_late=opts.drop_late, live_camera=live_camera)
     outputs = _shown(runner.run(frames), opts.window)
     if opts.write_video:
         write_mp4(output_dir / "stream.mp4", outputs, fps)

@@ -8,10 +8,9 @@ so ``train.resume=true`` continues exactly where the run stopped.
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 import torch
@@ -19,22 +18,19 @@ import torch.nn.functional as F
 from omegaconf import OmegaConf
 
 from framework.core import checkpoint
-from framework.core.config import TrainConfig
+from framework.core.config import InferenceConfig, TrainConfig
 from framework.core.contracts import Encoder
 from framework.data.dataset import Dataset
 from framework.core.errors import InputError, RoundtableError
 from framework.geometry.cameras import pixel_rays
 from framework.rendering.graph import AvatarGraph
-from framework.core.io import atomic_path
+from framework.rendering.renderer import Renderer
+from framework.core.images import psnr, write_png
 
 
 class TrainingDiverged(RoundtableError):
     """The loss or the weights became NaN/inf: the run stops, the last good checkpoint stays
     intact."""
-
-
-def psnr(mse: float) -> float:
-    return -10.0 * math.log10(max(mse, 1e-12))
 
 
 def farthest_codes(codes: torch.Tensor, k: int) -> torch.Tensor:
@@ -95,17 +91,32 @@ class RayBatcher:
 
 
 class Trainer:
-    """Trains an :class:`AvatarGraph` on a dataset; writes checkpoints and previews."""
+    """Trains an :class:`AvatarGraph` on a dataset; writes checkpoints and previews.
 
-    def __init__(self, cfg, dataset: Dataset, output_dir: Path, device: str):
+    The one optimisation step of the project (loss, Adam, NaN guard): training builds the
+    graph from ``cfg``; a distillation (``task=bake``) passes its ``graph`` and the
+    ``param_groups`` to train -- every other parameter is frozen, and so are the sampler's
+    occupancy grid and the deformer's nodes, which follow training, not distillation.
+    """
+
+    def __init__(self, cfg, dataset: Dataset, output_dir: Path, device: str,
+                 opts: Optional[TrainConfig] = None, graph: Optional[AvatarGraph] = None,
+                 param_groups: Optional[List[Dict[str, Any]]] = None):
         self.cfg, self.dataset, self.output_dir, self.device = cfg, dataset, output_dir, device
-        self.opts: TrainConfig = OmegaConf.to_object(cfg.train)
+        self.opts: TrainConfig = opts if opts is not None else OmegaConf.to_object(cfg.train)
         self.ckpt_path = Path(self.opts.checkpoint or output_dir / "checkpoint.pt")
         torch.manual_seed(cfg.seed)
         self.code_mean = torch.tensor(dataset.expression_mean, dtype=torch.float32)
         self.code_std = torch.tensor(dataset.expression_std, dtype=torch.float32)
         self.aabb = torch.tensor(dataset.scene_aabb, dtype=torch.float32, device=device)
-        self.graph = AvatarGraph(cfg, self.aabb, dataset.expression_dim).to(device)
+        self.graph = graph if graph is not None else \
+            AvatarGraph(cfg, self.aabb, dataset.expression_dim).to(device)
+        self.distilling = param_groups is not None
+        if self.distilling:
+            self.graph.requires_grad_(False)
+            for group in param_groups:
+                for p in group["params"]:
+                    p.requires_grad_(True)
         self.background = torch.tensor(self.opts.background, dtype=torch.float32, device=device)
         train = dataset.tensors("train", device=device)
         self.codes = self.normalise(train["expressions"])
@@ -113,8 +124,8 @@ class Trainer:
                                   self.opts.foreground_fraction, self.opts.frames_per_batch,
                                   cfg.seed)
         self.code_bank = farthest_codes(self.codes, self.opts.occupancy_codes)
-        self.optimizer = torch.optim.Adam(self.graph.parameters(), lr=self.opts.lr,
-                                          betas=(0.9, 0.99), eps=1e-15)
+        self.optimizer = torch.optim.Adam(param_groups or self.graph.parameters(),
+                                          lr=self.opts.lr, betas=(0.9, 0.99), eps=1e-15)
         gamma = self.opts.lr_final_ratio ** (1.0 / self.opts.steps)
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma)
         self.step = 0
@@ -151,11 +162,12 @@ class Trainer:
     # -- the loop
     def train_step(self) -> Dict[str, float]:
         graph, opts = self.graph, self.opts
-        graph.sampler.update(self.step, graph.max_density(self.code_bank))
-        graph.after_occupancy_update(self.step)
-        for module in graph.modules():
-            if isinstance(module, Encoder):
-                module.set_step(self.step)
+        if not self.distilling:
+            graph.sampler.update(self.step, graph.max_density(self.code_bank))
+            graph.after_occupancy_update(self.step)
+            for module in graph.modules():
+                if isinstance(module, Encoder):
+                    module.set_step(self.step)
         rays, codes, target, mask = self.batcher.sample(opts.batch_rays)
         try:
             out = graph.render_rays(rays, codes, training=True, background=self.background)
@@ -172,13 +184,15 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
+        graph.field.after_optimizer_step()
         # a finite loss can still take a step to inf weights (a huge lr): stop before they are
         # checkpointed over the last good ones or rendered into NaN pixels
         if not torch.stack([p.detach().abs().amax() for p in graph.parameters()]).isfinite().all():
             self.diverged("the weights became NaN/inf after the optimiser step")
         self.scheduler.step()
         self.step += 1
-        return {"loss": loss.item(), "psnr": psnr(photometric.item()),
+        return {"loss": loss.item(), "photometric": photometric.item(),
+                "psnr": psnr(photometric.item()),
                 "samples_per_ray": out["samples_per_ray"].mean().item()}
 
     def diverged(self, what: str) -> None:
@@ -232,24 +246,15 @@ class Trainer:
         code = self.normalise(val["expressions"][0])
         height, width = val["masks"].shape[1:]
         self.graph.eval()
-        out = self.graph.render_view(val["intrinsics"][0], val["cameras"][0], height, width,
-                                     code, self.background, chunk=self.opts.chunk)
+        renderer = Renderer(self.graph, self.background, InferenceConfig(chunk=self.opts.chunk))
+        out = renderer.render_view(val["intrinsics"][0], val["cameras"][0], height, width,
+                                   renderer.prepare(code))
         self.graph.train()
         mask = val["masks"][0][..., None]
         truth = val["images"][0] * mask + self.background * (1 - mask)
         value = psnr(F.mse_loss(out["rgb"], truth).item())
         write_png(self.output_dir / "preview.png", torch.cat([truth, out["rgb"]], dim=1))
         return value
-
-
-def write_png(path: Path, image: torch.Tensor) -> None:
-    """Write an RGB float image in [0, 1] ``[H, W, 3]`` atomically."""
-    import cv2
-
-    array = (image.detach().clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
-    with atomic_path(path) as tmp:  # the temp name keeps the .png suffix OpenCV goes by
-        if not cv2.imwrite(str(tmp), array[..., ::-1]):
-            raise RoundtableError(f"could not write {path}")
 
 
 def face_model_tensors(dataset: Dataset) -> Dict[str, torch.Tensor]:

@@ -16,7 +16,7 @@ from framework.core.contracts import AuxLosses, Deformer, check_tensor
 from framework.core.errors import ConfigError, InputError
 from framework.core.registry import ComponentConfig, build
 
-#: A warp ``(x [N,3], code [N,C] | None) -> x_canonical [N,3]``; None means the prepared code.
+#: A warp ``(x [N,3], code [N,C]) -> x_canonical [N,3]``.
 Warp = Callable[[torch.Tensor, Optional[torch.Tensor]], torch.Tensor]
 
 
@@ -135,13 +135,9 @@ def divergence(warp: Warp, x: torch.Tensor, code: Optional[torch.Tensor]) -> tor
 
 
 class LearnedDeformer(Deformer):
-    """Base of the learned deformers: checks inputs, keeps the head box and the prepared code,
-    and adds the configured regularisers to ``aux``.
-
-    ``forward(x, code=None)`` with ``code=None`` uses the code given to ``prepare(code [C])``
-    (the live path: one code per frame); without a prepared code it is an InputError, except
-    when ``code_dim == 0``.
-    """
+    """Base of the learned deformers: checks inputs, keeps the head box, and adds the
+    configured regularisers to ``aux``. ``forward(x, code [N, C])`` always takes one code per
+    point (``code_dim == 0``: None is fine); per-frame work goes through ``frame_state``."""
 
     def __init__(self, cfg: LearnedDeformerConfig, aabb: Any, code_dim: int):
         super().__init__()
@@ -152,7 +148,6 @@ class LearnedDeformer(Deformer):
         self.code_dim = code_dim
         self.register_buffer("box_min", box[:3].clone())
         self.register_buffer("box_max", box[3:].clone())
-        self._prepared_code: Optional[torch.Tensor] = None
 
     @property
     def scale(self) -> torch.Tensor:
@@ -164,37 +159,36 @@ class LearnedDeformer(Deformer):
         """Head-frame points to the unit box ``[0, 1]^3`` of the aabb."""
         return (x - self.box_min) / (self.box_max - self.box_min)
 
-    def prepare(self, code: torch.Tensor) -> None:
-        """Remember one frame's code ``[C]``; ``forward(x, None)`` then uses it for every point."""
-        check_tensor("deformer.prepare: one expression code", code, (self.code_dim,))
-        self._prepared_code = code
+    def check_code(self, code: torch.Tensor) -> None:
+        """One frame's code must be ``[C]`` (for ``frame_state``)."""
+        check_tensor("deformer frame_state: one expression code", code, (self.code_dim,))
 
     @abstractmethod
     def warp(self, x: torch.Tensor, code: Optional[torch.Tensor]) -> torch.Tensor:
-        """``x [N,3] -> x_canonical [N,3]``; ``code`` is ``[N,C]``, or None for the prepared one."""
+        """``x [N,3] -> x_canonical [N,3]`` under one code per point ``code [N,C]``."""
 
     def forward(self, x: torch.Tensor, code: Optional[torch.Tensor] = None):
         check_points(x)
-        if code is None and self._prepared_code is None:
+        if code is None:
             if self.code_dim:
-                raise InputError("deformer called with code=None before prepare(code); pass a "
-                                 "code [N, C] or call prepare(code [C]) first")
+                raise InputError(f"deformer needs an expression code per point [N, "
+                                 f"{self.code_dim}]; got None")
             code = x.new_zeros(x.shape[0], 0)
-        if code is not None:
-            check_tensor("deformer expression code (one row per point)", code,
-                         (x.shape[0], self.code_dim))
-            if code.device != x.device:
-                raise InputError(f"deformer expression code is on {code.device} but the points "
-                                 f"are on {x.device}")
+        check_tensor("deformer expression code (one row per point)", code,
+                     (x.shape[0], self.code_dim))
+        if code.device != x.device:
+            raise InputError(f"deformer expression code is on {code.device} but the points "
+                             f"are on {x.device}")
         x_canonical = self.warp(x, code)
         return x_canonical, self.regularisers(x, code, x_canonical)
 
     def regularisers(self, x: torch.Tensor, code: Optional[torch.Tensor],
                      x_canonical: torch.Tensor) -> AuxLosses:
-        """The weighted terms for the loss; none under no_grad (nothing is trained, and the
-        live path should not pay for them)."""
+        """The weighted terms for the loss; none under no_grad or while the deformer is frozen
+        (nothing of it is trained: the live path and distillation should not pay for them)."""
         cfg, aux = self.cfg, {}
-        if not torch.is_grad_enabled() or x.shape[0] == 0:
+        if not torch.is_grad_enabled() or x.shape[0] == 0 or \
+                not any(p.requires_grad for p in self.parameters()):
             return aux
         if cfg.magnitude_weight > 0:
             d = (x_canonical - x) / self.scale
@@ -202,7 +196,7 @@ class LearnedDeformer(Deformer):
             aux["deformer.magnitude"] = cfg.magnitude_weight * size.mean()
         if cfg.divergence_weight > 0:
             pick = torch.randint(x.shape[0], (cfg.divergence_samples,), device=x.device)
-            div = divergence(self.warp, x[pick], None if code is None else code[pick])
+            div = divergence(self.warp, x[pick], code[pick])
             aux["deformer.divergence"] = cfg.divergence_weight * div.square().mean()
         return aux
 

@@ -3,7 +3,8 @@
 Instead of an MLP per sample (``offset``), a shared MLP maps (encoded node position, encoded
 expression code) to one rigid transform per *active* node, and every sample's warp is the
 dual-quaternion blend of its k nearest nodes. Per frame that is O(active nodes) MLP work plus an
-O(N k) blend; with ``prepare(code)`` on the live path the MLP runs once per frame, not per sample.
+O(N k) blend; with ``frame_state(code)`` on the live path the MLP runs once per frame, not per
+sample.
 """
 
 from __future__ import annotations
@@ -46,10 +47,9 @@ class DualQuaternionGridDeformer(LearnedDeformer):
       is continuous across cell faces and neighbour swaps. Points with no active node within
       reach are left unchanged (identity, no 0/0). Renormalising makes that one switch a jump:
       at the outer edge of the active region, in space the occupancy grid holds empty.
-    * ``prepare(code)`` under ``torch.no_grad()`` evaluates the node network once and caches the
-      node transforms; ``forward(x, None)`` reuses them until the code, the active set or the
-      weights change (checked per call). With gradients on, ``forward(x, None)`` evaluates the
-      network from the prepared code each call, so the training graph is never stale.
+    * ``frame_state(code)`` evaluates the node network once for a frame; ``warp_with_state``
+      blends those transforms. The state lives in the renderer's frame context, so it can never
+      go stale on the module (training always evaluates the network from its codes).
     """
 
     @dataclass
@@ -123,8 +123,6 @@ class DualQuaternionGridDeformer(LearnedDeformer):
         self.register_buffer("_active_index", torch.empty(0, dtype=torch.long),
                              persistent=False)
         self.mlp = ConditionedMLP(cfg, code_dim, out_dim=6 if cfg.rotation == "axis_angle" else 7)
-        self._active_version = 0
-        self._cache: Optional[Tuple[tuple, torch.Tensor]] = None
         if cfg.region is not None:
             lo, hi = torch.tensor(cfg.region[:3]), torch.tensor(cfg.region[3:])
             cells = torch.stack(torch.meshgrid(*[torch.arange(d) for d in dims], indexing="ij"),
@@ -149,8 +147,7 @@ class DualQuaternionGridDeformer(LearnedDeformer):
         ``[P, 3]`` (occupied cell centres, landmarks, mesh vertices): every node within reach of
         a point is activated, plus ``activation_margin`` rings around them. Give points about
         a node spacing apart or closer (an occupancy grid at least as fine as the lattice), or
-        raise the margin: gaps wider than that stay inactive. Cached node transforms are
-        dropped; a prepared code stays prepared.
+        raise the margin: gaps wider than that stay inactive.
         """
         if isinstance(where, torch.Tensor) and where.dtype == torch.bool:
             if tuple(where.shape) != self.dims:
@@ -178,8 +175,6 @@ class DualQuaternionGridDeformer(LearnedDeformer):
         self._slot = torch.full(flat.shape, -1, dtype=torch.long, device=flat.device)
         self._slot[self._active_index] = torch.arange(self._active_index.numel(),
                                                       device=flat.device)
-        self._active_version += 1
-        self._cache = None
 
     def node_positions(self) -> torch.Tensor:
         """Head-frame positions ``[A, 3]`` of the active nodes, in slot order."""
@@ -208,26 +203,14 @@ class DualQuaternionGridDeformer(LearnedDeformer):
         t = out[..., -3:] * self.scale
         return dq_from_rotation_translation(q, t + g - quat_rotate(q, g))
 
-    def prepare(self, code: torch.Tensor) -> None:
-        """Store the frame's code; under no_grad also evaluate and cache the node transforms."""
-        super().prepare(code)
-        self._cache = None
-        if not torch.is_grad_enabled():
-            self._prepared_table()
-
     def frame_state(self, code: torch.Tensor) -> torch.Tensor:
-        """The node transforms ``[A, 8]`` for one code ``[C]`` (what ``prepare`` caches)."""
+        """The node transforms ``[A, 8]`` for one code ``[C]``: the per-frame work."""
+        self.check_code(code)
         return self.node_transforms(code.reshape(1, -1))[0]
 
-    def _prepared_table(self) -> torch.Tensor:
-        """Node transforms ``[A, 8]`` for the prepared code, cached when gradients are off."""
-        if torch.is_grad_enabled():
-            return self.frame_state(self._prepared_code)
-        key = (self._active_version, id(self._prepared_code), self._prepared_code._version,
-               tuple((p.data_ptr(), p._version) for p in self.parameters()))
-        if self._cache is None or self._cache[0] != key:
-            self._cache = (key, self.frame_state(self._prepared_code))
-        return self._cache[1]
+    def on_grid_update(self, grid) -> None:
+        """Nodes live only in occupied cells (and their margin)."""
+        self.set_active_nodes(grid.occupied_cell_centers())
 
     # -- per-point blend ---------------------------------------------------------------------
 
@@ -265,11 +248,9 @@ class DualQuaternionGridDeformer(LearnedDeformer):
                                                                      device=d2.device) * scale))
         return slot.clamp_min(0), weights.clamp_min(0)
 
-    def warp(self, x: torch.Tensor, code: Optional[torch.Tensor]) -> torch.Tensor:
+    def warp(self, x: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
         if x.shape[0] == 0 or self.num_active_nodes == 0:
             return x
-        if code is None:
-            return self.warp_with_state(x, self._prepared_table())
         codes, which = unique_codes(code)
         return self._blend(x, self.node_transforms(codes), which)
 

@@ -13,8 +13,8 @@ from plugins.deformers.common import ConditionedMLP, LearnedDeformer, LearnedDef
 class OffsetDeformer(LearnedDeformer):
     """x + MLP(enc(x), enc(e)); zero-initialised output, so training starts at the identity.
 
-    Costs one MLP evaluation per sample. ``prepare(code)`` only stores the code: its first-layer
-    features are one row per call, recomputed each time, so they never go stale while training.
+    Costs one MLP evaluation per sample. Its per-frame state is the code's first-layer
+    features (one row), so the live path skips the code branch per sample.
     """
 
     @dataclass
@@ -25,7 +25,20 @@ class OffsetDeformer(LearnedDeformer):
         super().__init__(cfg, aabb, code_dim)
         self.mlp = ConditionedMLP(cfg, code_dim, out_dim=3)
 
-    def warp(self, x: torch.Tensor, code: Optional[torch.Tensor]) -> torch.Tensor:
-        code_features = self.mlp.embed_code(self._prepared_code[None] if code is None else code)
+    def warp(self, x: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
+        return self._offset(x, self.mlp.embed_code(code))
+
+    def frame_state(self, code: torch.Tensor) -> torch.Tensor:
+        """The code's first-layer contribution ``[1, W]``: computed once per frame."""
+        self.check_code(code)
+        features = self.mlp.embed_code(code[None])
+        if isinstance(features, float):  # no code input: nothing per frame but a zero row
+            return code.new_zeros(1, self.cfg.width)
+        return features
+
+    def warp_with_state(self, x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        return self._offset(x, state)
+
+    def _offset(self, x: torch.Tensor, code_features) -> torch.Tensor:
         offset = self.mlp.head(self.mlp.embed_pos(self.to_unit(x)) + code_features)
         return x + offset * self.scale

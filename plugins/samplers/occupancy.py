@@ -28,8 +28,10 @@ from typing import Optional, Tuple
 
 import torch
 
-from framework.core.contracts import DensityFn, Rays, Sampler, Samples, check_tensor
+from framework.core.contracts import (DensityFn, OccupancyGrid, Rays, Sampler, Samples,
+                                      check_tensor)
 from framework.core.errors import ConfigError
+from framework.geometry import grid
 from framework.geometry.aabb import check_aabb, clip_rays
 from framework.core.io import atomic_path
 from framework.core.registry import ComponentConfig, register
@@ -49,8 +51,9 @@ def _no_samples(rays: Rays) -> Samples:
 
 
 @register("sampler", "occupancy")
-class OccupancySampler(Sampler):
-    """Occupancy grid over the scene box: fixed-step marching that skips empty cells."""
+class OccupancySampler(Sampler, OccupancyGrid):
+    """Occupancy grid over the scene box: fixed-step marching that skips empty cells. It is its
+    own :class:`OccupancyGrid` (``occupancy_grid()`` returns self)."""
 
     @dataclass
     class Config(ComponentConfig):
@@ -112,26 +115,21 @@ class OccupancySampler(Sampler):
     def occupied_fraction(self) -> float:
         return float(self.occupied.float().mean())
 
+    def occupancy_grid(self) -> OccupancyGrid:
+        return self
+
     def cell_index(self, x: torch.Tensor) -> torch.Tensor:
-        """Flat cell index ``[N]``, ``(ix * res + iy) * res + iz``, of points (clamped to the box)."""
-        lo, hi = self.aabb[:3].to(x), self.aabb[3:].to(x)
-        ijk = ((x - lo) / (hi - lo) * self.res).floor().long().clamp(0, self.res - 1)
-        return (ijk[:, 0] * self.res + ijk[:, 1]) * self.res + ijk[:, 2]
+        """Flat cell index ``[N]`` of points (clamped to the box)."""
+        return grid.cell_of(x, self.aabb, self.res)
 
     def cell_points(self, index: torch.Tensor, jitter: bool = False) -> torch.Tensor:
         """World points ``[N, 3]`` in the given cells: centres, or uniform in the cell."""
-        ijk = torch.stack([index // self.res ** 2, (index // self.res) % self.res,
-                           index % self.res], dim=1).to(self.aabb.dtype)
-        ijk = ijk + (torch.rand_like(ijk) if jitter else 0.5)
-        lo, hi = self.aabb[:3], self.aabb[3:]
-        return lo + ijk / self.res * (hi - lo)
+        return grid.cell_points(index, self.aabb, self.res, jitter)
 
     def is_occupied(self, x: torch.Tensor) -> torch.Tensor:
         """Whether each point ``[N, 3]`` lies in an occupied cell (outside the box: False)."""
         check_tensor("is_occupied x", x, (None, 3))
-        lo, hi = self.aabb[:3].to(x), self.aabb[3:].to(x)
-        inside = ((x >= lo) & (x <= hi)).all(dim=1)
-        return self.occupied[self.cell_index(x)] & inside
+        return self.occupied[self.cell_index(x)] & grid.inside(x, self.aabb)
 
     def occupied_cell_centers(self) -> torch.Tensor:
         """Centres ``[K, 3]`` of the occupied cells (e.g. where a deformer places its nodes)."""
@@ -141,15 +139,16 @@ class OccupancySampler(Sampler):
         """The tightest box ``[6]`` around the occupied cells (None when none is occupied):
         rays are marched only through it, so empty space around the head costs nothing."""
         if self._box is None or self._box.device != self.occupied.device:
-            index = torch.nonzero(self.occupied).squeeze(1)
-            if len(index) == 0:
-                return None
-            ijk = torch.stack([index // self.res ** 2, (index // self.res) % self.res,
-                               index % self.res], dim=1)
-            lo, hi = self.aabb[:3], self.aabb[3:]
-            size = (hi - lo) / self.res
-            self._box = torch.cat([lo + ijk.amin(0) * size, lo + (ijk.amax(0) + 1) * size])
+            self._box = grid.cells_box(torch.nonzero(self.occupied).squeeze(1), self.aabb,
+                                       self.res)
         return self._box
+
+    def set_occupied(self, occupied: torch.Tensor) -> None:
+        """A known occupancy ``[res^3]`` (bool): thickness 1 where occupied, 0 elsewhere."""
+        check_tensor("occupancy", occupied, (self.res ** 3,), finite=False)
+        self.occupied.copy_(occupied.to(self.occupied))
+        self.thickness.copy_(occupied.to(self.thickness))
+        self._forget_box()
 
     @torch.no_grad()
     def _densities(self, density_fn: DensityFn, x: torch.Tensor) -> torch.Tensor:

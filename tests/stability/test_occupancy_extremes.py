@@ -3,6 +3,8 @@
 
 import torch
 
+from framework.core.config import InferenceConfig
+from framework.rendering.renderer import Renderer
 from framework.core.contracts import Rays
 from framework.geometry.cameras import intrinsics_from_fov, look_at
 from framework.rendering.graph import AvatarGraph
@@ -22,7 +24,8 @@ def graph():
 def _view(g, code):
     K = torch.as_tensor(intrinsics_from_fov(30.0, 8, 8), dtype=torch.float32)
     c2h = torch.as_tensor(look_at([0.0, 0.0, -0.6], [0.0, 0.0, 0.0]), dtype=torch.float32)
-    return g.render_view(K, c2h, 8, 8, code, BG)
+    renderer = Renderer(g, BG, InferenceConfig())
+    return renderer.render_view(K, c2h, 8, 8, renderer.prepare(code))
 
 
 def test_all_empty_grid_renders_the_background_and_still_trains():
