@@ -320,6 +320,12 @@ class PoseEstimator(ABC):
                  confidence: float = 1.0) -> Optional[FaceObservation]:
         ...
 
+    def fit(self, track, intrinsics=None) -> Optional[Any]:
+        """Fit the whole clip at once (``threedmm``: shared identity, smooth poses), returning
+        an object with ``face_model`` and ``observations``; None (the default): the estimator
+        works frame by frame, and preprocessing calls ``estimate`` per frame."""
+        return None
+
 
 class Task(ABC):
     """A job of ``python -m framework.run task=<name>``: ``run(cfg, output_dir) -> metrics``.

@@ -154,8 +154,8 @@ def _pipeline(task_cfg, data, estimator, source: _Source, out: Path, run_dir: Pa
     from framework.geometry.rigid import invert_rigid
 
     track, K = source.track, source.intrinsics
-    if hasattr(estimator, "fit"):
-        fit = estimator.fit(track, K)
+    fit = estimator.fit(track, K)
+    if fit is not None:
         model, observations = fit.face_model, fit.observations
     else:
         if estimator.face_model is None:
