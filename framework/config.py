@@ -152,8 +152,8 @@ class StreamConfig:
     #: a video file, an image folder or a camera index ("0"); null: a synthetic clip from
     #: ``data`` (data=synthetic), whose landmarks come from the synthetic landmark source.
     source: Optional[str] = None
-    #: the FaceLandmarker bundle for real video (MediaPipe on LiteRT).
-    landmark_model: str = "${oc.env:ROUNDTABLE_FACE_LANDMARKER,../shared/data/face_landmarker.task}"
+    #: the FaceLandmarker bundle for real video (MediaPipe on LiteRT); null: the packaged one.
+    landmark_model: Optional[str] = "${oc.env:ROUNDTABLE_FACE_LANDMARKER,null}"
     min_detection_confidence: float = 0.5
     min_presence_confidence: float = 0.5
     max_frames: Optional[int] = None

@@ -20,19 +20,22 @@ from framework.errors import ConfigError, InputError
 class SelfieSegmenter:
     """``segmenter(image [H, W, 3] uint8 RGB) -> mask [H, W] uint8 (0 / 255)``."""
 
-    def __init__(self, model_path: "str | Path", threshold: float = 0.5, num_threads: int = 1):
+    def __init__(self, model_path: "str | Path | None" = None, threshold: float = 0.5,
+                 num_threads: int = 1):
+        """``model_path`` None: the packaged model (``framework/data/models``, verified)."""
+        from framework.data.models import SELFIE_SEGMENTATION, model_content
+
         if not 0.0 < threshold < 1.0:
             raise ConfigError(f"mask threshold={threshold}: must be in (0, 1)")
-        path = Path(model_path).expanduser()
-        if not path.is_file():
-            raise InputError(f"segmentation model {path} does not exist")
+        path, content = model_content(model_path, SELFIE_SEGMENTATION, "segmentation model",
+                                      "set data.segmentation_model or ROUNDTABLE_SEGMENTATION")
         try:
             from ai_edge_litert.interpreter import Interpreter
         except ImportError:
             raise ConfigError("segmentation masks need LiteRT: pip install "
                               "'roundtable[mediapipe]' (ai-edge-litert)") from None
         try:
-            self._it = Interpreter(model_path=str(path), num_threads=num_threads)
+            self._it = Interpreter(model_content=content, num_threads=num_threads)
             self._it.allocate_tensors()
         except (ValueError, RuntimeError) as err:
             raise InputError(f"segmentation model {path} is not a loadable .tflite: {err}") \

@@ -180,16 +180,16 @@ class VideoDataConfig(DataConfig):
     start: int = 0
     end: Optional[int] = None
     max_frames: Optional[int] = None
-    #: the FaceLandmarker bundle (``face_landmarker.task``).
-    landmark_model: str = "${oc.env:ROUNDTABLE_FACE_LANDMARKER,../shared/data/face_landmarker.task}"
+    #: the FaceLandmarker bundle (``face_landmarker.task``); null: the packaged one.
+    landmark_model: Optional[str] = "${oc.env:ROUNDTABLE_FACE_LANDMARKER,null}"
     min_detection_confidence: float = 0.5
     min_presence_confidence: float = 0.5
     #: temporal smoothing of the landmarks (Gaussian sigma in frames; 0: off).
     smoothing: float = 1.0
     #: ``segmentation`` (the model below) or ``hull`` (landmark hull + hair + neck: fallback).
     mask: str = "segmentation"
-    segmentation_model: str = \
-        "${oc.env:ROUNDTABLE_SEGMENTATION,../shared/data/selfie_segmentation.tflite}"
+    #: the selfie segmentation ``.tflite``; null: the packaged one.
+    segmentation_model: Optional[str] = "${oc.env:ROUNDTABLE_SEGMENTATION,null}"
     mask_threshold: float = 0.5
     #: hull fallback: hair / neck extension and dilation, as shares of the face size.
     hull_hair: float = 0.45

@@ -19,8 +19,10 @@ MediaPipe's relative depth in the same pixel units (larger = farther from the ca
 
 from __future__ import annotations
 
+import io
 import math
 import zipfile
+import zlib
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -172,16 +174,27 @@ def warp(image: np.ndarray, linear: np.ndarray, offset: np.ndarray, size: int) -
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
-def _interpreter(bundle: zipfile.ZipFile, member: str, num_threads: int):
+def _member(bundle: zipfile.ZipFile, where: str, member: str) -> bytes:
+    """One file of the bundle; a missing or damaged member is the user's file's problem."""
+    try:
+        return bundle.read(member)
+    except KeyError:
+        raise InputError(f"face landmarker bundle {where} has no {member} "
+                         f"(holds: {', '.join(bundle.namelist())})") from None
+    except (zipfile.BadZipFile, zlib.error, EOFError) as err:
+        raise InputError(f"face landmarker bundle {where}: {member} is damaged ({err})") \
+            from None
+
+
+def _interpreter(bundle: zipfile.ZipFile, where: str, member: str, num_threads: int):
     from ai_edge_litert.interpreter import Interpreter
 
     try:
-        content = bundle.read(member)
-    except KeyError:
-        raise InputError(f"face landmarker bundle {bundle.filename} has no {member} "
-                         f"(holds: {', '.join(bundle.namelist())})") from None
-    it = Interpreter(model_content=content, num_threads=num_threads)
-    it.allocate_tensors()
+        it = Interpreter(model_content=_member(bundle, where, member), num_threads=num_threads)
+        it.allocate_tensors()
+    except (ValueError, RuntimeError) as err:
+        raise InputError(f"face landmarker bundle {where}: {member} is not a loadable "
+                         f".tflite ({err})") from None
     return it
 
 
@@ -206,19 +219,20 @@ class MediaPipeLandmarks(LandmarkSource):
     detector runs only when the face is lost, as MediaPipe's VIDEO running mode does.
     """
 
-    def __init__(self, model_path: "str | Path", min_detection_confidence: float = 0.5,
-                 min_presence_confidence: float = 0.5, tracking: bool = True,
-                 blendshapes: bool = True, num_threads: int = 1):
+    def __init__(self, model_path: "str | Path | None" = None,
+                 min_detection_confidence: float = 0.5, min_presence_confidence: float = 0.5,
+                 tracking: bool = True, blendshapes: bool = True, num_threads: int = 1):
+        """``model_path`` None: the packaged bundle (``framework/data/models``, verified)."""
+        from framework.data.models import FACE_LANDMARKER, model_content
+
         for name, v in (("min_detection_confidence", min_detection_confidence),
                         ("min_presence_confidence", min_presence_confidence)):
             if not 0.0 <= v <= 1.0:
                 raise ConfigError(f"landmarks.{name}={v}: must be in [0, 1]")
-        path = Path(model_path).expanduser()
-        if not path.is_file():
-            raise InputError(f"face landmarker model {path} does not exist (set "
-                             "data.landmark_model or ROUNDTABLE_FACE_LANDMARKER)")
+        path, content = model_content(model_path, FACE_LANDMARKER, "face landmarker model",
+                                      "set data.landmark_model or ROUNDTABLE_FACE_LANDMARKER")
         try:
-            bundle = zipfile.ZipFile(path)
+            bundle = zipfile.ZipFile(io.BytesIO(content))
         except zipfile.BadZipFile:
             raise InputError(f"face landmarker model {path} is not a .task bundle (a zip of "
                              f"{DETECTOR}, {LANDMARKS}, {BLENDSHAPES})") from None
@@ -228,15 +242,15 @@ class MediaPipeLandmarks(LandmarkSource):
             raise ConfigError("real-face landmarks need LiteRT: pip install "
                               "'roundtable[mediapipe]' (ai-edge-litert)") from None
         with bundle:
-            self._detector = _Model(_interpreter(bundle, DETECTOR, num_threads))
-            self._landmarker = _Model(_interpreter(bundle, LANDMARKS, num_threads))
-            self._blendshapes = _Model(_interpreter(bundle, BLENDSHAPES, num_threads)) \
+            self._detector = _Model(_interpreter(bundle, path, DETECTOR, num_threads))
+            self._landmarker = _Model(_interpreter(bundle, path, LANDMARKS, num_threads))
+            self._blendshapes = _Model(_interpreter(bundle, path, BLENDSHAPES, num_threads)) \
                 if blendshapes else None
+            face = _canonical_face(bundle, path)
         self.model_path = path
         self.min_detection = min_detection_confidence
         self.min_presence = min_presence_confidence
         self.tracking = tracking
-        face = canonical_face(path)
         self.layout = LandmarkLayout(LAYOUT, face.points, face.stable, face.weights)
         self._previous: Optional[np.ndarray] = None
 
@@ -321,12 +335,16 @@ def canonical_face(model_path: "str | Path") -> CanonicalFace:
     The mesh is in cm with y up and z towards the viewer; Roundtable's head frame is metres,
     y down, z into the face, origin at eye height with the nose tip at ``NOSE_TIP_DEPTH``.
     """
-    path = Path(model_path)
     try:
-        with zipfile.ZipFile(path) as bundle:
-            blob = bundle.read(GEOMETRY)
-    except (OSError, KeyError, zipfile.BadZipFile) as err:
-        raise InputError(f"face landmarker model {path}: cannot read {GEOMETRY}: {err}") from None
+        with zipfile.ZipFile(model_path) as bundle:
+            return _canonical_face(bundle, str(model_path))
+    except (OSError, zipfile.BadZipFile) as err:
+        raise InputError(f"face landmarker model {model_path}: cannot read {GEOMETRY}: "
+                         f"{err}") from None
+
+
+def _canonical_face(bundle: zipfile.ZipFile, where: str) -> CanonicalFace:
+    blob = _member(bundle, where, GEOMETRY)
     try:
         fields = list(_protobuf_fields(blob))
         mesh = next(v for f, _, v in fields if f == 1)
@@ -337,9 +355,9 @@ def canonical_face(model_path: "str | Path") -> CanonicalFace:
         stable = np.array([b[1] for b in basis], np.int64)
         weights = np.array([np.frombuffer(b[2], "<f4")[0] for b in basis], np.float64)
     except (StopIteration, ValueError, KeyError, IndexError) as err:
-        raise InputError(f"face landmarker model {path}: damaged {GEOMETRY} ({err})") from None
+        raise InputError(f"face landmarker model {where}: damaged {GEOMETRY} ({err})") from None
     if vertices.shape[0] != 468 or len(stable) < 3:
-        raise InputError(f"face landmarker model {path}: {GEOMETRY} holds {vertices.shape[0]} "
+        raise InputError(f"face landmarker model {where}: {GEOMETRY} holds {vertices.shape[0]} "
                          f"vertices and {len(stable)} basis points, expected 468 and >= 3")
     points = np.full((NUM_LANDMARKS, 3), np.nan)
     points[:468] = vertices * np.array([0.01, -0.01, -0.01])
