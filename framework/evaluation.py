@@ -1,9 +1,10 @@
 """Quality and cost of a trained avatar on held-out frames and ground-truth novel views.
 
-Self-reenactment: a held-out frame is rendered with its own camera and expression code and
-compared with the (masked) photo. On the synthetic data the novel views are ground-truth renders
-of the same frames from other round-table seats. Metric keys are stable: ``task=report`` and
-the sweepers' ``objectives`` read them by name.
+Self-reenactment: a held-out frame (the last 10% of the clip) is rendered with its own camera
+and expression code and compared with the (masked) photo, over the whole crop and over the mask
+(``image_metrics``). On the synthetic data the novel views are ground-truth renders of the same
+frames from other round-table seats. Metric keys (listed in ``framework/tasks/evaluate.py``) are
+stable: ``task=report`` and the sweepers' ``objectives`` read them by name.
 """
 
 from __future__ import annotations
@@ -18,18 +19,36 @@ import torch
 from framework.avatar import Avatar
 from framework.data.dataset import Dataset
 from framework.memory import peak_memory_mb
-from framework.training import write_png
+from framework.training import psnr, write_png
 
 
 def image_metrics(render: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor
                   ) -> Dict[str, float]:
-    """PSNR and SSIM (kornia) over the whole image, L1 inside the mask; images ``[H, W, 3]``."""
-    from kornia.metrics import psnr, ssim
+    """PSNR and SSIM over the whole crop and over the mask; L1 inside the mask.
+
+    ``render``/``truth`` ``[H, W, 3]`` in [0, 1], the truth already composited onto the render
+    background with ``mask`` ``[H, W]``. Whole crop (``psnr``, ``ssim``): every pixel counts,
+    background included -- INSTA's and FlashAvatar's protocol (masked truth on a constant
+    background, scored over the full image). Masked (``psnr_masked``, ``ssim_masked``): only
+    pixels with ``mask > 0.5`` count -- the squared error and kornia's SSIM map (11-px windows,
+    which still see the background next to the silhouette) are averaged over them -- so an easy
+    background cannot lift the score. PSNR uses ``training.psnr`` (MSE floored at 1e-12: identical
+    images score 120 dB, not inf); the masked values are NaN for an empty mask.
+    """
+    from kornia.metrics import ssim
 
     a, b = render.permute(2, 0, 1)[None], truth.permute(2, 0, 1)[None]
     inside = mask > 0.5
-    l1 = (render - truth).abs().mean(dim=-1)[inside].mean().item() if inside.any() else 0.0
-    return {"psnr": psnr(a, b, 1.0).item(), "ssim": ssim(a, b, 11).mean().item(), "l1": l1}
+    squared = ((render - truth) ** 2).mean(dim=-1)
+    ssim_map = ssim(a, b, 11)[0].mean(dim=0)
+    metrics = {"psnr": psnr(squared.mean().item()), "ssim": ssim_map.mean().item()}
+    if inside.any():
+        metrics.update(psnr_masked=psnr(squared[inside].mean().item()),
+                       ssim_masked=ssim_map[inside].mean().item(),
+                       l1=(render - truth).abs().mean(dim=-1)[inside].mean().item())
+    else:
+        metrics.update(psnr_masked=float("nan"), ssim_masked=float("nan"), l1=0.0)
+    return metrics
 
 
 def side_by_side(render: Dict[str, torch.Tensor], truth: torch.Tensor) -> torch.Tensor:

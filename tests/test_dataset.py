@@ -73,10 +73,25 @@ def test_round_trip_keeps_every_value(tmp_path):
 
 
 @pytest.mark.parametrize("n,fraction,n_val", [(20, 0.15, 3), (1, 0.15, 0), (10, 0.0, 0),
-                                              (3, 0.05, 1), (2, 0.9, 1)])
+                                              (3, 0.05, 1), (2, 0.9, 1), (100, 0.1, 10),
+                                              (25, 0.1, 3), (24, 0.1, 2), (14, 0.1, 1),
+                                              (5, 0.1, 1), (2, 0.1, 1), (1, 0.1, 0)])
 def test_held_out_split_takes_the_last_frames(n, fraction, n_val):
     split = held_out_split(n, fraction)
     assert split == ["train"] * (n - n_val) + ["val"] * n_val
+
+
+def test_held_out_split_is_the_last_tenth_by_default_for_every_clip_length():
+    from framework.data.config import DataConfig
+
+    fraction = DataConfig(name="x").val_fraction
+    assert fraction == 0.1
+    for n in range(2, 400):
+        split = held_out_split(n, fraction)
+        n_val = split.count("val")
+        assert split[n - n_val:] == ["val"] * n_val  # consecutive, at the end
+        assert 1 <= n_val <= n - 1
+        assert abs(n_val - n * fraction) <= 0.5 or n_val == 1  # nearest count, half up
 
 
 def test_rewriting_replaces_a_dataset_and_leaves_no_temporaries(tmp_path):

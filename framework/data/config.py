@@ -27,8 +27,9 @@ class DataConfig:
     name: str = MISSING
     #: side of the square crop written to the dataset, in pixels.
     image_size: int = 224
-    #: share of the frames (the last ones, by order) held out as ``val``.
-    val_fraction: float = 0.15
+    #: share of the frames (the last ones, by order) held out as ``val``: the field's
+    #: self-reenactment protocol holds out the end of the clip (``held_out_split``).
+    val_fraction: float = 0.1
     #: where the dataset is written; null: ``<run output dir>/dataset``.
     dataset_dir: Optional[str] = None
     #: the main job reuses a dataset preprocessed before from the same inputs, kept here

@@ -60,11 +60,17 @@ class NovelViewRecord:
 
 
 def held_out_split(n_frames: int, val_fraction: float) -> List[str]:
-    """``train``/``val`` labels: the last ``val_fraction`` of the frames (at least one when the
-    fraction is positive and there are two frames or more) are held out."""
+    """``train``/``val`` labels: the last ``val_fraction`` of the frames, consecutive, are held
+    out (self-reenactment as INSTA and FlashAvatar evaluate it: the clip's own cameras and
+    expressions, after everything training saw).
+
+    ``n_val = floor(n_frames * val_fraction + 0.5)`` (half rounds up), then, when the fraction is
+    positive and there are two frames or more, clamped to ``[1, n_frames - 1]``: at least one
+    held-out frame and at least one train frame. A single frame is train only.
+    """
     if not 0.0 <= val_fraction < 1.0:
         raise ConfigError(f"val_fraction={val_fraction}: must be in [0, 1)")
-    n_val = int(round(n_frames * val_fraction))
+    n_val = math.floor(n_frames * val_fraction + 0.5)
     if val_fraction > 0 and n_frames >= 2:
         n_val = min(max(n_val, 1), n_frames - 1)
     return ["train"] * (n_frames - n_val) + ["val"] * n_val

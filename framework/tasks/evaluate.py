@@ -1,4 +1,22 @@
-"""``task=evaluate``: PSNR/SSIM/L1 on held-out frames (and novel views), ms per frame, memory."""
+"""``task=evaluate``: PSNR/SSIM/L1 on held-out frames (and novel views), ms per frame, memory.
+
+The protocol is self-reenactment as INSTA and FlashAvatar use it: the held-out frames are the
+last ``data.val_fraction`` (10%) of the clip, consecutive (``held_out_split``), each rendered
+with its own camera and expression code and compared with its photo composited onto the render
+background with its mask. ``evaluate.max_frames`` (0: all) scores the first N of them.
+
+Metric keys (``metrics.json``; the main job returns the same keys):
+
+- ``psnr_val``, ``ssim_val``: whole crop, every pixel counts (background included), mean over
+  the evaluated held-out frames;
+- ``psnr_masked_val``, ``ssim_masked_val``: only the mask's pixels count;
+- ``l1_val``: mean absolute error inside the mask;
+- ``frames_val``: held-out frames evaluated;
+- ``psnr_novel``, ``ssim_novel``, ``psnr_masked_novel``, ``ssim_masked_novel``, ``l1_novel``,
+  ``views_novel``: the same on the ground-truth novel views from the round table's other seats
+  (synthetic data only; ``evaluate.max_novel_views``);
+- ``ms_per_frame`` (median, after one untimed render), ``samples_per_ray``, ``peak_memory_mb``.
+"""
 
 from framework.contracts import Task
 from framework.registry import register

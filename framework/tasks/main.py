@@ -3,6 +3,8 @@
 preprocess (the synthetic talking head by default, or ``data=video data.source=<clip>``) ->
 train -> evaluate on held-out frames (and ground-truth novel views) -> render the round-table
 views. Each stage writes into its own sub-directory of the run; the headline metrics are printed.
+The metrics are the stages' own keys: evaluation's are listed in ``framework/tasks/evaluate.py``
+(held-out = the last 10% of the clip; PSNR/SSIM over the whole crop and over the mask).
 """
 
 from pathlib import Path
@@ -81,8 +83,10 @@ def headline(metrics, output_dir: Path) -> str:
 
     return "\n".join([
         f"Roundtable main job finished: {output_dir}",
-        f"  held-out frames:  PSNR {fmt('psnr_val', ' dB')}, SSIM {fmt('ssim_val')}",
-        f"  novel views:      PSNR {fmt('psnr_novel', ' dB')}, SSIM {fmt('ssim_novel')}",
+        f"  held-out frames:  PSNR {fmt('psnr_val', ' dB')}, SSIM {fmt('ssim_val')} "
+        f"(masked: {fmt('psnr_masked_val', ' dB')}, {fmt('ssim_masked_val')})",
+        f"  novel views:      PSNR {fmt('psnr_novel', ' dB')}, SSIM {fmt('ssim_novel')} "
+        f"(masked: {fmt('psnr_masked_novel', ' dB')}, {fmt('ssim_masked_novel')})",
         f"  render:           {fmt('ms_per_frame', ' ms')}/frame, "
         f"{fmt('samples_per_ray')} samples/ray",
         f"  outputs:          {output_dir / 'evaluate'} (side-by-side PNGs), "
