@@ -111,6 +111,9 @@ def interleaved_ms_per_frame(checkpoints: Mapping[str, Path], rounds: int, frame
 
 def evaluate(avatar: Avatar, dataset: Dataset, output_dir: Path, max_frames: int = 0,
              max_novel: int = 0, chunk: int = 16384) -> Dict[str, float]:
+    """The metrics of ``framework/tasks/evaluate.py``. Excluded frames are not scored: held-out
+    ones (``Dataset`` leaves them out of the split) are counted, and novel views of them
+    (their pose and code come from an occluded or badly fitted frame) are skipped."""
     graph, bg, device = avatar.graph, avatar.background, avatar.device
     val = dataset.tensors("val", device=device)
     n = len(val["images"]) if not max_frames else min(max_frames, len(val["images"]))
@@ -130,7 +133,8 @@ def evaluate(avatar: Avatar, dataset: Dataset, output_dir: Path, max_frames: int
             write_png(output_dir / "eval_val.png", side_by_side(out, truth))
     metrics = _summarise("val", rows)
 
-    novel = dataset.novel_views()
+    excluded = dataset.excluded()
+    novel = [v for v in dataset.novel_views() if v.frame not in excluded]
     novel = novel if not max_novel else novel[:max_novel]
     ids = {int(fid): k for k, fid in enumerate(dataset.ids())}
     all_codes = torch.from_numpy(dataset.expressions()).to(device)
@@ -147,7 +151,8 @@ def evaluate(avatar: Avatar, dataset: Dataset, output_dir: Path, max_frames: int
         if k == 0:
             write_png(output_dir / "eval_novel.png", side_by_side(out, truth))
     metrics.update(_summarise("novel", novel_rows))
-    metrics.update({"frames_val": n, "views_novel": len(novel_rows),
+    metrics.update({"frames_val": n, "frames_val_excluded": len(dataset.excluded("val")),
+                    "views_novel": len(novel_rows),
                     "ms_per_frame": 1000.0 * float(np.median(seconds)) if seconds else float("nan"),
                     "samples_per_ray": float(np.mean(spr)) if spr else float("nan"),
                     "peak_memory_mb": peak_memory_mb(device)})

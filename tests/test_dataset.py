@@ -125,6 +125,9 @@ def test_refuses_to_overwrite_a_directory_that_is_not_a_dataset(tmp_path):
     ("expression", np.zeros(C + 1), "expression"),
     ("split", "test", "split"),
     ("confidence", 1.5, "confidence"),
+    ("quality", {"appearance_change": float("nan")}, "quality"),
+    ("quality", [0.1], "quality"),
+    ("excluded", "", "excluded"),
 ])
 def test_writer_rejects_bad_frames_naming_the_field(tmp_path, field, value, match):
     frames = _frames()
@@ -145,6 +148,30 @@ def test_writer_needs_a_train_frame_and_unique_ids(tmp_path):
         _write(tmp_path / "b", frames)
 
 
+def test_excluded_frames_are_in_no_split_but_stay_stored(tmp_path):
+    frames = _frames(n=6)  # 4 train, 2 val
+    frames[1].excluded, frames[5].excluded = "occluded: 40% of the face", "poor pose fit"
+    frames[1].quality = {"appearance_change": 0.4, "fit_ratio": 1.0}
+    ds = Dataset.load(_write(tmp_path / "ds", frames))
+    assert len(ds) == 6 and len(ds.ids()) == 6
+    np.testing.assert_array_equal(ds.ids("train"), [frames[i].id for i in (0, 2, 3)])
+    np.testing.assert_array_equal(ds.ids("val"), [frames[4].id])
+    assert ds.tensors("train")["images"].shape[0] == 3
+    assert ds.excluded() == {frames[1].id: frames[1].excluded, frames[5].id: "poor pose fit"}
+    assert ds.excluded("val") == {frames[5].id: "poor pose fit"}
+    assert ds.meta["frames"][1]["quality"] == {"appearance_change": 0.4, "fit_ratio": 1.0}
+    usable = np.array([frames[i].expression for i in (0, 2, 3)])
+    np.testing.assert_allclose(ds.expression_mean, usable.mean(0), rtol=1e-6)
+
+
+def test_writer_refuses_a_dataset_whose_train_frames_are_all_excluded(tmp_path):
+    frames = _frames(n=6)
+    for f in frames[:4]:
+        f.excluded = "occluded"
+    with pytest.raises(InputError, match="all 4 train frames are excluded"):
+        _write(tmp_path / "ds", frames)
+
+
 def _edit_json(path, edit):
     index = path / "dataset.json"
     meta = json.loads(index.read_text())
@@ -154,10 +181,13 @@ def _edit_json(path, edit):
 
 def test_reader_refuses_other_versions_and_formats(tmp_path):
     ds = _write(tmp_path / "ds")
-    _edit_json(ds, lambda m: m.update(version=2))
-    with pytest.raises(InputError, match="version 2"):
+    _edit_json(ds, lambda m: m.update(version=3))
+    with pytest.raises(InputError, match="version 3; this Roundtable reads version 2"):
         Dataset.load(ds)
-    _edit_json(ds, lambda m: m.update(version=1, format="something-else"))
+    _edit_json(ds, lambda m: m.update(version=1))  # written before the quality flags
+    with pytest.raises(InputError, match="version 1; .* run task=preprocess on its source again"):
+        Dataset.load(ds)
+    _edit_json(ds, lambda m: m.update(version=2, format="something-else"))
     with pytest.raises(InputError, match="not a roundtable-dataset"):
         Dataset.load(ds)
 

@@ -20,10 +20,13 @@ def test_main_job_writes_avatar_metrics_and_round_table_views(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     run = tmp_path / "run"
     metrics = json.loads((run / "metrics.json").read_text())
-    for key in ("psnr_val", "ssim_val", "psnr_novel", "ms_per_frame", "samples_per_ray",
-                "train_seconds", "parameters", "peak_memory_mb"):
+    for key in ("psnr_val", "ssim_val", "psnr_masked_val", "ssim_masked_val", "psnr_novel",
+                "psnr_masked_novel", "ms_per_frame", "samples_per_ray", "train_seconds",
+                "parameters", "peak_memory_mb"):
         assert key in metrics and metrics[key] == metrics[key], key  # present, not NaN
+    assert metrics["psnr_masked_val"] < metrics["psnr_val"]  # the background is the easy part
     assert metrics["train_steps"] == 20 and metrics["views_novel"] == 2
+    assert metrics["frames_val"] == 1 and metrics["frames_val_excluded"] == 0
     for path in ("preprocess/dataset/dataset.json", "train/checkpoint.pt",
                  "evaluate/eval_val.png", "evaluate/eval_novel.png", "render/seats.png",
                  "render/seat_2.png", "render/turntable.mp4"):

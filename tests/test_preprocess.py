@@ -38,6 +38,10 @@ def test_config_errors(tmp_path):
         _run(tmp_path, _video("x.mp4", mask="magic"))
     with pytest.raises(ConfigError, match="novel_every"):
         _run(tmp_path, _video("x.mp4"), novel_every=-1)
+    with pytest.raises(ConfigError, match="max_appearance_change"):
+        _run(tmp_path, _video("x.mp4"), max_appearance_change=0.0)
+    with pytest.raises(ConfigError, match="max_fit_ratio"):
+        _run(tmp_path, _video("x.mp4"), max_fit_ratio=0.5)
 
 
 @needs_data
@@ -50,10 +54,12 @@ def test_real_clip_preprocesses_end_to_end(tmp_path):
     metrics = _run(tmp_path, _video(DATA / "single_face.mp4", stride=3, image_size=96),
                    pose={"name": "threedmm", "iterations": 30})
     assert metrics["frames"] == 24 and metrics["skipped_frames"] == 0
+    assert metrics["excluded_frames"] == 0  # nothing covers the face in this clip
     assert metrics["residual_after_mm"] <= metrics["residual_before_mm"]
     ds = Dataset.load(tmp_path / "dataset")
     assert ds.images().shape == (24, 96, 96, 3)
-    assert ds.images("val").shape[0] >= 3 and ds.ids("val").min() > ds.ids("train").max()
+    assert ds.images("val").shape[0] == 2  # the last 10% of 24 frames
+    assert ds.ids("val").min() > ds.ids("train").max()
     masks = ds.masks()
     assert 0.2 < masks.mean() < 0.9  # a person, not everything or nothing
     assert all(is_rigid(c) for c in ds.cameras())
@@ -88,6 +94,7 @@ def test_synthetic_clip_preprocesses_with_ground_truth(tmp_path):
     metrics = _run(tmp_path, data, pose={"name": "threedmm", "iterations": 30}, novel_every=12)
     ds = Dataset.load(tmp_path / "dataset")
     assert len(ds) == 24 and len(ds.novel_views()) > 0
+    assert metrics["excluded_frames"] == 0 and ds.excluded() == {}  # a turning head is no occluder
     assert metrics["camera_rotation_error_deg"] < 1.0
     assert metrics["camera_translation_error_mm"] < 2.0  # 1% of a 20 cm head
     assert metrics["expression_min_correlation"] > 0.95

@@ -3,12 +3,14 @@
 One PNG to check a dataset at a glance: are the crops centred, do masks cover head, hair and
 neck, do landmarks sit on the face, and do the head-centred cameras form the smooth arc around
 the head that the thesis' Figure 4.3 shows (a jittering or flipped camera is visible at once).
+Excluded frames (``framework/data/quality.py``) get a red border and their reason, and up to half
+the tiles go to them, so a user sees what was left out and can judge whether rightly.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import List, Optional, Sequence
 
 import numpy as np
 
@@ -26,26 +28,42 @@ def _frustum_lines(camera_to_head: np.ndarray, K: np.ndarray, size: Sequence[int
     return np.array([[apex, p] for p in pts] + [[pts[i], pts[(i + 1) % 4]] for i in range(4)])
 
 
+def _spread(indices: Sequence[int], k: int) -> List[int]:
+    """At most ``k`` of ``indices``, evenly spread."""
+    if not len(indices) or k <= 0:
+        return []
+    at = np.unique(np.linspace(0, len(indices) - 1, min(k, len(indices))).round().astype(int))
+    return [int(indices[i]) for i in at]
+
+
 def write_contact_sheet(path: "str | Path", images: Sequence[np.ndarray],
                         masks: Sequence[np.ndarray], landmarks: Sequence[np.ndarray],
                         labels: Sequence[str], cameras: np.ndarray, intrinsics: np.ndarray,
                         image_size: Sequence[int], scene_aabb: Sequence[float],
                         head_points: Optional[np.ndarray] = None, title: str = "",
-                        max_tiles: int = 12) -> None:
+                        max_tiles: int = 12,
+                        excluded: Optional[Sequence[Optional[str]]] = None) -> None:
     """Write the contact sheet PNG atomically.
 
     ``images/masks/landmarks/labels``: the dataset frames (a spread of at most ``max_tiles`` is
-    shown); ``cameras [F, 4, 4]`` camera-to-head and ``intrinsics [F, 3, 3]`` of every frame;
-    ``head_points [L, 3]`` (the face model) are drawn in the head frame with the scene box.
+    shown); ``excluded``: per frame, why it is excluded, or None; ``cameras [F, 4, 4]``
+    camera-to-head and ``intrinsics [F, 3, 3]`` of every frame; ``head_points [L, 3]`` (the face
+    model) are drawn in the head frame with the scene box.
     """
+    import textwrap
+
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
     from mpl_toolkits.mplot3d.art3d import Line3DCollection
 
     n = len(images)
-    pick = np.unique(np.linspace(0, n - 1, min(max_tiles, n)).round().astype(int))
+    reasons = list(excluded) if excluded is not None else [None] * n
+    flagged = _spread([i for i in range(n) if reasons[i]], max_tiles // 2)
+    kept = _spread([i for i in range(n) if not reasons[i]], max_tiles - len(flagged))
+    pick = sorted(flagged + kept)
     cols = min(6, len(pick))
     rows = -(-len(pick) // cols)
     fig = plt.figure(figsize=(2.2 * cols, 2.3 * rows + 5.0), dpi=90)
@@ -58,7 +76,13 @@ def write_contact_sheet(path: "str | Path", images: Sequence[np.ndarray],
         ax.imshow(tinted, extent=(0, img.shape[1], img.shape[0], 0))
         lm = np.asarray(landmarks[i])
         ax.scatter(lm[:, 0], lm[:, 1], s=0.6, c="lime", linewidths=0)
-        ax.set_title(labels[i], fontsize=8)
+        if reasons[i]:
+            ax.add_patch(Rectangle((0, 0), img.shape[1], img.shape[0], fill=False,
+                                   edgecolor="red", linewidth=4, clip_on=False))
+            ax.set_title(f"{labels[i]} EXCLUDED\n" + textwrap.fill(reasons[i], 34),
+                         fontsize=6, color="red")
+        else:
+            ax.set_title(labels[i], fontsize=8)
         ax.set_axis_off()
     ax = fig.add_subplot(grid[rows, :], projection="3d")
     cams = np.asarray(cameras, np.float64)

@@ -1,4 +1,4 @@
-"""The dataset on disk: what preprocessing writes and the train task reads (format version 1).
+"""The dataset on disk: what preprocessing writes and the train task reads (format version 2).
 
 Layout and keys are specified in ``docs/capture.md``. The writer validates everything before a
 byte is written and writes atomically (a temporary directory renamed into place), so a reader
@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 import os
 import shutil
 import tempfile
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
@@ -24,7 +25,9 @@ import numpy as np
 from framework.errors import ConfigError, InputError
 
 FORMAT = "roundtable-dataset"
-VERSION = 1
+#: 2: per-frame ``quality`` and ``excluded`` (frames the field must not learn). A version-1
+#: reader would train on excluded frames without knowing, hence the bump.
+VERSION = 2
 SPLITS = ("train", "val")
 #: the floor of the stored expression std, so a constant channel does not divide by zero.
 STD_FLOOR = 1e-6
@@ -45,6 +48,8 @@ class FrameRecord:
     split: str = "train"
     residual_before: Optional[float] = None  # metres; None when no correction ran
     residual_after: Optional[float] = None
+    quality: Dict[str, float] = field(default_factory=dict)  # framework/data/quality.py
+    excluded: Optional[str] = None  # why the frame is not to be learnt; None: it is
 
 
 @dataclass
@@ -143,6 +148,18 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def _quality(value: Any, where: str) -> Dict[str, float]:
+    if not isinstance(value, Mapping):
+        raise InputError(f"{where}.quality: expected a mapping of names to numbers")
+    out = {}
+    for k, v in value.items():
+        if not isinstance(k, str) or isinstance(v, bool) or not isinstance(v, numbers.Real) \
+                or not math.isfinite(v):
+            raise InputError(f"{where}.quality[{k!r}]={v!r}: expected a finite number")
+        out[k] = float(v)
+    return out
+
+
 def _normalisation(expressions: np.ndarray) -> Dict[str, List[float]]:
     return {"mean": expressions.mean(0).tolist(),
             "std": np.maximum(expressions.std(0), STD_FLOOR).tolist()}
@@ -208,6 +225,9 @@ def write_dataset(path: "str | os.PathLike[str]", frames: Sequence[FrameRecord],
             raise InputError(f"{where}.confidence={f.confidence}: must be in [0, 1]")
         _image_u8(f.image, size, where)
         _mask_u8(f.mask, size, where)
+        quality = _quality(f.quality, where)
+        if f.excluded is not None and (not isinstance(f.excluded, str) or not f.excluded):
+            raise InputError(f"{where}.excluded={f.excluded!r}: a non-empty reason or None")
         expressions.append(e)
         entries.append({"id": int(f.id), "image": f"images/{f.id:05d}.png",
                         "mask": f"masks/{f.id:05d}.png", "camera_to_head": T.tolist(),
@@ -215,10 +235,16 @@ def write_dataset(path: "str | os.PathLike[str]", frames: Sequence[FrameRecord],
                         "landmarks_2d": lm.tolist(), "confidence": float(f.confidence),
                         "split": f.split,
                         "residual_before": _jsonable(f.residual_before),
-                        "residual_after": _jsonable(f.residual_after)})
-    train = np.array([e for e, f in zip(expressions, frames) if f.split == "train"])
+                        "residual_after": _jsonable(f.residual_after),
+                        "quality": quality, "excluded": f.excluded})
+    train = np.array([e for e, f in zip(expressions, frames)
+                      if f.split == "train" and f.excluded is None])
     if len(train) == 0:
-        raise InputError("write_dataset: no frame is in the train split")
+        excluded = sum(f.split == "train" and f.excluded is not None for f in frames)
+        raise InputError("write_dataset: no frame is in the train split" if not excluded else
+                         f"write_dataset: all {excluded} train frames are excluded (e.g. "
+                         f"{next(f.excluded for f in frames if f.excluded)}); nothing is "
+                         "left to train on")
     views = []
     for v in novel_views:
         where = f"novel view (frame {v.frame}, seat {v.seat})"
@@ -285,7 +311,13 @@ def _read_png(path: Path, size: Tuple[int, int], color: bool) -> np.ndarray:
 
 class Dataset:
     """A validated dataset directory. Array accessors take ``split`` = ``train``, ``val`` or
-    None (all frames, in stored order) and return float32 numpy arrays; ``tensors`` gives torch."""
+    None and return float32 numpy arrays; ``tensors`` gives torch.
+
+    A split is the frames a stage uses: ``train`` and ``val`` leave out the excluded frames
+    (``excluded()``: occluded or badly fitted, see ``framework/data/quality.py``), so training
+    never draws a ray from them and held-out scores skip them. None is every stored frame, in
+    order.
+    """
 
     def __init__(self, root: Path, meta: Dict[str, Any]):
         self.root = root
@@ -317,9 +349,14 @@ class Dataset:
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             raise InputError(f"{index} is not a {FORMAT} file (format="
                              f"{meta.get('format') if isinstance(meta, dict) else None!r})")
-        if meta.get("version") != VERSION:
-            raise InputError(f"{index} has format version {meta.get('version')!r}; this "
-                             f"Roundtable reads version {VERSION}")
+        version = meta.get("version")
+        if version != VERSION:
+            older = isinstance(version, int) and version < VERSION
+            raise InputError(f"{index} has format version {version!r}; this Roundtable reads "
+                             f"version {VERSION} " + (
+                                 "(which adds per-frame quality flags and the last-10% held-out "
+                                 "split): run task=preprocess on its source again" if older
+                                 else "(a newer Roundtable wrote it?)"))
         cls._validate(root, index, meta)
         return cls(root, meta)
 
@@ -357,6 +394,9 @@ class Dataset:
                 int(fr["id"])
                 if fr["split"] not in SPLITS:
                     raise InputError(f"{where}.split={fr['split']!r}: must be one of {SPLITS}")
+                _quality(fr["quality"], where)
+                if fr["excluded"] is not None and not isinstance(fr["excluded"], str):
+                    raise InputError(f"{where}.excluded must be a reason (text) or null")
                 for key in ("image", "mask"):
                     if not (root / fr[key]).is_file():
                         raise InputError(f"{where}: {key} file {root / fr[key]} is missing")
@@ -375,12 +415,22 @@ class Dataset:
             raise InputError(f"{index} is damaged: bad or missing field {err}") from None
 
     # -- selection
-    def _frames(self, split: Optional[str]) -> List[Dict[str, Any]]:
+    def _stored(self, split: Optional[str]) -> List[Dict[str, Any]]:
+        """Every stored frame of ``split`` (None: all), excluded ones included."""
         if split is None:
             return self.meta["frames"]
         if split not in SPLITS:
             raise ConfigError(f"unknown split {split!r}; choices: {', '.join(SPLITS)} or None")
         return [f for f in self.meta["frames"] if f["split"] == split]
+
+    def _frames(self, split: Optional[str]) -> List[Dict[str, Any]]:
+        frames = self._stored(split)
+        return frames if split is None else [f for f in frames if f["excluded"] is None]
+
+    def excluded(self, split: Optional[str] = None) -> Dict[int, str]:
+        """``{frame id: reason}`` of the excluded frames (of ``split``; None: all)."""
+        return {int(f["id"]): f["excluded"] for f in self._stored(split)
+                if f["excluded"] is not None}
 
     def __len__(self) -> int:
         return len(self.meta["frames"])

@@ -3,7 +3,8 @@
 The protocol is self-reenactment as INSTA and FlashAvatar use it: the held-out frames are the
 last ``data.val_fraction`` (10%) of the clip, consecutive (``held_out_split``), each rendered
 with its own camera and expression code and compared with its photo composited onto the render
-background with its mask. ``evaluate.max_frames`` (0: all) scores the first N of them.
+background with its mask. ``evaluate.max_frames`` (0: all) scores the first N of them; frames
+excluded by preprocessing are not scored.
 
 Metric keys (``metrics.json``; the main job returns the same keys):
 
@@ -11,10 +12,12 @@ Metric keys (``metrics.json``; the main job returns the same keys):
   the evaluated held-out frames;
 - ``psnr_masked_val``, ``ssim_masked_val``: only the mask's pixels count;
 - ``l1_val``: mean absolute error inside the mask;
-- ``frames_val``: held-out frames evaluated;
+- ``frames_val``: held-out frames evaluated; ``frames_val_excluded``: held-out frames skipped
+  because preprocessing excluded them (occluded face or poor pose fit,
+  ``framework/data/quality.py``);
 - ``psnr_novel``, ``ssim_novel``, ``psnr_masked_novel``, ``ssim_masked_novel``, ``l1_novel``,
   ``views_novel``: the same on the ground-truth novel views from the round table's other seats
-  (synthetic data only; ``evaluate.max_novel_views``);
+  (synthetic data only; ``evaluate.max_novel_views``; views of excluded frames are skipped);
 - ``ms_per_frame`` (median, after one untimed render), ``samples_per_ray``, ``peak_memory_mb``.
 """
 

@@ -4,9 +4,12 @@ The same pipeline for both sources (only where landmarks, masks and ground truth
 differs): landmarks per frame (frames without a face are recorded and skipped) -> temporal
 smoothing -> the face model (built from the clip, or loaded) -> pose (``pose=threedmm`` by
 default, or ``landmark``) -> head-centred cameras (camera-to-head = inverse head-to-camera) ->
-SVD pose correction -> masks -> stable crops with exact intrinsics -> ``write_dataset``, plus a
-contact sheet and a residual plot. The synthetic clip adds ground-truth novel views from the
-seats of a virtual round table and the true poses and expressions.
+SVD pose correction -> masks -> stable crops with exact intrinsics -> frame quality (frames where
+something covers the face or the pose fit is poor are recorded and excluded from training and
+from the held-out scores, ``framework/data/quality.py``) -> ``write_dataset``, plus a contact
+sheet (excluded frames in red, with the reason) and a residual plot. The synthetic clip adds
+ground-truth novel views from the seats of a virtual round table and the true poses and
+expressions.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import numpy as np
 import framework.data.video  # noqa: F401  (stores schema/data/video before Hydra composes)
 from framework import registry
 from framework.contracts import Task
+from framework.data.quality import Limits
 from framework.errors import ConfigError
 from framework.registry import ComponentConfig, register
 
@@ -53,10 +57,23 @@ class PreprocessTask(Task):
         novel_every: int = 10
         #: frames shown on the contact sheet.
         contact_frames: int = 12
+        #: a frame is excluded (not learnt, not scored) when a larger share of its face than
+        #: this looks unlike the rest of the clip (occluded) ...
+        max_appearance_change: float = Limits.appearance_change
+        #: ... or a larger share of its landmark hull lies outside the person mask ...
+        #: (1.0 turns either check off)
+        max_outside_mask: float = Limits.outside_mask
+        #: ... or its pose fit's RMS is more than this many times the clip's median.
+        max_fit_ratio: float = Limits.fit_ratio
 
         def __post_init__(self) -> None:
             if self.novel_every < 0:
                 raise ConfigError(f"task.novel_every={self.novel_every}: must be >= 0")
+            for key in ("max_appearance_change", "max_outside_mask"):
+                if not 0.0 < getattr(self, key) <= 1.0:
+                    raise ConfigError(f"task.{key}={getattr(self, key)}: must be in (0, 1]")
+            if not self.max_fit_ratio > 1.0:
+                raise ConfigError(f"task.max_fit_ratio={self.max_fit_ratio}: must be > 1")
 
     def run(self, cfg, output_dir) -> Dict[str, float]:
         from omegaconf import OmegaConf
@@ -81,7 +98,8 @@ class PreprocessTask(Task):
                             provenance, extra)
         metrics["seconds"] = time.perf_counter() - started
         print(f"preprocess: wrote {out} ({metrics['frames']} frames, "
-              f"{metrics['skipped_frames']} skipped) in {metrics['seconds']:.1f} s")
+              f"{metrics['skipped_frames']} skipped, {metrics['excluded_frames']} excluded) in "
+              f"{metrics['seconds']:.1f} s")
         return metrics
 
 
@@ -150,6 +168,8 @@ def _pipeline(task_cfg, data, estimator, source: _Source, out: Path, run_dir: Pa
     from framework.data.crop import crop_boxes, crop_image, crop_intrinsics_for
     from framework.data.dataset import FrameRecord, held_out_split, write_dataset
     from framework.data.face_model import FaceModel
+    from framework.data.quality import (FaceUnwrap, appearance_change, exclusion, frame_quality,
+                                        outside_mask)
     from framework.geometry.correction import correct_observations, plot_residuals
     from framework.geometry.rigid import invert_rigid
 
@@ -176,20 +196,35 @@ def _pipeline(task_cfg, data, estimator, source: _Source, out: Path, run_dir: Pa
     splits = held_out_split(len(observations), data.val_fraction)
     records: List = []
     index = {int(i): k for k, i in enumerate(track.frame_ids)}
+    unwrap = FaceUnwrap(np.median(track.points_2d, axis=0))
+    unwrapped, outside = [], []
     for frame_id, image in source.frames():
         k = index[int(frame_id)]
         obs, box = observations[k], boxes[k]
         up = _image_up(obs, model)
         mask = source.mask_for(frame_id, image, obs.landmarks_2d, up)
-        crop_mask = crop_image(mask, box, size)
+        crop_mask = np.where(crop_image(mask, box, size) >= 128, 255, 0).astype(np.uint8)
+        landmarks = box.to_crop(obs.landmarks_2d, size)
+        unwrapped.append(unwrap(image, obs.landmarks_2d))
+        outside.append(outside_mask(landmarks, crop_mask))
         records.append(FrameRecord(
-            id=int(frame_id), image=crop_image(image, box, size),
-            mask=np.where(crop_mask >= 128, 255, 0).astype(np.uint8),
+            id=int(frame_id), image=crop_image(image, box, size), mask=crop_mask,
             camera_to_head=cameras[k], intrinsics=crop_intrinsics_for(K, box, size),
-            expression=obs.expression, landmarks_2d=box.to_crop(obs.landmarks_2d, size),
+            expression=obs.expression, landmarks_2d=landmarks,
             confidence=float(np.clip(obs.confidence, 0.0, 1.0)), split=splits[k],
             residual_before=float(corr.residual_before[k]),
             residual_after=float(corr.residual_after[k])))
+    rms = np.array([float(observations[index[r.id]].extras["rms_px"]) for r in records])
+    limits = Limits(task_cfg.max_appearance_change, task_cfg.max_outside_mask,
+                    task_cfg.max_fit_ratio)
+    appearance = appearance_change(*(np.stack(x) for x in zip(*unwrapped)))
+    for rec, quality in zip(records, frame_quality(appearance, outside, rms)):
+        rec.quality, rec.excluded = quality, exclusion(quality, limits)
+    excluded = [r for r in records if r.excluded]
+    if excluded:
+        print(f"preprocess: {len(excluded)} of {len(records)} frames excluded from training "
+              "and scoring: " + "; ".join(f"{r.id} ({r.excluded})" for r in excluded[:10])
+              + (" ..." if len(excluded) > 10 else ""))
     clip = extra.get("clip")
     aabb = clip.scene_aabb if clip is not None else model.scene_aabb()
     novel, truth = (_synthetic_extras(task_cfg, clip, track, records, size)
@@ -201,8 +236,8 @@ def _pipeline(task_cfg, data, estimator, source: _Source, out: Path, run_dir: Pa
                   ground_truth=truth)
     _contact_sheet(run_dir / "contact_sheet.png", records, model, aabb, size, source.description)
 
-    rms = np.array([float(o.extras["rms_px"]) for o in observations])
     metrics = {"frames": len(records), "skipped_frames": len(track.skipped),
+               "excluded_frames": len(excluded),
                "expression_dim": model.expression_dim,
                "reprojection_rms_px": float(rms.mean()),
                "residual_before_mm": 1e3 * float(corr.residual_before.mean()),
@@ -269,10 +304,12 @@ def _ground_truth_errors(cameras, truth, records) -> Dict[str, float]:
 def _contact_sheet(path: Path, records, model, aabb, size, description) -> None:
     from framework.data.contact_sheet import write_contact_sheet
 
+    excluded = sum(r.excluded is not None for r in records)
     write_contact_sheet(path, [r.image for r in records], [r.mask for r in records],
                         [r.landmarks_2d for r in records],
                         [f"{r.id} ({r.split})" for r in records],
                         np.stack([r.camera_to_head for r in records]),
                         np.stack([r.intrinsics for r in records]), (size, size), aabb,
                         head_points=model.identity_shape(),
-                        title=f"{description}: {len(records)} frames")
+                        title=f"{description}: {len(records)} frames, {excluded} excluded",
+                        excluded=[r.excluded for r in records])
