@@ -19,8 +19,8 @@ Three signals per frame, each a share or a ratio, so no threshold depends on the
 
 Why appearance carries the detection: with an opaque block pasted over half the face of the
 shared webcam clip, MediaPipe's presence score stays at 1.0, the selfie segmenter counts the
-block as person (at most 1.3% of the hull outside its mask) and the fit's RMS moves by at most
-15%: the landmark model draws a plausible face under the block. The measured shares and the
+block as person (at most 2.3% of the hull outside its mask) and the fit's RMS moves by at most
+20%: the landmark model draws a plausible face under the block. The measured shares and the
 chosen thresholds are in ``docs/capture.md`` (frame quality).
 
 Limits: an occluder present in most of the clip is its median appearance and goes unseen; one
