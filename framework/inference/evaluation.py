@@ -1,9 +1,10 @@
 """Quality and cost of a trained avatar on held-out frames and ground-truth novel views.
 
-Self-reenactment: a held-out frame is rendered with its own camera and expression code and
-compared with the (masked) photo. On the synthetic data the novel views are ground-truth renders
-of the same frames from other round-table seats. Metric keys are stable: ``task=report`` and
-the sweepers' ``objectives`` read them by name.
+Self-reenactment: a held-out frame (the last 10% of the clip) is rendered with its own camera
+and expression code and compared with the (masked) photo, over the whole crop and over the mask
+(``image_metrics``). On the synthetic data the novel views are ground-truth renders of the same
+frames from other round-table seats. Metric keys (listed in ``framework/tasks/evaluate.py``) are
+stable: ``task=report`` and the sweepers' ``objectives`` read them by name.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 import torch
 
 from framework.core.config import InferenceConfig
-from framework.core.images import write_png
+from framework.core.images import psnr, write_png
 from framework.core.memory import peak_memory_mb
 from framework.data.dataset import Dataset
 from framework.inference.avatar import Avatar
@@ -25,13 +26,31 @@ from framework.rendering.renderer import Renderer
 
 def image_metrics(render: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor
                   ) -> Dict[str, float]:
-    """PSNR and SSIM (kornia) over the whole image, L1 inside the mask; images ``[H, W, 3]``."""
-    from kornia.metrics import psnr, ssim
+    """PSNR and SSIM over the whole crop and over the mask; L1 inside the mask.
+
+    ``render``/``truth`` ``[H, W, 3]`` in [0, 1], the truth already composited onto the render
+    background with ``mask`` ``[H, W]``. Whole crop (``psnr``, ``ssim``): every pixel counts,
+    background included -- INSTA's and FlashAvatar's protocol (masked truth on a constant
+    background, scored over the full image). Masked (``psnr_masked``, ``ssim_masked``): only
+    pixels with ``mask > 0.5`` count -- the squared error and kornia's SSIM map (11-px windows,
+    which still see the background next to the silhouette) are averaged over them -- so an easy
+    background cannot lift the score. PSNR uses ``framework.core.images.psnr`` (MSE floored at 1e-12: identical
+    images score 120 dB, not inf); the masked values are NaN for an empty mask.
+    """
+    from kornia.metrics import ssim
 
     a, b = render.permute(2, 0, 1)[None], truth.permute(2, 0, 1)[None]
     inside = mask > 0.5
-    l1 = (render - truth).abs().mean(dim=-1)[inside].mean().item() if inside.any() else 0.0
-    return {"psnr": psnr(a, b, 1.0).item(), "ssim": ssim(a, b, 11).mean().item(), "l1": l1}
+    squared = ((render - truth) ** 2).mean(dim=-1)
+    ssim_map = ssim(a, b, 11)[0].mean(dim=0)
+    metrics = {"psnr": psnr(squared.mean().item()), "ssim": ssim_map.mean().item()}
+    if inside.any():
+        metrics.update(psnr_masked=psnr(squared[inside].mean().item()),
+                       ssim_masked=ssim_map[inside].mean().item(),
+                       l1=(render - truth).abs().mean(dim=-1)[inside].mean().item())
+    else:
+        metrics.update(psnr_masked=float("nan"), ssim_masked=float("nan"), l1=0.0)
+    return metrics
 
 
 def side_by_side(render: Dict[str, torch.Tensor], truth: torch.Tensor) -> torch.Tensor:
@@ -95,6 +114,9 @@ def interleaved_ms_per_frame(checkpoints: Mapping[str, Path], rounds: int, frame
 
 def evaluate(avatar: Avatar, renderer: Renderer, dataset: Dataset, output_dir: Path,
              max_frames: int = 0, max_novel: int = 0) -> Dict[str, float]:
+    """The metrics of ``framework/tasks/evaluate.py``. Excluded frames are not scored: held-out
+    ones (``Dataset`` leaves them out of the split) are counted, and novel views of them
+    (their pose and code come from an occluded or badly fitted frame) are skipped."""
     bg, device = avatar.background, avatar.device
     val = dataset.tensors("val", device=device)
     n = len(val["images"]) if not max_frames else min(max_frames, len(val["images"]))
@@ -114,7 +136,8 @@ def evaluate(avatar: Avatar, renderer: Renderer, dataset: Dataset, output_dir: P
             write_png(output_dir / "eval_val.png", side_by_side(out, truth))
     metrics = _summarise("val", rows)
 
-    novel = dataset.novel_views()
+    excluded = dataset.excluded()
+    novel = [v for v in dataset.novel_views() if v.frame not in excluded]
     novel = novel if not max_novel else novel[:max_novel]
     ids = {int(fid): k for k, fid in enumerate(dataset.ids())}
     all_codes = torch.from_numpy(dataset.expressions()).to(device)
@@ -131,7 +154,8 @@ def evaluate(avatar: Avatar, renderer: Renderer, dataset: Dataset, output_dir: P
         if k == 0:
             write_png(output_dir / "eval_novel.png", side_by_side(out, truth))
     metrics.update(_summarise("novel", novel_rows))
-    metrics.update({"frames_val": n, "views_novel": len(novel_rows),
+    metrics.update({"frames_val": n, "frames_val_excluded": len(dataset.excluded("val")),
+                    "views_novel": len(novel_rows),
                     "ms_per_frame": 1000.0 * float(np.median(seconds)) if seconds else float("nan"),
                     "samples_per_ray": float(np.mean(spr)) if spr else float("nan"),
                     "peak_memory_mb": peak_memory_mb(device)})
