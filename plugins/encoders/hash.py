@@ -12,11 +12,17 @@ levels concatenated: ``out_dim = L * F``.
 Inputs live in the unit cube. Points outside are clamped onto it (``outside: clamp``, they take
 the value of the nearest face) or encode to zero (``outside: zero``).
 
-Speed on CPU (see STACK-NOTES): all levels are computed at once (one gather of ``[N, L, 8]``
-rows); the per-axis contributions are formed once and combined per corner; the 8-corner
-weighted sum is written out (a ``.sum`` over the corner axis made Inductor misplace its OpenMP
-loop). ``compile: true`` wraps the kernel in ``torch.compile``; inputs are processed in chunks
-of ``chunk_size`` points, which bounds the ``[chunk, L, 8, F]`` intermediates.
+``kernels: warp`` (the default) runs the encoding and its gradients (into the table and the
+input points) as fused NVIDIA Warp kernels (``framework/kernels/hash_encoding.py``, float32 and
+float64); ``kernels: torch`` runs the pure-PyTorch path below, which stays the reference and the
+fallback (and is what ONNX export and ``torch.compile`` tracing see).
+
+Speed of the torch path on CPU (see STACK-NOTES): all levels are computed at once (one gather of
+``[N, L, 8]`` rows); the per-axis contributions are formed once and combined per corner; the
+8-corner weighted sum is written out (a ``.sum`` over the corner axis made Inductor misplace its
+OpenMP loop). ``compile: true`` wraps that kernel in ``torch.compile``; inputs are processed in
+chunks of ``chunk_size`` points, which bounds the ``[chunk, L, 8, F]`` intermediates. Both apply
+to ``kernels: torch`` only (the Warp kernels have no intermediates to bound).
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from torch import nn
 
 from framework.contracts import Encoder
 from framework.errors import ConfigError
+from framework.kernels import check_backend
 from framework.registry import ComponentConfig, register
 
 PRIMES = (1, 2654435761, 805459861)
@@ -70,10 +77,12 @@ class HashEncoder(Encoder):
         max_resolution: int = 512
         #: points outside the unit cube: clamp onto it, or encode to zero.
         outside: str = "clamp"
-        #: points per kernel call (bounds the [chunk, L, 8, F] intermediates).
+        #: torch path: points per kernel call (bounds the [chunk, L, 8, F] intermediates).
         chunk_size: int = 262144
-        #: wrap the kernel in torch.compile (fast on CPU; first call compiles).
+        #: torch path: wrap the kernel in torch.compile (fast on CPU; first call compiles).
         compile: bool = False
+        #: warp: fused Warp kernels (forward + backward); torch: the PyTorch reference path.
+        kernels: str = "warp"
 
         def __post_init__(self):
             for key in ("num_levels", "features_per_level", "base_resolution", "chunk_size"):
@@ -88,6 +97,7 @@ class HashEncoder(Encoder):
             if self.outside not in _OUTSIDE:
                 raise ConfigError(f"encoder.outside '{self.outside}' is not one of "
                                   f"{', '.join(_OUTSIDE)}")
+            check_backend(self.kernels, "encoder.kernels")
 
     domain = (0.0, 1.0)
 
@@ -148,6 +158,11 @@ class HashEncoder(Encoder):
         xc = x.clamp(0.0, 1.0)
         if torch.compiler.is_exporting():  # one graph for any N (ONNX): its caller chunks
             out = self._encode(xc)
+        elif self.cfg.kernels == "warp" and not torch.compiler.is_compiling():
+            from framework.kernels.hash_encoding import hash_encode
+
+            out = hash_encode(xc, self.embeddings, self._res, self._offsets, self.num_dense,
+                              self.cfg.log2_table_size)
         else:
             out = torch.cat([self._kernel(c) for c in xc.split(self.cfg.chunk_size)]) \
                 if x.shape[0] else xc.new_zeros(0, self.out_dim)

@@ -1,0 +1,202 @@
+"""Instant-NGP hash encoding, forward and backward, as Warp kernels under a torch autograd
+Function.
+
+Layout and arithmetic are ``plugins/encoders/hash.py``'s (its torch path is the reference and
+the fallback): level ``l`` has ``N_l`` cells per axis; point ``x`` in the unit cube falls in cell
+``min(floor(x N_l), N_l - 1)`` with in-cell position ``frac = x N_l - cell``; corner
+``c = cx + 2 cy + 4 cz`` weighs ``w_x w_y w_z`` (``frac`` or ``1 - frac`` per axis); a dense
+level's vertex ``(i, j, k)`` is row ``offset_l + i + j (N+1) + k (N+1)^2``, a hashed one's
+``offset_l + ((i * 1) ^ (j * 2654435761) ^ (k * 805459861) mod 2^32) & (T - 1)``; the output is
+level-major, ``out[:, l F + f]``.
+
+Gradients: into the table (atomic adds; what training needs) and into the input points (the
+deformer upstream of the encoder is trained through them), both first order only. float32 and
+float64 (the same generic kernels; float64 lets ``torch.autograd.gradcheck`` check them).
+
+Threads: the forward runs one thread per point, split over the CPU cores by points. The
+backward's table writes collide between points, and CPU "atomics" are plain adds
+(``warp_runtime``), so on CPU it is split by *levels* instead (levels own disjoint table rows;
+levels interleaved over the workers, so each gets coarse and fine ones): every worker runs all
+points on its levels and writes its own partial input gradient, summed afterwards. On CUDA: one
+launch, real atomics.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch.autograd.function import once_differentiable
+
+from framework.errors import ConfigError
+from framework.kernels.warp_runtime import (array, device_of, ensure_loaded, launch,
+                                            run_parallel, warp)
+
+wp = warp()
+wp.set_module_options({"enable_backward": False})  # the backward is written by hand below
+
+_DTYPES = {torch.float32: wp.float32, torch.float64: wp.float64}
+_PRIME_Y = wp.constant(wp.uint32(2654435761))  # HashEncoder's PRIMES (the x prime is 1)
+_PRIME_Z = wp.constant(wp.uint32(805459861))
+
+
+@wp.func
+def _cell(u: Any, n: int):
+    """Cell index along one axis and the position in it (``HashEncoder.level_indices``); the
+    index is clamped to ``[0, n-1]`` so no input can read outside its level."""
+    p = u * type(u)(n)
+    c = wp.clamp(int(wp.floor(p)), 0, n - 1)
+    return c, p - type(u)(c)
+
+
+@wp.func
+def _row(n: int, offset: int, dense: bool, mask: wp.uint32, i: int, j: int, k: int):
+    """Table row of vertex ``(i, j, k)`` of a level with ``n`` cells per axis."""
+    if dense:
+        return offset + i + (n + 1) * j + (n + 1) * (n + 1) * k
+    h = wp.uint32(i) ^ (wp.uint32(j) * _PRIME_Y) ^ (wp.uint32(k) * _PRIME_Z)
+    return offset + int(h & mask)
+
+
+@wp.func
+def _axis_weight(bit: int, frac: Any):
+    return wp.where(bit == 1, frac, type(frac)(1.0) - frac)
+
+
+@wp.kernel
+def _encode_kernel(first: int, x: wp.array2d(dtype=Any), table: wp.array2d(dtype=Any),
+                   res: wp.array(dtype=int), offsets: wp.array(dtype=int), num_dense: int,
+                   mask: wp.uint32, out: wp.array2d(dtype=Any)):
+    i = wp.tid() + first
+    nf = table.shape[1]
+    for level in range(res.shape[0]):
+        n = res[level]
+        ix, fx = _cell(x[i, 0], n)
+        iy, fy = _cell(x[i, 1], n)
+        iz, fz = _cell(x[i, 2], n)
+        base = level * nf
+        for f in range(nf):
+            out[i, base + f] = type(fx)(0.0)
+        for c in range(8):
+            bx = c & 1
+            by = (c >> 1) & 1
+            bz = (c >> 2) & 1
+            w = _axis_weight(bx, fx) * _axis_weight(by, fy) * _axis_weight(bz, fz)
+            row = _row(n, offsets[level], level < num_dense, mask, ix + bx, iy + by, iz + bz)
+            for f in range(nf):
+                out[i, base + f] = out[i, base + f] + w * table[row, f]
+
+
+@wp.kernel
+def _encode_grad_kernel(first: int, x: wp.array2d(dtype=Any), table: wp.array2d(dtype=Any),
+                        res: wp.array(dtype=int), offsets: wp.array(dtype=int), num_dense: int,
+                        mask: wp.uint32, level0: int, level_step: int,
+                        grad_out: wp.array2d(dtype=Any), need_table: int,
+                        grad_table: wp.array2d(dtype=Any), need_x: int,
+                        grad_x: wp.array2d(dtype=Any)):
+    i = wp.tid() + first
+    nf = table.shape[1]
+    zero = type(x[i, 0])(0.0)
+    gx = zero
+    gy = zero
+    gz = zero
+    for level in range(level0, res.shape[0], level_step):
+        n = res[level]
+        ix, fx = _cell(x[i, 0], n)
+        iy, fy = _cell(x[i, 1], n)
+        iz, fz = _cell(x[i, 2], n)
+        scale = type(fx)(n)  # d frac / d x
+        base = level * nf
+        for c in range(8):
+            bx = c & 1
+            by = (c >> 1) & 1
+            bz = (c >> 2) & 1
+            wx = _axis_weight(bx, fx)
+            wy = _axis_weight(by, fy)
+            wz = _axis_weight(bz, fz)
+            w = wx * wy * wz
+            row = _row(n, offsets[level], level < num_dense, mask, ix + bx, iy + by, iz + bz)
+            dot = zero
+            for f in range(nf):
+                g = grad_out[i, base + f]
+                if need_table != 0:
+                    wp.atomic_add(grad_table, row, f, w * g)
+                if need_x != 0:
+                    dot = dot + g * table[row, f]
+            if need_x != 0:
+                sx = type(fx)(2 * bx - 1)  # d w_axis / d frac: +1 upper corner, -1 lower
+                sy = type(fx)(2 * by - 1)
+                sz = type(fx)(2 * bz - 1)
+                gx = gx + dot * (sx * wy * wz) * scale
+                gy = gy + dot * (wx * sy * wz) * scale
+                gz = gz + dot * (wx * wy * sz) * scale
+    if need_x != 0:
+        grad_x[i, 0] = gx
+        grad_x[i, 1] = gy
+        grad_x[i, 2] = gz
+
+
+for _t in _DTYPES.values():
+    _a2 = wp.array2d(dtype=_t)
+    wp.overload(_encode_kernel, {"x": _a2, "table": _a2, "out": _a2})
+    wp.overload(_encode_grad_kernel, {"x": _a2, "table": _a2, "grad_out": _a2,
+                                      "grad_table": _a2, "grad_x": _a2})
+
+
+class _HashEncode(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, table, res, offsets, num_dense: int, mask: int):
+        n, nf = x.shape[0], table.shape[1]
+        out = x.new_empty(n, res.shape[0] * nf)
+        ctx.save_for_backward(x, table, res, offsets)
+        ctx.layout = (num_dense, mask)
+        if n:
+            launch(_encode_kernel, n, [array(x), array(table), array(res), array(offsets),
+                                       num_dense, wp.uint32(mask), array(out)], device_of(x))
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        x, table, res, offsets = ctx.saved_tensors
+        need_x, need_table = ctx.needs_input_grad[:2]
+        n, levels, device = x.shape[0], res.shape[0], device_of(x)
+        grad_table = torch.zeros_like(table) if need_table else None
+        groups = 1 if device != "cpu" or n < 2 else min(levels, torch.get_num_threads())
+        grad_x = x.new_zeros(groups, n, 3) if need_x else None
+        if n and (need_x or need_table):
+            fixed = [array(x), array(table), array(res), array(offsets), ctx.layout[0],
+                     wp.uint32(ctx.layout[1])]
+            g = array(grad_out.contiguous())
+            gt = array(grad_table if need_table else table.new_zeros(1, table.shape[1]))
+
+            def args(k: int):  # worker k: levels k, k + groups, ...
+                gx = array(grad_x[k] if need_x else x.new_zeros(1, 3))
+                return [*fixed, k, groups, g, int(need_table), gt, int(need_x), gx]
+
+            if device == "cpu":
+                ensure_loaded(_encode_grad_kernel, device)
+                run_parallel([lambda k=k: wp.launch(_encode_grad_kernel, dim=n,
+                                                    inputs=[0, *args(k)], device=device)
+                              for k in range(groups)])
+            else:
+                launch(_encode_grad_kernel, n, args(0), device)
+        return (grad_x.sum(0) if need_x else None), grad_table, None, None, None, None
+
+
+def hash_encode(x: torch.Tensor, table: torch.Tensor, resolutions: torch.Tensor,
+                offsets: torch.Tensor, num_dense: int, log2_table_size: int) -> torch.Tensor:
+    """Encode points ``x [N, 3]`` (in the unit cube: the encoder clamps) with the hash table
+    ``table [rows, F]``: ``[N, L F]``, differentiable in ``x`` and ``table``.
+
+    ``resolutions [L]`` cells per axis and ``offsets [L]`` first table row of each level (int
+    tensors on ``x``'s device); the first ``num_dense`` levels are stored densely, the rest hashed
+    into ``2^log2_table_size`` rows. ``x`` is computed in ``table``'s dtype (float32/float64).
+    """
+    if table.dtype not in _DTYPES:
+        raise ConfigError(f"hash kernels=warp supports float32/float64 tables, got {table.dtype}; "
+                          "use kernels=torch")
+    return _HashEncode.apply(x.to(table.dtype).contiguous(), table.contiguous(),
+                             resolutions.to(torch.int32).contiguous(),
+                             offsets.to(torch.int32).contiguous(), int(num_dense),
+                             (1 << int(log2_table_size)) - 1)

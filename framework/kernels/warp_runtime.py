@@ -1,0 +1,127 @@
+"""NVIDIA Warp under torch: one ``wp.init``, torch device -> Warp device, zero-copy arrays, and
+launches that use every CPU core.
+
+Why a launch helper: Warp's CPU backend runs a launch as one serial loop on the calling thread
+(warp 1.20: ``*_cpu_forward_tasks`` is a plain ``for``), but it releases the GIL, so a launch
+split into index ranges on a small thread pool uses all cores. Every kernel of this package
+therefore takes ``first: int`` as its first argument and works on thread ``wp.tid() + first``.
+On CPU, Warp's ``atomic_add`` is a plain ``+=``: ranges that run at the same time must never
+write the same element (each kernel states how it partitions its writes). On CUDA there is one
+launch on torch's current stream, and atomics are real.
+
+The pool has ``torch.get_num_threads()`` workers, so ``torch.set_num_threads`` (e.g. a
+benchmark pinned to one core) bounds the kernels too.
+"""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, List, Optional, Sequence
+
+import torch
+
+from framework.errors import ConfigError
+
+#: below this many threads a CPU launch is not split (a pool round trip costs ~50 us).
+MIN_SPLIT = 4096
+#: ranges per worker: rays differ in cost (a ray that misses the head is cheap), so a launch is
+#: cut finer than one range per core and the pool balances them.
+RANGES_PER_WORKER = 4
+
+_lock = threading.Lock()
+_wp = None
+_pool: Optional[ThreadPoolExecutor] = None
+_loaded = set()
+
+
+def warp():
+    """The ``warp`` module, initialised once (quietly); ConfigError if it is not installed."""
+    global _wp
+    if _wp is None:
+        with _lock:
+            if _wp is None:
+                try:
+                    import warp as wp
+                except ImportError as e:
+                    raise ConfigError("kernels=warp needs the warp-lang package "
+                                      "(pip install warp-lang), or use kernels=torch") from e
+                wp.config.log_level = wp.LOG_WARNING  # no banner, no per-module compile log
+                wp.init()
+                _wp = wp
+    return _wp
+
+
+def device_of(t: torch.Tensor) -> str:
+    """The Warp device of a torch tensor's device: ``cpu`` or ``cuda:<i>``."""
+    if t.device.type == "cpu":
+        return "cpu"
+    if t.device.type == "cuda":
+        return f"cuda:{t.device.index if t.device.index is not None else torch.cuda.current_device()}"
+    raise ConfigError(f"kernels=warp runs on cpu or cuda tensors, got device {t.device}; "
+                      "use kernels=torch")
+
+
+def array(t: torch.Tensor, dtype=None):
+    """A Warp view of a contiguous torch tensor (no copy; ``dtype`` e.g. ``wp.vec3`` folds the
+    last axis). Gradients are torch's business, so Warp gets no grad array."""
+    if not t.is_contiguous():
+        raise ValueError("warp_runtime.array needs a contiguous tensor")  # a bug, not user input
+    return warp().from_torch(t.detach(), dtype=dtype, requires_grad=False)
+
+
+def _workers() -> int:
+    return max(1, torch.get_num_threads())
+
+
+def _get_pool() -> ThreadPoolExecutor:
+    global _pool
+    with _lock:
+        if _pool is None or _pool._max_workers != _workers():
+            if _pool is not None:
+                _pool.shutdown(wait=True)
+            _pool = ThreadPoolExecutor(max_workers=_workers(), thread_name_prefix="warp-cpu")
+        return _pool
+
+
+def ensure_loaded(kernel, device: str) -> None:
+    """Compile/load the kernel's module before threads launch it (loading is not reentrant)."""
+    key = (id(kernel.module), device)
+    if key not in _loaded:
+        with _lock:
+            if key not in _loaded:
+                warp().load_module(kernel.module, device=device)
+                _loaded.add(key)
+
+
+def run_parallel(calls: Sequence[Callable[[], None]]) -> None:
+    """Run independent CPU launches concurrently (re-raising the first error)."""
+    if len(calls) == 1:
+        calls[0]()
+        return
+    for future in [_get_pool().submit(c) for c in calls]:
+        future.result()
+
+
+def ranges(n: int, device: str) -> List[range]:
+    """How a launch of ``n`` threads is cut: one range on CUDA or for small ``n``, else
+    ``RANGES_PER_WORKER`` per CPU worker."""
+    parts = 1 if device != "cpu" or n < MIN_SPLIT or _workers() == 1 else \
+        min(_workers() * RANGES_PER_WORKER, n // (MIN_SPLIT // 4))
+    bounds = [n * i // parts for i in range(parts + 1)]
+    return [range(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+def launch(kernel, n: int, inputs: Sequence, device: str) -> None:
+    """Run ``kernel(first, *inputs)`` over ``n`` threads, split over the CPU cores (the kernel
+    must write disjoint elements per thread) or as one launch on torch's CUDA stream."""
+    if n == 0:
+        return
+    wp = warp()
+    if device != "cpu":
+        stream = wp.stream_from_torch(torch.cuda.current_stream(torch.device(device)))
+        wp.launch(kernel, dim=n, inputs=[0, *inputs], device=device, stream=stream)
+        return
+    ensure_loaded(kernel, device)
+    run_parallel([lambda r=r: wp.launch(kernel, dim=len(r), inputs=[r.start, *inputs],
+                                        device=device) for r in ranges(n, device)])
