@@ -1,0 +1,364 @@
+"""Fused inference marcher for a baked field: one Warp thread per ray does the occupancy-grid
+march, the per-frame warp (observed -> canonical), the sparse baked-grid lookup and the
+compositing with early termination; ``march_baked_torch`` is the same algorithm in plain torch
+(the reference and the fallback).
+
+The rule, per ray (``OccupancySampler.sample`` at inference, ``cone_angle = 0``, followed by
+``AvatarGraph._deferred``):
+
+1. clip ``[near, far]`` to the tightest box around the occupied cells: ``t0, t1`` (no samples
+   unless ``t1 > t0``);
+2. candidate steps ``k = 0 .. ceil(s1 - s0) - 1`` with ``s = t / step``: the interval
+   ``[max((s0 + k) step, t0), min(min(s0 + k + 1, s1) step, t1)]``, kept if it is not empty and
+   its midpoint's occupancy cell (``floor((x - lo) / (hi - lo) res)``, clamped) is occupied;
+3. the midpoint is warped by trilinear interpolation of the per-frame table of warped
+   occupied-cell vertices (``FrameWarpGrid``), if given, then looked up in the baked grid
+   (``trilinear_corners``: raw density and features; ``sigma = exp(min(raw, 15))``);
+4. front to back, a sample is composited while the transmittance in front of it is
+   ``>= early_stop_eps`` (the sampler's ``early_stop_eps``; the composited weights, opacity
+   and depth are ``framework.render.composite``'s).
+
+The kernel skips an empty occupancy cell in one step (a DDA: from a probe in an empty cell it
+jumps to the first step whose midpoint can lie beyond the cell's exit, less 1 % of a step for
+rounding), where the reference tests every step: both keep the same samples, except where a
+midpoint lies within float rounding of a cell face on a ray grazing that face.
+
+Outputs per ray: ``features`` = ``sum w f`` (not normalised: ``_deferred`` shades
+``features / opacity.clamp(min=1e-6)``), ``opacity``, ``depth`` (``sum w t_mid / max(opacity,
+1e-10)``) and the number of samples composited. Inference only: no gradients; float32.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+
+from framework.errors import InputError
+from framework.kernels import check_backend
+from framework.kernels.compositing import DEPTH_EPS, TAU_MAX, one_minus_exp
+from framework.kernels.warp_runtime import array, device_of, launch, warp
+
+wp = warp()
+wp.set_module_options({"enable_backward": False})
+
+#: trunc_exp's clamp of the raw density (plugins/fields/nerf.py TRUNC_EXP_MAX).
+MAX_LOG_DENSITY = 15.0
+#: the occupancy sampler's default early-termination transmittance.
+EARLY_STOP_EPS = 1e-4
+#: the DDA lands this fraction of a step before a cell's computed exit (float rounding).
+_DDA_MARGIN = 1e-2
+
+_vec8i = wp.types.vector(length=8, dtype=wp.int32)
+_vec8f = wp.types.vector(length=8, dtype=wp.float32)
+
+
+@dataclass
+class MarchResult:
+    """Per ray ``[R]``: composited ``features [R, F]`` (``sum w f``), ``opacity``, ``depth``
+    and ``samples`` (int32, samples composited)."""
+
+    features: torch.Tensor
+    opacity: torch.Tensor
+    depth: torch.Tensor
+    samples: torch.Tensor
+
+
+def occupied_box(occ_mask: torch.Tensor, aabb: torch.Tensor, res: int) -> Optional[torch.Tensor]:
+    """The tightest box ``[6]`` around the occupied cells of a ``res^3`` grid over ``aabb``
+    (``OccupancySampler.occupied_box``), None when none is occupied."""
+    cells = torch.nonzero(occ_mask).squeeze(1)
+    if len(cells) == 0:
+        return None
+    ijk = torch.stack([cells // res ** 2, (cells // res) % res, cells % res], dim=1)
+    lo, hi = aabb[:3], aabb[3:]
+    size = (hi - lo) / res
+    return torch.cat([lo + ijk.amin(0) * size, lo + (ijk.amax(0) + 1) * size])
+
+
+@wp.func
+def _slab(o: float, d: float, lo: float, hi: float):
+    """Entry and exit ``t`` of one axis' slab (``ray_aabb``: a parallel ray inside the slab is
+    unconstrained, outside it misses)."""
+    if d == 0.0:
+        if o >= lo and o <= hi:
+            return -wp.inf, wp.inf
+        return wp.inf, -wp.inf
+    a = (lo - o) / d
+    b = (hi - o) / d
+    return wp.min(a, b), wp.max(a, b)
+
+
+@wp.func
+def _corners(x: wp.vec3, lo: wp.vec3, hi: wp.vec3, res: int, index: wp.array(dtype=wp.int32),
+             rows: int):
+    """Table rows and trilinear weights of the 8 vertices of ``x``'s cell
+    (``bake.trilinear_corners``; corner ``4i + 2j + k``); rows clamped into the table, so no
+    index volume can make the kernel read outside it."""
+    u = wp.cw_div(x - lo, hi - lo) * float(res)
+    top = float(res)
+    ux = wp.clamp(u[0], 0.0, top)
+    uy = wp.clamp(u[1], 0.0, top)
+    uz = wp.clamp(u[2], 0.0, top)
+    cx = wp.min(wp.floor(ux), top - 1.0)
+    cy = wp.min(wp.floor(uy), top - 1.0)
+    cz = wp.min(wp.floor(uz), top - 1.0)
+    fx = ux - cx
+    fy = uy - cy
+    fz = uz - cz
+    ix = wp.clamp(int(cx), 0, res - 1)  # NaN-proof
+    iy = wp.clamp(int(cy), 0, res - 1)
+    iz = wp.clamp(int(cz), 0, res - 1)
+    n = res + 1
+    ids = _vec8i()
+    ws = _vec8f()
+    for c in range(8):
+        i = c >> 2
+        j = (c >> 1) & 1
+        k = c & 1
+        ws[c] = (wp.where(i == 1, fx, 1.0 - fx) * wp.where(j == 1, fy, 1.0 - fy)
+                 * wp.where(k == 1, fz, 1.0 - fz))
+        ids[c] = wp.clamp(index[((ix + i) * n + iy + j) * n + iz + k], 0, rows - 1)
+    return ids, ws
+
+
+@wp.kernel
+def _march_baked(first: int, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3),
+                 near: wp.array(dtype=float), far: wp.array(dtype=float),
+                 box_lo: wp.vec3, box_hi: wp.vec3,
+                 occ: wp.array(dtype=wp.uint8), occ_lo: wp.vec3, occ_hi: wp.vec3, occ_res: int,
+                 use_warp: int, warp_index: wp.array(dtype=wp.int32),
+                 warp_table: wp.array(dtype=wp.vec3),
+                 index: wp.array(dtype=wp.int32), density: wp.array(dtype=float),
+                 features: wp.array2d(dtype=float), baked_lo: wp.vec3, baked_hi: wp.vec3,
+                 baked_res: int, step: float, early_stop_eps: float, max_log_density: float,
+                 out_features: wp.array2d(dtype=float), out_opacity: wp.array(dtype=float),
+                 out_depth: wp.array(dtype=float), out_samples: wp.array(dtype=int)):
+    r = wp.tid() + first
+    o = origins[r]
+    d = dirs[r]
+    nf = features.shape[1]
+    for f in range(nf):
+        out_features[r, f] = 0.0
+    t_in = float(-wp.inf)
+    t_out = float(wp.inf)
+    for a in range(3):
+        tn, tf = _slab(o[a], d[a], box_lo[a], box_hi[a])
+        t_in = wp.max(t_in, tn)
+        t_out = wp.min(t_out, tf)
+    t0 = wp.max(near[r], t_in)
+    t1 = wp.min(far[r], t_out)
+    opacity = float(0.0)
+    depth_sum = float(0.0)
+    n = int(0)
+    if t1 > t0:
+        s0 = t0 / step
+        s1 = t1 / step
+        count = int(wp.ceil(s1 - s0))
+        cell_size = (occ_hi - occ_lo) / float(occ_res)
+        optical = float(0.0)
+        trans = float(1.0)
+        k = int(0)
+        while k < count:
+            sa = s0 + float(k)
+            ts = wp.max(sa * step, t0)
+            te = wp.min(wp.min(sa + 1.0, s1) * step, t1)
+            mid = 0.5 * (ts + te)
+            p = o + d * mid
+            u = wp.cw_div(p - occ_lo, occ_hi - occ_lo) * float(occ_res)
+            cx = wp.clamp(int(wp.floor(u[0])), 0, occ_res - 1)
+            cy = wp.clamp(int(wp.floor(u[1])), 0, occ_res - 1)
+            cz = wp.clamp(int(wp.floor(u[2])), 0, occ_res - 1)
+            if occ[(cx * occ_res + cy) * occ_res + cz] == wp.uint8(0):
+                # DDA: leave the empty cell in one step, to the first step whose midpoint can
+                # be past its exit
+                cell = wp.vec3(float(cx), float(cy), float(cz))
+                t_exit = float(wp.inf)
+                for a in range(3):
+                    if d[a] > 0.0:
+                        t_exit = wp.min(t_exit, (occ_lo[a] + (cell[a] + 1.0) * cell_size[a] - o[a]) / d[a])
+                    elif d[a] < 0.0:
+                        t_exit = wp.min(t_exit, (occ_lo[a] + cell[a] * cell_size[a] - o[a]) / d[a])
+                target = wp.min((t_exit - t0) / step, float(count)) - 0.5 - _DDA_MARGIN
+                k = wp.max(k + 1, int(wp.ceil(target)))
+                continue
+            if te > ts:
+                x = p
+                if use_warp != 0:
+                    wrows, wws = _corners(p, occ_lo, occ_hi, occ_res, warp_index,
+                                          warp_table.shape[0])
+                    x = wp.vec3(0.0)
+                    for c in range(8):
+                        x = x + wws[c] * warp_table[wrows[c]]
+                rows, ws = _corners(x, baked_lo, baked_hi, baked_res, index, density.shape[0])
+                raw = float(0.0)
+                for c in range(8):
+                    raw += ws[c] * density[rows[c]]
+                tau = wp.exp(wp.min(raw, max_log_density)) * (te - ts)
+                w = trans * one_minus_exp(tau)
+                for f in range(nf):
+                    v = float(0.0)
+                    for c in range(8):
+                        v += ws[c] * features[rows[c], f]
+                    out_features[r, f] = out_features[r, f] + w * v
+                opacity += w
+                depth_sum += w * mid
+                n += 1
+                optical += wp.min(tau, TAU_MAX)
+                trans = wp.exp(-optical)
+                if trans < early_stop_eps:
+                    break
+            k += 1
+    out_opacity[r] = opacity
+    out_depth[r] = depth_sum / wp.max(opacity, DEPTH_EPS)
+    out_samples[r] = n
+
+
+def _check(origins, dirs, near, far, occ_mask, occ_res, index, density_rows, feature_rows,
+           baked_res, warp_table, warp_index) -> None:
+    r = origins.shape[0] if origins.ndim == 2 else -1
+    shapes = [("origins", origins, (r, 3)), ("dirs", dirs, (r, 3)), ("near", near, (r,)),
+              ("far", far, (r,)), ("occ_mask", occ_mask, (occ_res ** 3,)),
+              ("index", index, ((baked_res + 1) ** 3,)),
+              ("density_rows", density_rows, (feature_rows.shape[0],)),
+              ("feature_rows", feature_rows, (density_rows.shape[0], feature_rows.shape[-1]))]
+    if (warp_table is None) != (warp_index is None):
+        raise InputError("march_baked: give both warp_table and warp_index, or neither")
+    if warp_table is not None:
+        shapes += [("warp_index", warp_index, ((occ_res + 1) ** 3,)),
+                   ("warp_table", warp_table, (warp_table.shape[0], 3))]
+    for name, t, shape in shapes:
+        if tuple(t.shape) != shape or min(shape) < 0:
+            raise InputError(f"march_baked {name}: expected shape {list(shape)}, "
+                             f"got {list(t.shape)}")
+    if density_rows.shape[0] == 0:
+        raise InputError("march_baked: the baked tables need at least the empty row 0")
+    for name, t in (("origins", origins), ("dirs", dirs), ("near", near)):
+        if t.numel() and not torch.isfinite(t).all():
+            raise InputError(f"march_baked {name} contains NaN or inf")
+    if far.numel() and torch.isnan(far).any():  # far may be inf (Rays.check)
+        raise InputError("march_baked far contains NaN")
+
+
+def march_baked(origins: torch.Tensor, dirs: torch.Tensor, near: torch.Tensor,
+                far: torch.Tensor, occ_mask: torch.Tensor, occ_aabb: torch.Tensor,
+                occ_res: int, index: torch.Tensor, density_rows: torch.Tensor,
+                feature_rows: torch.Tensor, baked_aabb: torch.Tensor, baked_res: int,
+                step: float, warp_table: Optional[torch.Tensor] = None,
+                warp_index: Optional[torch.Tensor] = None, *,
+                occ_box: Optional[torch.Tensor] = None,
+                early_stop_eps: float = EARLY_STOP_EPS,
+                max_log_density: float = MAX_LOG_DENSITY, backend: str = "warp") -> MarchResult:
+    """Render ``R`` rays through a baked field (the module docstring's rule).
+
+    Rays: ``origins, dirs [R, 3]``, ``near, far [R]``. Occupancy grid (observed space):
+    ``occ_mask [occ_res^3]`` bool, cell ``(i, j, k)`` at ``(i occ_res + j) occ_res + k``, over
+    ``occ_aabb [6]``; ``occ_box [6]`` its occupied box (computed when None). Baked grid
+    (canonical space, ``BakedField``): ``index [(baked_res + 1)^3]`` int32 vertex -> row,
+    ``density_rows [V]`` raw densities, ``feature_rows [V, F]``, row 0 the empty row, over
+    ``baked_aabb [6]``. ``step``: the sampler's ``step_size``. Optional per-frame warp
+    (``FrameWarpGrid``, over the occupancy grid's lattice): ``warp_index [(occ_res + 1)^3]``
+    int32 vertex -> row of ``warp_table [W, 3]`` (canonical points). ``backend``: ``warp``
+    (the fused kernel) or ``torch`` (:func:`march_baked_torch`).
+    """
+    check_backend(backend, "march_baked backend")
+    _check(origins, dirs, near, far, occ_mask, occ_res, index, density_rows, feature_rows,
+           baked_res, warp_table, warp_index)
+    if occ_box is None:
+        occ_box = occupied_box(occ_mask, occ_aabb, occ_res)
+    args = (origins, dirs, near, far, occ_mask, occ_aabb, occ_res, index, density_rows,
+            feature_rows, baked_aabb, baked_res, step, warp_table, warp_index, occ_box,
+            early_stop_eps, max_log_density)
+    return (_march_warp if backend == "warp" else march_baked_torch)(*args)
+
+
+def _empty(origins: torch.Tensor, num_features: int) -> MarchResult:
+    r = origins.shape[0]
+    zeros = origins.new_zeros(r)
+    return MarchResult(origins.new_zeros(r, num_features), zeros, zeros.clone(),
+                       torch.zeros(r, dtype=torch.int32, device=origins.device))
+
+
+def _march_warp(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, index, density_rows,
+                feature_rows, baked_aabb, baked_res, step, warp_table, warp_index, occ_box,
+                early_stop_eps, max_log_density) -> MarchResult:
+    out = _empty(origins, feature_rows.shape[1])
+    if occ_box is None or not len(origins):
+        return out
+    f32, i32 = torch.float32, torch.int32
+
+    def vec(t):
+        return wp.vec3(*t.float().tolist())
+
+    def arr(t, dtype, wtype=None):
+        return array(t.to(dtype).contiguous(), wtype)
+
+    use_warp = warp_table is not None
+    w_index = arr(warp_index if use_warp else index[:1], i32)
+    w_table = arr(warp_table if use_warp else origins[:1], f32, wp.vec3)
+    launch(_march_baked, len(origins),
+           [arr(origins, f32, wp.vec3), arr(dirs, f32, wp.vec3), arr(near, f32), arr(far, f32),
+            vec(occ_box[:3]), vec(occ_box[3:]), arr(occ_mask, torch.uint8),
+            vec(occ_aabb[:3]), vec(occ_aabb[3:]), int(occ_res), int(use_warp), w_index, w_table,
+            arr(index, i32), arr(density_rows, f32), arr(feature_rows, f32),
+            vec(baked_aabb[:3]), vec(baked_aabb[3:]), int(baked_res), float(step),
+            float(early_stop_eps), float(max_log_density),
+            array(out.features), array(out.opacity), array(out.depth), array(out.samples)],
+           device_of(origins))
+    return out
+
+
+@torch.no_grad()
+def march_baked_torch(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, index,
+                      density_rows, feature_rows, baked_aabb, baked_res, step,
+                      warp_table=None, warp_index=None, occ_box=None,
+                      early_stop_eps=EARLY_STOP_EPS,
+                      max_log_density=MAX_LOG_DENSITY) -> MarchResult:
+    """The same rule in plain torch, vectorised over rays one step ``k`` at a time, testing
+    every step (no DDA): slow, the reference. Arguments as :func:`march_baked`."""
+    from framework.bake import trilinear_corners
+    from framework.geometry.aabb import ray_aabb
+
+    out = _empty(origins, feature_rows.shape[1])
+    if occ_box is None:
+        occ_box = occupied_box(occ_mask, occ_aabb, occ_res)
+    if occ_box is None or not len(origins):
+        return out
+    t_enter, t_exit = ray_aabb(origins, dirs, occ_box)
+    t0, t1 = torch.maximum(near, t_enter), torch.minimum(far, t_exit)
+    s0, s1 = t0 / step, t1 / step
+    count = torch.where(t1 > t0, torch.ceil(s1 - s0), torch.zeros_like(s0)).long()
+    lo, hi = occ_aabb[:3].to(origins), occ_aabb[3:].to(origins)
+    optical = origins.new_zeros(len(origins))
+    depth_sum = origins.new_zeros(len(origins))
+    occupied = occ_mask.bool()
+    for k in range(int(count.max()) if len(count) else 0):
+        sa = s0 + k
+        ts = torch.maximum(sa * step, t0)
+        te = torch.minimum(torch.minimum(sa + 1, s1) * step, t1)
+        mid = 0.5 * (ts + te)
+        pos = origins + dirs * mid[:, None]
+        ijk = ((pos - lo) / (hi - lo) * occ_res).floor().long().clamp(0, occ_res - 1)
+        cell = (ijk[:, 0] * occ_res + ijk[:, 1]) * occ_res + ijk[:, 2]
+        trans = torch.exp(-optical)
+        live = (k < count) & occupied[cell] & (te > ts) & (trans >= early_stop_eps)
+        ids = torch.nonzero(live).squeeze(1)
+        if not len(ids):
+            continue
+        x = pos[ids]
+        if warp_table is not None:
+            rows, w = trilinear_corners(x, occ_aabb, occ_res, warp_index)
+            x = torch.bmm(w[:, None, :], warp_table[rows]).squeeze(1)
+        rows, w = trilinear_corners(x, baked_aabb, baked_res, index)
+        sigma = torch.exp((density_rows[rows] * w).sum(dim=1).clamp(max=max_log_density))
+        feats = torch.bmm(w[:, None, :], feature_rows[rows]).squeeze(1)
+        tau = sigma * (te - ts)[ids]
+        weight = trans[ids] * -torch.expm1(-tau)
+        out.features.index_add_(0, ids, weight[:, None] * feats)
+        out.opacity.index_add_(0, ids, weight)
+        depth_sum.index_add_(0, ids, weight * mid[ids])
+        out.samples[ids] += 1
+        optical.index_add_(0, ids, tau.clamp(max=TAU_MAX))
+    out.depth = depth_sum / out.opacity.clamp(min=DEPTH_EPS)
+    return out

@@ -1,0 +1,245 @@
+"""The fused baked-field marcher (framework/kernels/march.py): the Warp kernel against its torch
+reference (same rule, every step tested, no DDA), and both against the product path it fuses
+(OccupancySampler with early termination -> FrameWarpGrid -> BakedField -> composite); rays
+that miss, rays along grid faces, opaque densities, empty grids, bad input."""
+
+import math
+
+import pytest
+import torch
+
+from framework import registry, render
+from framework.bake import cell_vertices, lattice_points, vertex_rows
+from framework.contracts import Deformer, Rays
+from framework.discovery import load_plugins
+from framework.errors import ConfigError, InputError
+from framework.kernels.march import march_baked
+from framework.realtime import FrameWarpGrid
+
+load_plugins()
+
+AABB = torch.tensor([-1.0, -1.2, -1.0, 1.0, 1.2, 1.1])
+OCC_RES, BAKED_RES, F = 16, 20, 5
+RADII = torch.tensor([0.55, 0.7, 0.6])
+
+
+def ellipsoid(x):
+    return (x / RADII).norm(dim=-1)
+
+
+class Twist(Deformer):
+    """A smooth observed -> canonical warp (a twist about y plus a shift)."""
+
+    def forward(self, x, code):
+        a = 0.3 * x[:, 1]
+        c, s = torch.cos(a), torch.sin(a)
+        return torch.stack([c * x[:, 0] - s * x[:, 2], x[:, 1] + 0.02,
+                            s * x[:, 0] + c * x[:, 2]], dim=1), {}
+
+
+def scene(density_scale=30.0):
+    """Occupancy sampler (a shell around a head-like ellipsoid) and a baked field whose raw
+    density falls off from the ellipsoid's centre, with random features."""
+    sampler = registry.build("sampler", {"name": "occupancy", "resolution": OCC_RES,
+                                         "num_steps": 96}, aabb=AABB)
+    centres = sampler.cell_points(torch.arange(OCC_RES ** 3))
+    r = ellipsoid(centres)
+    sampler.occupied.copy_((r < 1.25) & (r > 0.45))
+    sampler._forget_box()
+    field = registry.build("field", {"name": "baked", "resolution": BAKED_RES, "feature_dim": F,
+                                     "dir_encoder": None, "code_encoder": None,
+                                     "color_code": False}, aabb=AABB, code_dim=0)
+    size = (AABB[3:] - AABB[:3]) / BAKED_RES
+    cells = torch.arange(BAKED_RES ** 3)
+    ijk = torch.stack([cells // BAKED_RES ** 2, (cells // BAKED_RES) % BAKED_RES,
+                       cells % BAKED_RES], 1)
+    keep = ellipsoid(AABB[:3] + (ijk + 0.5) * size) < 1.3
+    vertices = cell_vertices(cells[keep], BAKED_RES)
+    points = lattice_points(vertices, AABB, BAKED_RES)
+    g = torch.Generator().manual_seed(0)
+    field.set_tables(vertices, (1.0 - ellipsoid(points)) * density_scale,
+                     torch.randn(len(vertices), F, generator=g))
+    return sampler, field
+
+
+def camera_rays(size=24, origin=(0.1, 0.05, -2.6)):
+    """A pinhole view of the head (its corners miss the box) plus rays that miss outright."""
+    u, v = torch.meshgrid(torch.arange(size) + 0.5, torch.arange(size) + 0.5, indexing="xy")
+    d = torch.stack([(u - size / 2) / (size * 1.5), (v - size / 2) / (size * 1.5),
+                     torch.ones_like(u)], -1).reshape(-1, 3)
+    o = torch.tensor(origin).expand_as(d)
+    miss_d = torch.tensor([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    miss_o = torch.tensor([[0.0, 0.0, -2.6], [-3.0, 2.0, 0.0], [1.5, -3.0, 0.0]])
+    return torch.cat([o, miss_o]), torch.cat([d, miss_d])
+
+
+def face_rays():
+    """Axis-parallel rays lying exactly on occupancy and baked lattice planes (and through
+    lattice vertices), and diagonal rays through lattice vertices."""
+    lo, hi = AABB[:3], AABB[3:]
+    occ_planes = lo[:2] + torch.arange(3, 14)[:, None] * (hi[:2] - lo[:2]) / OCC_RES
+    baked_planes = lo[:2] + torch.arange(4, 17)[:, None] * (hi[:2] - lo[:2]) / BAKED_RES
+    xy = torch.cat([torch.cartesian_prod(occ_planes[:, 0], occ_planes[::3, 1]),
+                    torch.cartesian_prod(baked_planes[::2, 0], baked_planes[::2, 1])])
+    o = torch.cat([xy, torch.full((len(xy), 1), -2.0)], 1)
+    d = torch.tensor([0.0, 0.0, 1.0]).expand_as(o)
+    diag = torch.tensor([1.0, 1.0, 1.0]) / math.sqrt(3)
+    corners = torch.stack([lo + (hi - lo) * k / OCC_RES for k in (3, 5, 8)])
+    return torch.cat([o, corners - 3 * diag]), torch.cat([d, diag.expand(3, 3)])
+
+
+def unit(d):
+    return d / d.norm(dim=1, keepdim=True)
+
+
+def march(origins, dirs, sampler, field, backend="warp", warp=None, **kw):
+    n = len(origins)
+    return march_baked(origins, unit(dirs), torch.zeros(n), torch.full((n,), math.inf),
+                       sampler.occupied, sampler.aabb, sampler.res, field.index,
+                       field.density_table.detach(), field.feature_table.detach(), field.aabb,
+                       field.res, sampler.step_size,
+                       None if warp is None else warp.table,
+                       None if warp is None else warp.index, backend=backend, **kw)
+
+
+def assert_close_depth(depth, opacity, ref_depth, ref_opacity, atol=1e-5):
+    """Depth where a ray is visible; elsewhere ``depth = sum w t / 1e-10`` scales with the
+    weights' rounding (a ray of opacity 1e-11 has no meaningful depth), so there the weighted
+    depth sum is compared."""
+    seen = ref_opacity > 1e-4
+    torch.testing.assert_close(depth[seen], ref_depth[seen], atol=atol, rtol=0)
+    torch.testing.assert_close(depth * opacity.clamp(min=1e-10),
+                               ref_depth * ref_opacity.clamp(min=1e-10), atol=atol, rtol=0)
+
+
+def assert_same(a, b, atol=1e-5):
+    assert torch.equal(a.samples, b.samples)
+    for key in ("features", "opacity"):
+        torch.testing.assert_close(getattr(a, key), getattr(b, key), atol=atol, rtol=0,
+                                   msg=key)
+    assert_close_depth(a.depth, a.opacity, b.depth, b.opacity, atol)
+
+
+def prepared_warp(sampler):
+    grid = FrameWarpGrid(Twist(), sampler)
+    grid.prepare(torch.zeros(1))
+    return grid
+
+
+@pytest.mark.parametrize("with_warp", [False, True], ids=["rigid", "warp_grid"])
+def test_kernel_matches_the_torch_reference(with_warp):
+    sampler, field = scene()
+    warp = prepared_warp(sampler) if with_warp else None
+    o, d = camera_rays()
+    fast = march(o, d, sampler, field, warp=warp)
+    ref = march(o, d, sampler, field, "torch", warp=warp)
+    assert_same(fast, ref)
+    hit = fast.opacity > 0.5
+    assert hit.float().mean() > 0.2 and (fast.samples[hit] > 1).all()  # a real workload
+    assert (fast.samples[-3:] == 0).all() and (fast.opacity[-3:] == 0).all()  # the misses
+
+
+@pytest.mark.parametrize("with_warp", [False, True], ids=["rigid", "warp_grid"])
+def test_the_rule_is_the_samplers_and_the_deferred_compositor(with_warp):
+    """The fused kernel == OccupancySampler.sample (inference, early termination through the
+    same density) + the deferred path's lookup and composite."""
+    sampler, field = scene()
+    warp = prepared_warp(sampler) if with_warp else None
+    o, d = camera_rays(20)
+    d = unit(d)
+
+    def canonical(x):
+        return x if warp is None else warp(x, None)[0]
+    rays = Rays(o, d, torch.zeros(len(o)), torch.full((len(o),), math.inf))
+    samples = sampler.sample(rays, training=False,
+                             density_fn=lambda x: field.density(canonical(x)))
+    with torch.no_grad():
+        sigma, features = field.lookup(canonical(samples.positions))
+    out = render.composite(sigma, torch.zeros(len(sigma), 3), samples, 0.0)
+    acc = torch.zeros(len(o), F).index_add_(0, samples.ray_indices,
+                                           out["weights"][:, None] * features)
+    counts = torch.bincount(samples.ray_indices, minlength=len(o)).int()
+    fast = march(o, d, sampler, field, warp=warp)
+    assert torch.equal(fast.samples, counts)
+    torch.testing.assert_close(fast.features, acc, atol=1e-5, rtol=0)
+    torch.testing.assert_close(fast.opacity, out["opacity"], atol=1e-5, rtol=0)
+    assert_close_depth(fast.depth, fast.opacity, out["depth"], out["opacity"])
+
+
+def test_rays_along_grid_faces_and_through_vertices():
+    sampler, field = scene()
+    o, d = face_rays()
+    fast = march(o, d, sampler, field)
+    assert_same(fast, march(o, d, sampler, field, "torch"))
+    assert (fast.samples > 0).sum() > len(o) // 2
+
+
+def test_opaque_densities_stop_at_the_first_sample():
+    sampler, field = scene()
+    with torch.no_grad():
+        field.density_table[1:] = math.log(1e30)  # sigma = 1e30 wherever something is stored
+    o, d = camera_rays()
+    fast = march(o, d, sampler, field, max_log_density=70.0)
+    assert_same(fast, march(o, d, sampler, field, "torch", max_log_density=70.0))
+    hit = fast.samples > 0
+    assert hit.any() and (fast.samples[hit] == 1).all()
+    torch.testing.assert_close(fast.opacity[hit], torch.ones(int(hit.sum())))
+
+
+def test_early_termination_threshold_is_a_parameter():
+    sampler, field = scene(density_scale=8.0)  # translucent: rays run deep
+    o, d = camera_rays()
+    loose = march(o, d, sampler, field, early_stop_eps=0.2)
+    tight = march(o, d, sampler, field, early_stop_eps=0.0)
+    assert_same(loose, march(o, d, sampler, field, "torch", early_stop_eps=0.2))
+    assert (loose.samples <= tight.samples).all() and (loose.samples < tight.samples).any()
+    assert (1 - loose.opacity[loose.samples < tight.samples] < 0.2).all()
+
+
+def test_empty_grids_and_no_rays():
+    sampler, field = scene()
+    o, d = camera_rays(8)
+    sampler.occupied.zero_()
+    sampler._forget_box()
+    for backend in ("warp", "torch"):
+        out = march(o, d, sampler, field, backend)
+        assert out.features.shape == (len(o), F) and torch.count_nonzero(out.samples) == 0
+    sampler, empty = scene(density_scale=0.0)
+    with torch.no_grad():
+        empty.index.zero_()  # nothing stored: every lookup is the empty row
+    out = march(o, d, sampler, empty)
+    assert (out.samples > 0).any() and out.opacity.max() < 1e-9
+    none = march(torch.zeros(0, 3), torch.ones(0, 3), sampler, field)
+    assert none.features.shape == (0, F) and none.samples.shape == (0,)
+
+
+def test_split_over_cpu_threads_matches_one_thread():
+    sampler, field = scene()
+    o, d = camera_rays(72)  # > 4096 rays: split into ranges
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = march(o, d, sampler, field)
+        torch.set_num_threads(2)
+        two = march(o, d, sampler, field)
+    finally:
+        torch.set_num_threads(threads)
+    assert_same(one, two, atol=0)
+
+
+def test_bad_input():
+    sampler, field = scene()
+    o, d = camera_rays(4)
+    with pytest.raises(InputError, match="dirs: expected shape"):
+        march(o, d[:-1], sampler, field)
+    bad = o.clone()
+    bad[0, 0] = float("nan")
+    with pytest.raises(InputError, match="origins contains NaN"):
+        march(bad, d, sampler, field)
+    with pytest.raises(InputError, match="warp_table and warp_index"):
+        march_baked(o, d, torch.zeros(len(o)), torch.ones(len(o)), sampler.occupied,
+                    sampler.aabb, sampler.res, field.index, field.density_table.detach(),
+                    field.feature_table.detach(), field.aabb, field.res, 0.1,
+                    warp_table=torch.zeros(1, 3))
+    with pytest.raises(ConfigError, match="backend 'numba' is not one of torch, warp"):
+        march(o, d, sampler, field, "numba")
