@@ -1,7 +1,8 @@
-"""The fused baked-field marcher (framework/kernels/march.py): the Warp kernel against its torch
-reference (same rule, every step tested, no DDA), and both against the product path it fuses
+"""The fused marchers (framework/kernels/march.py). Baked field: the Warp kernel against its
+torch reference (same rule, every step tested, no DDA), and against the product path it fuses
 (OccupancySampler with early termination -> FrameWarpGrid -> BakedField -> composite); rays
-that miss, rays along grid faces, opaque densities, empty grids, bad input."""
+that miss, rays along grid faces, opaque densities, empty grids, bad input. In rounds (a field
+evaluated in torch between kernels): against the baked kernel and the sampler path."""
 
 import math
 
@@ -13,7 +14,7 @@ from framework.bake import cell_vertices, lattice_points, vertex_rows
 from framework.contracts import Deformer, Rays
 from framework.discovery import load_plugins
 from framework.errors import ConfigError, InputError
-from framework.kernels.march import march_baked
+from framework.kernels.march import march_baked, march_rounds
 from framework.realtime import FrameWarpGrid
 
 load_plugins()
@@ -243,3 +244,59 @@ def test_bad_input():
                     warp_table=torch.zeros(1, 3))
     with pytest.raises(ConfigError, match="backend 'numba' is not one of torch, warp"):
         march(o, d, sampler, field, "numba")
+
+
+# --- in rounds -------------------------------------------------------------------------------
+def rounds(origins, dirs, sampler, field_fn, num_values, **kw):
+    n = len(origins)
+    return march_rounds(origins, unit(dirs), torch.zeros(n), torch.full((n,), math.inf),
+                        sampler.occupied, sampler.aabb, sampler.res, sampler.step_size,
+                        field_fn, num_values, **kw)
+
+
+@pytest.mark.parametrize("per_round", [1, 8])
+@pytest.mark.parametrize("with_warp", [False, True], ids=["rigid", "warp_grid"])
+def test_rounds_with_the_baked_lookup_equal_the_fused_kernel(with_warp, per_round):
+    sampler, field = scene()
+    warp = prepared_warp(sampler) if with_warp else None
+
+    def baked(x, ray_ids):
+        return field.lookup(x if warp is None else warp(x, None)[0])
+    o, d = camera_rays()
+    assert_same(rounds(o, d, sampler, baked, F, samples_per_round=per_round),
+                march(o, d, sampler, field, warp=warp))
+
+
+def test_rounds_equal_the_sampler_path_for_a_view_dependent_field():
+    sampler, _ = scene()
+    o, d = camera_rays(20)
+    d = unit(d)
+
+    def sigma_of(x):
+        return 40.0 * torch.relu(1.0 - ellipsoid(x)) + 0.5 * torch.relu(1.1 - ellipsoid(x))
+
+    def nerf(x, ray_ids):  # colour depends on the point and on the ray's direction
+        return sigma_of(x), torch.sigmoid(torch.cat([x, d[ray_ids, :1]], 1) * 3)[:, :3]
+    rays = Rays(o, d, torch.zeros(len(o)), torch.full((len(o),), math.inf))
+    samples = sampler.sample(rays, training=False, density_fn=sigma_of)
+    sigma, rgb = nerf(samples.positions, samples.ray_indices)
+    ref = render.composite(sigma, rgb, samples, 0.0)
+    out = rounds(o, d, sampler, nerf, 3, samples_per_round=3)
+    assert torch.equal(out.samples, torch.bincount(samples.ray_indices, minlength=len(o)).int())
+    torch.testing.assert_close(out.features, ref["rgb"], atol=1e-5, rtol=0)
+    torch.testing.assert_close(out.opacity, ref["opacity"], atol=1e-5, rtol=0)
+    assert_close_depth(out.depth, out.opacity, ref["depth"], ref["opacity"])
+    assert (out.samples[ref["opacity"] > 0.99] < 40).all()  # early termination took effect
+
+
+def test_rounds_check_the_field_output():
+    sampler, _ = scene()
+    o, d = camera_rays(6)
+    with pytest.raises(InputError, match="values"):
+        rounds(o, d, sampler, lambda x, r: (x[:, 0].abs(), x), 2)
+    with pytest.raises(InputError, match="NaN"):
+        rounds(o, d, sampler, lambda x, r: (x[:, 0] * float("nan"), x), 3)
+    with pytest.raises(InputError, match=">= 0"):
+        rounds(o, d, sampler, lambda x, r: (-x[:, 0].abs() - 1, x), 3)
+    with pytest.raises(InputError, match="samples_per_round"):
+        rounds(o, d, sampler, lambda x, r: (x[:, 0].abs(), x), 3, samples_per_round=0)

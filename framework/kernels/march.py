@@ -1,7 +1,9 @@
-"""Fused inference marcher for a baked field: one Warp thread per ray does the occupancy-grid
+"""Fused inference marchers. ``march_baked``: one Warp thread per ray does the occupancy-grid
 march, the per-frame warp (observed -> canonical), the sparse baked-grid lookup and the
 compositing with early termination; ``march_baked_torch`` is the same algorithm in plain torch
-(the reference and the fallback).
+(the reference and the fallback). ``march_rounds``: the same march for a field evaluated in
+torch (``field=nerf``): kernels emit a round of samples per live ray and composite the field's
+answers, torch evaluates the field in one batch per round.
 
 The rule, per ray (``OccupancySampler.sample`` at inference, ``cone_angle = 0``, followed by
 ``AvatarGraph._deferred``):
@@ -31,7 +33,7 @@ Outputs per ray: ``features`` = ``sum w f`` (not normalised: ``_deferred`` shade
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional, Tuple
 
 import torch
 
@@ -49,6 +51,9 @@ MAX_LOG_DENSITY = 15.0
 EARLY_STOP_EPS = 1e-4
 #: the DDA lands this fraction of a step before a cell's computed exit (float rounding).
 _DDA_MARGIN = 1e-2
+
+#: ``field_fn(x [N, 3], ray_ids [N]) -> (sigma [N], values [N, C])`` of :func:`march_rounds`
+FieldFn = Callable[[torch.Tensor, torch.Tensor], Tuple[torch.Tensor, torch.Tensor]]
 
 _vec8i = wp.types.vector(length=8, dtype=wp.int32)
 _vec8f = wp.types.vector(length=8, dtype=wp.float32)
@@ -123,6 +128,76 @@ def _corners(x: wp.vec3, lo: wp.vec3, hi: wp.vec3, res: int, index: wp.array(dty
     return ids, ws
 
 
+@wp.func
+def _clip(o: wp.vec3, d: wp.vec3, near: float, far: float, lo: wp.vec3, hi: wp.vec3):
+    """``(t0, t1)``: ``[near, far]`` cut to the box (``clip_rays``); no samples unless
+    ``t1 > t0``."""
+    t_in = float(-wp.inf)
+    t_out = float(wp.inf)
+    for a in range(3):
+        tn, tf = _slab(o[a], d[a], lo[a], hi[a])
+        t_in = wp.max(t_in, tn)
+        t_out = wp.min(t_out, tf)
+    return wp.max(near, t_in), wp.min(far, t_out)
+
+
+@wp.func
+def _next_sample(k: int, count: int, t0: float, t1: float, step: float, o: wp.vec3,
+                 d: wp.vec3, occ: wp.array(dtype=wp.uint8), occ_lo: wp.vec3, occ_hi: wp.vec3,
+                 occ_res: int):
+    """From candidate step ``k`` on, the first step kept by rule 2: ``(k, t_start, t_end,
+    t_mid, midpoint)``; ``k >= count`` when the ray has none left. An empty cell is left in
+    one step (DDA): to the first step whose midpoint can lie past the cell's exit."""
+    s0 = t0 / step
+    s1 = t1 / step
+    cell_size = (occ_hi - occ_lo) / float(occ_res)
+    ts = float(0.0)
+    te = float(0.0)
+    mid = float(0.0)
+    p = o
+    found = int(0)
+    while k < count and found == 0:
+        sa = s0 + float(k)
+        ts = wp.max(sa * step, t0)
+        te = wp.min(wp.min(sa + 1.0, s1) * step, t1)
+        mid = 0.5 * (ts + te)
+        p = o + d * mid
+        u = wp.cw_div(p - occ_lo, occ_hi - occ_lo) * float(occ_res)
+        cx = wp.clamp(int(wp.floor(u[0])), 0, occ_res - 1)
+        cy = wp.clamp(int(wp.floor(u[1])), 0, occ_res - 1)
+        cz = wp.clamp(int(wp.floor(u[2])), 0, occ_res - 1)
+        if occ[(cx * occ_res + cy) * occ_res + cz] == wp.uint8(0):
+            cell = wp.vec3(float(cx), float(cy), float(cz))
+            t_exit = float(wp.inf)
+            for a in range(3):  # the face the ray leaves through, per axis
+                if d[a] != 0.0:
+                    face = cell[a] + wp.where(d[a] > 0.0, 1.0, 0.0)
+                    t_exit = wp.min(t_exit, (occ_lo[a] + face * cell_size[a] - o[a]) / d[a])
+            target = wp.min((t_exit - t0) / step, float(count)) - 0.5 - _DDA_MARGIN
+            k = wp.max(k + 1, int(wp.ceil(target)))
+        elif te > ts:
+            found = 1
+        else:
+            k += 1
+    return k, ts, te, mid, p
+
+
+@wp.func
+def _steps(t0: float, t1: float, step: float):
+    """Candidate steps of the clipped ray (``ceil(s1 - s0)``, 0 when it misses)."""
+    if t1 > t0:
+        return int(wp.ceil(t1 / step - t0 / step))
+    return 0
+
+
+@wp.func
+def _absorb(trans: float, optical: float, tau: float):
+    """A sample's weight and the optical depth / transmittance behind it (``composite``)."""
+    w = trans * one_minus_exp(tau)
+    behind = optical + wp.min(tau, TAU_MAX)
+    return w, behind, wp.exp(-behind)
+
+
 @wp.kernel
 def _march_baked(first: int, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3),
                  near: wp.array(dtype=float), far: wp.array(dtype=float),
@@ -141,78 +216,117 @@ def _march_baked(first: int, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dt
     nf = features.shape[1]
     for f in range(nf):
         out_features[r, f] = 0.0
-    t_in = float(-wp.inf)
-    t_out = float(wp.inf)
-    for a in range(3):
-        tn, tf = _slab(o[a], d[a], box_lo[a], box_hi[a])
-        t_in = wp.max(t_in, tn)
-        t_out = wp.min(t_out, tf)
-    t0 = wp.max(near[r], t_in)
-    t1 = wp.min(far[r], t_out)
+    t0, t1 = _clip(o, d, near[r], far[r], box_lo, box_hi)
+    count = _steps(t0, t1, step)
     opacity = float(0.0)
     depth_sum = float(0.0)
     n = int(0)
-    if t1 > t0:
-        s0 = t0 / step
-        s1 = t1 / step
-        count = int(wp.ceil(s1 - s0))
-        cell_size = (occ_hi - occ_lo) / float(occ_res)
-        optical = float(0.0)
-        trans = float(1.0)
-        k = int(0)
-        while k < count:
-            sa = s0 + float(k)
-            ts = wp.max(sa * step, t0)
-            te = wp.min(wp.min(sa + 1.0, s1) * step, t1)
-            mid = 0.5 * (ts + te)
-            p = o + d * mid
-            u = wp.cw_div(p - occ_lo, occ_hi - occ_lo) * float(occ_res)
-            cx = wp.clamp(int(wp.floor(u[0])), 0, occ_res - 1)
-            cy = wp.clamp(int(wp.floor(u[1])), 0, occ_res - 1)
-            cz = wp.clamp(int(wp.floor(u[2])), 0, occ_res - 1)
-            if occ[(cx * occ_res + cy) * occ_res + cz] == wp.uint8(0):
-                # DDA: leave the empty cell in one step, to the first step whose midpoint can
-                # be past its exit
-                cell = wp.vec3(float(cx), float(cy), float(cz))
-                t_exit = float(wp.inf)
-                for a in range(3):
-                    if d[a] > 0.0:
-                        t_exit = wp.min(t_exit, (occ_lo[a] + (cell[a] + 1.0) * cell_size[a] - o[a]) / d[a])
-                    elif d[a] < 0.0:
-                        t_exit = wp.min(t_exit, (occ_lo[a] + cell[a] * cell_size[a] - o[a]) / d[a])
-                target = wp.min((t_exit - t0) / step, float(count)) - 0.5 - _DDA_MARGIN
-                k = wp.max(k + 1, int(wp.ceil(target)))
-                continue
-            if te > ts:
-                x = p
-                if use_warp != 0:
-                    wrows, wws = _corners(p, occ_lo, occ_hi, occ_res, warp_index,
-                                          warp_table.shape[0])
-                    x = wp.vec3(0.0)
-                    for c in range(8):
-                        x = x + wws[c] * warp_table[wrows[c]]
-                rows, ws = _corners(x, baked_lo, baked_hi, baked_res, index, density.shape[0])
-                raw = float(0.0)
+    optical = float(0.0)
+    trans = float(1.0)
+    k = int(0)
+    while k < count:
+        k, ts, te, mid, p = _next_sample(k, count, t0, t1, step, o, d, occ, occ_lo, occ_hi,
+                                         occ_res)
+        if k < count:
+            x = p
+            if use_warp != 0:
+                wrows, wws = _corners(p, occ_lo, occ_hi, occ_res, warp_index,
+                                      warp_table.shape[0])
+                x = wp.vec3(0.0)
                 for c in range(8):
-                    raw += ws[c] * density[rows[c]]
-                tau = wp.exp(wp.min(raw, max_log_density)) * (te - ts)
-                w = trans * one_minus_exp(tau)
-                for f in range(nf):
-                    v = float(0.0)
-                    for c in range(8):
-                        v += ws[c] * features[rows[c], f]
-                    out_features[r, f] = out_features[r, f] + w * v
-                opacity += w
-                depth_sum += w * mid
-                n += 1
-                optical += wp.min(tau, TAU_MAX)
-                trans = wp.exp(-optical)
-                if trans < early_stop_eps:
-                    break
+                    x = x + wws[c] * warp_table[wrows[c]]
+            rows, ws = _corners(x, baked_lo, baked_hi, baked_res, index, density.shape[0])
+            raw = float(0.0)
+            for c in range(8):
+                raw += ws[c] * density[rows[c]]
+            w, optical, trans = _absorb(trans, optical,
+                                        wp.exp(wp.min(raw, max_log_density)) * (te - ts))
+            for f in range(nf):
+                v = float(0.0)
+                for c in range(8):
+                    v += ws[c] * features[rows[c], f]
+                out_features[r, f] = out_features[r, f] + w * v
+            opacity += w
+            depth_sum += w * mid
+            n += 1
+            if trans < early_stop_eps:
+                break
             k += 1
     out_opacity[r] = opacity
     out_depth[r] = depth_sum / wp.max(opacity, DEPTH_EPS)
     out_samples[r] = n
+
+
+@wp.kernel
+def _rounds_start(first: int, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3),
+                  near: wp.array(dtype=float), far: wp.array(dtype=float), box_lo: wp.vec3,
+                  box_hi: wp.vec3, step: float, t0s: wp.array(dtype=float),
+                  t1s: wp.array(dtype=float), counts: wp.array(dtype=int)):
+    r = wp.tid() + first
+    t0, t1 = _clip(origins[r], dirs[r], near[r], far[r], box_lo, box_hi)
+    t0s[r] = t0
+    t1s[r] = t1
+    counts[r] = _steps(t0, t1, step)
+
+
+@wp.kernel
+def _rounds_emit(first: int, live: wp.array(dtype=int), origins: wp.array(dtype=wp.vec3),
+                 dirs: wp.array(dtype=wp.vec3), t0s: wp.array(dtype=float),
+                 t1s: wp.array(dtype=float), counts: wp.array(dtype=int),
+                 ks: wp.array(dtype=int), occ: wp.array(dtype=wp.uint8), occ_lo: wp.vec3,
+                 occ_hi: wp.vec3, occ_res: int, step: float, per_round: int,
+                 positions: wp.array2d(dtype=wp.vec3), t_starts: wp.array2d(dtype=float),
+                 t_ends: wp.array2d(dtype=float), emitted: wp.array(dtype=int)):
+    """Live ray ``j``: its next ``per_round`` kept steps into row ``j`` of the round's slab."""
+    j = wp.tid() + first
+    r = live[j]
+    count = counts[r]
+    k = ks[r]
+    n = int(0)
+    while n < per_round and k < count:
+        k, ts, te, mid, p = _next_sample(k, count, t0s[r], t1s[r], step, origins[r], dirs[r],
+                                         occ, occ_lo, occ_hi, occ_res)
+        if k < count:
+            positions[j, n] = p
+            t_starts[j, n] = ts
+            t_ends[j, n] = te
+            n += 1
+            k += 1
+    ks[r] = k
+    emitted[j] = n
+
+
+@wp.kernel
+def _rounds_absorb(first: int, live: wp.array(dtype=int), emitted: wp.array(dtype=int),
+                   offsets: wp.array(dtype=int), sigma: wp.array(dtype=float),
+                   values: wp.array2d(dtype=float), t_starts: wp.array2d(dtype=float),
+                   t_ends: wp.array2d(dtype=float), counts: wp.array(dtype=int),
+                   ks: wp.array(dtype=int), early_stop_eps: float,
+                   optical: wp.array(dtype=float), trans: wp.array(dtype=float),
+                   out_values: wp.array2d(dtype=float), out_opacity: wp.array(dtype=float),
+                   depth_sum: wp.array(dtype=float), out_samples: wp.array(dtype=int),
+                   alive: wp.array(dtype=int)):
+    """Live ray ``j``: composite its evaluated samples (rows ``offsets[j] ..``) front to back
+    while the transmittance allows; the ray stays alive if it has steps left and light."""
+    j = wp.tid() + first
+    r = live[j]
+    nv = values.shape[1]
+    t = trans[r]
+    od = optical[r]
+    for n in range(emitted[j]):
+        if t >= early_stop_eps:
+            i = offsets[j] + n
+            ts = t_starts[j, n]
+            te = t_ends[j, n]
+            w, od, t = _absorb(t, od, sigma[i] * (te - ts))
+            for c in range(nv):
+                out_values[r, c] = out_values[r, c] + w * values[i, c]
+            out_opacity[r] = out_opacity[r] + w
+            depth_sum[r] = depth_sum[r] + w * (0.5 * (ts + te))
+            out_samples[r] = out_samples[r] + 1
+    trans[r] = t
+    optical[r] = od
+    alive[j] = wp.where(t >= early_stop_eps and ks[r] < counts[r], 1, 0)
 
 
 def _check(origins, dirs, near, far, occ_mask, occ_res, index, density_rows, feature_rows,
@@ -273,6 +387,11 @@ def march_baked(origins: torch.Tensor, dirs: torch.Tensor, near: torch.Tensor,
     return (_march_warp if backend == "warp" else march_baked_torch)(*args)
 
 
+def _vec(t: torch.Tensor):
+    """A kernel's ``wp.vec3`` argument from 3 numbers (a box corner)."""
+    return wp.vec3(*t.float().tolist())
+
+
 def _empty(origins: torch.Tensor, num_features: int) -> MarchResult:
     r = origins.shape[0]
     zeros = origins.new_zeros(r)
@@ -288,9 +407,6 @@ def _march_warp(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, index, de
         return out
     f32, i32 = torch.float32, torch.int32
 
-    def vec(t):
-        return wp.vec3(*t.float().tolist())
-
     def arr(t, dtype, wtype=None):
         return array(t.to(dtype).contiguous(), wtype)
 
@@ -299,10 +415,10 @@ def _march_warp(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, index, de
     w_table = arr(warp_table if use_warp else origins[:1], f32, wp.vec3)
     launch(_march_baked, len(origins),
            [arr(origins, f32, wp.vec3), arr(dirs, f32, wp.vec3), arr(near, f32), arr(far, f32),
-            vec(occ_box[:3]), vec(occ_box[3:]), arr(occ_mask, torch.uint8),
-            vec(occ_aabb[:3]), vec(occ_aabb[3:]), int(occ_res), int(use_warp), w_index, w_table,
+            _vec(occ_box[:3]), _vec(occ_box[3:]), arr(occ_mask, torch.uint8),
+            _vec(occ_aabb[:3]), _vec(occ_aabb[3:]), int(occ_res), int(use_warp), w_index, w_table,
             arr(index, i32), arr(density_rows, f32), arr(feature_rows, f32),
-            vec(baked_aabb[:3]), vec(baked_aabb[3:]), int(baked_res), float(step),
+            _vec(baked_aabb[:3]), _vec(baked_aabb[3:]), int(baked_res), float(step),
             float(early_stop_eps), float(max_log_density),
             array(out.features), array(out.opacity), array(out.depth), array(out.samples)],
            device_of(origins))
@@ -362,3 +478,87 @@ def march_baked_torch(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, ind
         optical.index_add_(0, ids, tau.clamp(max=TAU_MAX))
     out.depth = depth_sum / out.opacity.clamp(min=DEPTH_EPS)
     return out
+
+
+@torch.no_grad()
+def march_rounds(origins: torch.Tensor, dirs: torch.Tensor, near: torch.Tensor,
+                 far: torch.Tensor, occ_mask: torch.Tensor, occ_aabb: torch.Tensor,
+                 occ_res: int, step: float, field_fn: FieldFn, num_values: int, *,
+                 samples_per_round: int = 8, occ_box: Optional[torch.Tensor] = None,
+                 early_stop_eps: float = EARLY_STOP_EPS) -> MarchResult:
+    """The same march for a field evaluated in torch (``field=nerf``), in rounds: per round a
+    kernel emits each live ray's next ``samples_per_round`` kept steps (rule 2, DDA), torch
+    evaluates ``field_fn(midpoints [N, 3], ray_ids [N]) -> (sigma [N], values [N, C])`` on all
+    of them at once (deformer and field, with the rays' own view directions and codes), and a
+    kernel composites them front to back and retires rays that are opaque or done.
+
+    Equal to ``OccupancySampler.sample`` with early termination (its rounds are rounds of kept
+    steps too) followed by compositing ``values`` like colour; ``features`` of the result is
+    ``sum w values`` (add ``(1 - opacity) background`` for an image). The torch counterpart is
+    that sampler path. Arguments otherwise as :func:`march_baked`; inference only, float32.
+    """
+    r = origins.shape[0] if origins.ndim == 2 else -1
+    for name, t, shape in (("origins", origins, (r, 3)), ("dirs", dirs, (r, 3)),
+                           ("near", near, (r,)), ("far", far, (r,)),
+                           ("occ_mask", occ_mask, (occ_res ** 3,))):
+        if tuple(t.shape) != shape or r < 0:
+            raise InputError(f"march_rounds {name}: expected shape {list(shape)}, "
+                             f"got {list(t.shape)}")
+    if samples_per_round < 1:
+        raise InputError(f"march_rounds samples_per_round must be >= 1, got {samples_per_round}")
+    out = _empty(origins, num_values)
+    if occ_box is None:
+        occ_box = occupied_box(occ_mask, occ_aabb, occ_res)
+    if occ_box is None or r == 0:
+        return out
+    device, f32 = device_of(origins), torch.float32
+    o, d = origins.to(f32).contiguous(), dirs.to(f32).contiguous()
+    rays = [array(o, wp.vec3), array(d, wp.vec3)]
+    zeros = o.new_zeros(r)
+    t0s, t1s, optical, depth_sum = zeros.clone(), zeros.clone(), zeros.clone(), zeros.clone()
+    trans = torch.ones_like(zeros)
+    counts = torch.zeros(r, dtype=torch.int32, device=o.device)
+    ks = torch.zeros_like(counts)
+    launch(_rounds_start, r, [*rays, array(near.to(f32).contiguous()),
+                              array(far.to(f32).contiguous()), _vec(occ_box[:3]),
+                              _vec(occ_box[3:]), float(step), array(t0s), array(t1s),
+                              array(counts)], device)
+    occ = [array(occ_mask.to(torch.uint8).contiguous()), _vec(occ_aabb[:3]), _vec(occ_aabb[3:]),
+           int(occ_res), float(step)]
+    k_round = int(samples_per_round)
+    live = torch.nonzero(counts > 0).squeeze(1).to(torch.int32)
+    while len(live):
+        n_live = len(live)
+        pos = o.new_empty(n_live, k_round, 3)
+        ts, te = o.new_empty(n_live, k_round), o.new_empty(n_live, k_round)
+        emitted = torch.empty(n_live, dtype=torch.int32, device=o.device)
+        launch(_rounds_emit, n_live, [array(live), *rays, array(t0s), array(t1s), array(counts),
+                                      array(ks), *occ, k_round, array(pos, wp.vec3), array(ts),
+                                      array(te), array(emitted)], device)
+        slot = torch.arange(k_round, device=o.device)[None, :] < emitted[:, None]
+        flat = torch.nonzero(slot.reshape(-1)).squeeze(1)
+        ray_ids = live.long()[flat // k_round]
+        sigma, values = field_fn(pos.reshape(-1, 3)[flat], ray_ids)
+        _check_field(sigma, values, len(flat), num_values)
+        offsets = (torch.cumsum(emitted, 0) - emitted).to(torch.int32)
+        alive = torch.empty_like(emitted)
+        launch(_rounds_absorb, n_live,
+               [array(live), array(emitted), array(offsets),
+                array(sigma.to(f32).contiguous()), array(values.to(f32).contiguous()),
+                array(ts), array(te), array(counts), array(ks), float(early_stop_eps),
+                array(optical), array(trans), array(out.features), array(out.opacity),
+                array(depth_sum), array(out.samples), array(alive)], device)
+        live = live[alive.bool()]
+    out.depth = depth_sum / out.opacity.clamp(min=DEPTH_EPS)
+    return out
+
+
+def _check_field(sigma: torch.Tensor, values: torch.Tensor, n: int, num_values: int) -> None:
+    """``field_fn``'s output, checked as ``composite`` checks its inputs."""
+    if tuple(sigma.shape) != (n,) or tuple(values.shape) != (n, num_values):
+        raise InputError(f"march_rounds field_fn: expected sigma [{n}] and values "
+                         f"[{n}, {num_values}], got {list(sigma.shape)} and {list(values.shape)}")
+    if n and torch.isnan(sigma).any():
+        raise InputError("march_rounds: sigma contains NaN (the field produced an invalid density)")
+    if n and (sigma < 0).any():
+        raise InputError("march_rounds: sigma must be >= 0 (apply the field's density activation)")
