@@ -21,16 +21,17 @@ points on its levels and writes its own partial input gradient, summed afterward
 launch, real atomics.
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: Warp evaluates the closure kernels' annotations,
+# which name the kernel factory's local types.
+import functools
 from typing import Any
 
 import torch
 from torch.autograd.function import once_differentiable
 
 from framework.errors import ConfigError
-from framework.kernels.warp_runtime import (array, device_of, ensure_loaded, launch,
-                                            run_parallel, warp)
+from framework.kernels.warp_runtime import (MIN_SPLIT, array, device_of, ensure_loaded,
+                                            launch, run_parallel, warp)
 
 wp = warp()
 wp.set_module_options({"enable_backward": False})  # the backward is written by hand below
@@ -63,96 +64,87 @@ def _axis_weight(bit: int, frac: Any):
     return wp.where(bit == 1, frac, type(frac)(1.0) - frac)
 
 
-@wp.kernel
-def _encode_kernel(first: int, x: wp.array2d(dtype=Any), table: wp.array2d(dtype=Any),
-                   res: wp.array(dtype=int), offsets: wp.array(dtype=int), num_dense: int,
-                   mask: wp.uint32, out: wp.array2d(dtype=Any)):
-    i = wp.tid() + first
-    nf = table.shape[1]
-    for level in range(res.shape[0]):
-        n = res[level]
-        ix, fx = _cell(x[i, 0], n)
-        iy, fy = _cell(x[i, 1], n)
-        iz, fz = _cell(x[i, 2], n)
-        base = level * nf
-        for f in range(nf):
-            out[i, base + f] = type(fx)(0.0)
-        for c in range(8):
-            bx = c & 1
-            by = (c >> 1) & 1
-            bz = (c >> 2) & 1
-            w = _axis_weight(bx, fx) * _axis_weight(by, fy) * _axis_weight(bz, fz)
-            row = _row(n, offsets[level], level < num_dense, mask, ix + bx, iy + by, iz + bz)
-            for f in range(nf):
-                out[i, base + f] = out[i, base + f] + w * table[row, f]
+@functools.lru_cache(maxsize=None)
+def _kernels(nf: int, dtype):
+    """Forward and backward kernels for ``nf`` features per level in ``dtype``: a table row is a
+    ``vector(nf)``, so a level's features accumulate in registers (a loop over a runtime
+    feature count kept them in memory: 2.2x slower). Compiled per (nf, dtype) on first use."""
+    vec = wp.types.vector(length=nf, dtype=dtype)
 
+    @wp.kernel(module="unique", enable_backward=False)
+    def encode(first: int, x: wp.array2d(dtype=dtype), table: wp.array(dtype=vec),
+               res: wp.array(dtype=int), offsets: wp.array(dtype=int), num_dense: int,
+               mask: wp.uint32, out: wp.array2d(dtype=vec)):
+        i = wp.tid() + first
+        for level in range(res.shape[0]):
+            n = res[level]
+            ix, fx = _cell(x[i, 0], n)
+            iy, fy = _cell(x[i, 1], n)
+            iz, fz = _cell(x[i, 2], n)
+            acc = vec()
+            for c in range(8):
+                bx = c & 1
+                by = (c >> 1) & 1
+                bz = (c >> 2) & 1
+                w = _axis_weight(bx, fx) * _axis_weight(by, fy) * _axis_weight(bz, fz)
+                row = _row(n, offsets[level], level < num_dense, mask, ix + bx, iy + by, iz + bz)
+                acc = acc + w * table[row]
+            out[i, level] = acc
 
-@wp.kernel
-def _encode_grad_kernel(first: int, x: wp.array2d(dtype=Any), table: wp.array2d(dtype=Any),
-                        res: wp.array(dtype=int), offsets: wp.array(dtype=int), num_dense: int,
-                        mask: wp.uint32, level0: int, level_step: int,
-                        grad_out: wp.array2d(dtype=Any), need_table: int,
-                        grad_table: wp.array2d(dtype=Any), need_x: int,
-                        grad_x: wp.array2d(dtype=Any)):
-    i = wp.tid() + first
-    nf = table.shape[1]
-    zero = type(x[i, 0])(0.0)
-    gx = zero
-    gy = zero
-    gz = zero
-    for level in range(level0, res.shape[0], level_step):
-        n = res[level]
-        ix, fx = _cell(x[i, 0], n)
-        iy, fy = _cell(x[i, 1], n)
-        iz, fz = _cell(x[i, 2], n)
-        scale = type(fx)(n)  # d frac / d x
-        base = level * nf
-        for c in range(8):
-            bx = c & 1
-            by = (c >> 1) & 1
-            bz = (c >> 2) & 1
-            wx = _axis_weight(bx, fx)
-            wy = _axis_weight(by, fy)
-            wz = _axis_weight(bz, fz)
-            w = wx * wy * wz
-            row = _row(n, offsets[level], level < num_dense, mask, ix + bx, iy + by, iz + bz)
-            dot = zero
-            for f in range(nf):
-                g = grad_out[i, base + f]
+    @wp.kernel(module="unique", enable_backward=False)
+    def encode_grad(first: int, x: wp.array2d(dtype=dtype), table: wp.array(dtype=vec),
+                    res: wp.array(dtype=int), offsets: wp.array(dtype=int), num_dense: int,
+                    mask: wp.uint32, level0: int, level_step: int,
+                    grad_out: wp.array2d(dtype=vec), need_table: int,
+                    grad_table: wp.array(dtype=vec), need_x: int,
+                    grad_x: wp.array2d(dtype=dtype)):
+        i = wp.tid() + first
+        gx = dtype(0.0)
+        gy = dtype(0.0)
+        gz = dtype(0.0)
+        for level in range(level0, res.shape[0], level_step):
+            n = res[level]
+            ix, fx = _cell(x[i, 0], n)
+            iy, fy = _cell(x[i, 1], n)
+            iz, fz = _cell(x[i, 2], n)
+            scale = dtype(n)  # d frac / d x
+            g = grad_out[i, level]
+            for c in range(8):
+                bx = c & 1
+                by = (c >> 1) & 1
+                bz = (c >> 2) & 1
+                wx = _axis_weight(bx, fx)
+                wy = _axis_weight(by, fy)
+                wz = _axis_weight(bz, fz)
+                row = _row(n, offsets[level], level < num_dense, mask, ix + bx, iy + by, iz + bz)
                 if need_table != 0:
-                    wp.atomic_add(grad_table, row, f, w * g)
+                    wp.atomic_add(grad_table, row, (wx * wy * wz) * g)
                 if need_x != 0:
-                    dot = dot + g * table[row, f]
-            if need_x != 0:
-                sx = type(fx)(2 * bx - 1)  # d w_axis / d frac: +1 upper corner, -1 lower
-                sy = type(fx)(2 * by - 1)
-                sz = type(fx)(2 * bz - 1)
-                gx = gx + dot * (sx * wy * wz) * scale
-                gy = gy + dot * (wx * sy * wz) * scale
-                gz = gz + dot * (wx * wy * sz) * scale
-    if need_x != 0:
-        grad_x[i, 0] = gx
-        grad_x[i, 1] = gy
-        grad_x[i, 2] = gz
+                    dot = wp.dot(g, table[row]) * scale
+                    # d w / d frac per axis: +1 for the upper corner, -1 for the lower
+                    gx = gx + dot * (dtype(2 * bx - 1) * wy * wz)
+                    gy = gy + dot * (wx * dtype(2 * by - 1) * wz)
+                    gz = gz + dot * (wx * wy * dtype(2 * bz - 1))
+        if need_x != 0:
+            grad_x[i, 0] = gx
+            grad_x[i, 1] = gy
+            grad_x[i, 2] = gz
 
-
-for _t in _DTYPES.values():
-    _a2 = wp.array2d(dtype=_t)
-    wp.overload(_encode_kernel, {"x": _a2, "table": _a2, "out": _a2})
-    wp.overload(_encode_grad_kernel, {"x": _a2, "table": _a2, "grad_out": _a2,
-                                      "grad_table": _a2, "grad_x": _a2})
+    return encode, encode_grad, vec
 
 
 class _HashEncode(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, table, res, offsets, num_dense: int, mask: int):
-        n, nf = x.shape[0], table.shape[1]
-        out = x.new_empty(n, res.shape[0] * nf)
+        n, levels, nf = x.shape[0], res.shape[0], table.shape[1]
+        encode, _, vec = _kernels(nf, _DTYPES[table.dtype])
+        out = x.new_empty(n, levels * nf)
         ctx.save_for_backward(x, table, res, offsets)
         ctx.layout = (num_dense, mask)
         if n:
-            launch(_encode_kernel, n, [array(x), array(table), array(res), array(offsets),
-                                       num_dense, wp.uint32(mask), array(out)], device_of(x))
+            launch(encode, n, [array(x), array(table, vec), array(res), array(offsets),
+                               num_dense, wp.uint32(mask), array(out.view(n, levels, nf), vec)],
+                   device_of(x))
         return out
 
     @staticmethod
@@ -160,27 +152,27 @@ class _HashEncode(torch.autograd.Function):
     def backward(ctx, grad_out):
         x, table, res, offsets = ctx.saved_tensors
         need_x, need_table = ctx.needs_input_grad[:2]
-        n, levels, device = x.shape[0], res.shape[0], device_of(x)
+        n, levels, nf, device = x.shape[0], res.shape[0], table.shape[1], device_of(x)
+        _, encode_grad, vec = _kernels(nf, _DTYPES[table.dtype])
         grad_table = torch.zeros_like(table) if need_table else None
-        groups = 1 if device != "cpu" or n < 2 else min(levels, torch.get_num_threads())
+        groups = 1 if device != "cpu" or n < MIN_SPLIT else min(levels, torch.get_num_threads())
         grad_x = x.new_zeros(groups, n, 3) if need_x else None
         if n and (need_x or need_table):
-            fixed = [array(x), array(table), array(res), array(offsets), ctx.layout[0],
+            fixed = [array(x), array(table, vec), array(res), array(offsets), ctx.layout[0],
                      wp.uint32(ctx.layout[1])]
-            g = array(grad_out.contiguous())
-            gt = array(grad_table if need_table else table.new_zeros(1, table.shape[1]))
+            g = array(grad_out.contiguous().view(n, levels, nf), vec)
+            gt = array(grad_table if need_table else table.new_zeros(1, nf), vec)
 
             def args(k: int):  # worker k: levels k, k + groups, ...
                 gx = array(grad_x[k] if need_x else x.new_zeros(1, 3))
                 return [*fixed, k, groups, g, int(need_table), gt, int(need_x), gx]
 
             if device == "cpu":
-                ensure_loaded(_encode_grad_kernel, device)
-                run_parallel([lambda k=k: wp.launch(_encode_grad_kernel, dim=n,
-                                                    inputs=[0, *args(k)], device=device)
-                              for k in range(groups)])
+                ensure_loaded(encode_grad, device)
+                run_parallel([lambda k=k: wp.launch(encode_grad, dim=n, inputs=[0, *args(k)],
+                                                    device=device) for k in range(groups)])
             else:
-                launch(_encode_grad_kernel, n, args(0), device)
+                launch(encode_grad, n, args(0), device)
         return (grad_x.sum(0) if need_x else None), grad_table, None, None, None, None
 
 

@@ -57,7 +57,8 @@ def device_of(t: torch.Tensor) -> str:
     if t.device.type == "cpu":
         return "cpu"
     if t.device.type == "cuda":
-        return f"cuda:{t.device.index if t.device.index is not None else torch.cuda.current_device()}"
+        index = t.device.index if t.device.index is not None else torch.cuda.current_device()
+        return f"cuda:{index}"
     raise ConfigError(f"kernels=warp runs on cpu or cuda tensors, got device {t.device}; "
                       "use kernels=torch")
 
