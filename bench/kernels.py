@@ -10,7 +10,12 @@
    baked grid of density + ``--features`` features, a 64^3 occupancy grid, the sampler's step
    and early termination), rigid and through a per-frame warp grid, against today's torch path
    (``OccupancySampler.sample`` with early termination + ``BakedField.lookup`` + ``composite``,
-   as ``AvatarGraph._deferred``) and against the kernel's own torch reference.
+   as ``AvatarGraph._deferred``) and against the kernel's own torch reference; the marcher in
+   rounds with an analytic field against the sampler + ``composite``.
+
+torch's OpenMP workers spin after each parallel op (libgomp's default wait policy) and compete
+with the Warp launches for the 2 cores; ``OMP_WAIT_POLICY`` is recorded: compare a run with
+``OMP_WAIT_POLICY=PASSIVE``.
 
 Per case: median (and least) ms over ``--repeats`` (>= 7) calls after a warm-up, speed-up
 (torch median / warp median), max abs error of every output (the input gradient relative to
@@ -205,7 +210,7 @@ def view_rays(size: int) -> Rays:
 
 
 def march_cases(size: int, baked_res: int, features: int, repeats: int) -> List[Dict]:
-    from framework.kernels.march import march_baked
+    from framework.kernels.march import march_baked, march_rounds
     from framework.realtime import FrameWarpGrid
 
     sampler, field = head_scene(baked_res, features)
@@ -232,7 +237,8 @@ def march_cases(size: int, baked_res: int, features: int, repeats: int) -> List[
         r = march_baked(rays.origins, rays.directions, rays.near, rays.far, sampler.occupied,
                         sampler.aabb, sampler.res, field.index, *tables, field.aabb, field.res,
                         sampler.step_size, warp.table if with_warp else None,
-                        warp.index if with_warp else None, backend=backend)
+                        warp.index if with_warp else None, occ_box=sampler.occupied_box(),
+                        backend=backend)
         return [r.features, r.opacity, r.depth * r.opacity, r.samples]
 
     def compare(a, b):  # features, opacity, depth x opacity (depth of a transparent ray is noise)
@@ -250,6 +256,31 @@ def march_cases(size: int, baked_res: int, features: int, repeats: int) -> List[
     rows.append(case(f"march {size}^2 vs its torch reference",
                      lambda: fused(False, "torch"), lambda: fused(False), compare, repeats,
                      **info, warp_grid=False, baseline="march_baked_torch"))
+
+    def sigma_of(x):  # an analytic field: the marcher's own cost, not a network's
+        return 400.0 * ((1.0 - (x / RADII).norm(dim=1)) * 20).clamp(0, 1)
+
+    def colour(x, dirs):
+        return torch.sigmoid(3 * x + dirs)
+
+    def sampled():
+        """The torch path for a field evaluated per sample (field=nerf at inference)."""
+        with torch.no_grad():
+            samples = sampler.sample(rays, training=False, density_fn=sigma_of)
+            out = render.composite(sigma_of(samples.positions),
+                                   colour(samples.positions, rays.directions[samples.ray_indices]),
+                                   samples, 0.0)
+        return [out["rgb"], out["opacity"], out["depth"] * out["opacity"]]
+
+    def in_rounds():
+        r = march_rounds(rays.origins, rays.directions, rays.near, rays.far, sampler.occupied,
+                         sampler.aabb, sampler.res, sampler.step_size,
+                         lambda x, ids: (sigma_of(x), colour(x, rays.directions[ids])), 3,
+                         occ_box=sampler.occupied_box())
+        return [r.features, r.opacity, r.depth * r.opacity]
+    rows.append(case(f"march in rounds {size}^2, analytic field vs sampler", sampled,
+                     in_rounds, max_err, repeats, kernel="march_rounds", rays=len(rays),
+                     baseline="OccupancySampler + composite"))
     return rows
 
 
@@ -307,6 +338,7 @@ def main() -> None:
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "uptime_before": before, "uptime_after": after,
             "load_average_after": os.getloadavg(), "repeats": args.repeats,
+            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(unset)"),
             "args": vars(args)}
     out = Path(args.out)
     write_json(out.with_suffix(".json"), {"info": info, "cases": rows})

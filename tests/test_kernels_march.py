@@ -214,6 +214,17 @@ def test_empty_grids_and_no_rays():
     assert none.features.shape == (0, F) and none.samples.shape == (0,)
 
 
+def test_a_field_without_features_still_composites():
+    sampler, field = scene()
+    o, d = camera_rays(8)
+    full = march(o, d, sampler, field)
+    with torch.no_grad():
+        field.feature_table = torch.nn.Parameter(field.feature_table[:, :0])
+    bare = march(o, d, sampler, field)
+    assert bare.features.shape == (len(o), 0)
+    assert torch.equal(bare.samples, full.samples) and torch.equal(bare.opacity, full.opacity)
+
+
 def test_split_over_cpu_threads_matches_one_thread():
     sampler, field = scene()
     o, d = camera_rays(72)  # > 4096 rays: split into ranges
@@ -233,10 +244,13 @@ def test_bad_input():
     o, d = camera_rays(4)
     with pytest.raises(InputError, match="dirs: expected shape"):
         march(o, d[:-1], sampler, field)
-    bad = o.clone()
-    bad[0, 0] = float("nan")
-    with pytest.raises(InputError, match="origins contains NaN"):
-        march(bad, d, sampler, field)
+    for backend in ("warp", "torch"):
+        bad = o.clone()
+        bad[0, 0] = float("nan")
+        with pytest.raises(InputError, match="rays contain NaN or inf"):
+            march(bad, d, sampler, field, backend)
+        with pytest.raises(InputError, match="rays contain NaN or inf"):
+            rounds(bad, d, sampler, field.lookup, F)
     with pytest.raises(InputError, match="warp_table and warp_index"):
         march_baked(o, d, torch.zeros(len(o)), torch.ones(len(o)), sampler.occupied,
                     sampler.aabb, sampler.res, field.index, field.density_table.detach(),

@@ -30,8 +30,9 @@ Outputs per ray: ``features`` = ``sum w f`` (not normalised: ``_deferred`` shade
 1e-10)``) and the number of samples composited. Inference only: no gradients; float32.
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: Warp evaluates the closure kernel's annotations,
+# which name the kernel factory's local types.
+import functools
 from dataclasses import dataclass
 from typing import Callable, Optional, Tuple
 
@@ -51,6 +52,7 @@ MAX_LOG_DENSITY = 15.0
 EARLY_STOP_EPS = 1e-4
 #: the DDA lands this fraction of a step before a cell's computed exit (float rounding).
 _DDA_MARGIN = 1e-2
+_BAD_RAYS = "rays contain NaN or inf (origins, dirs, near; far may be inf, not NaN)"
 
 #: ``field_fn(x [N, 3], ray_ids [N]) -> (sigma [N], values [N, C])`` of :func:`march_rounds`
 FieldFn = Callable[[torch.Tensor, torch.Tensor], Tuple[torch.Tensor, torch.Tensor]]
@@ -183,6 +185,14 @@ def _next_sample(k: int, count: int, t0: float, t1: float, step: float, o: wp.ve
 
 
 @wp.func
+def _bad_ray(o: wp.vec3, d: wp.vec3, near: float, far: float):
+    """NaN or inf in the origin, direction or near, or NaN far (``Rays.check``: far may be
+    inf). Checked in the kernels, so the frame makes no extra torch pass over the rays."""
+    ok = wp.isfinite(o) and wp.isfinite(d) and wp.isfinite(near) and not wp.isnan(far)
+    return not ok
+
+
+@wp.func
 def _steps(t0: float, t1: float, step: float):
     """Candidate steps of the clipped ray (``ceil(s1 - s0)``, 0 when it misses)."""
     if t1 > t0:
@@ -198,75 +208,89 @@ def _absorb(trans: float, optical: float, tau: float):
     return w, behind, wp.exp(-behind)
 
 
-@wp.kernel
-def _march_baked(first: int, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3),
-                 near: wp.array(dtype=float), far: wp.array(dtype=float),
-                 box_lo: wp.vec3, box_hi: wp.vec3,
-                 occ: wp.array(dtype=wp.uint8), occ_lo: wp.vec3, occ_hi: wp.vec3, occ_res: int,
-                 use_warp: int, warp_index: wp.array(dtype=wp.int32),
-                 warp_table: wp.array(dtype=wp.vec3),
-                 index: wp.array(dtype=wp.int32), density: wp.array(dtype=float),
-                 features: wp.array2d(dtype=float), baked_lo: wp.vec3, baked_hi: wp.vec3,
-                 baked_res: int, step: float, early_stop_eps: float, max_log_density: float,
-                 out_features: wp.array2d(dtype=float), out_opacity: wp.array(dtype=float),
-                 out_depth: wp.array(dtype=float), out_samples: wp.array(dtype=int)):
-    r = wp.tid() + first
-    o = origins[r]
-    d = dirs[r]
-    nf = features.shape[1]
-    for f in range(nf):
-        out_features[r, f] = 0.0
-    t0, t1 = _clip(o, d, near[r], far[r], box_lo, box_hi)
-    count = _steps(t0, t1, step)
-    opacity = float(0.0)
-    depth_sum = float(0.0)
-    n = int(0)
-    optical = float(0.0)
-    trans = float(1.0)
-    k = int(0)
-    while k < count:
-        k, ts, te, mid, p = _next_sample(k, count, t0, t1, step, o, d, occ, occ_lo, occ_hi,
-                                         occ_res)
-        if k < count:
-            x = p
-            if use_warp != 0:
-                wrows, wws = _corners(p, occ_lo, occ_hi, occ_res, warp_index,
-                                      warp_table.shape[0])
-                x = wp.vec3(0.0)
+@functools.lru_cache(maxsize=None)
+def _baked_kernel(nf: int):
+    """The fused baked-field kernel for ``nf`` features: a row of the feature table is a
+    ``vector(nf)``, so the features of a sample and of the ray accumulate in registers.
+    Compiled per ``nf`` on first use."""
+    vec = wp.types.vector(length=nf, dtype=wp.float32)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def march(first: int, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3),
+              near: wp.array(dtype=float), far: wp.array(dtype=float),
+              box_lo: wp.vec3, box_hi: wp.vec3,
+              occ: wp.array(dtype=wp.uint8), occ_lo: wp.vec3, occ_hi: wp.vec3, occ_res: int,
+              use_warp: int, warp_index: wp.array(dtype=wp.int32),
+              warp_table: wp.array(dtype=wp.vec3),
+              index: wp.array(dtype=wp.int32), density: wp.array(dtype=float),
+              features: wp.array(dtype=vec), baked_lo: wp.vec3, baked_hi: wp.vec3,
+              baked_res: int, step: float, early_stop_eps: float, max_log_density: float,
+              out_features: wp.array(dtype=vec), out_opacity: wp.array(dtype=float),
+              out_depth: wp.array(dtype=float), out_samples: wp.array(dtype=int),
+              bad: wp.array(dtype=int)):
+        r = wp.tid() + first
+        o = origins[r]
+        d = dirs[r]
+        t0, t1 = _clip(o, d, near[r], far[r], box_lo, box_hi)
+        count = _steps(t0, t1, step)
+        if _bad_ray(o, d, near[r], far[r]):
+            bad[0] = 1  # the same store from any thread: a benign race
+            count = 0
+        acc = vec()
+        opacity = float(0.0)
+        depth_sum = float(0.0)
+        n = int(0)
+        optical = float(0.0)
+        trans = float(1.0)
+        k = int(0)
+        while k < count:
+            k, ts, te, mid, p = _next_sample(k, count, t0, t1, step, o, d, occ, occ_lo,
+                                             occ_hi, occ_res)
+            if k < count:
+                x = p
+                if use_warp != 0:
+                    wrows, wws = _corners(p, occ_lo, occ_hi, occ_res, warp_index,
+                                          warp_table.shape[0])
+                    x = wp.vec3(0.0)
+                    for c in range(8):
+                        x = x + wws[c] * warp_table[wrows[c]]
+                rows, ws = _corners(x, baked_lo, baked_hi, baked_res, index, density.shape[0])
+                raw = float(0.0)
+                v = vec()
                 for c in range(8):
-                    x = x + wws[c] * warp_table[wrows[c]]
-            rows, ws = _corners(x, baked_lo, baked_hi, baked_res, index, density.shape[0])
-            raw = float(0.0)
-            for c in range(8):
-                raw += ws[c] * density[rows[c]]
-            w, optical, trans = _absorb(trans, optical,
-                                        wp.exp(wp.min(raw, max_log_density)) * (te - ts))
-            for f in range(nf):
-                v = float(0.0)
-                for c in range(8):
-                    v += ws[c] * features[rows[c], f]
-                out_features[r, f] = out_features[r, f] + w * v
-            opacity += w
-            depth_sum += w * mid
-            n += 1
-            if trans < early_stop_eps:
-                break
-            k += 1
-    out_opacity[r] = opacity
-    out_depth[r] = depth_sum / wp.max(opacity, DEPTH_EPS)
-    out_samples[r] = n
+                    raw += ws[c] * density[rows[c]]
+                    v = v + ws[c] * features[rows[c]]
+                w, optical, trans = _absorb(trans, optical,
+                                            wp.exp(wp.min(raw, max_log_density)) * (te - ts))
+                acc = acc + w * v
+                opacity += w
+                depth_sum += w * mid
+                n += 1
+                if trans < early_stop_eps:
+                    break
+                k += 1
+        out_features[r] = acc
+        out_opacity[r] = opacity
+        out_depth[r] = depth_sum / wp.max(opacity, DEPTH_EPS)
+        out_samples[r] = n
+
+    return march, vec
 
 
 @wp.kernel
 def _rounds_start(first: int, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3),
                   near: wp.array(dtype=float), far: wp.array(dtype=float), box_lo: wp.vec3,
                   box_hi: wp.vec3, step: float, t0s: wp.array(dtype=float),
-                  t1s: wp.array(dtype=float), counts: wp.array(dtype=int)):
+                  t1s: wp.array(dtype=float), counts: wp.array(dtype=int),
+                  bad: wp.array(dtype=int)):
     r = wp.tid() + first
     t0, t1 = _clip(origins[r], dirs[r], near[r], far[r], box_lo, box_hi)
     t0s[r] = t0
     t1s[r] = t1
     counts[r] = _steps(t0, t1, step)
+    if _bad_ray(origins[r], dirs[r], near[r], far[r]):
+        bad[0] = 1
+        counts[r] = 0
 
 
 @wp.kernel
@@ -348,11 +372,19 @@ def _check(origins, dirs, near, far, occ_mask, occ_res, index, density_rows, fea
                              f"got {list(t.shape)}")
     if density_rows.shape[0] == 0:
         raise InputError("march_baked: the baked tables need at least the empty row 0")
-    for name, t in (("origins", origins), ("dirs", dirs), ("near", near)):
-        if t.numel() and not torch.isfinite(t).all():
-            raise InputError(f"march_baked {name} contains NaN or inf")
-    if far.numel() and torch.isnan(far).any():  # far may be inf (Rays.check)
-        raise InputError("march_baked far contains NaN")
+
+
+def _raise_if_bad(bad: torch.Tensor, where: str) -> None:
+    """After a kernel that checked the rays (``_bad_ray``)."""
+    if int(bad[0]):
+        raise InputError(f"{where}: {_BAD_RAYS}")
+
+
+def _check_rays(origins, dirs, near, far, where: str) -> None:
+    """``_bad_ray`` in torch, for the torch reference."""
+    finite = all(torch.isfinite(t).all() for t in (origins, dirs, near) if t.numel())
+    if not finite or (far.numel() and torch.isnan(far).any()):
+        raise InputError(f"{where}: {_BAD_RAYS}")
 
 
 def march_baked(origins: torch.Tensor, dirs: torch.Tensor, near: torch.Tensor,
@@ -402,9 +434,19 @@ def _empty(origins: torch.Tensor, num_features: int) -> MarchResult:
 def _march_warp(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, index, density_rows,
                 feature_rows, baked_aabb, baked_res, step, warp_table, warp_index, occ_box,
                 early_stop_eps, max_log_density) -> MarchResult:
-    out = _empty(origins, feature_rows.shape[1])
-    if occ_box is None or not len(origins):
+    r, nf = len(origins), feature_rows.shape[1]
+    if occ_box is None or r == 0:
+        return _empty(origins, nf)
+    if nf == 0:  # a vector(0) is no Warp type: march one zero feature, return none
+        out = _march_warp(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, index,
+                          density_rows, density_rows.new_zeros(len(density_rows), 1),
+                          baked_aabb, baked_res, step, warp_table, warp_index, occ_box,
+                          early_stop_eps, max_log_density)
+        out.features = out.features[:, :0]
         return out
+    out = MarchResult(origins.new_empty(r, nf), origins.new_empty(r), origins.new_empty(r),
+                      torch.empty(r, dtype=torch.int32, device=origins.device))
+    bad = torch.zeros(1, dtype=torch.int32, device=origins.device)
     f32, i32 = torch.float32, torch.int32
 
     def arr(t, dtype, wtype=None):
@@ -413,15 +455,17 @@ def _march_warp(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, index, de
     use_warp = warp_table is not None
     w_index = arr(warp_index if use_warp else index[:1], i32)
     w_table = arr(warp_table if use_warp else origins[:1], f32, wp.vec3)
-    launch(_march_baked, len(origins),
+    kernel, vec = _baked_kernel(feature_rows.shape[1])
+    launch(kernel, len(origins),
            [arr(origins, f32, wp.vec3), arr(dirs, f32, wp.vec3), arr(near, f32), arr(far, f32),
             _vec(occ_box[:3]), _vec(occ_box[3:]), arr(occ_mask, torch.uint8),
-            _vec(occ_aabb[:3]), _vec(occ_aabb[3:]), int(occ_res), int(use_warp), w_index, w_table,
-            arr(index, i32), arr(density_rows, f32), arr(feature_rows, f32),
+            _vec(occ_aabb[:3]), _vec(occ_aabb[3:]), int(occ_res), int(use_warp), w_index,
+            w_table, arr(index, i32), arr(density_rows, f32), arr(feature_rows, f32, vec),
             _vec(baked_aabb[:3]), _vec(baked_aabb[3:]), int(baked_res), float(step),
-            float(early_stop_eps), float(max_log_density),
-            array(out.features), array(out.opacity), array(out.depth), array(out.samples)],
+            float(early_stop_eps), float(max_log_density), array(out.features, vec),
+            array(out.opacity), array(out.depth), array(out.samples), array(bad)],
            device_of(origins))
+    _raise_if_bad(bad, "march_baked")
     return out
 
 
@@ -436,6 +480,7 @@ def march_baked_torch(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, ind
     from framework.bake import trilinear_corners
     from framework.geometry.aabb import ray_aabb
 
+    _check_rays(origins, dirs, near, far, "march_baked")
     out = _empty(origins, feature_rows.shape[1])
     if occ_box is None:
         occ_box = occupied_box(occ_mask, occ_aabb, occ_res)
@@ -519,10 +564,12 @@ def march_rounds(origins: torch.Tensor, dirs: torch.Tensor, near: torch.Tensor,
     trans = torch.ones_like(zeros)
     counts = torch.zeros(r, dtype=torch.int32, device=o.device)
     ks = torch.zeros_like(counts)
+    bad = torch.zeros(1, dtype=torch.int32, device=o.device)
     launch(_rounds_start, r, [*rays, array(near.to(f32).contiguous()),
                               array(far.to(f32).contiguous()), _vec(occ_box[:3]),
                               _vec(occ_box[3:]), float(step), array(t0s), array(t1s),
-                              array(counts)], device)
+                              array(counts), array(bad)], device)
+    _raise_if_bad(bad, "march_rounds")
     occ = [array(occ_mask.to(torch.uint8).contiguous()), _vec(occ_aabb[:3]), _vec(occ_aabb[3:]),
            int(occ_res), float(step)]
     k_round = int(samples_per_round)
