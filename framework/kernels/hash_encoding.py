@@ -11,7 +11,8 @@ level-major, ``out[:, l F + f]``.
 
 Gradients: into the table (atomic adds; what training needs) and into the input points (the
 deformer upstream of the encoder is trained through them), both first order only. float32 and
-float64 (the same generic kernels; float64 lets ``torch.autograd.gradcheck`` check them).
+float64 (kernels compiled per dtype and features per level; float64 lets
+``torch.autograd.gradcheck`` check them).
 
 Threads: the forward runs one thread per point, split over the CPU cores by points. The
 backward's table writes collide between points, and CPU "atomics" are plain adds

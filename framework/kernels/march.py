@@ -353,7 +353,7 @@ def _rounds_absorb(first: int, live: wp.array(dtype=int), emitted: wp.array(dtyp
     alive[j] = wp.where(t >= early_stop_eps and ks[r] < counts[r], 1, 0)
 
 
-def _check(origins, dirs, near, far, occ_mask, occ_res, index, density_rows, feature_rows,
+def _check_shapes(origins, dirs, near, far, occ_mask, occ_res, index, density_rows, feature_rows,
            baked_res, warp_table, warp_index) -> None:
     r = origins.shape[0] if origins.ndim == 2 else -1
     shapes = [("origins", origins, (r, 3)), ("dirs", dirs, (r, 3)), ("near", near, (r,)),
@@ -409,7 +409,7 @@ def march_baked(origins: torch.Tensor, dirs: torch.Tensor, near: torch.Tensor,
     (the fused kernel) or ``torch`` (:func:`march_baked_torch`).
     """
     check_backend(backend, "march_baked backend")
-    _check(origins, dirs, near, far, occ_mask, occ_res, index, density_rows, feature_rows,
+    _check_shapes(origins, dirs, near, far, occ_mask, occ_res, index, density_rows, feature_rows,
            baked_res, warp_table, warp_index)
     if occ_box is None:
         occ_box = occupied_box(occ_mask, occ_aabb, occ_res)

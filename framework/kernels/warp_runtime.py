@@ -10,7 +10,10 @@ write the same element (each kernel states how it partitions its writes). On CUD
 launch on torch's current stream, and atomics are real.
 
 The pool has ``torch.get_num_threads()`` workers, so ``torch.set_num_threads`` (e.g. a
-benchmark pinned to one core) bounds the kernels too.
+benchmark pinned to one core) bounds the kernels too. torch's OpenMP workers (libgomp) spin for
+a while after each parallel torch op and then compete with these threads for the cores;
+``OMP_WAIT_POLICY=PASSIVE`` in the environment stops that (measure both: bench/kernels.py
+records the setting).
 """
 
 from __future__ import annotations
@@ -29,9 +32,10 @@ MIN_SPLIT = 4096
 #: cut finer than one range per core and the pool balances them.
 RANGES_PER_WORKER = 4
 
-_lock = threading.Lock()
+_lock = threading.RLock()  # warp() may run under it (ensure_loaded)
 _wp = None
 _pool: Optional[ThreadPoolExecutor] = None
+_pool_size = 0
 _loaded = set()
 
 
@@ -76,12 +80,14 @@ def _workers() -> int:
 
 
 def _get_pool() -> ThreadPoolExecutor:
-    global _pool
+    """The worker pool, rebuilt when ``torch.set_num_threads`` changed the count."""
+    global _pool, _pool_size
     with _lock:
-        if _pool is None or _pool._max_workers != _workers():
+        if _pool is None or _pool_size != _workers():
             if _pool is not None:
                 _pool.shutdown(wait=True)
-            _pool = ThreadPoolExecutor(max_workers=_workers(), thread_name_prefix="warp-cpu")
+            _pool_size = _workers()
+            _pool = ThreadPoolExecutor(max_workers=_pool_size, thread_name_prefix="warp-cpu")
         return _pool
 
 
