@@ -199,8 +199,7 @@ def test_early_termination_threshold_is_a_parameter():
 def test_empty_grids_and_no_rays():
     sampler, field = scene()
     o, d = camera_rays(8)
-    sampler.occupied.zero_()
-    sampler.set_occupied(sampler.occupied.clone())
+    sampler.set_occupied(torch.zeros_like(sampler.occupied))
     for backend in ("warp", "torch"):
         out = march(o, d, sampler, field, backend)
         assert out.features.shape == (len(o), F) and torch.count_nonzero(out.samples) == 0

@@ -114,3 +114,24 @@ def test_frame_context_is_immutable_and_per_frame(tiny):
         first.code = other
     with pytest.raises(Exception, match="frame code"):
         renderer.prepare(torch.zeros(avatar.graph.code_dim + 1))
+
+
+@pytest.mark.parametrize("warp_grid", [False, True])
+def test_fused_kernels_render_the_torch_image(tiny, warp_grid):
+    """kernels=warp (the fused marcher for the bake; the Warp compositor for the trained field)
+    gives the torch path's image: the same samples, weights and shading."""
+    from framework.inference.avatar import load_avatar
+
+    for path, fused in ((tiny[1], warp_grid), (tiny[0], False)):  # dq_grid: needs the grid
+        avatar = load_avatar(path)
+        K, c2h, code = _view(avatar, 32)
+        renderer = avatar.renderer(InferenceConfig(kernels="warp", warp_grid=warp_grid))
+        assert renderer.active["fused_march"] is fused
+        warp = renderer.render_view(K, c2h, 32, 32, renderer.prepare(code))
+        ref = render(avatar, K, c2h, 32, code, kernels="torch", warp_grid=warp_grid)
+        assert ref["opacity"].max() > 0.05  # something to compare
+        for key in ("rgb", "opacity"):
+            torch.testing.assert_close(warp[key], ref[key], atol=2e-5, rtol=0, msg=key)
+        seen = ref["opacity"] > 1e-3
+        torch.testing.assert_close(warp["depth"][seen], ref["depth"][seen], atol=1e-4, rtol=0)
+        torch.testing.assert_close(warp["samples_per_ray"], ref["samples_per_ray"])

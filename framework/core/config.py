@@ -57,6 +57,9 @@ class TrainConfig:
     log_every: int = 10
     #: rays per chunk when rendering whole images (memory bound).
     chunk: int = 16384
+    #: the compositor's implementation: ``warp`` (fused kernel, forward + backward) or
+    #: ``torch`` (the reference); the hash encoder has its own ``encoder.kernels``.
+    kernels: str = "warp"
 
     def __post_init__(self) -> None:
         checks = {"steps": self.steps >= 1, "batch_rays": self.batch_rays >= 1,
@@ -67,12 +70,15 @@ class TrainConfig:
                   "mask_weight": self.mask_weight >= 0, "occupancy_codes": self.occupancy_codes >= 1,
                   "val_every": self.val_every >= 1, "checkpoint_every": self.checkpoint_every >= 1,
                   "log_every": self.log_every >= 1, "chunk": self.chunk >= 1,
+                  "kernels": self.kernels in KERNELS,
                   "background": len(self.background) == 3}
         require_in_range("train", self, checks)
 
 
 #: radiance backends: the torch modules, or ONNX Runtime on an export (task=export)
 BACKENDS = ("torch", "onnx")
+#: implementations of the hot loops: fused Warp kernels, or the plain-torch reference
+KERNELS = ("warp", "torch")
 
 
 @dataclass
@@ -95,10 +101,16 @@ class InferenceConfig:
     #: written by ``task=export``; sampler and compositor stay torch).
     backend: str = "torch"
     onnx_model: Optional[str] = None
+    #: ``warp``: fused kernels (framework/kernels/: one thread per ray marches, looks up and
+    #: composites a baked field; the packed compositor); ``torch``: the plain-torch reference.
+    kernels: str = "warp"
     #: rays per chunk (bounds the memory of one render call).
     chunk: int = 16384
 
     def __post_init__(self) -> None:
+        if self.kernels not in KERNELS:
+            raise ConfigError(f"inference.kernels={self.kernels!r} is not one of "
+                              f"{', '.join(KERNELS)}")
         if self.backend not in BACKENDS:
             raise ConfigError(f"inference.backend={self.backend!r} is not one of "
                               f"{', '.join(BACKENDS)}")

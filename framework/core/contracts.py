@@ -90,14 +90,18 @@ class OccupancyGrid(ABC):
     nodes, baking, the warp grid, culling, carving an untrained graph).
 
     ``res`` cells per side over ``aabb [6]`` (framework/geometry/grid.py conventions);
-    ``occupied [res^3]`` bool; ``step_size`` the marching step; ``last_update_step`` the training
-    step of the last refresh (None before the first).
+    ``occupied [res^3]`` bool; the marching rule -- ``step_size``, ``cone_angle`` (0: fixed
+    steps) and the early-termination transmittance ``early_stop_eps`` -- so a fused marcher
+    (framework/kernels/) places the sampler's samples; ``last_update_step`` the training step of
+    the last refresh (None before the first).
     """
 
     res: int
     aabb: torch.Tensor
     occupied: torch.Tensor
     step_size: float
+    cone_angle: float
+    early_stop_eps: float
     last_update_step: Optional[int]
 
     @abstractmethod
@@ -253,12 +257,31 @@ class SplitField(Field):
         return sigma, self.color(geo, dirs, code)
 
 
+@dataclass(frozen=True)
+class SparseGrid:
+    """A deferred field's storage as a fused marcher reads it (framework/geometry/grid.py):
+    ``index [(res+1)^3]`` int32 vertex -> row, ``density [V]`` raw densities and ``features
+    [V, F]`` (row 0 the empty row), over ``aabb [6]``; ``activation`` names the density
+    activation (``trunc_exp`` or ``softplus``)."""
+
+    aabb: torch.Tensor
+    res: int
+    index: torch.Tensor
+    density: torch.Tensor
+    features: torch.Tensor
+    activation: str
+
+
 class DeferredField(Field):
     """Deferred shading (a baked grid): ``lookup(x) -> (sigma [N], features [N, F])`` per
     sample; the graph composites the features like colour and calls ``shade(features [R, F],
-    dirs [R, 3], code [R, C] | None) -> rgb [R, 3]`` once per ray."""
+    dirs [R, 3], code [R, C] | None) -> rgb [R, 3]`` once per ray. ``sparse_grid()`` exposes the
+    storage to a fused marcher (None: the renderer samples through ``lookup``)."""
 
     shading: ClassVar[str] = "deferred"
+
+    def sparse_grid(self) -> Optional[SparseGrid]:
+        return None
 
     @abstractmethod
     def lookup(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:

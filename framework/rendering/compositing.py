@@ -71,10 +71,18 @@ def _segment_sum(values: torch.Tensor, ray_indices: torch.Tensor, n_rays: int) -
 
 
 def composite(sigma: torch.Tensor, rgb: torch.Tensor, samples: Samples,
-              background: Union[torch.Tensor, float] = 0.0) -> Dict[str, torch.Tensor]:
+              background: Union[torch.Tensor, float] = 0.0,
+              kernels: str = "torch") -> Dict[str, torch.Tensor]:
     """Volume-render packed samples into ``rgb [R,3]``, ``opacity [R]``, ``depth [R]`` and the
     per-sample ``weights [M]``; rays without samples show ``background`` (a float, ``[3]`` or
-    ``[R, 3]``), blended by ``1 - opacity`` everywhere."""
+    ``[R, 3]``), blended by ``1 - opacity`` everywhere. ``kernels=warp`` runs the same
+    compositor (forward and backward) as one Warp thread per ray (framework/kernels/
+    compositing.py); this torch version is its reference."""
+    if kernels == "warp":
+        from framework.kernels.compositing import composite as fused
+
+        return fused(sigma, rgb, samples.t_starts, samples.t_ends, samples.ray_indices,
+                     samples.n_rays, background)
     m, r = len(samples), samples.n_rays
     check_tensor("composite sigma", sigma, (m,), finite=False)
     check_tensor("composite rgb", rgb, (m, 3))

@@ -15,19 +15,25 @@ The options, each an acceleration a user trades for speed (measured in ``bench/r
 * ``mask``: a per-view pixel mask, e.g. the previous live frame's dilated opacity
   (``inference.mask_radius``, applied by the live loop);
 
+* ``kernels=warp``: a baked (deferred, sparse-grid) field with an occupancy grid renders
+  through the fused marcher (framework/kernels/march.py: one thread per ray skips empty cells,
+  applies the frame's warp grid, looks up the baked grid and composites with early
+  termination), then shades once per ray; otherwise the graph's torch path.
+
 each applies where the avatar supports it (a grid-less sampler has no warp grid and culls to the
 scene box; a rigid deformer needs no warp grid): :attr:`Renderer.active` says what runs.
 """
 
 from __future__ import annotations
 
-from typing import Dict, Optional
+from typing import Dict, List, Optional
 
 import torch
 import torch.nn.functional as F
 
 from framework.core.config import InferenceConfig
-from framework.core.contracts import Rays, check_tensor
+from framework.core.contracts import DeferredField, Rays, SparseGrid, check_tensor
+from framework.core.profiling import PROFILER
 from framework.geometry.cameras import pixel_rays
 from framework.rendering.culling import projected_bounds
 from framework.rendering.graph import AvatarGraph, FrameContext
@@ -50,12 +56,28 @@ class Renderer:
             else None
         box = occupancy.occupied_box() if occupancy is not None else None
         self.cull_box = (graph.aabb if box is None else box) if options.cull else None
+        self.occupancy = occupancy
+        self.fused = self._fused_grid(options)
+
+    def _fused_grid(self, options: InferenceConfig) -> Optional[SparseGrid]:
+        """The baked grid the fused marcher renders, when everything it needs is there: a
+        deferred field exposing a trunc_exp sparse grid, torch modules (no ONNX backend), an
+        occupancy grid with fixed steps (the kernel's rule), and a deformation the kernel can
+        apply: none (rigid) or the frame's warp grid (the k-node blend is not in the kernel)."""
+        field, occupancy = self.graph.field, self.occupancy
+        if options.kernels != "warp" or self.graph.backend is not None or occupancy is None \
+                or occupancy.cone_angle != 0 or not isinstance(field, DeferredField) \
+                or not (self.graph.deformer.rigid or self.warp_lattice is not None):
+            return None
+        sparse = field.sparse_grid()
+        return sparse if sparse is not None and sparse.activation == "trunc_exp" else None
 
     @property
     def active(self) -> Dict[str, object]:
         """The accelerations that run for this avatar (reported beside timings)."""
         return {"cull": self.cull_box is not None, "warp_grid": self.warp_lattice is not None,
-                "scale": self.options.scale, "backend": self.options.backend}
+                "scale": self.options.scale, "backend": self.options.backend,
+                "fused_march": self.fused is not None}
 
     def prepare(self, code: Optional[torch.Tensor]) -> FrameContext:
         """The frame context for one normalised code ``[C]`` (None for a code-free model)."""
@@ -105,22 +127,52 @@ class Renderer:
                 mask: Optional[torch.Tensor]) -> Dict[str, torch.Tensor]:
         flat = self._pixels(K, camera_to_head, height, width, mask)
         n = height * width
-        rgb = self.background.expand(n, 3).clone()
-        opacity = rgb.new_zeros(n)
-        depth, spr = opacity.clone(), opacity.clone()
+        out = {"rgb": self.background.expand(n, 3).clone()}
+        out.update({k: out["rgb"].new_zeros(n) for k in OUTPUTS[1:]})
         if len(flat):
             pixels = torch.stack([flat % width, flat // width], dim=1)
             rays = pixel_rays(K, camera_to_head, height, width, pixels=pixels,
                               aabb=self.graph.aabb)
-            chunk = self.options.chunk
-            for start in range(0, len(rays), chunk):
-                sl = slice(start, start + chunk)
-                batch = Rays(rays.origins[sl], rays.directions[sl], rays.near[sl], rays.far[sl])
-                part = self.graph.render_rays(batch, frame.codes(len(batch)), training=False,
-                                              background=self.background, frame=frame)
-                ids = flat[sl]
-                rgb[ids], opacity[ids] = part["rgb"], part["opacity"]
-                depth[ids], spr[ids] = part["depth"], part["samples_per_ray"]
-        return {"rgb": rgb.reshape(height, width, 3), "opacity": opacity.reshape(height, width),
-                "depth": depth.reshape(height, width),
-                "samples_per_ray": spr.reshape(height, width)}
+            parts = [self._march(rays, frame)] if self.fused is not None else \
+                self._chunks(rays, frame)
+            for k in OUTPUTS:
+                out[k][flat] = torch.cat([part[k] for part in parts])
+        return {k: v.reshape(height, width, 3) if k == "rgb" else v.reshape(height, width)
+                for k, v in out.items()}
+
+    def _chunks(self, rays: Rays, frame: FrameContext) -> List[Dict[str, torch.Tensor]]:
+        """The graph's torch path, ``inference.chunk`` rays at a time."""
+        chunk, parts = self.options.chunk, []
+        for start in range(0, len(rays), chunk):
+            sl = slice(start, start + chunk)
+            batch = Rays(rays.origins[sl], rays.directions[sl], rays.near[sl], rays.far[sl])
+            parts.append(self.graph.render_rays(batch, frame.codes(len(batch)), training=False,
+                                                background=self.background, frame=frame,
+                                                kernels=self.options.kernels))
+        return parts
+
+    def _march(self, rays: Rays, frame: FrameContext) -> Dict[str, torch.Tensor]:
+        """The fused path: one kernel launch marches every ray through the baked grid (with
+        the frame's warp grid), then the field shades the composited features once per ray."""
+        from framework.kernels.march import march_baked
+
+        sparse, occupancy, warp = self.fused, self.occupancy, frame.warp
+        with PROFILER.section("render.raymarching"):
+            out = march_baked(rays.origins, rays.directions, rays.near, rays.far,
+                              occupancy.occupied, occupancy.aabb, occupancy.res, sparse.index,
+                              sparse.density, sparse.features, sparse.aabb, sparse.res,
+                              occupancy.step_size,
+                              None if warp is None else warp.table,
+                              None if warp is None else warp.lattice.index,
+                              occ_box=occupancy.occupied_box(),
+                              early_stop_eps=occupancy.early_stop_eps)
+        hit = torch.nonzero(out.samples > 0).squeeze(1)
+        rgb = self.background.expand(len(rays), 3).clone()
+        if len(hit):
+            with PROFILER.section("model.field"):
+                alpha = out.opacity[hit]
+                color = self.graph.field.shade(out.features[hit] / alpha.clamp(min=1e-6)[:, None],
+                                               rays.directions[hit], frame.codes(len(hit)))
+            rgb[hit] = alpha[:, None] * color + (1.0 - alpha)[:, None] * self.background
+        return {"rgb": rgb, "opacity": out.opacity, "depth": out.depth,
+                "samples_per_ray": out.samples.to(rgb.dtype)}

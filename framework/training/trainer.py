@@ -170,7 +170,8 @@ class Trainer:
                     module.set_step(self.step)
         rays, codes, target, mask = self.batcher.sample(opts.batch_rays)
         try:
-            out = graph.render_rays(rays, codes, training=True, background=self.background)
+            out = graph.render_rays(rays, codes, training=True, background=self.background,
+                                    kernels=opts.kernels)
         except InputError as err:
             if self.step == self.first_step:  # a real input or config problem
                 raise
@@ -246,7 +247,8 @@ class Trainer:
         code = self.normalise(val["expressions"][0])
         height, width = val["masks"].shape[1:]
         self.graph.eval()
-        renderer = Renderer(self.graph, self.background, InferenceConfig(chunk=self.opts.chunk))
+        renderer = Renderer(self.graph, self.background,
+                            InferenceConfig(chunk=self.opts.chunk, kernels=self.opts.kernels))
         out = renderer.render_view(val["intrinsics"][0], val["cameras"][0], height, width,
                                    renderer.prepare(code))
         self.graph.train()

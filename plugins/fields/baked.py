@@ -23,7 +23,7 @@ from typing import Any, Optional, Tuple
 import torch
 from torch import nn
 
-from framework.core.contracts import DeferredField, Encoder, SplitField, check_tensor
+from framework.core.contracts import DeferredField, Encoder, SparseGrid, SplitField, check_tensor
 from framework.core.errors import ConfigError
 from framework.core.registry import ComponentConfig, register
 from framework.geometry import grid
@@ -141,6 +141,10 @@ class BakedField(DeferredField):
             if saved is not None and saved.shape != table.shape:
                 setattr(self, name, nn.Parameter(torch.empty_like(saved)))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def sparse_grid(self) -> SparseGrid:
+        return SparseGrid(self.aabb, self.res, self.index, self.density_table.detach(),
+                          self.feature_table.detach(), self.cfg.density_activation)
 
     # -- lookups
     def _corners(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:

@@ -100,6 +100,7 @@ class OccupancySampler(Sampler, OccupancyGrid):
         extent = box[3:] - box[:3]
         self.res = cfg.resolution
         self.step_size = float(extent.norm()) / cfg.num_steps
+        self.cone_angle, self.early_stop_eps = cfg.cone_angle, cfg.early_stop_eps
         self.max_step = max(self.step_size, float(extent.min()) / cfg.resolution)
         cells = cfg.resolution ** 3
         self.register_buffer("thickness", torch.zeros(cells))
