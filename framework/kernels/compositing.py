@@ -41,6 +41,8 @@ wp.set_module_options({"enable_backward": False})  # the backward is written by 
 TAU_MAX = 80.0
 DEPTH_EPS = 1e-10
 _DTYPES = (torch.float32, torch.float64)
+#: samples per CPU range of ``_ray_ranges`` (a few ns each: split only very long packs).
+_RANGES_GRAIN = 1 << 18
 #: what the check flags of ``_ray_ranges`` mean, in the reference's words.
 _ERRORS = ("composite: ray_indices must be sorted, each in [0, n_rays) (packed samples)",
            "composite: sigma contains NaN (the field produced an invalid density)",
@@ -195,7 +197,8 @@ class _Composite(torch.autograd.Function):
         if m:
             bad = torch.zeros(len(_ERRORS), dtype=torch.int32, device=sigma.device)
             launch(_ray_ranges, m, [array(ray_indices), n_rays, array(sigma), array(rgb),
-                                    array(starts), array(ends), array(bad)], device)
+                                    array(starts), array(ends), array(bad)], device,
+                   grain=_RANGES_GRAIN)
             for flag, message in zip(bad.tolist(), _ERRORS):
                 if flag:
                     raise InputError(message)

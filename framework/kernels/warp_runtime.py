@@ -26,8 +26,10 @@ import torch
 
 from framework.errors import ConfigError
 
-#: below this many threads a CPU launch is not split (a pool round trip costs ~50 us).
-MIN_SPLIT = 4096
+#: default fewest threads per CPU range: a pool round trip costs ~50 us (far more on a loaded
+#: machine), so a range should hold at least ~1 ms of work; per-ray kernels take ~0.5-5 us a
+#: thread, cheaper kernels pass a larger ``grain``.
+MIN_SPLIT = 2048
 #: ranges per worker: rays differ in cost (a ray that misses the head is cheap), so a launch is
 #: cut finer than one range per core and the pool balances them.
 RANGES_PER_WORKER = 4
@@ -110,18 +112,19 @@ def run_parallel(calls: Sequence[Callable[[], None]]) -> None:
         future.result()
 
 
-def ranges(n: int, device: str) -> List[range]:
-    """How a launch of ``n`` threads is cut: one range on CUDA or for small ``n``, else
-    ``RANGES_PER_WORKER`` per CPU worker."""
-    parts = 1 if device != "cpu" or n < MIN_SPLIT or _workers() == 1 else \
-        min(_workers() * RANGES_PER_WORKER, n // (MIN_SPLIT // 4))
+def ranges(n: int, device: str, grain: int = MIN_SPLIT) -> List[range]:
+    """How a launch of ``n`` threads is cut: one range on CUDA, else up to
+    ``RANGES_PER_WORKER`` per CPU worker of at least ``grain`` threads each."""
+    workers = _workers() if device == "cpu" else 1
+    parts = 1 if workers == 1 else max(1, min(workers * RANGES_PER_WORKER, n // grain))
     bounds = [n * i // parts for i in range(parts + 1)]
     return [range(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
 
-def launch(kernel, n: int, inputs: Sequence, device: str) -> None:
-    """Run ``kernel(first, *inputs)`` over ``n`` threads, split over the CPU cores (the kernel
-    must write disjoint elements per thread) or as one launch on torch's CUDA stream."""
+def launch(kernel, n: int, inputs: Sequence, device: str, grain: int = MIN_SPLIT) -> None:
+    """Run ``kernel(first, *inputs)`` over ``n`` threads, split over the CPU cores in ranges of
+    at least ``grain`` threads (the kernel must write disjoint elements per thread), or as one
+    launch on torch's CUDA stream."""
     if n == 0:
         return
     wp = warp()
@@ -131,4 +134,4 @@ def launch(kernel, n: int, inputs: Sequence, device: str) -> None:
         return
     ensure_loaded(kernel, device)
     run_parallel([lambda r=r: wp.launch(kernel, dim=len(r), inputs=[r.start, *inputs],
-                                        device=device) for r in ranges(n, device)])
+                                        device=device) for r in ranges(n, device, grain)])
