@@ -10,7 +10,9 @@ level's vertex ``(i, j, k)`` is row ``offset_l + i + j (N+1) + k (N+1)^2``, a ha
 level-major, ``out[:, l F + f]``.
 
 Gradients: into the table (atomic adds; what training needs) and into the input points (the
-deformer upstream of the encoder is trained through them), both first order only. float32 and
+deformer upstream of the encoder is trained through them), both first order only. When the
+points need a gradient the forward also writes ``d out / d x`` (``[N, L, 3, F]``, from the table
+rows it reads anyway, as tiny-cuda-nn does), so the backward reads no table rows for it. float32 and
 float64 (kernels compiled per dtype and features per level; float64 lets
 ``torch.autograd.gradcheck`` check them).
 
@@ -75,41 +77,21 @@ def _kernels(nf: int, dtype):
     @wp.kernel(module="unique", enable_backward=False)
     def encode(first: int, x: wp.array2d(dtype=dtype), table: wp.array(dtype=vec),
                res: wp.array(dtype=int), offsets: wp.array(dtype=int), num_dense: int,
-               mask: wp.uint32, out: wp.array2d(dtype=vec)):
+               mask: wp.uint32, out: wp.array2d(dtype=vec), need_jac: int,
+               jac: wp.array3d(dtype=vec)):
+        """``out[i, level]``; with ``need_jac``, also ``d out[i, level] / d x[i, axis]`` into
+        ``jac[i, level, axis]`` (from the table rows this pass reads anyway)."""
         i = wp.tid() + first
         for level in range(res.shape[0]):
             n = res[level]
             ix, fx = _cell(x[i, 0], n)
             iy, fy = _cell(x[i, 1], n)
             iz, fz = _cell(x[i, 2], n)
-            acc = vec()
-            for c in range(8):
-                bx = c & 1
-                by = (c >> 1) & 1
-                bz = (c >> 2) & 1
-                w = _axis_weight(bx, fx) * _axis_weight(by, fy) * _axis_weight(bz, fz)
-                row = _row(n, offsets[level], level < num_dense, mask, ix + bx, iy + by, iz + bz)
-                acc = acc + w * table[row]
-            out[i, level] = acc
-
-    @wp.kernel(module="unique", enable_backward=False)
-    def encode_grad(first: int, x: wp.array2d(dtype=dtype), table: wp.array(dtype=vec),
-                    res: wp.array(dtype=int), offsets: wp.array(dtype=int), num_dense: int,
-                    mask: wp.uint32, level0: int, level_step: int,
-                    grad_out: wp.array2d(dtype=vec), need_table: int,
-                    grad_table: wp.array(dtype=vec), need_x: int,
-                    grad_x: wp.array2d(dtype=dtype)):
-        i = wp.tid() + first
-        gx = dtype(0.0)
-        gy = dtype(0.0)
-        gz = dtype(0.0)
-        for level in range(level0, res.shape[0], level_step):
-            n = res[level]
-            ix, fx = _cell(x[i, 0], n)
-            iy, fy = _cell(x[i, 1], n)
-            iz, fz = _cell(x[i, 2], n)
             scale = dtype(n)  # d frac / d x
-            g = grad_out[i, level]
+            acc = vec()
+            jx = vec()
+            jy = vec()
+            jz = vec()
             for c in range(8):
                 bx = c & 1
                 by = (c >> 1) & 1
@@ -118,14 +100,50 @@ def _kernels(nf: int, dtype):
                 wy = _axis_weight(by, fy)
                 wz = _axis_weight(bz, fz)
                 row = _row(n, offsets[level], level < num_dense, mask, ix + bx, iy + by, iz + bz)
-                if need_table != 0:
-                    wp.atomic_add(grad_table, row, (wx * wy * wz) * g)
-                if need_x != 0:
-                    dot = wp.dot(g, table[row]) * scale
+                t = table[row]
+                acc = acc + (wx * wy * wz) * t
+                if need_jac != 0:
                     # d w / d frac per axis: +1 for the upper corner, -1 for the lower
-                    gx = gx + dot * (dtype(2 * bx - 1) * wy * wz)
-                    gy = gy + dot * (wx * dtype(2 * by - 1) * wz)
-                    gz = gz + dot * (wx * wy * dtype(2 * bz - 1))
+                    jx = jx + (dtype(2 * bx - 1) * wy * wz * scale) * t
+                    jy = jy + (wx * dtype(2 * by - 1) * wz * scale) * t
+                    jz = jz + (wx * wy * dtype(2 * bz - 1) * scale) * t
+            out[i, level] = acc
+            if need_jac != 0:
+                jac[i, level, 0] = jx
+                jac[i, level, 1] = jy
+                jac[i, level, 2] = jz
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def encode_grad(first: int, x: wp.array2d(dtype=dtype), res: wp.array(dtype=int),
+                    offsets: wp.array(dtype=int), num_dense: int, mask: wp.uint32,
+                    level0: int, level_step: int, grad_out: wp.array2d(dtype=vec),
+                    need_table: int, grad_table: wp.array(dtype=vec), need_x: int,
+                    jac: wp.array3d(dtype=vec), grad_x: wp.array2d(dtype=dtype)):
+        """Levels ``level0, level0 + level_step, ...`` of point ``i``: atomic adds into the
+        table gradient, and the input gradient from the forward's Jacobian."""
+        i = wp.tid() + first
+        gx = dtype(0.0)
+        gy = dtype(0.0)
+        gz = dtype(0.0)
+        for level in range(level0, res.shape[0], level_step):
+            g = grad_out[i, level]
+            if need_x != 0:
+                gx = gx + wp.dot(g, jac[i, level, 0])
+                gy = gy + wp.dot(g, jac[i, level, 1])
+                gz = gz + wp.dot(g, jac[i, level, 2])
+            if need_table != 0:
+                n = res[level]
+                ix, fx = _cell(x[i, 0], n)
+                iy, fy = _cell(x[i, 1], n)
+                iz, fz = _cell(x[i, 2], n)
+                for c in range(8):
+                    bx = c & 1
+                    by = (c >> 1) & 1
+                    bz = (c >> 2) & 1
+                    w = _axis_weight(bx, fx) * _axis_weight(by, fy) * _axis_weight(bz, fz)
+                    row = _row(n, offsets[level], level < num_dense, mask, ix + bx, iy + by,
+                               iz + bz)
+                    wp.atomic_add(grad_table, row, w * g)
         if need_x != 0:
             grad_x[i, 0] = gx
             grad_x[i, 1] = gy
@@ -140,33 +158,40 @@ class _HashEncode(torch.autograd.Function):
         n, levels, nf = x.shape[0], res.shape[0], table.shape[1]
         encode, _, vec = _kernels(nf, _DTYPES[table.dtype])
         out = x.new_empty(n, levels * nf)
-        ctx.save_for_backward(x, table, res, offsets)
+        need_jac = ctx.needs_input_grad[0]  # x needs a gradient (grad mode was on at apply)
+        # the input gradient's Jacobian [N, L, 3, F], kept for the backward: 3x the output's
+        # memory, where recomputing it there cost as much as the table gradient itself
+        jac = x.new_empty((n, levels, 3, nf) if need_jac else (1, 1, 3, nf))
         ctx.layout = (num_dense, mask)
         if n:
             launch(encode, n, [array(x), array(table, vec), array(res), array(offsets),
-                               num_dense, wp.uint32(mask), array(out.view(n, levels, nf), vec)],
-                   device_of(x))
+                               num_dense, wp.uint32(mask), array(out.view(n, levels, nf), vec),
+                               int(need_jac), array(jac, vec)], device_of(x))
+        ctx.save_for_backward(x, res, offsets, jac if need_jac else None)
+        ctx.table_shape = table.shape
         return out
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
-        x, table, res, offsets = ctx.saved_tensors
+        x, res, offsets, jac = ctx.saved_tensors
         need_x, need_table = ctx.needs_input_grad[:2]
-        n, levels, nf, device = x.shape[0], res.shape[0], table.shape[1], device_of(x)
-        _, encode_grad, vec = _kernels(nf, _DTYPES[table.dtype])
-        grad_table = torch.zeros_like(table) if need_table else None
+        n, levels, device = x.shape[0], res.shape[0], device_of(x)
+        nf = ctx.table_shape[1]
+        _, encode_grad, vec = _kernels(nf, _DTYPES[x.dtype])
+        grad_table = x.new_zeros(ctx.table_shape) if need_table else None
         groups = 1 if device != "cpu" or n < MIN_SPLIT else min(levels, torch.get_num_threads())
         grad_x = x.new_zeros(groups, n, 3) if need_x else None
         if n and (need_x or need_table):
-            fixed = [array(x), array(table, vec), array(res), array(offsets), ctx.layout[0],
+            fixed = [array(x), array(res), array(offsets), ctx.layout[0],
                      wp.uint32(ctx.layout[1])]
             g = array(grad_out.contiguous().view(n, levels, nf), vec)
-            gt = array(grad_table if need_table else table.new_zeros(1, nf), vec)
+            gt = array(grad_table if need_table else x.new_zeros(1, nf), vec)
+            j = array(jac if need_x else x.new_zeros(1, 1, 3, nf), vec)
 
             def args(k: int):  # worker k: levels k, k + groups, ...
                 gx = array(grad_x[k] if need_x else x.new_zeros(1, 3))
-                return [*fixed, k, groups, g, int(need_table), gt, int(need_x), gx]
+                return [*fixed, k, groups, g, int(need_table), gt, int(need_x), j, gx]
 
             if device == "cpu":
                 ensure_loaded(encode_grad, device)
