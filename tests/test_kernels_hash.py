@@ -73,6 +73,21 @@ def test_outside_points_clamp_or_zero_like_the_torch_path():
         compare(fast, ref, x)
 
 
+def test_gradient_into_the_table_only_or_the_points_only():
+    fast, ref = pair(**SMALL)
+    x = torch.rand(5000, 3, generator=torch.Generator().manual_seed(5))
+    g = torch.randn(5000, ref.out_dim, generator=torch.Generator().manual_seed(6))
+    (table,) = torch.autograd.grad(fast(x), [fast.embeddings], g)  # x needs none
+    torch.testing.assert_close(table, torch.autograd.grad(ref(x), [ref.embeddings], g)[0],
+                               atol=1e-5, rtol=0)
+    fast.embeddings.requires_grad_(False)
+    ref.embeddings.requires_grad_(False)
+    xg = x.clone().requires_grad_(True)
+    (gx,) = torch.autograd.grad(fast(xg), [xg], g)  # a frozen table
+    (want,) = torch.autograd.grad(ref(xg), [xg], g)
+    torch.testing.assert_close(gx / want.abs().max(), want / want.abs().max(), atol=1e-5, rtol=0)
+
+
 def test_empty_input():
     fast, _ = pair(**SMALL)
     x = torch.zeros(0, 3, requires_grad=True)
