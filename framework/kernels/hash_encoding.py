@@ -11,9 +11,9 @@ level-major, ``out[:, l F + f]``.
 
 Gradients: into the table (atomic adds; what training needs) and into the input points (the
 deformer upstream of the encoder is trained through them), both first order only. When the
-points need a gradient the forward also writes ``d out / d x`` (``[N, L, 3, F]``, from the table
-rows it reads anyway, as tiny-cuda-nn does), so the backward reads no table rows for it. float32 and
-float64 (kernels compiled per dtype and features per level; float64 lets
+points need a gradient the forward also writes ``d out / d x`` (``[N, L, 3, F]``, from the
+table rows it reads anyway, as tiny-cuda-nn does), so the backward reads no table rows for it.
+float32 and float64 (kernels compiled per dtype and features per level; float64 lets
 ``torch.autograd.gradcheck`` check them).
 
 Threads: the forward runs one thread per point, split over the CPU cores by points. The
