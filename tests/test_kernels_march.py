@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from framework import registry, render
-from framework.bake import cell_vertices, lattice_points, vertex_rows
+from framework.bake import cell_vertices, lattice_points
 from framework.contracts import Deformer, Rays
 from framework.discovery import load_plugins
 from framework.errors import ConfigError, InputError
