@@ -118,7 +118,7 @@ def test_frame_context_is_immutable_and_per_frame(tiny):
 
 @pytest.mark.parametrize("warp_grid", [False, True])
 def test_fused_kernels_render_the_torch_image(tiny, warp_grid):
-    """kernels=warp (the fused marcher for the bake; the Warp compositor for the trained field)
+    """kernels=warp (the fused marcher for the bake; the march in rounds for the trained field)
     gives the torch path's image: the same samples, weights and shading."""
     from framework.inference.avatar import load_avatar
 
@@ -127,6 +127,7 @@ def test_fused_kernels_render_the_torch_image(tiny, warp_grid):
         K, c2h, code = _view(avatar, 32)
         renderer = avatar.renderer(InferenceConfig(kernels="warp", warp_grid=warp_grid))
         assert renderer.active["fused_march"] is fused
+        assert renderer.active["march_rounds"] is (path == tiny[0])  # the trained nerf
         warp = renderer.render_view(K, c2h, 32, 32, renderer.prepare(code))
         ref = render(avatar, K, c2h, 32, code, kernels="torch", warp_grid=warp_grid)
         assert ref["opacity"].max() > 0.05  # something to compare

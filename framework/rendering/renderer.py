@@ -15,10 +15,13 @@ The options, each an acceleration a user trades for speed (measured in ``bench/r
 * ``mask``: a per-view pixel mask, e.g. the previous live frame's dilated opacity
   (``inference.mask_radius``, applied by the live loop);
 
-* ``kernels=warp``: a baked (deferred, sparse-grid) field with an occupancy grid renders
-  through the fused marcher (framework/kernels/march.py: one thread per ray skips empty cells,
-  applies the frame's warp grid, looks up the baked grid and composites with early
-  termination), then shades once per ray; otherwise the graph's torch path.
+* ``kernels=warp`` with an occupancy grid (fixed steps): a baked (deferred, sparse-grid) field
+  renders through the fused marcher (framework/kernels/march.py: one thread per ray skips empty
+  cells, applies the frame's warp grid, looks up the baked grid and composites with early
+  termination), then shades once per ray; a per-sample field (nerf) through the same march in
+  rounds -- kernels emit each live ray's next samples, the deformer and field evaluate them in
+  one torch batch, a kernel composites and retires opaque rays; otherwise the graph's torch
+  path, ``inference.chunk`` rays at a time.
 
 each applies where the avatar supports it (a grid-less sampler has no warp grid and culls to the
 scene box; a rigid deformer needs no warp grid): :attr:`Renderer.active` says what runs.
@@ -58,6 +61,9 @@ class Renderer:
         self.cull_box = (graph.aabb if box is None else box) if options.cull else None
         self.occupancy = occupancy
         self.fused = self._fused_grid(options)
+        self.rounds = self.fused is None and options.kernels == "warp" and \
+            occupancy is not None and occupancy.cone_angle == 0 and \
+            graph.field.shading == "per_sample"
 
     def _fused_grid(self, options: InferenceConfig) -> Optional[SparseGrid]:
         """The baked grid the fused marcher renders, when everything it needs is there: a
@@ -77,7 +83,7 @@ class Renderer:
         """The accelerations that run for this avatar (reported beside timings)."""
         return {"cull": self.cull_box is not None, "warp_grid": self.warp_lattice is not None,
                 "scale": self.options.scale, "backend": self.options.backend,
-                "fused_march": self.fused is not None}
+                "fused_march": self.fused is not None, "march_rounds": self.rounds}
 
     def prepare(self, code: Optional[torch.Tensor]) -> FrameContext:
         """The frame context for one normalised code ``[C]`` (None for a code-free model)."""
@@ -133,8 +139,12 @@ class Renderer:
             pixels = torch.stack([flat % width, flat // width], dim=1)
             rays = pixel_rays(K, camera_to_head, height, width, pixels=pixels,
                               aabb=self.graph.aabb)
-            parts = [self._march(rays, frame)] if self.fused is not None else \
-                self._chunks(rays, frame)
+            if self.fused is not None:
+                parts = [self._march(rays, frame)]
+            elif self.rounds:
+                parts = [self._march_rounds(rays, frame)]
+            else:
+                parts = self._chunks(rays, frame)
             for k in OUTPUTS:
                 out[k][flat] = torch.cat([part[k] for part in parts])
         return {k: v.reshape(height, width, 3) if k == "rgb" else v.reshape(height, width)
@@ -174,5 +184,28 @@ class Renderer:
                 color = self.graph.field.shade(out.features[hit] / alpha.clamp(min=1e-6)[:, None],
                                                rays.directions[hit], frame.codes(len(hit)))
             rgb[hit] = alpha[:, None] * color + (1.0 - alpha)[:, None] * self.background
+        return {"rgb": rgb, "opacity": out.opacity, "depth": out.depth,
+                "samples_per_ray": out.samples.to(rgb.dtype)}
+
+    def _march_rounds(self, rays: Rays, frame: FrameContext) -> Dict[str, torch.Tensor]:
+        """A per-sample field through the march in rounds: the kernels place and composite the
+        samples, the graph's ``radiance`` (deformer + field, or the ONNX backend) evaluates
+        each round's samples in one batch."""
+        from framework.kernels.march import march_rounds
+
+        occupancy, graph = self.occupancy, self.graph
+
+        def field_fn(x: torch.Tensor, ray_ids: torch.Tensor):
+            sigma, rgb, _ = graph.radiance(x, rays.directions[ray_ids], frame.codes(len(x)),
+                                           frame)
+            return sigma, rgb
+
+        with PROFILER.section("render.raymarching"):
+            out = march_rounds(rays.origins, rays.directions, rays.near, rays.far,
+                               occupancy.occupied, occupancy.aabb, occupancy.res,
+                               occupancy.step_size, field_fn, 3,
+                               occ_box=occupancy.occupied_box(),
+                               early_stop_eps=occupancy.early_stop_eps)
+        rgb = out.features + (1.0 - out.opacity)[:, None] * self.background
         return {"rgb": rgb, "opacity": out.opacity, "depth": out.depth,
                 "samples_per_ray": out.samples.to(rgb.dtype)}
