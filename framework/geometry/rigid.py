@@ -94,8 +94,13 @@ def kabsch(source, target, weights=None, scale: bool = False) -> Tuple["np.ndarr
     is flipped (Umeyama 1991). Returns ``(T [..., 4, 4], rms [...])`` where ``T`` holds ``s R``
     and ``rms`` is the weighted RMS residual. Fewer than 3 points or collinear sets raise
     :class:`InputError`.
+
+    The fit runs in float64 whatever the input dtype (results come back in it): in float32 the
+    covariance of a near-collinear set loses its small singular directions to rounding, and the
+    SVD returns rotations tens of degrees off with a small residual and no error.
     """
-    src = tensor(source)
+    given = tensor(source)
+    src = given.to(torch.float64)
     dst = tensor(target, src)
     check_shape("source", src, (3,))
     check_shape("target", dst, (3,))
@@ -136,4 +141,4 @@ def kabsch(source, target, weights=None, scale: bool = False) -> Tuple["np.ndarr
     T = make_rigid(sR, t)
     resid = dst - (src @ sR.transpose(-1, -2) + t.unsqueeze(-2))
     rms = (w * (resid ** 2).sum(-1)).sum(-1).sqrt()
-    return same_kind(T, source), same_kind(rms, source)
+    return same_kind(T.to(given.dtype), source), same_kind(rms.to(given.dtype), source)

@@ -2,10 +2,12 @@
 
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
 from framework.core.errors import InputError
-from framework.geometry.rigid import COLLINEAR_TOL, kabsch, make_rigid, transform_points
+from framework.geometry.rigid import (COLLINEAR_TOL, kabsch, make_rigid, rotation_angle_deg,
+                                      transform_points)
 
 RNG = np.random.default_rng(3)
 
@@ -50,3 +52,24 @@ def test_far_from_the_origin_in_float64():
     found, rms = kabsch(src, transform_points(T, src))
     np.testing.assert_allclose(found[:3, :3], T[:3, :3], atol=1e-6)
     assert rms < 1e-6
+
+
+@pytest.mark.parametrize("kind", ["numpy", "torch"])
+def test_float32_near_collinear_sets_fit_as_well_as_float64(kind):
+    """Spread 1e-4 along a line, rounded to float32: the float32 covariance's SVD was up to
+    170 degrees off (rms 1e-4, no error); the fit in float64 of the same rounded points is not."""
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for seed in range(8):
+        t = np.linspace(-1, 1, 10)
+        pts = np.stack([t, 0.5 * t, -t], 1)
+        pts[:, 1] += 1e-4 * rng.normal(size=10)
+        T = make_rigid(Rotation.random(random_state=seed).as_matrix(), [0.3, -0.1, 2.0])
+        src, dst = pts.astype(np.float32), transform_points(T, pts).astype(np.float32)
+        if kind == "torch":
+            src, dst = torch.from_numpy(src), torch.from_numpy(dst)
+        found, _ = kabsch(src, dst)
+        assert found.dtype == src.dtype
+        worst = max(worst, float(rotation_angle_deg(np.asarray(found, np.float64)[:3, :3],
+                                                    T[:3, :3])))
+    assert worst < 0.1
