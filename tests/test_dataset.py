@@ -1,6 +1,7 @@
 """The dataset format: round trip, atomic writes, validation, clear errors on damage."""
 
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -180,3 +181,64 @@ def test_unknown_split_is_a_config_error(tmp_path):
     ds = Dataset.load(_write(tmp_path / "ds"))
     with pytest.raises(ConfigError, match="unknown split 'test'"):
         ds.images("test")
+
+
+def _outside_png(tmp_path):
+    """A valid PNG of the dataset's size outside the dataset folder."""
+    import cv2
+
+    path = tmp_path / "outside.png"
+    cv2.imwrite(str(path), np.zeros((H, W, 3), np.uint8))
+    return path
+
+
+@pytest.mark.parametrize("key", ["image", "mask"])
+@pytest.mark.parametrize("path, match", [
+    ("/etc/passwd", "leaves the dataset folder"),
+    ("{outside}", "leaves the dataset folder"),  # absolute, to a real PNG
+    ("../outside.png", "leaves the dataset folder"),
+    ("images/../../outside.png", "leaves the dataset folder"),
+    ("images/link.png", r"leads outside the dataset folder .* \(through a symlink"),
+])
+def test_reader_refuses_paths_that_leave_the_dataset(tmp_path, key, path, match):
+    """dataset.json is untrusted: no path in it may make training read a file elsewhere."""
+    ds = _write(tmp_path / "ds")
+    outside = _outside_png(tmp_path)
+    (ds / "images" / "link.png").symlink_to(outside)
+    _edit_json(ds, lambda m: m["frames"][1].update({key: path.format(outside=outside)}))
+    with pytest.raises(InputError, match=rf"frames\[1\] \(id 12\): {key}: path .*{match}"):
+        Dataset.load(ds)
+
+
+def test_reader_refuses_novel_view_and_face_model_paths_outside(tmp_path):
+    frames = _frames()
+    view = NovelViewRecord(frame=frames[0].id, seat=1, image=frames[0].image,
+                           mask=frames[0].mask, camera_to_head=frames[1].camera_to_head,
+                           intrinsics=frames[0].intrinsics)
+    model = tmp_path / "model.npz"
+    np.savez(model, mean=np.zeros((L, 3)))
+    ds = _write(tmp_path / "ds", frames, novel_views=[view], face_model=model)
+    _edit_json(ds, lambda m: m["novel_views"][0].update(image="../outside.png"))
+    with pytest.raises(InputError, match=r"novel_views\[0\]: image: path .*leaves"):
+        Dataset.load(ds)
+    ds = _write(tmp_path / "ds", frames, face_model=model)
+    _edit_json(ds, lambda m: m.update(face_model=str(model)))
+    with pytest.raises(InputError, match="face model: path .*leaves"):
+        Dataset.load(ds)
+
+
+@pytest.mark.parametrize("field, edit, match", [
+    ("camera_to_head", lambda c: c[0].__setitem__(3, 1e30), r"translation \[1e\+30, .* m is "
+     "outside the plausible range"),
+    ("camera_to_head", lambda c: c[2].__setitem__(3, 1e300), r"translation .*1e\+300.* m is "
+     "outside the plausible range"),
+    ("camera_to_head", lambda c: c[0].__setitem__(0, 1e300), "not a rigid transform"),
+    ("intrinsics", lambda k: k[0].__setitem__(0, 1e300), "1e\\+300 px is outside the plausible"),
+])
+def test_reader_refuses_implausible_cameras_naming_frame_and_value(tmp_path, field, edit, match):
+    ds = _write(tmp_path / "ds")
+    _edit_json(ds, lambda m: edit(m["frames"][2][field]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no numpy overflow warning on the way
+        with pytest.raises(InputError, match=rf"frames\[2\] \(id 14\)\.{field}.*{match}"):
+            Dataset.load(ds)

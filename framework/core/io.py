@@ -1,13 +1,72 @@
-"""Atomic file writes: a crash or a full disk never leaves a half-written output behind."""
+"""Atomic file writes: a crash, a kill or a full disk never leaves a half-written output behind.
+
+A writer works on a temporary beside its target, named ``.<target name>.<pid>-<random>.tmp``
+(plus the target's suffix), flushes it to disk and renames it onto the target, then flushes the
+folder so the rename itself survives a power cut. A writer killed before the rename leaves its
+temporary behind; the next writer of the same target removes it (only when the process named in
+it is gone, so two live writers never delete each other's work).
+"""
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
+import re
+import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
+
+from framework.core.errors import ConfigError
+
+
+def temp_prefix(path: Path) -> str:
+    """The start of every temporary name of ``path``'s writers (this process's pid included)."""
+    return f".{path.name}.{os.getpid()}-"
+
+
+def remove_orphans(path: Path) -> None:
+    """Delete temporaries of ``path`` left by writers that no longer run (files or folders)."""
+    pattern = re.compile(re.escape(f".{path.name}.") + r"(\d+)-[^/]*\.tmp")
+    try:
+        names = os.listdir(path.parent)
+    except OSError:
+        return
+    for name in names:
+        match = pattern.match(name)
+        if match is None or _alive(int(match.group(1))):
+            continue
+        orphan = path.parent / name
+        if orphan.is_dir() and not orphan.is_symlink():
+            shutil.rmtree(orphan, ignore_errors=True)
+        else:
+            try:
+                orphan.unlink()
+            except OSError:
+                pass
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # e.g. another user's process
+        return True
+    return True
+
+
+def fsync_path(path: Path) -> None:
+    """Flush a file's (or a folder's entries') data to disk."""
+    fd = os.open(path, os.O_RDONLY | (os.O_DIRECTORY if path.is_dir() else 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 @contextmanager
@@ -15,7 +74,8 @@ def atomic_path(path: "str | os.PathLike[str]") -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` only on success."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix,
+    remove_orphans(path)
+    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path), suffix=".tmp" + path.suffix,
                                dir=path.parent)
     os.close(fd)
     umask = os.umask(0)
@@ -23,10 +83,88 @@ def atomic_path(path: "str | os.PathLike[str]") -> Iterator[Path]:
     os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; outputs get the usual permissions
     try:
         yield Path(tmp)
+        fsync_path(Path(tmp))
         os.replace(tmp, path)
+        fsync_path(path.parent)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+@contextmanager
+def atomic_dir(path: "str | os.PathLike[str]") -> Iterator[Path]:
+    """Yield a new temporary folder beside ``path``; on success it replaces ``path`` whole.
+
+    Its files are flushed to disk first, so a reader finds the old folder or the complete new
+    one, even after a kill or a power cut. The caller decides whether ``path`` may be replaced.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    remove_orphans(path)
+    tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(path), suffix=".tmp", dir=path.parent))
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes 0700
+        yield tmp
+        for written in [*tmp.rglob("*"), tmp]:
+            fsync_path(written)
+        replace_dir(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def replace_dir(tmp: Path, target: Path) -> None:
+    """Move the finished folder ``tmp`` onto ``target``, replacing a folder there.
+
+    On Linux the two are swapped in one step (``renameat2(RENAME_EXCHANGE)``), so a reader or a
+    kill finds the old folder or the new one at ``target``, never neither; where that call is
+    missing the old folder is first moved aside, which leaves a moment without ``target``.
+    """
+    if not target.exists():
+        os.rename(tmp, target)
+    elif not _exchange(tmp, target):
+        old = tmp.with_name(f"{tmp.name}-old")
+        os.rename(target, old)
+        os.rename(tmp, target)
+        tmp = old
+    fsync_path(target.parent)
+    shutil.rmtree(tmp, ignore_errors=True)  # the old folder, after an exchange or a move
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return False
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p,
+                          ctypes.c_uint]
+    at_fdcwd, rename_exchange = -100, 2
+    return renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
+
+
+def require_writable(setting: str, folder: "str | os.PathLike[str]") -> None:
+    """Refuse, with one line naming ``setting``, a folder that files cannot be written into.
+
+    Why: the failure would otherwise come after the work (preprocessing, training), or as a
+    traceback from the library that makes the folder. The nearest existing folder is probed by
+    creating a file in it, which also catches read-only mounts that permission bits do not show.
+    """
+    folder = Path(folder)
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ConfigError(f"{setting}: {folder} cannot be created: {existing} is a file, not a "
+                          "folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".roundtable-write-check-", dir=existing)
+    except OSError as err:
+        raise ConfigError(f"{setting}: {folder} cannot be written ({err.strerror} in "
+                          f"{existing}); choose a writable location") from None
+    os.close(fd)
+    os.unlink(probe)
 
 
 def write_text(path: "str | os.PathLike[str]", text: str) -> None:

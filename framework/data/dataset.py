@@ -1,9 +1,10 @@
 """The dataset on disk: what preprocessing writes and the train task reads (format version 1).
 
 Layout and keys are specified in ``docs/capture.md``. The writer validates everything before a
-byte is written and writes atomically (a temporary directory renamed into place), so a reader
-never sees half a dataset; the reader refuses other formats and versions, and names the file or
-field when something is missing or damaged, instead of failing later inside training.
+byte is written and writes atomically (a temporary directory, flushed to disk, swapped into
+place), so a reader never sees half a dataset, even after a kill; the reader refuses other
+formats and versions, paths that leave the dataset folder and implausible cameras, and names the
+file or field when something is missing or damaged, instead of failing later inside training.
 """
 
 from __future__ import annotations
@@ -12,8 +13,6 @@ import json
 import math
 import os
 import shutil
-import tempfile
-import uuid
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -22,12 +21,17 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from framework.core.errors import ConfigError, InputError
+from framework.core.io import atomic_dir
 
 FORMAT = "roundtable-dataset"
 VERSION = 1
 SPLITS = ("train", "val")
 #: the floor of the stored expression std, so a constant channel does not divide by zero.
 STD_FLOOR = 1e-6
+#: a camera farther than this from the head (metres, per axis) or with a focal length or
+#: principal point beyond this many pixels captures no head: the value is damaged.
+MAX_CAMERA_OFFSET_M = 100.0
+MAX_INTRINSICS_PX = 1e6
 
 
 @dataclass
@@ -85,10 +89,16 @@ def _check_camera(c2h: Any, K: Any, where: str) -> Tuple[np.ndarray, np.ndarray]
     from framework.geometry.rigid import is_rigid
 
     T = _matrix(c2h, (4, 4), f"{where}.camera_to_head")
+    if np.abs(T[:3, 3]).max() > MAX_CAMERA_OFFSET_M:
+        raise InputError(f"{where}.camera_to_head: translation {T[:3, 3].tolist()} m is outside "
+                         f"the plausible range (within {MAX_CAMERA_OFFSET_M:g} m of the head)")
     if not is_rigid(T, tol=1e-4):
         raise InputError(f"{where}.camera_to_head is not a rigid transform (orthonormal "
                          "rotation with det +1, last row 0 0 0 1)")
     Km = _matrix(K, (3, 3), f"{where}.intrinsics")
+    if np.abs(Km).max() > MAX_INTRINSICS_PX:
+        raise InputError(f"{where}.intrinsics: {np.abs(Km).max():g} px is outside the plausible "
+                         f"range (focal lengths, principal point within {MAX_INTRINSICS_PX:g} px)")
     if not (Km[0, 0] > 0 and Km[1, 1] > 0 and np.allclose(Km[2], [0, 0, 1])
             and Km[1, 0] == 0 and Km[2, 0] == 0):
         raise InputError(f"{where}.intrinsics is not a pinhole matrix [[fx,0,cx],[0,fy,cy],"
@@ -140,17 +150,6 @@ def _jsonable(value: Any) -> Any:
 def _normalisation(expressions: np.ndarray) -> Dict[str, List[float]]:
     return {"mean": expressions.mean(0).tolist(),
             "std": np.maximum(expressions.std(0), STD_FLOOR).tolist()}
-
-
-def _replace_dir(tmp: Path, target: Path) -> None:
-    """Move the finished ``tmp`` onto ``target``, replacing an older dataset there."""
-    if not target.exists():
-        os.rename(tmp, target)
-        return
-    old = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
-    os.rename(target, old)
-    os.rename(tmp, target)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def write_dataset(path: "str | os.PathLike[str]", frames: Sequence[FrameRecord], *,
@@ -239,10 +238,7 @@ def write_dataset(path: "str | os.PathLike[str]", frames: Sequence[FrameRecord],
                            "roundtable_version": framework.__version__}}
     text = json.dumps(meta, indent=1) + "\n"
 
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
-    try:
-        os.chmod(tmp, 0o755)
+    with atomic_dir(target) as tmp:
         for sub in ("images", "masks") + (("novel", "novel_masks") if views else ()):
             (tmp / sub).mkdir()
         for f, entry in zip(frames, entries):
@@ -254,10 +250,6 @@ def write_dataset(path: "str | os.PathLike[str]", frames: Sequence[FrameRecord],
         if face_model is not None:
             shutil.copyfile(face_model, tmp / "face_model.npz")
         (tmp / "dataset.json").write_text(text)
-        _replace_dir(tmp, target)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return target
 
 
@@ -275,6 +267,23 @@ def _read_png(path: Path, size: Tuple[int, int], color: bool) -> np.ndarray:
         raise InputError(f"dataset file {path} is {data.shape[1]}x{data.shape[0]}; the dataset "
                          f"says {size[1]}x{size[0]}")
     return data[..., ::-1] if color else data
+
+
+def _file_inside(root: Path, name: Any, where: str) -> Path:
+    """``root / name``, refused unless it is a file inside ``root``: dataset.json is untrusted,
+    and an absolute path, a ``..`` or a symlink would have training read any file."""
+    if not isinstance(name, str) or not name:
+        raise InputError(f"{where}: path {name!r} is not a path relative to the dataset folder")
+    path = root / name
+    if Path(name).is_absolute() or ".." in Path(name).parts:
+        raise InputError(f"{where}: path {name!r} leaves the dataset folder {root}; paths in "
+                         "dataset.json are relative to it")
+    if not path.resolve().is_relative_to(root.resolve()):
+        raise InputError(f"{where}: path {name!r} leads outside the dataset folder {root} "
+                         f"(through a symlink, to {path.resolve()})")
+    if not path.is_file():
+        raise InputError(f"{where} file {path} is missing")
+    return path
 
 
 class Dataset:
@@ -352,8 +361,7 @@ class Dataset:
                 if fr["split"] not in SPLITS:
                     raise InputError(f"{where}.split={fr['split']!r}: must be one of {SPLITS}")
                 for key in ("image", "mask"):
-                    if not (root / fr[key]).is_file():
-                        raise InputError(f"{where}: {key} file {root / fr[key]} is missing")
+                    _file_inside(root, fr[key], f"{where}: {key}")
             ids = {int(fr["id"]) for fr in frames}
             for i, v in enumerate(meta["novel_views"]):
                 where = f"{index}: novel_views[{i}]"
@@ -361,10 +369,9 @@ class Dataset:
                 if int(v["frame"]) not in ids:
                     raise InputError(f"{where}: frame {v['frame']} is not a frame of the dataset")
                 for key in ("image", "mask"):
-                    if not (root / v[key]).is_file():
-                        raise InputError(f"{where}: {key} file {root / v[key]} is missing")
-            if meta["face_model"] and not (root / meta["face_model"]).is_file():
-                raise InputError(f"{index}: face model {root / meta['face_model']} is missing")
+                    _file_inside(root, v[key], f"{where}: {key}")
+            if meta["face_model"]:
+                _file_inside(root, meta["face_model"], f"{index}: face model")
         except (KeyError, TypeError, ValueError) as err:
             raise InputError(f"{index} is damaged: bad or missing field {err}") from None
 

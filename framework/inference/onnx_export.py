@@ -34,7 +34,7 @@ from torch import nn
 
 from framework.core.contracts import check_tensor
 from framework.core.errors import ConfigError, InputError, RoundtableError
-from framework.core.io import atomic_path, write_json
+from framework.core.io import atomic_dir, atomic_path, write_json
 from framework.core.profiling import PROFILER
 
 FORMAT = "roundtable-onnx-export"
@@ -178,7 +178,22 @@ def export_onnx(graph, out_dir: "str | Path", verify_samples: int = 65536, seed:
     if not tolerance > 0:
         raise ConfigError(f"export.tolerance={tolerance}: must be > 0")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and
+                                               not (out / MANIFEST).is_file())):
+        raise InputError(f"{out} exists and is not a Roundtable ONNX export; refusing to "
+                         "replace it (choose another export.output)")
+    with atomic_dir(out) as work:  # a kill leaves the previous export whole
+        report, seconds = _write_export(graph, work, verify_samples, seed, source)
+    if report["rgb_max_abs_diff"] > tolerance or report["sigma_max_rel_diff"] > tolerance:
+        raise RoundtableError(f"ONNX export in {out} does not match PyTorch: max |d rgb| = "
+                              f"{report['rgb_max_abs_diff']:.3g}, max relative |d sigma| = "
+                              f"{report['sigma_max_rel_diff']:.3g} (tolerance {tolerance})")
+    return {**report, "export_seconds": seconds}
+
+
+def _write_export(graph, out: Path, verify_samples: int, seed: int, source: str
+                  ) -> Tuple[Dict, float]:
+    """The export's files in ``out`` and its verification report; export time in seconds."""
     graph = graph.eval()
     example = random_samples(graph, 4096, seed)
     x, dirs, code = example["x"], example["dirs"], example["code"]
@@ -202,11 +217,7 @@ def export_onnx(graph, out_dir: "str | Path", verify_samples: int = 65536, seed:
     report = verify(graph, OnnxRadiance(out), verify_samples, seed + 1)
     manifest["verification"] = report
     write_json(out / MANIFEST, manifest)
-    if report["rgb_max_abs_diff"] > tolerance or report["sigma_max_rel_diff"] > tolerance:
-        raise RoundtableError(f"ONNX export in {out} does not match PyTorch: max |d rgb| = "
-                              f"{report['rgb_max_abs_diff']:.3g}, max relative |d sigma| = "
-                              f"{report['sigma_max_rel_diff']:.3g} (tolerance {tolerance})")
-    return {**report, "export_seconds": seconds}
+    return report, seconds
 
 
 def verify(graph, backend: "OnnxRadiance", n: int, seed: int) -> Dict[str, float]:
