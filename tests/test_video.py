@@ -1,5 +1,6 @@
 """Video input: files, image folders, stride/start/end/max, and clear errors."""
 
+import warnings
 from pathlib import Path
 
 import cv2
@@ -88,3 +89,18 @@ def test_real_clip_reads_every_frame():
     assert len(frames) == src.expected_frames == 72
     assert frames[0].image.shape == (360, 640, 3)
     assert src.fps == pytest.approx(30.0)
+
+
+def test_a_video_that_ends_early_warns_with_both_counts(tmp_path):
+    """A truncated file that still opens: its header announces 24 frames, 10 decode."""
+    whole, cut = tmp_path / "whole.avi", tmp_path / "cut.avi"
+    _write_video(whole, 24)
+    data = whole.read_bytes()
+    cut.write_bytes(data[:int(len(data) * 0.7)])
+    with pytest.warns(UserWarning, match=r"cut.avi ended early: read (\d+) of the 24 frames"):
+        frames = read_frames(cut)
+    assert 0 < len(frames) < 24
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert len(read_frames(whole)) == 24
+        assert len(read_frames(cut, max_frames=len(frames))) == len(frames)  # asked for no more

@@ -7,6 +7,7 @@ A source that cannot be opened, or yields no frame, raises :class:`InputError` n
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, List, Optional, Union
@@ -136,6 +137,12 @@ class VideoSource:
                     bar.update(1)
                 if self.max_frames is not None and yielded >= self.max_frames:
                     break
+            else:  # the source ran out: before the frame count its header announces?
+                expected = self.expected_frames
+                if self.kind == "file" and expected is not None and yielded < expected:
+                    warnings.warn(f"video {self.source} ended early: read {yielded} of the "
+                                  f"{expected} frames its header announces (truncated or "
+                                  "damaged file?)", stacklevel=2)
         finally:
             if bar is not None:
                 bar.close()
