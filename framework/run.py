@@ -16,7 +16,7 @@ from omegaconf import DictConfig, OmegaConf
 from framework.core import registry
 from framework.core.discovery import load_plugins
 from framework.core.errors import ConfigError, RoundtableError
-from framework.core.io import write_json, write_text
+from framework.core.io import require_writable, write_json, write_text
 
 #: Installed (and checked-out) configs; ``conf`` is shipped as a package for non-editable installs.
 CONFIG_PATH = "pkg://conf"
@@ -55,14 +55,21 @@ def _unknown_component_message(overrides: List[Any]) -> str | None:
 
 def _composition_message(overrides: List[str]) -> str | None:
     """Compose once up front so a misspelt key or a wrong type is reported as one line that
-    names the key and, for unknown keys, the valid ones (Hydra's message names neither list)."""
+    names the key and, for unknown keys, the valid ones (Hydra's message names neither list);
+    then check that the run folder can be written, before Hydra creates it and its log."""
     from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
     from hydra.errors import HydraException
     from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
     try:
         with initialize_config_module("conf", version_base="1.3"):
-            compose("config", overrides=overrides)
+            cfg = compose("config", overrides=overrides, return_hydra_config=True)
+            groups = GlobalHydra.instance().config_loader().repository
+            message = _added_key_message(cfg, overrides, groups.group_exists)
+            if message:
+                return message
+            run_dir = Path(cfg.hydra.run.dir)
     except (HydraException, OmegaConfBaseException) as err:
         cause = err.__cause__
         if isinstance(cause, (ConfigKeyError, ConfigAttributeError)) and \
@@ -73,6 +80,33 @@ def _composition_message(overrides: List[str]) -> str | None:
         if isinstance(cause, OmegaConfBaseException) and cause.full_key:
             return f"{cause.full_key}: {str(cause.msg).splitlines()[0]}"
         return str(err).split("\nConfig search path")[0].strip()
+    try:
+        require_writable("hydra.run.dir", run_dir)
+    except RoundtableError as err:
+        return str(err)
+    return None
+
+
+def _added_key_message(cfg: DictConfig, overrides: List[str], is_group) -> str | None:
+    """``+train.foo=1`` adds a key Hydra would otherwise refuse: refuse it the same way.
+
+    Config groups (``+experiment=tradeoff``) and Hydra's own keys may still be added.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    for override in OverridesParser.create().parse_overrides(overrides):
+        key = override.key_or_group
+        if not (override.is_add() or override.is_force_add()) or key.startswith("hydra.") \
+                or is_group(key):
+            continue
+        parent_key, _, name = key.rpartition(".")
+        parent = OmegaConf.select(cfg, parent_key) if parent_key else cfg
+        schema = OmegaConf.get_type(parent) if isinstance(parent, DictConfig) else None
+        if schema is None or schema is dict:
+            continue  # a plain mapping: adding to it is what + is for
+        valid = [str(k) for k in parent.keys() if k not in (name, "hydra")]
+        return (f"unknown key '{key}' in {schema.__qualname__}; valid keys: {', '.join(valid)}"
+                f" (a leading + does not add keys to Roundtable's sections)")
     return None
 
 
@@ -89,12 +123,14 @@ def run_task(cfg: DictConfig) -> Any:
         raise ConfigError(f"missing required value(s): {', '.join(missing)}; set them on the "
                           f"command line, e.g. {missing[0]}=...")
     registry.check_finite(cfg)
+    device = device_of(cfg)
     output_dir = Path(HydraConfig.get().runtime.output_dir)
+    task = registry.build("task", cfg.task, where="task")
+    task.check(cfg, output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     write_text(output_dir / "resolved_config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
     write_json(output_dir / "versions.json", report.versions)
-    task = registry.build("task", cfg.task, where="task")
-    reset_peak_memory(device_of(cfg))  # this job's peak, not the sweep process's
+    reset_peak_memory(device)  # this job's peak, not the sweep process's
     metrics = task.run(cfg, output_dir) or {}
     write_json(output_dir / "metrics.json", metrics)
     if not cfg.objectives:

@@ -52,3 +52,44 @@ def shared_file(name: str) -> Path:
         pytest.skip(f"{path} not found: the shared test data lives beside the checkout "
                     "(../shared/data); tests on real clips skip without it")
     return path
+
+
+@pytest.fixture(scope="module")
+def sphere(tmp_path_factory):
+    """The analytic sphere dataset (tests/sphere_dataset.py), 10 frames of 24 pixels."""
+    from framework.data.dataset import Dataset
+    from tests.sphere_dataset import write_sphere_dataset
+
+    return Dataset.load(write_sphere_dataset(tmp_path_factory.mktemp("data") / "sphere",
+                                            size=24, frames=10))
+
+
+@pytest.fixture(scope="module")
+def saved(sphere, tmp_path_factory) -> Path:
+    """An untrained checkpoint of the tiny model on ``sphere`` (no training step: its format
+    and weights are what the tests need, not their quality)."""
+    from framework.training.trainer import Trainer
+    from tests.sphere_dataset import make_cfg
+
+    out = tmp_path_factory.mktemp("saved")
+    trainer = Trainer(make_cfg(sphere, out), sphere, out, "cpu")
+    trainer.save()
+    return trainer.ckpt_path
+
+
+def run_main(capsys, *args: str):
+    """``python -m framework.run ARGS`` in this process (no interpreter start-up): returns
+    ``(exit code, stdout, stderr)``; a traceback shows in stderr as it would on the terminal."""
+    from unittest import mock
+
+    from framework.run import main
+
+    capsys.readouterr()
+    code = 0
+    with mock.patch.object(sys, "argv", ["framework.run", *args]):
+        try:
+            main()
+        except SystemExit as stop:
+            code = stop.code if isinstance(stop.code, int) else 1
+    out = capsys.readouterr()
+    return code, out.out, out.err

@@ -88,3 +88,16 @@ TINY_MODEL = [
     "train.lr=0.02", "train.log_every=50", "train.val_every=1000", "train.checkpoint_every=1000",
     "train.max_seconds=0",
 ]
+
+
+def make_cfg(dataset, out: Path, *extra: str):
+    """The train config of ``TINY_MODEL`` on ``dataset``, checkpointing to ``out``."""
+    from omegaconf import open_dict
+
+    from tests.conftest import compose
+
+    cfg = compose(["task=train", *TINY_MODEL, *extra])
+    with open_dict(cfg):
+        cfg.train.dataset = str(dataset.root)
+        cfg.train.checkpoint = str(out / "checkpoint.pt")
+    return cfg

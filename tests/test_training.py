@@ -1,5 +1,7 @@
 """The train graph on a tiny analytic scene: it learns, resumes exactly, stops on NaN cleanly."""
 
+import json
+import re
 from pathlib import Path
 
 import pytest
@@ -12,22 +14,7 @@ from framework.data.dataset import Dataset
 from framework.core.errors import InputError
 from framework.inference.evaluation import evaluate
 from framework.training.trainer import Trainer, TrainingDiverged, farthest_codes
-from tests.conftest import compose
-from tests.sphere_dataset import TINY_MODEL, write_sphere_dataset
-
-
-@pytest.fixture(scope="module")
-def sphere(tmp_path_factory) -> Dataset:
-    return Dataset.load(write_sphere_dataset(tmp_path_factory.mktemp("data") / "sphere",
-                                            size=24, frames=10))
-
-
-def make_cfg(dataset: Dataset, out: Path, *extra: str):
-    cfg = compose(["task=train", *TINY_MODEL, *extra])
-    with open_dict(cfg):
-        cfg.train.dataset = str(dataset.root)
-        cfg.train.checkpoint = str(out / "checkpoint.pt")
-    return cfg
+from tests.sphere_dataset import make_cfg
 
 
 def test_training_beats_an_untrained_field_on_held_out_frames(sphere, tmp_path):
@@ -88,13 +75,68 @@ def test_resuming_under_another_model_config_fails_clearly(sphere, tmp_path):
         Trainer(other, sphere, tmp_path, "cpu").run()
 
 
-def test_damaged_checkpoint_fails_clearly(tmp_path):
-    bad = tmp_path / "checkpoint.pt"
-    bad.write_bytes(b"not a checkpoint")
-    with pytest.raises(InputError, match="cannot be read"):
-        checkpoint.load(bad)
-    with pytest.raises(InputError, match="does not exist"):
-        checkpoint.load(tmp_path / "missing.pt")
+def _garbage_in_weights(path: Path) -> None:
+    """Overwrite the first values of a weight tensor in the file's bytes with 3.4e38: torch.load
+    checks no CRC, so only the digest can tell."""
+    weights = torch.load(path, weights_only=True)["model"]
+    name = next(k for k, v in weights.items() if v.is_floating_point() and v.numel() >= 8
+                and v.abs().sum() > 0)
+    data = path.read_bytes()
+    original = weights[name].reshape(-1)[:8].numpy().tobytes()
+    assert data.count(original) == 1
+    path.write_bytes(data.replace(original, torch.full((8,), 3.4e38).numpy().tobytes()))
+
+
+def _resave(path: Path, edit) -> None:
+    payload = torch.load(path, weights_only=True)
+    edit(payload)
+    torch.save(payload, path)
+
+
+def _nan_with_a_valid_digest(payload) -> None:
+    next(v for v in payload["model"].values() if v.is_floating_point()).reshape(-1)[0] = \
+        float("nan")
+    payload["digest"] = checkpoint.digest(payload)
+
+
+class _NotAllowed:
+    pass
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda p: p.write_bytes(b"not a checkpoint"), "is not a Roundtable checkpoint"),
+    (lambda p: p.write_bytes(p.read_bytes()[:len(p.read_bytes()) // 2]), "cannot be read"),
+    (lambda p: torch.save({"format": "roundtable-checkpoint", "x": _NotAllowed()}, p),
+     "is not a Roundtable checkpoint: it is damaged or holds pickled Python objects"),
+    (_garbage_in_weights, "is damaged: its contents do not match the digest"),
+    (lambda p: _resave(p, lambda c: c["model_config"]["field"].update(hidden_dim=8)),
+     "is damaged: its contents do not match the digest"),
+    (lambda p: _resave(p, _nan_with_a_valid_digest), r"holds NaN/inf weights \(\w+"),
+    (lambda p: _resave(p, lambda c: c.update(version=1)), "has format version 1; this "
+     "Roundtable reads version 2"),
+    (lambda p: p.unlink(), "does not exist"),
+])
+def test_damaged_checkpoints_fail_naming_the_file(saved, tmp_path, damage, message):
+    path = tmp_path / "checkpoint.pt"
+    path.write_bytes(saved.read_bytes())
+    damage(path)
+    with pytest.raises(InputError) as err:
+        load_avatar(path)
+    assert str(path) in str(err.value) and re.search(message, str(err.value))
+    assert "weights_only" not in str(err.value) and "\n" not in str(err.value)
+
+
+def test_every_frame_held_out_is_refused_before_training(sphere, tmp_path):
+    import shutil
+
+    root = tmp_path / "all_val"
+    shutil.copytree(sphere.root, root)
+    meta = json.loads((root / "dataset.json").read_text())
+    for frame in meta["frames"]:
+        frame["split"] = "val"
+    (root / "dataset.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match="has no frame in the train split"):
+        Trainer(make_cfg(sphere, tmp_path), Dataset.load(root), tmp_path, "cpu")
 
 
 def test_farthest_codes_cover_the_extremes():

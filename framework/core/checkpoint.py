@@ -6,10 +6,18 @@ resumed run continues exactly), the scene box, and the dataset's expression norm
 face model (so the live path needs nothing else). It is written with ``torch.save`` to a temp
 file and renamed, and read with ``torch.load(weights_only=True)``: only tensors and plain
 containers, never arbitrary pickled objects.
+
+``torch.load`` checks no checksum, so damage inside the weights would load silently: the payload
+carries a SHA-256 digest of everything in it (keys, values, tensor dtypes, shapes and bytes),
+computed at save and verified at load, and the model's weights must be finite. Every error
+names the file.
 """
 
 from __future__ import annotations
 
+import hashlib
+import pickle
+import warnings
 from pathlib import Path
 from typing import Any, Dict
 
@@ -20,7 +28,8 @@ from framework.core.errors import InputError
 from framework.core.io import atomic_path
 
 FORMAT = "roundtable-checkpoint"
-VERSION = 1
+#: 2: the payload carries a digest (version 1 had none).
+VERSION = 2
 #: The config slots that define the model; a checkpoint is only valid for these.
 MODEL_SLOTS = ("encoder", "deformer", "field", "sampler")
 
@@ -29,27 +38,70 @@ def model_config(cfg: DictConfig) -> Dict[str, Any]:
     return {slot: OmegaConf.to_container(cfg[slot], resolve=True) for slot in MODEL_SLOTS}
 
 
+def digest(payload: Dict[str, Any]) -> str:
+    """SHA-256 over a payload's keys and values (its own ``digest`` entry left out)."""
+    h = hashlib.sha256()
+    _hash(h, {k: v for k, v in payload.items() if k != "digest"})
+    return h.hexdigest()
+
+
+def _hash(h: "hashlib._Hash", value: Any) -> None:
+    if isinstance(value, torch.Tensor):
+        t = value.detach().cpu().contiguous().reshape(-1)
+        h.update(f"tensor:{t.dtype}:{list(value.shape)}:".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    elif isinstance(value, dict):
+        h.update(f"dict:{len(value)}:".encode())
+        for key in sorted(value, key=repr):
+            _hash(h, key)
+            _hash(h, value[key])
+    elif isinstance(value, (list, tuple)):
+        h.update(f"{type(value).__name__}:{len(value)}:".encode())
+        for item in value:
+            _hash(h, item)
+    else:
+        h.update(f"{type(value).__name__}:{value!r};".encode())
+
+
 def save(path: "str | Path", payload: Dict[str, Any]) -> None:
     payload = {"format": FORMAT, "version": VERSION, **payload}
+    payload["digest"] = digest(payload)
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
 
 
 def load(path: "str | Path") -> Dict[str, Any]:
+    """A verified checkpoint payload, or an :class:`InputError` naming ``path`` and the cause."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"checkpoint {path} does not exist; train one with task=train "
                          "(or point train.checkpoint / checkpoint= at an existing file)")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # e.g. "pickle protocol 4": the error below says it all
+            warnings.simplefilter("ignore")
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        # not PyTorch's advice (retry with weights_only=False): that would run the file's code
+        raise InputError(f"{path} is not a Roundtable checkpoint: it is damaged or holds "
+                         "pickled Python objects, which Roundtable never loads") from None
     except Exception as err:
-        raise InputError(f"checkpoint {path} cannot be read ({type(err).__name__}: {err}); "
-                         "it is damaged or not a Roundtable checkpoint") from None
+        reason = str(err).strip().split(". ")[0].splitlines()[0] if str(err).strip() else ""
+        raise InputError(f"checkpoint {path} cannot be read ({type(err).__name__}: "
+                         f"{reason[:160]}); it is damaged or not a Roundtable checkpoint") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise InputError(f"{path} is not a Roundtable checkpoint")
     if payload.get("version") != VERSION:
-        raise InputError(f"checkpoint {path} has format version {payload.get('version')}; "
-                         f"this Roundtable reads version {VERSION}")
+        raise InputError(f"checkpoint {path} has format version {payload.get('version')!r}; "
+                         f"this Roundtable reads version {VERSION} (train it again)")
+    if payload.get("digest") != digest(payload):
+        raise InputError(f"checkpoint {path} is damaged: its contents do not match the digest "
+                         "stored when it was written")
+    model = payload.get("model")
+    bad = [k for k, v in (model.items() if isinstance(model, dict) else ())
+           if isinstance(v, torch.Tensor) and v.is_floating_point() and not v.isfinite().all()]
+    if bad:
+        raise InputError(f"checkpoint {path} holds NaN/inf weights ({', '.join(bad[:3])}); "
+                         "it cannot be rendered or resumed")
     return payload
 
 

@@ -34,6 +34,9 @@ class TrainConfig:
     #: where checkpoints are written (and read with ``resume``); null: ``<run dir>/checkpoint.pt``.
     checkpoint: Optional[str] = None
     resume: bool = False
+    #: replace a checkpoint already at ``checkpoint`` with a new run (without it, or ``resume``,
+    #: a run that finds one there is refused before any work).
+    overwrite: bool = False
     steps: int = 2000
     #: wall-clock budget in seconds (0: none); training stops at whichever budget ends first.
     max_seconds: float = 0.0
@@ -277,8 +280,25 @@ def register_schema() -> None:
 
 
 def device_of(cfg: DictConfig) -> str:
+    """The configured device, checked: a name torch knows, and present on this machine."""
     import torch
 
     if cfg.device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
-    return str(cfg.device)
+    name = str(cfg.device)
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise ConfigError(f"device={name} is not a device; use auto, cpu, cuda or cuda:<index>"
+                          ) from None
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise ConfigError(f"device={name}: this machine has no CUDA device (torch "
+                              f"{torch.__version__}); use device=cpu or device=auto")
+        if device.index is not None and device.index >= count:
+            raise ConfigError(f"device={name}: this machine has {count} CUDA device(s) "
+                              f"(cuda:0..cuda:{count - 1})")
+    elif device.type != "cpu":
+        raise ConfigError(f"device={name}: Roundtable runs on cpu or cuda")
+    return name

@@ -205,6 +205,10 @@ class Task(ABC):
     def __init__(self, cfg: "Task.Config"):
         self.cfg = cfg
 
+    def check(self, cfg, output_dir) -> None:
+        """Refuse, before any work, what would only fail after it (an output that cannot be
+        written, a size memory cannot hold); ``run_task`` calls it first. Default: nothing."""
+
     @abstractmethod
     def run(self, cfg, output_dir) -> Dict[str, float]:
         ...

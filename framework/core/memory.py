@@ -12,11 +12,16 @@ from __future__ import annotations
 
 import resource
 from pathlib import Path
+from typing import Optional
 
 import torch
 
+from framework.core.errors import ConfigError
+
 _CLEAR_REFS = Path("/proc/self/clear_refs")
 _STATUS = Path("/proc/self/status")
+_MEMINFO = Path("/proc/meminfo")
+_CGROUP_LIMIT = Path("/sys/fs/cgroup/memory.max")
 _per_job = False
 
 
@@ -33,6 +38,41 @@ def reset_peak_memory(device: "torch.device | str" = "cpu") -> None:
         _per_job = True
     except OSError:
         _per_job = False
+
+
+def available_memory_bytes(device: "torch.device | str" = "cpu") -> Optional[int]:
+    """What new allocations can still take: free CUDA memory; on Linux the kernel's
+    ``MemAvailable``, or less under a cgroup memory limit. None where it cannot be told."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return int(torch.cuda.mem_get_info(device)[0])
+    try:
+        info = dict(line.split(":", 1) for line in _MEMINFO.read_text().splitlines())
+        available = int(info["MemAvailable"].split()[0]) * 1024
+    except (OSError, KeyError, ValueError):
+        return None
+    try:
+        limit = _CGROUP_LIMIT.read_text().strip()
+        if limit != "max":
+            used = int(_CGROUP_LIMIT.with_name("memory.current").read_text())
+            available = min(available, int(limit) - used)
+    except (OSError, ValueError):
+        pass
+    return available
+
+
+def require_memory(setting: str, value: object, nbytes: float, what: str,
+                   device: "torch.device | str" = "cpu") -> None:
+    """Refuse a size whose allocation (``nbytes``, a lower bound: ``what``) exceeds the memory
+    available, before it is allocated: the alternative is minutes of swapping, then a kill."""
+    available = available_memory_bytes(device)
+    if available is not None and nbytes > available:
+        raise ConfigError(f"{setting}={value} needs at least {_gib(nbytes)} of memory ({what}); "
+                          f"{device} has {_gib(available)} available: lower it")
+
+
+def _gib(nbytes: float) -> str:
+    return f"{nbytes / 2**30:.3g} GiB"
 
 
 def peak_memory_is_per_job(device: "torch.device | str" = "cpu") -> bool:

@@ -16,6 +16,7 @@ from framework.inference.avatar import checkpoint_of
 from framework.training.bake import bake_checkpoint
 from framework.core.config import BakeConfig, device_of
 from framework.core.contracts import Task
+from framework.core.io import require_writable
 from framework.core.registry import register
 
 
@@ -23,10 +24,17 @@ from framework.core.registry import register
 class BakeTask(Task):
     """Bake a trained avatar's canonical field into a sparse grid with deferred shading."""
 
+    def check(self, cfg, output_dir):
+        require_writable("bake.output", self._output(cfg, output_dir).parent)
+
+    @staticmethod
+    def _output(cfg, output_dir) -> Path:
+        return Path(cfg.bake.output or Path(output_dir) / "baked.pt")
+
     def run(self, cfg, output_dir):
         opts: BakeConfig = OmegaConf.to_object(cfg.bake)
         checkpoint_of(cfg, "bake")
-        output = Path(opts.output or Path(output_dir) / "baked.pt")
+        output = self._output(cfg, output_dir)
         report = bake_checkpoint(opts.checkpoint, output, resolution=opts.resolution,
                                  dilation=opts.dilation, min_thickness=opts.min_thickness,
                                  steps=opts.steps,

@@ -16,6 +16,15 @@ from framework.core.registry import register
 class ExportTask(Task):
     """Export the trained field (deformer + encoders + MLPs) to ONNX and verify it."""
 
+    def check(self, cfg, output_dir):
+        from framework.core.io import require_writable
+
+        require_writable("export.output", self._output(cfg, output_dir).parent)
+
+    @staticmethod
+    def _output(cfg, output_dir) -> Path:
+        return Path(cfg.export.output) if cfg.export.output else Path(output_dir) / "onnx"
+
     def run(self, cfg, output_dir):
         from omegaconf import OmegaConf
 
@@ -24,7 +33,7 @@ class ExportTask(Task):
 
         opts = OmegaConf.to_object(cfg.export)
         avatar = load_avatar(checkpoint_of(cfg, "export"), device_of(cfg))
-        out = Path(opts.output) if opts.output else Path(output_dir) / "onnx"
+        out = self._output(cfg, output_dir)
         metrics = export_onnx(avatar.graph, out, opts.verify_samples, seed=cfg.seed,
                               tolerance=opts.tolerance, source=str(opts.checkpoint))
         print(f"export: {out} (max |d sigma| {metrics['sigma_max_abs_diff']:.2e}, "

@@ -19,6 +19,15 @@ from framework.core.registry import register
 class MainTask(Task):
     """Preprocess -> train -> evaluate -> render, in one run directory."""
 
+    def check(self, cfg, output_dir):
+        from framework.tasks.render import check_render_size
+        from framework.training.trainer import check_training
+
+        if not cfg.train.dataset:
+            registry.build("task", {"name": "preprocess"}).check(cfg, output_dir)
+        check_training(cfg, Path(output_dir) / "train")
+        check_render_size(cfg)
+
     def run(self, cfg, output_dir):
         from framework.inference.avatar import load_avatar
         from framework.data.dataset import Dataset

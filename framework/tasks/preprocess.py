@@ -58,6 +58,13 @@ class PreprocessTask(Task):
             if self.novel_every < 0:
                 raise ConfigError(f"task.novel_every={self.novel_every}: must be >= 0")
 
+    def check(self, cfg, output_dir) -> None:
+        from framework.core.io import require_writable
+
+        dataset_dir = cfg.get("data") and cfg.data.get("dataset_dir")
+        if dataset_dir:
+            require_writable("data.dataset_dir", Path(dataset_dir).parent)
+
     def run(self, cfg, output_dir) -> Dict[str, float]:
         from omegaconf import OmegaConf
 

@@ -80,9 +80,27 @@ def turntable(n: int, degrees: float, distance: float, height: float, fov: float
     return cams
 
 
+#: A lower bound of one rendered pixel's memory: its ray (origin, direction, bounds) and its
+#: outputs (colour, depth, opacity, samples), 16 float32 values.
+PIXEL_BYTES = 16 * 4
+
+
+def check_render_size(cfg) -> None:
+    """Refuse a ``render.size`` whose views memory cannot hold, before the checkpoint loads."""
+    from framework.core.config import device_of
+    from framework.core.memory import require_memory
+
+    size = cfg.render.size
+    require_memory("render.size", size, float(size) ** 2 * PIXEL_BYTES,
+                   f"{PIXEL_BYTES} bytes per pixel of a {size}x{size} view", device_of(cfg))
+
+
 @register("task", "render")
 class RenderTask(Task):
     """Render the seats of a virtual round table, a turntable and optional paths to PNG/MP4."""
+
+    def check(self, cfg, output_dir):
+        check_render_size(cfg)
 
     def run(self, cfg, output_dir):
         from framework.inference.avatar import checkpoint_of, load_for_inference

@@ -9,6 +9,11 @@ from framework.core.registry import register
 class TrainTask(Task):
     """Train the configured graph on ``train.dataset``; checkpoint, preview and metrics."""
 
+    def check(self, cfg, output_dir):
+        from framework.training.trainer import check_training
+
+        check_training(cfg, output_dir)
+
     def run(self, cfg, output_dir):
         from framework.training.trainer import Trainer, load_dataset
 

@@ -19,13 +19,18 @@ import torch.nn.functional as F
 from omegaconf import OmegaConf
 
 from framework.core import checkpoint
-from framework.core.config import TrainConfig
+from framework.core.config import TrainConfig, device_of
 from framework.core.contracts import Encoder
 from framework.data.dataset import Dataset
-from framework.core.errors import InputError, RoundtableError
+from framework.core.errors import ConfigError, InputError, RoundtableError
 from framework.geometry.cameras import pixel_rays
 from framework.rendering.graph import AvatarGraph
-from framework.core.io import atomic_path
+from framework.core.io import atomic_path, require_writable
+from framework.core.memory import require_memory
+
+#: A lower bound of what one training ray holds before any of its samples: origin, direction,
+#: bounds, pixel, target, mask, code and outputs with their gradients (64 float32 values).
+RAY_BYTES = 64 * 4
 
 
 class TrainingDiverged(RoundtableError):
@@ -100,7 +105,10 @@ class Trainer:
     def __init__(self, cfg, dataset: Dataset, output_dir: Path, device: str):
         self.cfg, self.dataset, self.output_dir, self.device = cfg, dataset, output_dir, device
         self.opts: TrainConfig = OmegaConf.to_object(cfg.train)
-        self.ckpt_path = Path(self.opts.checkpoint or output_dir / "checkpoint.pt")
+        self.ckpt_path = checkpoint_path(self.opts, output_dir)
+        if not len(dataset.ids("train")):
+            raise InputError(f"dataset {dataset.root} has no frame in the train split (every "
+                             "frame is 'val'): there is nothing to train on")
         torch.manual_seed(cfg.seed)
         self.code_mean = torch.tensor(dataset.expression_mean, dtype=torch.float32)
         self.code_std = torch.tensor(dataset.expression_std, dtype=torch.float32)
@@ -260,6 +268,25 @@ def face_model_tensors(dataset: Dataset) -> Dict[str, torch.Tensor]:
     with np.load(dataset.face_model_path, allow_pickle=False) as npz:
         return {k: torch.from_numpy(np.array(npz[k])) for k in npz.files
                 if np.issubdtype(npz[k].dtype, np.number) or npz[k].dtype == bool}
+
+
+def checkpoint_path(opts, output_dir: Path) -> Path:
+    """Where a run writes its checkpoint: ``train.checkpoint``, or ``<run dir>/checkpoint.pt``."""
+    return Path(opts.checkpoint or Path(output_dir) / "checkpoint.pt")
+
+
+def check_training(cfg, output_dir: Path) -> None:
+    """What training refuses before any work: an unwritable or occupied checkpoint location
+    (a new run silently replaced a trained checkpoint), a ray batch memory cannot hold."""
+    opts = cfg.train
+    path = checkpoint_path(opts, output_dir)
+    require_writable("train.checkpoint", path.parent)
+    if path.exists() and not (opts.resume or opts.overwrite):
+        raise ConfigError(f"{path} already holds a checkpoint: continue it with "
+                          "train.resume=true, replace it with train.overwrite=true, or train "
+                          "into another train.checkpoint / hydra.run.dir")
+    require_memory("train.batch_rays", opts.batch_rays, opts.batch_rays * RAY_BYTES,
+                   f"{RAY_BYTES} bytes per ray before its samples", device_of(cfg))
 
 
 def load_dataset(path: Optional[str]) -> Dataset:

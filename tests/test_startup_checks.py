@@ -1,0 +1,100 @@
+"""Bad input is one ``roundtable: error:`` line (exit 2) before any work (issue 16).
+
+Each case runs ``python -m framework.run`` in this process (``run_main``): the same path as the
+command line, without an interpreter start-up per case.
+"""
+
+import json
+import os
+import re
+import shutil
+
+import pytest
+import torch
+
+from tests.conftest import run_main
+from tests.sphere_dataset import TINY_MODEL, make_cfg
+
+
+def _other_expression_size(dataset, root):
+    """A copy of ``dataset`` whose expression codes have one value fewer."""
+    shutil.copytree(dataset.root, root)
+    meta = json.loads((root / "dataset.json").read_text())
+    meta["expression_dim"] -= 1
+    for frame in meta["frames"]:
+        frame["expression"] = frame["expression"][:-1]
+    for key in ("mean", "std"):
+        meta["expression_normalisation"][key] = meta["expression_normalisation"][key][:-1]
+    (root / "dataset.json").write_text(json.dumps(meta))
+    return root
+
+
+@pytest.fixture
+def places(tmp_path, sphere, saved):
+    """What the cases' arguments name: ``{run}`` the run folder, ``{file}`` a plain file, ..."""
+    (tmp_path / "file").write_text("not a folder")
+    occupied = tmp_path / "occupied"
+    occupied.mkdir()
+    shutil.copy(saved, occupied / "checkpoint.pt")
+    readonly = tmp_path / "readonly"
+    readonly.mkdir()
+    readonly.chmod(0o555)
+    yield {"run": tmp_path / "run", "file": tmp_path / "file", "dataset": sphere.root,
+           "ckpt": saved, "occupied": occupied, "readonly": readonly,
+           "other": _other_expression_size(sphere, tmp_path / "other")}
+    readonly.chmod(0o755)
+
+
+TRAIN = ["task=train", "train.dataset={dataset}", "train.steps=1", *TINY_MODEL]
+NO_CUDA = pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+AS_ROOT = pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+
+
+@pytest.mark.parametrize("args, message", [
+    (["task=inspect", "+train.foo=1"], r"unknown key 'train.foo' in TrainConfig; valid keys: "
+     "dataset, checkpoint, resume, overwrite,"),
+    (["task=inspect", "++encoder.foo=1"], "unknown key 'encoder.foo' in HashEncoder.Config"),
+    ([*TRAIN, "device=foo"], "device=foo is not a device; use auto, cpu, cuda"),
+    pytest.param([*TRAIN, "device=cuda"], "device=cuda: this machine has no CUDA device",
+                 marks=NO_CUDA),
+    (["task=inspect", "hydra.run.dir={file}/run"],
+     "hydra.run.dir: .*/file/run cannot be created: .*/file is a file, not a folder"),
+    (["task=inspect", "hydra.run.dir=/proc/roundtable-run"],
+     "hydra.run.dir: /proc/roundtable-run cannot be written"),
+    pytest.param(["task=inspect", "hydra.run.dir={readonly}/run"],
+                 "hydra.run.dir: .*readonly/run cannot be written", marks=AS_ROOT),
+    ([*TRAIN, "train.checkpoint={file}/c.pt"], "train.checkpoint: .* is a file, not a folder"),
+    (["task=preprocess", "data.dataset_dir={file}/ds"], "data.dataset_dir: .* is a file"),
+    ([*TRAIN, "train.batch_rays=1000000000000"], r"train.batch_rays=1000000000000 needs at "
+     r"least .* GiB of memory \(256 bytes per ray before its samples\); cpu has .* available"),
+    (["task=render", "render.checkpoint={ckpt}", "render.size=100000"],
+     r"render.size=100000 needs at least .* GiB of memory \(64 bytes per pixel"),
+    ([*TRAIN, "train.checkpoint={occupied}/checkpoint.pt"], "occupied/checkpoint.pt already "
+     "holds a checkpoint: continue it with train.resume=true, replace it with "
+     "train.overwrite=true"),
+])
+def test_bad_input_is_one_line_before_any_work(capsys, places, args, message):
+    run = places["run"]
+    code, _, err = run_main(capsys, f"hydra.run.dir={run}",
+                            *(a.format(**places) for a in args))
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1, err
+    assert lines[0].startswith("roundtable: error: ") and re.search(message, lines[0]), lines[0]
+    assert not (run / "resolved_config.yaml").exists()  # refused before the job started
+
+
+def test_evaluating_on_a_dataset_of_another_expression_size_is_one_line(capsys, places):
+    code, _, err = run_main(capsys, f"hydra.run.dir={places['run']}", "task=evaluate",
+                            f"evaluate.checkpoint={places['ckpt']}",
+                            f"evaluate.dataset={places['other']}")
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert re.search(r"checkpoint .* takes 3-value expression codes; dataset .*other has "
+                     "2-value ones", err)
+    assert not (places["run"] / "metrics.json").exists()
+
+
+@pytest.mark.parametrize("option", ["train.resume=true", "train.overwrite=true"])
+def test_an_occupied_checkpoint_is_taken_when_asked_for(places, sphere, option):
+    from framework.training.trainer import check_training
+
+    check_training(make_cfg(sphere, places["occupied"], option), places["run"])
