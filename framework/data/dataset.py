@@ -351,13 +351,18 @@ class Dataset:
             if not isinstance(frames, list) or not frames:
                 raise InputError(f"{index}: no frames")
             n_lmk = np.asarray(frames[0]["landmarks_2d"]).reshape(-1, 2).shape[0]
+            [int(i) for i in meta["skipped_frames"]]
             for i, fr in enumerate(frames):
+                if not isinstance(fr, dict):
+                    raise InputError(f"{index}: frames[{i}] is {fr!r}, not a frame record")
                 where = f"{index}: frames[{i}] (id {fr.get('id')})"
                 _check_camera(fr["camera_to_head"], fr["intrinsics"], where)
                 _matrix(fr["expression"], (C,), f"{where}.expression")
                 _matrix(fr["landmarks_2d"], (n_lmk, 2), f"{where}.landmarks_2d")
                 float(fr["confidence"])
                 int(fr["id"])
+                for key in ("residual_before", "residual_after"):
+                    None if fr[key] is None else float(fr[key])
                 if fr["split"] not in SPLITS:
                     raise InputError(f"{where}.split={fr['split']!r}: must be one of {SPLITS}")
                 for key in ("image", "mask"):
@@ -368,11 +373,13 @@ class Dataset:
                 _check_camera(v["camera_to_head"], v["intrinsics"], where)
                 if int(v["frame"]) not in ids:
                     raise InputError(f"{where}: frame {v['frame']} is not a frame of the dataset")
+                int(v["seat"])
                 for key in ("image", "mask"):
                     _file_inside(root, v[key], f"{where}: {key}")
             if meta["face_model"]:
                 _file_inside(root, meta["face_model"], f"{index}: face model")
-        except (KeyError, TypeError, ValueError) as err:
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError,
+                OverflowError) as err:
             raise InputError(f"{index} is damaged: bad or missing field {err}") from None
 
     # -- selection
