@@ -93,3 +93,38 @@ def run_main(capsys, *args: str):
             code = stop.code if isinstance(stop.code, int) else 1
     out = capsys.readouterr()
     return code, out.out, out.err
+
+
+_DIE_MID_WRITE = """
+import importlib, os, signal, sys
+from pathlib import Path
+
+module, name, arg, after = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+owner = importlib.import_module(module)
+real, calls = getattr(owner, name), []
+
+def dying(*args, **kwargs):
+    calls.append(None)
+    result = real(*args, **kwargs)
+    if len(calls) > after:  # leave this write half done, as a kill in its middle would
+        path = Path(args[arg])
+        path.write_bytes(path.read_bytes()[:path.stat().st_size // 2])
+        os.kill(os.getpid(), signal.SIGKILL)
+    return result
+
+setattr(owner, name, dying)
+exec(sys.argv[5])
+"""
+
+
+def run_killed(code: str, writer: str, path_arg: int, after: int = 0) -> None:
+    """Run ``code`` in a fresh interpreter that is SIGKILLed in the middle of a write: the
+    ``after + 1``-th call of ``writer`` (``module:function``, whose argument ``path_arg`` is the
+    file it writes) leaves that file half written, then the process kills itself."""
+    module, name = writer.split(":")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    done = subprocess.run([sys.executable, "-c", _DIE_MID_WRITE, module, name, str(path_arg),
+                           str(after), code], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == -9, f"not killed mid-write (exit {done.returncode}):\n" \
+        f"{done.stderr[-2000:]}"

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+import shutil
 
 import pytest
 import torch
 
 from framework.core.errors import ConfigError, InputError
+from tests.conftest import run_killed
 
 
 @pytest.fixture(scope="module")
@@ -236,3 +238,22 @@ def test_min_thickness_prunes_cells_the_field_leaves_empty(tiny):
     empty, none = bake_graph(avatar.graph, teacher_cfg, codes, 12, min_thickness=1e9)
     assert every >= some and none == 0 and empty.stored_vertices == 0
     assert empty.density(torch.zeros(5, 3)).max().item() < 1e-10
+
+
+def test_a_bake_killed_midway_keeps_the_previous_bake(tiny, tmp_path):
+    """SIGKILL while the checkpoint is half written: the previous bake still loads, unchanged,
+    and the next bake succeeds and leaves no temporaries."""
+    from framework.core import checkpoint as ckpt
+    from framework.training.bake import bake_checkpoint
+
+    trained, baked, _ = tiny
+    output = tmp_path / "baked.pt"
+    shutil.copy(baked, output)
+    run_killed(f"from framework.training.bake import bake_checkpoint\n"
+               f"bake_checkpoint({str(trained)!r}, {str(output)!r}, resolution=8, steps=0)",
+               "torch:save", path_arg=1)
+    assert [p.name for p in tmp_path.iterdir()] != ["baked.pt"]  # the half-written temporary
+    assert output.read_bytes() == baked.read_bytes() and ckpt.load(output)
+    bake_checkpoint(trained, output, resolution=8, steps=0)
+    assert ckpt.load(output)["model_config"]["field"]["resolution"] == 8
+    assert [p.name for p in tmp_path.iterdir()] == ["baked.pt"]

@@ -1,6 +1,7 @@
 """task=export and the ONNX Runtime backend: same numbers as PyTorch, same images, clear errors."""
 
 import json
+import shutil
 
 import pytest
 import torch
@@ -145,3 +146,35 @@ def test_deformer_without_frame_state_exports_codes_per_sample(tmp_path):
     report = export_onnx(graph, tmp_path, verify_samples=2048)
     assert not (tmp_path / "frame.onnx").exists()
     assert report["rgb_max_abs_diff"] < 1e-5 and report["sigma_max_rel_diff"] < 1e-5
+
+
+def test_an_export_killed_midway_keeps_the_previous_export(exported, tmp_path):
+    """SIGKILL while radiance.onnx is half written: the previous export is whole (the same
+    files, still loadable), the next export succeeds and leaves no temporaries."""
+    from framework.inference.onnx_export import export_onnx
+    from tests.conftest import run_killed
+
+    checkpoint, onnx_dir, _ = exported
+    out = tmp_path / "onnx"
+    shutil.copytree(onnx_dir, out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    run_killed(f"from framework.inference.avatar import load_avatar\n"
+               f"from framework.inference.onnx_export import export_onnx\n"
+               f"export_onnx(load_avatar({str(checkpoint)!r}).graph, {str(out)!r}, 256)",
+               "framework.inference.onnx_export:_export", path_arg=3)
+    assert len(list(tmp_path.iterdir())) == 2  # the export and the killed writer's temporary
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    OnnxRadiance(out)
+    export_onnx(_avatar(checkpoint).graph, out, 256)
+    assert [p.name for p in tmp_path.iterdir()] == ["onnx"]
+    assert read_manifest(out)[1]["verification"]["samples"] == 256
+    OnnxRadiance(out)
+
+
+def test_export_refuses_to_replace_a_folder_that_is_not_an_export(exported, tmp_path):
+    from framework.inference.onnx_export import export_onnx
+
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(InputError, match="is not a Roundtable ONNX export; refusing"):
+        export_onnx(_avatar(exported[0]).graph, tmp_path, 256)
+    assert (tmp_path / "notes.txt").read_text() == "mine"
