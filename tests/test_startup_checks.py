@@ -65,6 +65,10 @@ AS_ROOT = pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-on
                  "hydra.run.dir: .*readonly/run cannot be written", marks=AS_ROOT),
     ([*TRAIN, "train.checkpoint={file}/c.pt"], "train.checkpoint: .* is a file, not a folder"),
     (["task=preprocess", "data.dataset_dir={file}/ds"], "data.dataset_dir: .* is a file"),
+    (["task=bake", "bake.checkpoint={ckpt}", "bake.output={file}/b.pt"],
+     "bake.output: .* is a file"),
+    (["task=export", "export.checkpoint={ckpt}", "export.output={file}/onnx"],
+     "export.output: .* is a file"),
     ([*TRAIN, "train.batch_rays=1000000000000"], r"train.batch_rays=1000000000000 needs at "
      r"least .* GiB of memory \(256 bytes per ray before its samples\); cpu has .* available"),
     (["task=render", "render.checkpoint={ckpt}", "render.size=100000"],
