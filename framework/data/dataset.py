@@ -1,9 +1,10 @@
 """The dataset on disk: what preprocessing writes and the train task reads (format version 2).
 
 Layout and keys are specified in ``docs/capture.md``. The writer validates everything before a
-byte is written and writes atomically (a temporary directory renamed into place), so a reader
-never sees half a dataset; the reader refuses other formats and versions, and names the file or
-field when something is missing or damaged, instead of failing later inside training.
+byte is written and writes atomically (a temporary directory, flushed to disk, swapped into
+place), so a reader never sees half a dataset, even after a kill; the reader refuses other
+formats and versions, paths that leave the dataset folder and implausible cameras, and names the
+file or field when something is missing or damaged, instead of failing later inside training.
 """
 
 from __future__ import annotations
@@ -13,8 +14,6 @@ import math
 import numbers
 import os
 import shutil
-import tempfile
-import uuid
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -23,6 +22,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from framework.core.errors import ConfigError, InputError
+from framework.core.io import atomic_dir
 
 FORMAT = "roundtable-dataset"
 #: 2: per-frame ``quality`` and ``excluded`` (frames the field must not learn). A version-1
@@ -31,6 +31,10 @@ VERSION = 2
 SPLITS = ("train", "val")
 #: the floor of the stored expression std, so a constant channel does not divide by zero.
 STD_FLOOR = 1e-6
+#: a camera farther than this from the head (metres, per axis) or with a focal length or
+#: principal point beyond this many pixels captures no head: the value is damaged.
+MAX_CAMERA_OFFSET_M = 100.0
+MAX_INTRINSICS_PX = 1e6
 
 
 @dataclass
@@ -96,10 +100,16 @@ def _check_camera(c2h: Any, K: Any, where: str) -> Tuple[np.ndarray, np.ndarray]
     from framework.geometry.rigid import is_rigid
 
     T = _matrix(c2h, (4, 4), f"{where}.camera_to_head")
+    if np.abs(T[:3, 3]).max() > MAX_CAMERA_OFFSET_M:
+        raise InputError(f"{where}.camera_to_head: translation {T[:3, 3].tolist()} m is outside "
+                         f"the plausible range (within {MAX_CAMERA_OFFSET_M:g} m of the head)")
     if not is_rigid(T, tol=1e-4):
         raise InputError(f"{where}.camera_to_head is not a rigid transform (orthonormal "
                          "rotation with det +1, last row 0 0 0 1)")
     Km = _matrix(K, (3, 3), f"{where}.intrinsics")
+    if np.abs(Km).max() > MAX_INTRINSICS_PX:
+        raise InputError(f"{where}.intrinsics: {np.abs(Km).max():g} px is outside the plausible "
+                         f"range (focal lengths, principal point within {MAX_INTRINSICS_PX:g} px)")
     if not (Km[0, 0] > 0 and Km[1, 1] > 0 and np.allclose(Km[2], [0, 0, 1])
             and Km[1, 0] == 0 and Km[2, 0] == 0):
         raise InputError(f"{where}.intrinsics is not a pinhole matrix [[fx,0,cx],[0,fy,cy],"
@@ -163,17 +173,6 @@ def _quality(value: Any, where: str) -> Dict[str, float]:
 def _normalisation(expressions: np.ndarray) -> Dict[str, List[float]]:
     return {"mean": expressions.mean(0).tolist(),
             "std": np.maximum(expressions.std(0), STD_FLOOR).tolist()}
-
-
-def _replace_dir(tmp: Path, target: Path) -> None:
-    """Move the finished ``tmp`` onto ``target``, replacing an older dataset there."""
-    if not target.exists():
-        os.rename(tmp, target)
-        return
-    old = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
-    os.rename(target, old)
-    os.rename(tmp, target)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def write_dataset(path: "str | os.PathLike[str]", frames: Sequence[FrameRecord], *,
@@ -271,10 +270,7 @@ def write_dataset(path: "str | os.PathLike[str]", frames: Sequence[FrameRecord],
                            "roundtable_version": framework.__version__}}
     text = json.dumps(meta, indent=1) + "\n"
 
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
-    try:
-        os.chmod(tmp, 0o755)
+    with atomic_dir(target) as tmp:
         for sub in ("images", "masks") + (("novel", "novel_masks") if views else ()):
             (tmp / sub).mkdir()
         for f, entry in zip(frames, entries):
@@ -286,10 +282,6 @@ def write_dataset(path: "str | os.PathLike[str]", frames: Sequence[FrameRecord],
         if face_model is not None:
             shutil.copyfile(face_model, tmp / "face_model.npz")
         (tmp / "dataset.json").write_text(text)
-        _replace_dir(tmp, target)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return target
 
 
@@ -307,6 +299,23 @@ def _read_png(path: Path, size: Tuple[int, int], color: bool) -> np.ndarray:
         raise InputError(f"dataset file {path} is {data.shape[1]}x{data.shape[0]}; the dataset "
                          f"says {size[1]}x{size[0]}")
     return data[..., ::-1] if color else data
+
+
+def _file_inside(root: Path, name: Any, where: str) -> Path:
+    """``root / name``, refused unless it is a file inside ``root``: dataset.json is untrusted,
+    and an absolute path, a ``..`` or a symlink would have training read any file."""
+    if not isinstance(name, str) or not name:
+        raise InputError(f"{where}: path {name!r} is not a path relative to the dataset folder")
+    path = root / name
+    if Path(name).is_absolute() or ".." in Path(name).parts:
+        raise InputError(f"{where}: path {name!r} leaves the dataset folder {root}; paths in "
+                         "dataset.json are relative to it")
+    if not path.resolve().is_relative_to(root.resolve()):
+        raise InputError(f"{where}: path {name!r} leads outside the dataset folder {root} "
+                         f"(through a symlink, to {path.resolve()})")
+    if not path.is_file():
+        raise InputError(f"{where} file {path} is missing")
+    return path
 
 
 class Dataset:
@@ -385,33 +394,38 @@ class Dataset:
             if not isinstance(frames, list) or not frames:
                 raise InputError(f"{index}: no frames")
             n_lmk = np.asarray(frames[0]["landmarks_2d"]).reshape(-1, 2).shape[0]
+            [int(i) for i in meta["skipped_frames"]]
             for i, fr in enumerate(frames):
+                if not isinstance(fr, dict):
+                    raise InputError(f"{index}: frames[{i}] is {fr!r}, not a frame record")
                 where = f"{index}: frames[{i}] (id {fr.get('id')})"
                 _check_camera(fr["camera_to_head"], fr["intrinsics"], where)
                 _matrix(fr["expression"], (C,), f"{where}.expression")
                 _matrix(fr["landmarks_2d"], (n_lmk, 2), f"{where}.landmarks_2d")
                 float(fr["confidence"])
                 int(fr["id"])
+                for key in ("residual_before", "residual_after"):
+                    None if fr[key] is None else float(fr[key])
                 if fr["split"] not in SPLITS:
                     raise InputError(f"{where}.split={fr['split']!r}: must be one of {SPLITS}")
                 _quality(fr["quality"], where)
                 if fr["excluded"] is not None and not isinstance(fr["excluded"], str):
                     raise InputError(f"{where}.excluded must be a reason (text) or null")
                 for key in ("image", "mask"):
-                    if not (root / fr[key]).is_file():
-                        raise InputError(f"{where}: {key} file {root / fr[key]} is missing")
+                    _file_inside(root, fr[key], f"{where}: {key}")
             ids = {int(fr["id"]) for fr in frames}
             for i, v in enumerate(meta["novel_views"]):
                 where = f"{index}: novel_views[{i}]"
                 _check_camera(v["camera_to_head"], v["intrinsics"], where)
                 if int(v["frame"]) not in ids:
                     raise InputError(f"{where}: frame {v['frame']} is not a frame of the dataset")
+                int(v["seat"])
                 for key in ("image", "mask"):
-                    if not (root / v[key]).is_file():
-                        raise InputError(f"{where}: {key} file {root / v[key]} is missing")
-            if meta["face_model"] and not (root / meta["face_model"]).is_file():
-                raise InputError(f"{index}: face model {root / meta['face_model']} is missing")
-        except (KeyError, TypeError, ValueError) as err:
+                    _file_inside(root, v[key], f"{where}: {key}")
+            if meta["face_model"]:
+                _file_inside(root, meta["face_model"], f"{index}: face model")
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError,
+                OverflowError) as err:
             raise InputError(f"{index} is damaged: bad or missing field {err}") from None
 
     # -- selection

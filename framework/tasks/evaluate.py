@@ -22,6 +22,7 @@ Metric keys (``metrics.json``; the main job returns the same keys):
 """
 
 from framework.core.contracts import Task
+from framework.core.errors import InputError
 from framework.core.registry import register
 
 
@@ -37,5 +38,10 @@ class EvaluateTask(Task):
         opts = cfg.evaluate
         avatar, renderer = load_for_inference(checkpoint_of(cfg, "evaluate"), cfg)
         dataset = Dataset.load(opts.dataset or avatar.dataset)
+        codes = avatar.expression_mean.numel()
+        if dataset.expression_dim != codes:
+            raise InputError(f"checkpoint {avatar.path} takes {codes}-value expression codes; "
+                             f"dataset {dataset.root} has {dataset.expression_dim}-value ones "
+                             "(another face model): evaluate it on its own kind of dataset")
         return evaluate(avatar, renderer, dataset, output_dir, opts.max_frames,
                         opts.max_novel_views)

@@ -75,6 +75,13 @@ class PreprocessTask(Task):
             if not self.max_fit_ratio > 1.0:
                 raise ConfigError(f"task.max_fit_ratio={self.max_fit_ratio}: must be > 1")
 
+    def check(self, cfg, output_dir) -> None:
+        from framework.core.io import require_writable
+
+        dataset_dir = cfg.get("data") and cfg.data.get("dataset_dir")
+        if dataset_dir:
+            require_writable("data.dataset_dir", Path(dataset_dir).parent)
+
     def run(self, cfg, output_dir) -> Dict[str, float]:
         from omegaconf import OmegaConf
 

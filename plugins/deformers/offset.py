@@ -1,7 +1,7 @@
 """Per-point offset deformer (D-NeRF style): x_canonical = x + MLP(enc(x), enc(e))."""
 
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any
 
 import torch
 

@@ -19,7 +19,6 @@ from dataclasses import dataclass
 from typing import Any, Optional, Tuple
 
 import torch
-from torch import nn
 
 from framework.core.contracts import Encoder, SplitField, check_tensor
 from framework.core.errors import ConfigError, InputError
