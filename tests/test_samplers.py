@@ -307,7 +307,8 @@ def test_shading_reuses_the_early_termination_geometry(tiny_avatar):
     from framework.core.config import InferenceConfig
 
     graph = tiny_avatar.graph
-    renderer = tiny_avatar.renderer(InferenceConfig(warp_grid=False))
+    # the graph's torch path (kernels=warp marches a nerf in rounds, without this query)
+    renderer = tiny_avatar.renderer(InferenceConfig(warp_grid=False, kernels="torch"))
     val = Dataset.load(tiny_avatar.dataset).tensors("val")
     code = tiny_avatar.normalise(val["expressions"][0])
     encoded = []

@@ -138,8 +138,11 @@ class VideoSource:
                 if self.max_frames is not None and yielded >= self.max_frames:
                     break
             else:  # the source ran out: before the frame count its header announces?
+                # (the count is often estimated from duration x fps and one frame high, e.g.
+                # ../shared/data/no_face.mp4 announces 13 and holds 12: one frame short is
+                # not a damaged file)
                 expected = self.expected_frames
-                if self.kind == "file" and expected is not None and yielded < expected:
+                if self.kind == "file" and expected is not None and yielded < expected - 1:
                     warnings.warn(f"video {self.source} ended early: read {yielded} of the "
                                   f"{expected} frames its header announces (truncated or "
                                   "damaged file?)", stacklevel=2)
