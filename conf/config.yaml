@@ -49,4 +49,4 @@ hydra:
         exclude_keys: [task, sweep_dir, data.source, data.dataset_dir, data.cache_dir, train.dataset,
                        train.checkpoint, evaluate.checkpoint, evaluate.dataset,
                        render.checkpoint, stream.checkpoint, stream.source, export.checkpoint,
-                       bake.checkpoint, bench.checkpoint, bench.dataset]
+                       bake.checkpoint, bench.checkpoint, bench.dataset, view.checkpoint]

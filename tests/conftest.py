@@ -52,3 +52,20 @@ def shared_file(name: str) -> Path:
         pytest.skip(f"{path} not found: the shared test data lives beside the checkout "
                     "(../shared/data); tests on real clips skip without it")
     return path
+
+
+@pytest.fixture(scope="session")
+def tiny_avatar(tmp_path_factory) -> Path:
+    """The checkpoint of ``tests/tiny_avatar.py`` (trained once per test process)."""
+    from tests.tiny_avatar import train_tiny_avatar
+
+    return train_tiny_avatar(tmp_path_factory.mktemp("tiny_avatar"))
+
+
+@pytest.fixture
+def artefacts(tmp_path) -> Path:
+    """Where a test keeps what a person would look at (screenshots): ``ROUNDTABLE_ARTEFACTS``
+    when set, else the test's own temporary directory."""
+    root = Path(os.environ.get("ROUNDTABLE_ARTEFACTS") or tmp_path)
+    root.mkdir(parents=True, exist_ok=True)
+    return root

@@ -11,7 +11,7 @@ from framework.core import registry
 from framework.core.errors import ConfigError, InputError
 from framework.inference.live import LiveStream, head_motion, schedule
 from tests.conftest import compose, shared_file
-from tests.tiny_avatar import DATA, train_tiny_avatar
+from tests.tiny_avatar import DATA
 
 
 # ------------------------------------------------------------------------- pure pieces
@@ -48,8 +48,8 @@ def test_head_motion_moves_the_seats_with_the_head():
 # ------------------------------------------------------------------- with a tiny avatar
 
 @pytest.fixture(scope="module")
-def avatar_path(tmp_path_factory):
-    return train_tiny_avatar(tmp_path_factory.mktemp("tiny_avatar"))
+def avatar_path(tiny_avatar):
+    return tiny_avatar
 
 
 @pytest.fixture(scope="module")

@@ -190,6 +190,67 @@ class StreamConfig:
 
 
 @dataclass
+class ViewConfig:
+    """The view task's options (``view.*``): the interactive viser viewer (docs/live.md).
+
+    Seats (``render.seats``, ``table_radius``, ``seat_height``) come from ``render.*``.
+    """
+
+    checkpoint: Optional[str] = None
+    #: loopback unless told; the viewer has no access control of its own.
+    host: str = "127.0.0.1"
+    #: 0: any free port (the URL is printed either way).
+    port: int = 8080
+    #: rendered height once the camera has stopped (the width follows the browser's aspect).
+    size: int = 224
+    #: rendered height while the camera (or the expression) is moving.
+    preview_size: int = 64
+    #: seconds without a change before the view is refined to ``size``.
+    settle_s: float = 0.3
+    #: expression sliders over the code's leading dimensions (at most the code size).
+    sliders: int = 8
+    #: frames per second of the training clip's code playback.
+    fps: float = 12.0
+    chunk: int = 16384
+
+    def __post_init__(self) -> None:
+        checks = {"port": 0 <= self.port <= 65535, "size": 8 <= self.size <= 4096,
+                  "preview_size": 8 <= self.preview_size <= self.size,
+                  "settle_s": self.settle_s >= 0, "sliders": self.sliders >= 0,
+                  "fps": self.fps > 0, "chunk": self.chunk >= 1}
+        require_in_range("view", self, checks)
+
+
+@dataclass
+class ServeConfig:
+    """The serve task's options (``serve.*``): the door of the WebRTC round table (docs/live.md).
+
+    What is streamed (checkpoint, source, seats, view size, late-frame policy) is ``stream.*``.
+    """
+
+    #: loopback unless told; any other address needs the printed token in the URL.
+    host: str = "127.0.0.1"
+    #: 0: any free port (the URL is printed either way).
+    port: int = 8765
+    #: peers (browser tabs) at once; more are answered 503.
+    max_peers: int = 4
+    #: a peer not heard from (data-channel pings) for this long is closed.
+    idle_timeout_s: float = 30.0
+    #: one video track with every seat side by side (true) or one track per seat (false).
+    tiled: bool = True
+    #: replay a clip from its start when it ends (cameras never end).
+    loop: bool = True
+    #: burn each frame's number into the bottom rows of every view, for glass-to-glass latency
+    #: (the page reads it back when the frame is decoded; bench/serve_latency.py turns it on).
+    marker: bool = False
+
+    def __post_init__(self) -> None:
+        checks = {"port": 0 <= self.port <= 65535, "max_peers": self.max_peers >= 1,
+                  "idle_timeout_s": self.idle_timeout_s > 0}
+        require_in_range("serve", self, checks)
+
+
+@dataclass
 class ExportConfig:
     """The export task's options (``export.*``): the trained field as ONNX (framework/inference/onnx_export.py)."""
 
@@ -258,6 +319,8 @@ class RoundtableConfig:
     evaluate: EvaluateConfig = default(default_factory=EvaluateConfig)
     render: RenderConfig = default(default_factory=RenderConfig)
     stream: StreamConfig = default(default_factory=StreamConfig)
+    view: ViewConfig = default(default_factory=ViewConfig)
+    serve: ServeConfig = default(default_factory=ServeConfig)
     export: ExportConfig = default(default_factory=ExportConfig)
     bake: BakeConfig = default(default_factory=BakeConfig)
     #: how render/evaluate/stream evaluate the model: ``torch`` or ``onnx`` (ONNX Runtime on

@@ -63,6 +63,16 @@ class FrameRecord:
 
 
 @dataclass
+class LiveFrame:
+    """One processed frame: its status (rendered | reused | no_face), the views (own view
+    first when asked, then the seats) and ms per stage and render category."""
+
+    status: str
+    views: List[np.ndarray]
+    ms: Dict[str, float]
+
+
+@dataclass
 class LiveStats:
     frames: List[FrameRecord] = field(default_factory=list)
 
@@ -196,55 +206,57 @@ class LiveStream:
             chunk=self.chunk)
         return _u8(out["rgb"])
 
-    def _process(self, frame, fresh: bool) -> str:
+    def process(self, frame, fresh: bool = True) -> LiveFrame:
+        """Detect -> pose -> render one frame now (``fresh=False``: with the previous pose and
+        code). The per-frame API for callers with their own clock (``task=serve``); ``run``
+        is built on it."""
         status = "reused"
-        with PROFILER.frame():
-            if fresh:
-                found = self._estimate(frame)
-                status = "rendered" if found is not None else "no_face"
-                if found is not None:
-                    self.head_to_camera, self.code, self._webcam_K = found
-                    if self._reference is None:
-                        self._reference = self.head_to_camera[:3, 3].copy()
-            self._views = self._render(frame.image.shape)
-        return status
+        enabled, PROFILER.enabled = PROFILER.enabled, True
+        try:
+            with PROFILER.frame():
+                if fresh:
+                    found = self._estimate(frame)
+                    status = "rendered" if found is not None else "no_face"
+                    if found is not None:
+                        self.head_to_camera, self.code, self._webcam_K = found
+                        if self._reference is None:
+                            self._reference = self.head_to_camera[:3, 3].copy()
+                self._views = self._render(frame.image.shape)
+        finally:
+            PROFILER.enabled = enabled
+        ms = PROFILER.frames.pop()  # popped, so a long-running stream keeps nothing per frame
+        PROFILER.frame_calls.pop()
+        ms["render"] = ms["total"] - ms.get("detect", 0.0) - ms.get("pose", 0.0)
+        return LiveFrame(status, self._views, ms)
 
     # -- the loop
     def run(self, frames: Iterable) -> Iterator[np.ndarray]:
         """Process ``frames`` in order; yields the output image of every input frame."""
-        enabled, PROFILER.enabled = PROFILER.enabled, True
         first_time, wall0, free_at, previous_reused = None, time.perf_counter(), 0.0, False
-        try:
-            for frame in frames:
-                if first_time is None:
-                    self._warm_up(frame)
-                    first_time, wall0 = frame.time_s, time.perf_counter()
-                arrival = (time.perf_counter() - wall0) if self.live_camera \
-                    else frame.time_s - first_time
-                action = schedule(arrival, free_at, self.realtime, self.drop_late,
-                                  previous_reused)
-                record = FrameRecord(frame.index, 1000.0 * arrival, "dropped")
-                if action != "drop":
-                    start = max(arrival, free_at)
-                    record.status = self._process(frame, fresh=action == "process")
-                    ms = PROFILER.frames.pop()
-                    free_at = start + ms["total"] / 1000.0
-                    record.ms = dict(ms)
-                    record.ms["render"] = ms["total"] - ms.get("detect", 0.0) - \
-                        ms.get("pose", 0.0)
-                    record.ms["latency"] = 1000.0 * (free_at - arrival)
-                    previous_reused = action == "reuse"
-                self.stats.frames.append(record)
-                yield self.compose(frame.image, record.status)
-        finally:
-            PROFILER.enabled = enabled
+        for frame in frames:
+            if first_time is None:
+                self.warm_up(frame)
+                first_time, wall0 = frame.time_s, time.perf_counter()
+            arrival = (time.perf_counter() - wall0) if self.live_camera \
+                else frame.time_s - first_time
+            action = schedule(arrival, free_at, self.realtime, self.drop_late,
+                              previous_reused)
+            record = FrameRecord(frame.index, 1000.0 * arrival, "dropped")
+            if action != "drop":
+                start = max(arrival, free_at)
+                result = self.process(frame, fresh=action == "process")
+                free_at = start + result.ms["total"] / 1000.0
+                record.status = result.status
+                record.ms = {**result.ms, "latency": 1000.0 * (free_at - arrival)}
+                previous_reused = action == "reuse"
+            self.stats.frames.append(record)
+            yield self.compose(frame.image, record.status)
 
-    def _warm_up(self, frame) -> None:
-        """Process the first frame once off the clock: first calls pay for lazy imports and
+    def warm_up(self, frame) -> None:
+        """Process a first frame once off the clock: first calls pay for lazy imports and
         allocations, which are start-up cost, not per-frame latency. State is reset after."""
         code = self.code
-        self._process(frame, fresh=True)
-        PROFILER.frames.pop()
+        self.process(frame, fresh=True)
         self.code, self.head_to_camera, self._reference, self._webcam_K = code, None, None, None
 
     def compose(self, image: np.ndarray, status: str) -> np.ndarray:
@@ -259,8 +271,12 @@ class LiveStream:
             cv2.putText(panel, status.replace("_", " "), (2, self.size - 4),
                         cv2.FONT_HERSHEY_SIMPLEX, max(self.size / 320, 0.25), (255, 64, 64), 1,
                         cv2.LINE_AA)
-        out = np.concatenate([panel, *self._views], axis=1)  # the first frame always renders
-        return np.pad(out, ((0, out.shape[0] % 2), (0, out.shape[1] % 2), (0, 0)))
+        return pad_even(np.concatenate([panel, *self._views], axis=1))  # the first frame renders
+
+
+def pad_even(image: np.ndarray) -> np.ndarray:
+    """Pad ``[H, W, 3]`` to even sides with black (what 4:2:0 video codecs need)."""
+    return np.pad(image, ((0, image.shape[0] % 2), (0, image.shape[1] % 2), (0, 0)))
 
 
 def _u8(image: torch.Tensor) -> np.ndarray:

@@ -92,21 +92,35 @@ def seat_cameras(render_opts, views, size):
     return [seats[v - 1] for v in views] if views else seats
 
 
-def stream(avatar, cfg, opts, frames, detector, intrinsics, live_camera, fps, output_dir):
+def live_runner(avatar, cfg, opts, detector, intrinsics, live_camera):
+    """The ``LiveStream`` of ``stream.*`` for ``avatar``, posed with the checkpoint's face
+    model (task=stream and task=serve)."""
     from framework.data.face_model import FaceModel
-    from framework.data.video_writer import write_mp4
-    from framework.core.io import write_json
     from framework.inference.live import LiveStream
 
     if not avatar.face_model:
         raise ConfigError(f"checkpoint {avatar.path} carries no face model; the live pose "
                           "needs one (train on a dataset written by task=preprocess)")
     face_model = FaceModel.from_arrays(avatar.face_model, where=f"{avatar.path} face model")
-    runner = LiveStream(avatar, live_pose(cfg, face_model), detector,
-                        seat_cameras(cfg.render, opts.views, opts.size), opts.size,
-                        intrinsics=intrinsics, own_view=opts.own_view,
-                        follow_head=opts.head_motion, realtime=opts.realtime,
-                        drop_late=opts.drop_late, live_camera=live_camera, chunk=opts.chunk)
+    return LiveStream(avatar, live_pose(cfg, face_model), detector,
+                      seat_cameras(cfg.render, opts.views, opts.size), opts.size,
+                      intrinsics=intrinsics, own_view=opts.own_view,
+                      follow_head=opts.head_motion, realtime=opts.realtime,
+                      drop_late=opts.drop_late, live_camera=live_camera, chunk=opts.chunk)
+
+
+def write_frame_log(stats, path: Path) -> None:
+    """``stream_frames.json``: per input frame its index, arrival ms, status and ms per stage."""
+    from framework.core.io import write_json
+
+    write_json(path, [{"index": f.index, "arrival_ms": f.arrival_ms, "status": f.status,
+                       "ms": f.ms} for f in stats.frames])
+
+
+def stream(avatar, cfg, opts, frames, detector, intrinsics, live_camera, fps, output_dir):
+    from framework.data.video_writer import write_mp4
+
+    runner = live_runner(avatar, cfg, opts, detector, intrinsics, live_camera)
     outputs = _shown(runner.run(frames), opts.window)
     if opts.write_video:
         write_mp4(output_dir / "stream.mp4", outputs, fps)
@@ -114,9 +128,7 @@ def stream(avatar, cfg, opts, frames, detector, intrinsics, live_camera, fps, ou
         for _ in outputs:
             pass
     stats = runner.stats
-    write_json(output_dir / "stream_frames.json",
-               [{"index": f.index, "arrival_ms": f.arrival_ms, "status": f.status, "ms": f.ms}
-                for f in stats.frames])
+    write_frame_log(stats, output_dir / "stream_frames.json")
     print(stats.table())
     if opts.write_video:
         print(f"stream: {output_dir / 'stream.mp4'}")

@@ -1,0 +1,5 @@
+# The live round table over WebRTC:
+#   python -m framework.run task=serve stream.checkpoint=<file> stream.source=<clip | 0>
+defaults:
+  - /schema/task/serve@_here_
+  - _self_

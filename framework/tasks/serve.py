@@ -1,0 +1,85 @@
+"""``task=serve``: sit at the round table in the browser, live, over WebRTC.
+
+The live source (``stream.source``: a clip, replayed, or a camera index; null: the synthetic
+clip of ``data``) drives the real ``LiveStream`` frame by frame (detect -> pose -> render,
+framework/inference/live.py); each seat's view goes to the page as video (``serve.tiled``: one
+track with the seats side by side, else one track per seat) and a data channel carries the
+per-stage ms that the page shows (framework/inference/webrtc.py). What is streamed is
+``stream.*`` (checkpoint, source, ``views``, ``size``, ``own_view``, ``head_motion``); the door
+is ``serve.*`` (host, port, ``max_peers``, ``idle_timeout_s``). Serves until Ctrl-C; writes
+``stream_frames.json`` like task=stream. Metric keys: task=stream's over the served frames, and
+``peers_served``, ``peers_closed_at_stop``, ``threads_left`` (0 after a clean stop).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from pathlib import Path
+from typing import Dict
+
+from framework.core.contracts import Task
+from framework.core.errors import ConfigError
+from framework.core.registry import register
+
+
+def import_live(module: str, task: str):
+    """Import a module that needs the ``live`` extra, or say in one line how to install it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as err:
+        raise ConfigError(f"{task} needs {err.name}: pip install '.[live]'") from None
+
+
+@register("task", "serve")
+class ServeTask(Task):
+    """Serve the live round table to browsers over WebRTC until Ctrl-C."""
+
+    def run(self, cfg, output_dir) -> Dict[str, float]:
+        from omegaconf import OmegaConf
+
+        from framework.inference.access import token_for
+        from framework.inference.avatar import checkpoint_of, load_for_inference
+        from framework.tasks.stream import live_runner, open_source, write_frame_log
+
+        webrtc = import_live("framework.inference.webrtc", "task=serve")
+        before = set(threading.enumerate())
+        opts, door = OmegaConf.to_object(cfg.stream), OmegaConf.to_object(cfg.serve)
+        size = opts.size + opts.size % 2  # views are padded to even sides
+        marker = webrtc.marker_geometry(size) if door.marker else None
+        if marker and marker["block"] < 4:
+            raise ConfigError(f"serve.marker needs stream.size >= {4 * webrtc.MARKER_BLOCKS} "
+                              f"(4 pixels per marker block), got {opts.size}")
+        checkpoint = checkpoint_of(cfg, "stream")
+        frames, detector, intrinsics, live_camera, fps = open_source(cfg, opts)
+        avatar = load_for_inference(checkpoint, cfg)
+        runner = live_runner(avatar, cfg, opts, detector, intrinsics, live_camera)
+        seats = list(opts.views) or list(range(1, cfg.render.seats))
+        labels = (["own"] if opts.own_view else []) + [str(s) for s in seats]
+        pipeline = webrtc.Pipeline(runner, frames, live_camera, door.loop, fps, marker)
+        pipeline.warm_up()
+        token = token_for(door.host)
+        page = {"tracks": 1 if door.tiled else len(labels), "tiled": door.tiled,
+                "seats": labels, "size": size, "marker": marker}
+        table = webrtc.Table(page["tracks"], door.tiled, page, door.max_peers,
+                             door.idle_timeout_s, token)
+
+        def announce(url: str) -> None:
+            if token:
+                print(f"serve: listening on {door.host}: only with the token in this URL")
+            print(f"serve: {url}  (Ctrl-C stops)", flush=True)
+
+        with webrtc.media_on(door.host):
+            closed = asyncio.run(webrtc.serve(pipeline, table, door.host, door.port, announce))
+        if pipeline.error is not None:
+            raise pipeline.error
+        left = [t.name for t in threading.enumerate() if t not in before]
+        write_frame_log(runner.stats, Path(output_dir) / "stream_frames.json")
+        if runner.stats.frames:
+            print(runner.stats.table())
+        print(f"serve: stopped; closed {closed} peer(s), {len(left)} thread(s) left"
+              + (f": {', '.join(left)}" if left else ""))
+        return {**runner.stats.summary(), "peers_served": table.served,
+                "peers_closed_at_stop": closed, "threads_left": len(left)}

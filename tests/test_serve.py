@@ -1,0 +1,320 @@
+"""task=serve: the live loop drops late frames, the door answers bad requests with one line,
+limits peers and idle time, and the page works in a real browser until Ctrl-C stops it all."""
+
+import asyncio
+import json
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("aiortc", reason="task=serve needs the live extra: pip install '.[live]'")
+
+from framework.core import registry  # noqa: E402
+from framework.core.errors import ConfigError  # noqa: E402
+from framework.inference.access import is_loopback, token_for, token_ok  # noqa: E402
+from framework.inference.live import LiveFrame, LiveStats  # noqa: E402
+from framework.inference.webrtc import (MARKER_BITS, Arrival, Mailbox, Pipeline,  # noqa: E402
+                                        Table, marker_geometry, media_on, stamp)
+from tests.browser import browser  # noqa: E402
+from tests.conftest import REPO, compose  # noqa: E402
+from tests.tiny_avatar import DATA  # noqa: E402
+
+
+# ------------------------------------------------------------------------- pure pieces
+
+def test_who_may_connect():
+    assert all(is_loopback(h) for h in ("127.0.0.1", "127.3.2.1", "::1", "localhost"))
+    assert not any(is_loopback(h) for h in ("0.0.0.0", "192.168.1.5", "::", "example.org"))
+    assert token_for("127.0.0.1") is None
+    token = token_for("0.0.0.0")
+    assert token and len(token) >= 20 and token != token_for("0.0.0.0")
+    assert token_ok(None, None) and token_ok("anything", None)
+    assert token_ok(token, token) and not token_ok(None, token) and not token_ok("x", token)
+
+
+def test_marker_holds_the_frame_number_between_a_white_and_a_black_guard():
+    marker = marker_geometry(96)
+    view = np.full((96, 96, 3), 100, np.uint8)
+    seq = 0b1010_0000_0011 + 4096  # the marker keeps seq mod 4096
+    out = stamp(view, seq, marker)
+    row = out[-marker["rows"] // 2, :, 0]
+    blocks = [row[k * marker["block"] + marker["block"] // 2] for k in range(MARKER_BITS + 2)]
+    assert blocks == [255] + [255 * int(b) for b in "101000000011"] + [0]
+    assert np.array_equal(out[:-marker["rows"]], view[:-marker["rows"]])  # only the strip
+    assert np.array_equal(view, np.full((96, 96, 3), 100, np.uint8))  # a copy
+
+
+def test_mailbox_keeps_only_the_newest_frame():
+    box = Mailbox()
+    a, b = (Arrival(i, float(i), 0.0) for i in range(2))
+    assert box.put(a) is None
+    assert box.put(b) is a  # a was waiting: replaced, i.e. dropped
+    assert box.take() is b
+    box.put(a)
+    box.close()
+    assert box.take() is a and box.take() is None  # what waits is still taken, then none
+
+
+class _SlowRunner:
+    """A LiveStream stand-in whose processing takes longer than a frame lasts."""
+
+    def __init__(self, seconds):
+        self.seconds, self.stats, self.seen = seconds, LiveStats(), []
+
+    def warm_up(self, frame):
+        pass
+
+    def process(self, frame):
+        time.sleep(self.seconds)
+        self.seen.append(frame.index)
+        return LiveFrame("rendered", [np.zeros((4, 4, 3), np.uint8)], {"total": 1.0})
+
+
+def test_late_frames_are_dropped_not_queued():
+    from framework.data.video import Frame
+
+    frames = [Frame(i, np.zeros((4, 4, 3), np.uint8), i / 1000.0) for i in range(50)]
+    runner, published = _SlowRunner(0.05), []
+    pipeline = Pipeline(runner, frames, live_camera=False, replay=False, fps=1000.0)
+    pipeline.active.set()
+    pipeline.start(published.append, lambda err: None)
+    deadline = time.monotonic() + 60
+    while runner.seen[-1:] != [49] and time.monotonic() < deadline:
+        time.sleep(0.01)
+    pipeline.stop()
+    assert pipeline.error is None
+    assert runner.seen[-1] == 49  # the newest frame is always processed
+    assert runner.seen == sorted(set(runner.seen))  # in order, each once
+    statuses = [f.status for f in runner.stats.frames]
+    assert len(statuses) == 50 and statuses.count("dropped") == 50 - len(runner.seen) > 0
+    assert [r.seq for r in published] == list(range(len(runner.seen)))
+    assert [r.pts for r in published] == sorted(r.pts for r in published)
+    assert published[-1].dropped == 50 - len(runner.seen)
+
+
+# ------------------------------------------------------------------------- the door
+
+def _table(**options):
+    config = {"tracks": 1, "tiled": True, "page": {"tracks": 1, "tiled": True, "seats": ["2"],
+                                                    "size": 16, "marker": None},
+              "max_peers": 2, "idle_timeout_s": 30.0}
+    return Table(**{**config, **options})
+
+
+def _with_client(table, check):
+    """Run ``check(client)`` against ``table``'s app on a loopback port."""
+    from aiohttp.test_utils import TestClient, TestServer
+
+    async def main():
+        with media_on("127.0.0.1"):
+            async with TestClient(TestServer(table.app(), host="127.0.0.1")) as client:
+                await check(client)
+                await table.close_all()
+
+    asyncio.run(main())
+
+
+async def _offer(videos=1):
+    """A real offer from an aiortc peer: ``videos`` recvonly video transceivers + a channel."""
+    from aiortc import RTCPeerConnection
+
+    pc = RTCPeerConnection()
+    for _ in range(videos):
+        pc.addTransceiver("video", direction="recvonly")
+    pc.createDataChannel("stats")
+    await pc.setLocalDescription(await pc.createOffer())
+    return pc, {"type": "offer", "sdp": pc.localDescription.sdp}
+
+
+def test_bad_requests_get_one_line_and_the_server_carries_on():
+    async def check(client):
+        async def answer(response, status, text):
+            body = await response.text()
+            assert response.status == status, body
+            assert body.count("\n") == 1 and body.startswith("roundtable: error: ")
+            assert text in body
+
+        await answer(await client.post("/offer", data=b"\xff not json"), 400, "expected a JSON")
+        await answer(await client.post("/offer", json=["offer"]), 400, "expected a JSON")
+        await answer(await client.post("/offer", json={"type": "answer", "sdp": "v=0"}), 400,
+                     "expected a JSON")
+        await answer(await client.post("/offer", json={"type": "offer", "sdp": "v=0\r\n"}),
+                     400, "0 video m-lines")
+        garbage = "v=0\r\nm=video 9 UDP/TLS/RTP/SAVPF 96\r\na=rtpmap:x\r\nc=IN\r\n"
+        await answer(await client.post("/offer", json={"type": "offer", "sdp": garbage}), 400,
+                     "the SDP cannot be used")
+        pc, offer = await _offer(videos=1)
+        cut = offer["sdp"][: len(offer["sdp"]) // 2]  # a real offer, truncated
+        await answer(await client.post("/offer", json={"type": "offer", "sdp": cut}), 400,
+                     "the SDP cannot be used")
+        await pc.close()
+        await answer(await client.post("/offer", data=b"x" * 100_000), 413, "too large")
+        await answer(await client.get("/offer"), 405, "not allowed")
+        await answer(await client.get("/nothing"), 404, "not found")
+        assert not table.peers  # nothing half-made is kept
+        page = await client.get("/")
+        assert page.status == 200 and '"seats": ["2"]' in await page.text()
+
+    table = _table()
+    _with_client(table, check)
+
+
+def test_off_loopback_every_request_needs_the_token():
+    async def check(client):
+        for path in ("/", "/?token=wrong"):
+            response = await client.get(path)
+            assert response.status == 403 and "token" in await response.text()
+        assert (await client.post("/offer?token=wrong", json={})).status == 403
+        assert (await client.get("/?token=s3cret")).status == 200
+
+    _with_client(_table(token="s3cret"), check)
+
+
+def test_peer_limit_and_idle_time_out():
+    table = _table(max_peers=2, idle_timeout_s=0.5)
+    counts = []
+    table.on_peers = counts.append
+
+    async def check(client):
+        clients = []
+        for _ in range(2):
+            pc, offer = await _offer()
+            clients.append(pc)
+            response = await client.post("/offer", json=offer)
+            assert response.status == 200
+            assert (await response.json())["type"] == "answer"
+        pc, offer = await _offer()
+        clients.append(pc)
+        full = await client.post("/offer", json=offer)
+        assert full.status == 503 and "serve.max_peers" in await full.text()
+        reaper = asyncio.create_task(table.close_idle())
+        deadline = time.monotonic() + 30
+        while table.peers and time.monotonic() < deadline:  # nobody pings: both go idle
+            await asyncio.sleep(0.05)
+        reaper.cancel()
+        assert not table.peers
+        assert (await client.post("/offer", json=offer)).status == 200  # a seat is free again
+        for pc in clients:
+            await pc.close()
+
+    _with_client(table, check)
+    assert table.served == 3 and counts[:2] == [1, 2] and 0 in counts
+
+
+def test_serve_config_errors_are_one_line(tiny_avatar, tmp_path):
+    def run(overrides):
+        cfg = compose(DATA + ["task=serve"] + overrides)
+        return registry.build("task", cfg.task, where="task").run(cfg, tmp_path)
+
+    with pytest.raises(ConfigError, match="needs stream.checkpoint"):
+        run([])
+    with pytest.raises(ConfigError, match="serve.marker needs stream.size >= 56"):
+        run([f"stream.checkpoint={tiny_avatar}", "serve.marker=true", "stream.size=32"])
+    with pytest.raises(ConfigError, match="serve.max_peers"):
+        run([f"stream.checkpoint={tiny_avatar}", "serve.max_peers=0"])
+
+
+# ------------------------------------------------------------------------- a real browser
+
+class Served:
+    """``python -m framework.run task=serve ...`` in a subprocess, its output kept."""
+
+    def __init__(self, overrides, run_dir):
+        self.run_dir = run_dir
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "framework.run", "task=serve", "serve.port=0",
+             f"hydra.run.dir={run_dir}", *overrides], cwd=REPO, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, text=True)
+        self.lines, self._url = [], threading.Event()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip("\n"))
+            if re.search(r"^serve: http://", line):
+                self._url.set()
+        self._url.set()
+
+    def url(self, timeout=180.0) -> str:
+        self._url.wait(timeout)
+        for line in self.lines:
+            if line.startswith("serve: http://"):
+                return line.split()[1]
+        pytest.fail("task=serve printed no URL:\n" + "\n".join(self.lines[-30:]))
+
+    def interrupt(self, timeout=60.0) -> int:
+        """Ctrl-C; the exit code (fails if it does not exit in time)."""
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            pytest.fail("task=serve did not stop on SIGINT:\n" + "\n".join(self.lines[-30:]))
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def page_until(page, expression, what, timeout=120.0):
+    """Poll a JS expression on the page until it is truthy; returns its value."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = page.evaluate(expression)
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}; the page: "
+                        f"{page.evaluate('() => JSON.stringify(window.roundtable.error)')}")
+        time.sleep(0.2)
+
+
+DECODED = """async () => {
+  let n = 0;
+  (await window.roundtable.pc.getStats()).forEach(s => {
+    if (s.type === "inbound-rtp" && s.kind === "video") n += s.framesDecoded || 0; });
+  return n; }"""
+
+
+def test_serve_in_a_real_browser_then_ctrl_c(tiny_avatar, tmp_path, artefacts):
+    served = Served(DATA + [f"stream.checkpoint={tiny_avatar}", "stream.size=64",
+                            "stream.views=[3]", "serve.marker=true"], tmp_path / "run")
+    try:
+        url = served.url()
+        with browser() as context:
+            page = context.new_page()
+            page.goto(url)
+            page_until(page, "() => window.roundtable.state === 'connected'", "the connection")
+            page_until(page, f"async () => (await ({DECODED})()) >= 30", "30 decoded frames")
+            assert page.evaluate(DECODED) >= 30
+            # the page shows the latencies the data channel carries
+            page_until(page, "() => document.querySelector('#stage-glass')", "glass-to-glass")
+            for stage in ("pose", "render", "total", "latency", "glass"):
+                cells = page.locator(f"#stage-{stage} td").all_inner_texts()
+                assert len(cells) == 4 and all(re.fullmatch(r"\d+\.\d", c) for c in cells[1:])
+            glass = page.evaluate("() => window.roundtable.glass")
+            seqs = [g["seq"] for g in glass]
+            assert len(seqs) >= 10 and seqs == sorted(set(seqs))  # newest first, never stale
+            assert all(g["ms"] > 0 for g in glass)  # decoded after the source frame arrived
+            page.screenshot(path=str(artefacts / "serve.png"))
+            assert served.interrupt() == 0
+            # the server closed the peer: the page's data channel went down with it
+            page_until(page, "() => window.roundtable.channel.readyState === 'closed'",
+                       "the server to close the peer", timeout=30)
+    finally:
+        served.close()
+    assert any(re.search(r"closed 1 peer\(s\), 0 thread\(s\) left", line)
+               for line in served.lines), "\n".join(served.lines[-20:])
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["peers_served"] == 1 and metrics["peers_closed_at_stop"] == 1
+    assert metrics["threads_left"] == 0
+    assert metrics["rendered_frames"] >= 30 and metrics["no_face_frames"] == 0
+    log = json.loads((tmp_path / "run" / "stream_frames.json").read_text())
+    assert {f["status"] for f in log} <= {"rendered", "dropped"}
