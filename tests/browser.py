@@ -2,17 +2,26 @@
 bench/serve_latency.py. Nothing is downloaded: Playwright is pointed at the system browser.
 
 ``browser()`` skips the calling test with the reason when Playwright or the browser is missing
-or cannot start (CI installs ``chromium`` in .ci/run).
+or cannot start (CI installs ``chromium`` in .ci/run). ``ServeProcess`` runs ``task=serve`` as
+a user would; ``page_until`` waits on the page's state (``window.roundtable``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
+import signal
+import subprocess
+import sys
 import tempfile
+import threading
+import time
 from pathlib import Path
 from typing import Iterator
+
+from tests.conftest import REPO
 
 #: where Debian puts it; ROUNDTABLE_CHROMIUM overrides
 CHROMIUM = os.environ.get("ROUNDTABLE_CHROMIUM", "/usr/bin/chromium")
@@ -68,3 +77,69 @@ def browser(viewport=(1000, 640)) -> Iterator[object]:
         except BrowserUnavailable as err:
             pytest.skip(f"no headless browser: {err}")
         yield context
+
+
+# ------------------------------------------------------------------ task=serve in a browser
+
+class ServeProcess:
+    """``python -m framework.run task=serve serve.port=0 ...`` in a subprocess, its output
+    kept in ``lines``; ``run_dir`` gets its metrics.json and stream_frames.json."""
+
+    def __init__(self, overrides, run_dir):
+        self.run_dir = run_dir
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "framework.run", "task=serve", "serve.port=0",
+             f"hydra.run.dir={run_dir}", *overrides], cwd=REPO, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, text=True)
+        self.lines, self._url = [], threading.Event()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip("\n"))
+            if re.search(r"^serve: http://", line):
+                self._url.set()
+        self._url.set()
+
+    def url(self, timeout=180.0) -> str:
+        self._url.wait(timeout)
+        for line in self.lines:
+            if line.startswith("serve: http://"):
+                return line.split()[1]
+        raise TimeoutError("task=serve printed no URL:\n" + "\n".join(self.lines[-30:]))
+
+    def interrupt(self, timeout=60.0) -> int:
+        """Ctrl-C; the exit code (TimeoutError if it does not exit in time)."""
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            raise TimeoutError("task=serve did not stop on SIGINT:\n"
+                               + "\n".join(self.lines[-30:])) from None
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def page_until(page, expression, what, timeout=120.0):
+    """Poll a JS expression on the page until it is truthy; returns its value."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = page.evaluate(expression)
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out waiting for {what}; the page's error: "
+                               f"{page.evaluate('() => window.roundtable.error')}")
+        time.sleep(0.2)
+
+
+#: the page's frames decoded so far, from getStats() (inbound video, every track)
+DECODED = """async () => {
+  let n = 0;
+  (await window.roundtable.pc.getStats()).forEach(s => {
+    if (s.type === "inbound-rtp" && s.kind === "video") n += s.framesDecoded || 0; });
+  return n; }"""

@@ -4,10 +4,6 @@ limits peers and idle time, and the page works in a real browser until Ctrl-C st
 import asyncio
 import json
 import re
-import signal
-import subprocess
-import sys
-import threading
 import time
 
 import numpy as np
@@ -21,8 +17,8 @@ from framework.inference.access import is_loopback, token_for, token_ok  # noqa:
 from framework.inference.live import LiveFrame, LiveStats  # noqa: E402
 from framework.inference.webrtc import (MARKER_BITS, Arrival, Mailbox, Pipeline,  # noqa: E402
                                         Table, marker_geometry, media_on, stamp)
-from tests.browser import browser  # noqa: E402
-from tests.conftest import REPO, compose  # noqa: E402
+from tests.browser import DECODED, ServeProcess, browser, page_until  # noqa: E402
+from tests.conftest import compose  # noqa: E402
 from tests.tiny_avatar import DATA  # noqa: E402
 
 
@@ -222,69 +218,8 @@ def test_serve_config_errors_are_one_line(tiny_avatar, tmp_path):
 
 # ------------------------------------------------------------------------- a real browser
 
-class Served:
-    """``python -m framework.run task=serve ...`` in a subprocess, its output kept."""
-
-    def __init__(self, overrides, run_dir):
-        self.run_dir = run_dir
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "framework.run", "task=serve", "serve.port=0",
-             f"hydra.run.dir={run_dir}", *overrides], cwd=REPO, stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT, text=True)
-        self.lines, self._url = [], threading.Event()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self):
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip("\n"))
-            if re.search(r"^serve: http://", line):
-                self._url.set()
-        self._url.set()
-
-    def url(self, timeout=180.0) -> str:
-        self._url.wait(timeout)
-        for line in self.lines:
-            if line.startswith("serve: http://"):
-                return line.split()[1]
-        pytest.fail("task=serve printed no URL:\n" + "\n".join(self.lines[-30:]))
-
-    def interrupt(self, timeout=60.0) -> int:
-        """Ctrl-C; the exit code (fails if it does not exit in time)."""
-        self.proc.send_signal(signal.SIGINT)
-        try:
-            return self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            pytest.fail("task=serve did not stop on SIGINT:\n" + "\n".join(self.lines[-30:]))
-
-    def close(self):
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-
-
-def page_until(page, expression, what, timeout=120.0):
-    """Poll a JS expression on the page until it is truthy; returns its value."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = page.evaluate(expression)
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}; the page: "
-                        f"{page.evaluate('() => JSON.stringify(window.roundtable.error)')}")
-        time.sleep(0.2)
-
-
-DECODED = """async () => {
-  let n = 0;
-  (await window.roundtable.pc.getStats()).forEach(s => {
-    if (s.type === "inbound-rtp" && s.kind === "video") n += s.framesDecoded || 0; });
-  return n; }"""
-
-
 def test_serve_in_a_real_browser_then_ctrl_c(tiny_avatar, tmp_path, artefacts):
-    served = Served(DATA + [f"stream.checkpoint={tiny_avatar}", "stream.size=64",
+    served = ServeProcess(DATA + [f"stream.checkpoint={tiny_avatar}", "stream.size=64",
                             "stream.views=[3]", "serve.marker=true"], tmp_path / "run")
     try:
         url = served.url()
