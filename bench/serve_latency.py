@@ -138,7 +138,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     parser.add_argument("override", nargs="*", help="more task=serve overrides (key=value)")
     args = parser.parse_args()
-    load = os.getloadavg()
+    load, started = os.getloadavg(), time.strftime("%Y-%m-%d %H:%M", time.gmtime())
     runs = []
     with tempfile.TemporaryDirectory(prefix="serve-latency-") as tmp:
         for layout in args.layouts.split(","):
@@ -154,7 +154,7 @@ def main() -> None:
               f"{run['published_fps']:6.1f}{run['server_cpu_ms_per_frame']:9.1f}")
     print("g2g: source frame -> decoded in Chromium; server: source -> views rendered; rest: "
           "encode + transport + decode; cpu: the server process per published frame")
-    meta = {"date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
+    meta = {"date_utc": started,
             "machine": f"{platform.machine()}, {os.cpu_count()} cores, "
                        f"Python {platform.python_version()}",
             "load_average_at_start": load, "load_average_at_end": os.getloadavg(),

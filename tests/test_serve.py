@@ -219,14 +219,15 @@ def test_serve_config_errors_are_one_line(tiny_avatar, tmp_path):
 # ------------------------------------------------------------------------- a real browser
 
 def test_serve_in_a_real_browser_then_ctrl_c(tiny_avatar, tmp_path, artefacts):
-    served = ServeProcess(DATA + [f"stream.checkpoint={tiny_avatar}", "stream.size=64",
-                            "stream.views=[3]", "serve.marker=true"], tmp_path / "run")
+    served = ServeProcess(DATA + [f"stream.checkpoint={tiny_avatar}", "stream.size=56",
+                                  "stream.views=[2,3]", "serve.marker=true"], tmp_path / "run")
     try:
         url = served.url()
         with browser() as context:
             page = context.new_page()
             page.goto(url)
             page_until(page, "() => window.roundtable.state === 'connected'", "the connection")
+            # at least 30 video frames decoded, over the two seats' tracks
             page_until(page, f"async () => (await ({DECODED})()) >= 30", "30 decoded frames")
             assert page.evaluate(DECODED) >= 30
             # the page shows the latencies the data channel carries
@@ -235,8 +236,9 @@ def test_serve_in_a_real_browser_then_ctrl_c(tiny_avatar, tmp_path, artefacts):
                 cells = page.locator(f"#stage-{stage} td").all_inner_texts()
                 assert len(cells) == 4 and all(re.fullmatch(r"\d+\.\d", c) for c in cells[1:])
             glass = page.evaluate("() => window.roundtable.glass")
-            seqs = [g["seq"] for g in glass]
-            assert len(seqs) >= 10 and seqs == sorted(set(seqs))  # newest first, never stale
+            for track in (0, 1):  # one track per seat, each mapped to its video
+                seqs = [g["seq"] for g in glass if g["track"] == track]
+                assert len(seqs) >= 5 and seqs == sorted(set(seqs))  # only ever newer frames
             assert all(g["ms"] > 0 for g in glass)  # decoded after the source frame arrived
             page.screenshot(path=str(artefacts / "serve.png"))
             assert served.interrupt() == 0
@@ -250,6 +252,6 @@ def test_serve_in_a_real_browser_then_ctrl_c(tiny_avatar, tmp_path, artefacts):
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["peers_served"] == 1 and metrics["peers_closed_at_stop"] == 1
     assert metrics["threads_left"] == 0
-    assert metrics["rendered_frames"] >= 30 and metrics["no_face_frames"] == 0
+    assert metrics["rendered_frames"] >= 15 and metrics["no_face_frames"] == 0  # 30 / 2 seats
     log = json.loads((tmp_path / "run" / "stream_frames.json").read_text())
     assert {f["status"] for f in log} <= {"rendered", "dropped"}

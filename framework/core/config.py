@@ -236,8 +236,9 @@ class ServeConfig:
     max_peers: int = 4
     #: a peer not heard from (data-channel pings) for this long is closed.
     idle_timeout_s: float = 30.0
-    #: one video track with every seat side by side (true) or one track per seat (false).
-    tiled: bool = True
+    #: one video track per seat (false; measured lower encode + transport + decode latency,
+    #: docs/live.md) or one track with every seat side by side (true).
+    tiled: bool = False
     #: replay a clip from its start when it ends (cameras never end).
     loop: bool = True
     #: burn each frame's number into the bottom rows of every view, for glass-to-glass latency

@@ -22,6 +22,8 @@ from typing import Dict, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from framework.inference.live import _u8
+
 #: the head frame's up (docs/capture.md): the viewer's orbit keeps it up
 HEAD_UP = (0.0, -1.0, 0.0)
 #: the sliders' range, in standard deviations of the training codes (the code is normalised)
@@ -154,15 +156,14 @@ class Viewer:
             self._sliders = []
             for i in range(min(self.opts.sliders, dim)):
                 slider = gui.add_slider(f"code {i}", -SLIDER_RANGE, SLIDER_RANGE, 0.01,
-                                        float(self._code[i]))
+                                        _on_slider(self._code[i]))
                 slider.on_update(lambda event, i=i: self._slid(event, i))
                 self._sliders.append(slider)
-            if self.clip_codes is not None:
+            if self.clip_codes is not None and len(self.clip_codes) > 1:
                 self._scrubber = gui.add_slider("training frame", 0, len(self.clip_codes) - 1,
                                                 1, 0)
                 self._scrubber.on_update(self._scrubbed)
-                self._play = gui.add_checkbox("play", False)
-                self._play.on_update(self._toggled)
+                gui.add_checkbox("play", False).on_update(self._toggled)
 
     def _jump(self, client, seat: int) -> None:
         """Put the tab's camera on round-table seat ``seat`` (1-based), looking at the head."""
@@ -194,7 +195,7 @@ class Viewer:
             self._frame = frame
             self._code = self.clip_codes[frame].clone()
         for i, slider in enumerate(self._sliders):
-            slider.value = float(self._code[i])
+            slider.value = _on_slider(self._code[i])
         self._changed()
 
     # -- tabs
@@ -210,6 +211,7 @@ class Viewer:
     def _disconnected(self, client) -> None:
         with self._lock:
             self._tabs.pop(client.client_id, None)
+            self.last.pop(client.client_id, None)
 
     def _changed(self, client_id: Optional[int] = None) -> None:
         """A tab's camera moved (``client_id``) or the expression changed (every tab)."""
@@ -259,8 +261,10 @@ class Viewer:
         start = time.perf_counter()
         out = render(self.avatar, K, c2h, h, w, code, self.opts.chunk)
         ms = 1000.0 * (time.perf_counter() - start)
-        image = (out["rgb"].clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
-        client.scene.set_background_image(image, format="jpeg", jpeg_quality=90)
+        with self._lock:
+            if client.client_id not in self._tabs:  # the tab closed while it rendered
+                return
+        client.scene.set_background_image(_u8(out["rgb"]), format="jpeg", jpeg_quality=90)
         done = ViewRender(h, w, ms, float(out["samples_per_ray"].mean()), c2h)
         self.last[client.client_id] = done
         self.renders += 1
@@ -268,6 +272,11 @@ class Viewer:
         self._readout.content = (f"**{done.ms:.0f} ms** per frame · "
                                  f"**{done.samples_per_ray:.1f}** samples per ray · "
                                  f"{w}×{h} ({quality})")
+
+
+def _on_slider(value) -> float:
+    """A code value as a slider shows it (the slider's range holds nearly every code)."""
+    return float(np.clip(float(value), -SLIDER_RANGE, SLIDER_RANGE))
 
 
 def clip_codes(avatar) -> Optional[torch.Tensor]:
