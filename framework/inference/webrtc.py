@@ -23,6 +23,7 @@ import asyncio
 import contextlib
 import json
 import signal
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -422,7 +423,8 @@ async def serve(pipeline: Pipeline, table: Table, host: str, port: int,
         await site.start()
         bound = runner.addresses[0][1]
         query = f"?token={table.token}" if table.token else ""
-        shown = f"[{host}]" if ":" in host else host
+        shown = socket.gethostname() if host in ("0.0.0.0", "::") else \
+            f"[{host}]" if ":" in host else host  # an address others can open
         announce(f"http://{shown}:{bound}/{query}")
         pipeline.start(lambda result: loop.call_soon_threadsafe(table.publish, result),
                        lambda err: loop.call_soon_threadsafe(stopping.set))
