@@ -108,6 +108,20 @@ def test_stream_on_a_synthetic_clip_reports_latency(avatar_path, tmp_path):
         (21 + 2 * 16 + 1, 16)
 
 
+def test_process_is_the_per_frame_api_run_is_built_on(avatar_path, clip):
+    from framework.core.profiling import PROFILER
+
+    runner, frames = _runner(avatar_path, clip), _frames(clip)
+    kept = (len(PROFILER.frames), len(PROFILER.frame_calls))
+    out = runner.process(frames[0])
+    assert out.status == "rendered" and [v.shape for v in out.views] == [(12, 12, 3)]
+    assert out.ms["render"] == pytest.approx(out.ms["total"] - out.ms["detect"] - out.ms["pose"])
+    assert (len(PROFILER.frames), len(PROFILER.frame_calls)) == kept  # nothing kept per frame
+    again = runner.process(frames[1], fresh=False)  # the previous pose and code, no detection
+    assert again.status == "reused" and "detect" not in again.ms
+    assert not runner.stats.frames  # the caller keeps the log (run() does)
+
+
 def test_frame_without_a_face_reuses_the_last_code_and_is_counted(avatar_path, clip):
     from framework.data.landmarks import LandmarkResult
 
