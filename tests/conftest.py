@@ -128,3 +128,20 @@ def run_killed(code: str, writer: str, path_arg: int, after: int = 0) -> None:
                           text=True, timeout=300)
     assert done.returncode == -9, f"not killed mid-write (exit {done.returncode}):\n" \
         f"{done.stderr[-2000:]}"
+
+
+@pytest.fixture(scope="session")
+def tiny_avatar(tmp_path_factory) -> Path:
+    """The checkpoint of ``tests/tiny_avatar.py`` (trained once per test process)."""
+    from tests.tiny_avatar import train_tiny_avatar
+
+    return train_tiny_avatar(tmp_path_factory.mktemp("tiny_avatar"))
+
+
+@pytest.fixture
+def artefacts(tmp_path) -> Path:
+    """Where a test keeps what a person would look at (screenshots): ``ROUNDTABLE_ARTEFACTS``
+    when set, else the test's own temporary directory."""
+    root = Path(os.environ.get("ROUNDTABLE_ARTEFACTS") or tmp_path)
+    root.mkdir(parents=True, exist_ok=True)
+    return root

@@ -11,7 +11,7 @@ from framework.core import registry
 from framework.core.errors import ConfigError, InputError
 from framework.inference.live import LiveStream, head_motion, schedule
 from tests.conftest import compose, shared_file
-from tests.tiny_avatar import DATA, train_tiny_avatar
+from tests.tiny_avatar import DATA
 
 
 # ------------------------------------------------------------------------- pure pieces
@@ -48,8 +48,8 @@ def test_head_motion_moves_the_seats_with_the_head():
 # ------------------------------------------------------------------- with a tiny avatar
 
 @pytest.fixture(scope="module")
-def avatar_path(tmp_path_factory):
-    return train_tiny_avatar(tmp_path_factory.mktemp("tiny_avatar"))
+def avatar_path(tiny_avatar):
+    return tiny_avatar
 
 
 @pytest.fixture(scope="module")
@@ -109,6 +109,20 @@ def test_stream_on_a_synthetic_clip_reports_latency(avatar_path, tmp_path):
     # input 96x72 resized to height 16 (21 px wide) | two 16 px views, padded to an even width
     assert (video.get(cv2.CAP_PROP_FRAME_WIDTH), video.get(cv2.CAP_PROP_FRAME_HEIGHT)) == \
         (21 + 2 * 16 + 1, 16)
+
+
+def test_process_is_the_per_frame_api_run_is_built_on(avatar_path, clip):
+    from framework.core.profiling import PROFILER
+
+    runner, frames = _runner(avatar_path, clip), _frames(clip)
+    kept = (len(PROFILER.frames), len(PROFILER.frame_calls))
+    out = runner.process(frames[0])
+    assert out.status == "rendered" and [v.shape for v in out.views] == [(12, 12, 3)]
+    assert out.ms["render"] == pytest.approx(out.ms["total"] - out.ms["detect"] - out.ms["pose"])
+    assert (len(PROFILER.frames), len(PROFILER.frame_calls)) == kept  # nothing kept per frame
+    again = runner.process(frames[1], fresh=False)  # the previous pose and code, no detection
+    assert again.status == "reused" and "detect" not in again.ms
+    assert not runner.stats.frames  # the caller keeps the log (run() does)
 
 
 def test_frame_without_a_face_reuses_the_last_code_and_is_counted(avatar_path, clip):
