@@ -93,6 +93,16 @@ def _get_pool() -> ThreadPoolExecutor:
         return _pool
 
 
+def shutdown_pool() -> None:
+    """Stop the worker threads (a server that stops leaves no thread behind); the next launch
+    starts a new pool."""
+    global _pool
+    with _lock:
+        if _pool is not None:
+            _pool.shutdown(wait=True)
+            _pool = None
+
+
 def ensure_loaded(kernel, device: str) -> None:
     """Compile/load the kernel's module before threads launch it (loading is not reentrant)."""
     key = (id(kernel.module), device)

@@ -41,6 +41,7 @@ class ServeTask(Task):
         from omegaconf import OmegaConf
 
         from framework.inference.access import token_for
+        from framework.kernels.warp_runtime import shutdown_pool
         from framework.inference.avatar import checkpoint_of, load_for_inference
         from framework.tasks.stream import live_runner, open_source, write_frame_log
 
@@ -75,6 +76,7 @@ class ServeTask(Task):
             closed = asyncio.run(webrtc.serve(pipeline, table, door.host, door.port, announce))
         if pipeline.error is not None:
             raise pipeline.error
+        shutdown_pool()  # the Warp kernels' CPU workers, started by the first render
         left = [t.name for t in threading.enumerate() if t not in before]
         write_frame_log(runner.stats, Path(output_dir) / "stream_frames.json")
         if runner.stats.frames:
