@@ -48,7 +48,7 @@ from framework.core import registry
 from framework.rendering import compositing as render  # noqa: E402
 from framework.core.contracts import Deformer, Rays, Samples  # noqa: E402
 from framework.core.discovery import load_plugins  # noqa: E402
-from framework.io import atomic_path, write_json  # noqa: E402
+from framework.core.io import atomic_path, write_json  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 AABB = torch.tensor([-1.0, -1.0, -1.0, 1.0, 1.0, 1.0])

@@ -59,19 +59,23 @@ def configurations(args, plain, baked) -> Dict[str, Callable]:
                                  r.prepare(view.code), mask=mask)
         return render
 
-    off = {"cull": False, "warp_grid": False}
-    out = {"baseline": renderer(plain, **off), "cull": renderer(plain, warp_grid=False),
-           "cull+warp-grid": renderer(plain),
-           "baked": renderer(baked, **off), "baked+cull": renderer(baked, warp_grid=False),
-           "baked+cull+warp-grid": renderer(baked),
-           "baked+cull+warp-grid+half-res": renderer(baked, scale=2)}
+    off, torch_ = {"cull": False, "warp_grid": False}, {"kernels": "torch"}
+    out = {"baseline": renderer(plain, **off, **torch_),
+           "cull": renderer(plain, warp_grid=False, **torch_),
+           "cull+warp-grid": renderer(plain, **torch_),
+           "cull+warp-grid+warp-kernels": renderer(plain),
+           "baked": renderer(baked, **off, **torch_),
+           "baked+cull": renderer(baked, warp_grid=False, **torch_),
+           "baked+cull+warp-grid": renderer(baked, **torch_),
+           "baked+cull+warp-grid+warp-kernels": renderer(baked),
+           "baked+cull+warp-grid+warp-kernels+half-res": renderer(baked, scale=2)}
     if args.onnx:
         from framework.inference.avatar import load_avatar
         from framework.inference.onnx_export import use_backend
 
         onnx = load_avatar(args.checkpoint)
         use_backend(onnx, InferenceConfig(backend="onnx", onnx_model=args.onnx))
-        out["onnx+cull"] = renderer(onnx)
+        out["onnx+cull"] = renderer(onnx, **torch_)
     if args.compile:
         from framework.inference.avatar import load_avatar
 
@@ -197,7 +201,7 @@ def plot(rows: Dict[str, Dict], path: Path, title: str) -> None:
         bottom += ms
     ax.plot(names, [rows[n]["ms_median"] for n in names], "k_", markersize=30,
             label="median ms/view (unprofiled)")
-    ax.axhline(50, color="r", linestyle="--", label="50 ms target")
+    ax.axhline(33, color="r", linestyle="--", label="33 ms target")
     ax.set_ylabel("ms per view")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
