@@ -236,8 +236,8 @@ class ServeConfig:
     max_peers: int = 4
     #: a peer not heard from (data-channel pings) for this long is closed.
     idle_timeout_s: float = 30.0
-    #: one video track per seat (false; measured lower encode + transport + decode latency,
-    #: docs/live.md) or one track with every seat side by side (true).
+    #: one video track per seat (false: a seat is one participant's view; each track has its
+    #: own bitrate) or one track with every seat side by side (true); docs/live.md measures both.
     tiled: bool = False
     #: replay a clip from its start when it ends (cameras never end).
     loop: bool = True
