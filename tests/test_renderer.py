@@ -136,3 +136,14 @@ def test_fused_kernels_render_the_torch_image(tiny, warp_grid):
         seen = ref["opacity"] > 1e-3
         torch.testing.assert_close(warp["depth"][seen], ref["depth"][seen], atol=1e-4, rtol=0)
         torch.testing.assert_close(warp["samples_per_ray"], ref["samples_per_ray"])
+
+
+def test_inference_options_are_range_checked():
+    """The one inference section replaces render.chunk / evaluate.chunk: 0 and absurd values
+    fail with one line naming the key."""
+    from framework.core.errors import ConfigError
+
+    for bad in ({"chunk": 0}, {"chunk": 1 << 30}, {"scale": 0}, {"mask_radius": -1},
+                {"kernels": "cuda"}, {"backend": "tensorrt"}):
+        with pytest.raises(ConfigError, match=f"inference.{next(iter(bad))}"):
+            InferenceConfig(**bad)
