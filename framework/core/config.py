@@ -16,6 +16,7 @@ from typing import Any, Dict, List, Optional
 from omegaconf import DictConfig
 
 from framework.core.errors import ConfigError
+from framework.kernels import BACKENDS as KERNEL_BACKENDS
 
 
 def require_in_range(section: str, values: Any, checks: Dict[str, bool]) -> None:
@@ -80,8 +81,9 @@ class TrainConfig:
 
 #: radiance backends: the torch modules, or ONNX Runtime on an export (task=export)
 BACKENDS = ("torch", "onnx")
-#: implementations of the hot loops: fused Warp kernels, or the plain-torch reference
-KERNELS = ("warp", "torch")
+#: implementations of the hot loops: fused Warp kernels, or the plain-torch reference (the
+#: kernel layer's own list; importing it loads no Warp)
+KERNELS = KERNEL_BACKENDS
 
 
 @dataclass

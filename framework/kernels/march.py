@@ -484,7 +484,6 @@ def march_baked_torch(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, ind
     t0, t1 = torch.maximum(near, t_enter), torch.minimum(far, t_exit)
     s0, s1 = t0 / step, t1 / step
     count = torch.where(t1 > t0, torch.ceil(s1 - s0), torch.zeros_like(s0)).long()
-    lo, hi = occ_aabb[:3].to(origins), occ_aabb[3:].to(origins)
     optical = origins.new_zeros(len(origins))
     depth_sum = origins.new_zeros(len(origins))
     occupied = occ_mask.bool()
@@ -494,8 +493,7 @@ def march_baked_torch(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, ind
         te = torch.minimum(torch.minimum(sa + 1, s1) * step, t1)
         mid = 0.5 * (ts + te)
         pos = origins + dirs * mid[:, None]
-        ijk = ((pos - lo) / (hi - lo) * occ_res).floor().long().clamp(0, occ_res - 1)
-        cell = (ijk[:, 0] * occ_res + ijk[:, 1]) * occ_res + ijk[:, 2]
+        cell = grid.cell_of(pos, occ_aabb, occ_res)
         trans = torch.exp(-optical)
         live = (k < count) & occupied[cell] & (te > ts) & (trans >= early_stop_eps)
         ids = torch.nonzero(live).squeeze(1)
