@@ -236,17 +236,35 @@ class Trainer:
                                     spr=f"{stats['samples_per_ray']:.1f}", rays_s=f"{rate:.0f}")
                 if self.step % opts.val_every == 0:
                     stats["val_psnr"] = self.preview()
+                    self.check_saturation(bar)
                 if self.step % opts.checkpoint_every == 0:
                     self.save()
         finally:
             bar.close()
         self.save()
         seconds = time.perf_counter() - begin
+        saturation = self.check_saturation(None)
         return {"train_steps": self.step, "train_seconds": seconds,
+                "train_color_saturation": saturation,
                 "train_loss": float(np.mean(history[-20:])) if history else float("nan"),
                 "train_psnr": stats.get("psnr", float("nan")),
                 "train_samples_per_ray": stats.get("samples_per_ray", float("nan")),
                 "parameters": sum(p.numel() for p in self.graph.parameters())}
+
+    def check_saturation(self, bar) -> float:
+        """The colour head's saturated share (framework/training/saturation.py), warned about
+        above its limit; NaN where the field has no colour head to probe (a baked field)."""
+        from framework.core.contracts import SplitField
+        from framework.training.saturation import color_saturation, saturation_warning
+
+        if self.distilling or not isinstance(self.graph.field, SplitField):
+            return float("nan")
+        share = color_saturation(self.graph.field, self.aabb, self.code_bank[0]
+                                 if self.dataset.expression_dim else None)
+        warning = saturation_warning(share, self.step)
+        if warning:
+            (bar.write if bar is not None else print)(f"train: {warning}")
+        return share
 
     def preview(self) -> float:
         """Render the first held-out frame; write ``preview.png`` (truth | render); its PSNR."""

@@ -68,8 +68,57 @@ class ColorHeadConfig:
         return asdict(self)
 
 
+#: mip-NeRF's widened sigmoid, ``(1 + 2 pad) sigmoid(x) - pad``: 0 and 1 are reached at a
+#: finite pre-activation (about +-6.9), so a black or white pixel does not pull it to infinity.
+COLOR_PAD = 1e-3
+#: pre-activations beyond +-COLOR_MARGIN get a restoring gradient (:class:`_GuardedSigmoid`).
+COLOR_MARGIN = 7.0
+#: its strength, as the weight of the penalty it stands for.
+COLOR_GUARD_WEIGHT = 1.0
+
+
+def widened_sigmoid(x: torch.Tensor) -> torch.Tensor:
+    return (1.0 + 2.0 * COLOR_PAD) * torch.sigmoid(x) - COLOR_PAD
+
+
+class _GuardedSigmoid(torch.autograd.Function):
+    """The widened sigmoid whose backward also carries the gradient of the saturation penalty
+    ``w/2 * mean((x - clamp(x, -m, m))^2)``.
+
+    Why: early in training the opacity is low, every pixel is too dark, and every colour is
+    pushed up; a plain sigmoid's gradient vanishes as it saturates, but Adam divides by that
+    vanishing gradient's own scale (eps 1e-15), so its steps stay full-sized and carry the
+    pre-activations to 60-350, where ``sigmoid`` is exactly 1.0 in float32 and the head never
+    learns again (issue 19: a turning real clip trained to a white head, R = G = B = opacity).
+    The penalty's gradient does not vanish, so the head cannot leave the range where it learns.
+    It is applied in the backward so that every field sharing :class:`ColorHead` (nerf, baked)
+    gets it without plumbing a loss term through the field contract.
+    """
+
+    @staticmethod
+    def forward(ctx, x):
+        ctx.save_for_backward(x)
+        return widened_sigmoid(x)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (x,) = ctx.saved_tensors
+        s = torch.sigmoid(x)
+        excess = x - x.clamp(-COLOR_MARGIN, COLOR_MARGIN)
+        return grad * (1.0 + 2.0 * COLOR_PAD) * s * (1.0 - s) + \
+            (COLOR_GUARD_WEIGHT / x.numel()) * excess
+
+
+def color_activation(x: torch.Tensor) -> torch.Tensor:
+    """Colour from the head's pre-activation: the widened sigmoid, with the saturation guard's
+    gradient when autograd is recording (inference and ONNX export trace the plain ops)."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _GuardedSigmoid.apply(x)
+    return widened_sigmoid(x)
+
+
 class ColorHead(nn.Module):
-    """``rgb [N, 3] = sigmoid(MLP([features, enc(dir), enc(code)]))``."""
+    """``rgb [N, 3] = color_activation(MLP([features, enc(dir), enc(code)]))``."""
 
     def __init__(self, cfg: ColorHeadConfig, code_dim: int, where: str = "field"):
         super().__init__()
@@ -97,4 +146,4 @@ class ColorHead(nn.Module):
             code = code.expand(features.shape[0], -1) if code.ndim == 1 else code
             check_tensor("colour head code", code, (features.shape[0], self.code_dim))
             parts.append(self.code_encoder(code) if self.code_encoder is not None else code)
-        return torch.sigmoid(self.net(torch.cat(parts, dim=1)))
+        return color_activation(self.net(torch.cat(parts, dim=1)))

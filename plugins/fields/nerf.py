@@ -9,8 +9,9 @@ the features the colour head sees. Density goes through a stable activation:
   the gradient, so neither overflows (Instant-NGP's choice; sharp surfaces train fast),
 - ``softplus``: bounded slope, gentler but slower to reach opaque.
 
-Colour is a sigmoid. ``dir_encoder`` / ``code_encoder`` are nested encoder slots; a ``null``
-``dir_encoder`` makes colour view-independent, a ``null`` ``code_encoder`` passes the raw code.
+Colour is a widened sigmoid with a saturation guard (``plugins/fields/heads.py``).
+``dir_encoder`` / ``code_encoder`` are nested encoder slots; a ``null`` ``dir_encoder`` makes
+colour view-independent, a ``null`` ``code_encoder`` passes the raw code.
 """
 
 from __future__ import annotations
