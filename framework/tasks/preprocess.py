@@ -136,6 +136,8 @@ def _video_source(data, estimator) -> _Source:
               f"(skipped): {track.skipped[:20]}{' ...' if len(track.skipped) > 20 else ''}")
     if data.smoothing > 0:
         track = track.smoothed(data.smoothing)
+    K = camera_matrix(estimator.cfg, track.image_size)
+    track = track.unprojected(K)
     wanted = set(track.frame_ids.tolist())
 
     def frames():
@@ -149,8 +151,7 @@ def _video_source(data, estimator) -> _Source:
         return hull_mask(landmarks, image.shape[:2], up, data.hull_hair, data.hull_neck,
                          data.hull_grow)
 
-    return _Source(track, camera_matrix(estimator.cfg, track.image_size), frames, mask_for,
-                   str(data.source))
+    return _Source(track, K, frames, mask_for, str(data.source))
 
 
 def _synthetic_source(data, estimator):

@@ -104,6 +104,40 @@ class LandmarkTrack:
 
         return replace(self, points_2d=smooth(self.points_2d), points_3d=smooth(self.points_3d))
 
+    def unprojected(self, K: np.ndarray, rounds: int = 3) -> "LandmarkTrack":
+        """A copy whose ``points_3d`` are metric camera-frame points, from a source whose 3-D
+        landmarks are image pixels plus a relative depth in pixel units (MediaPipe).
+
+        Why: a face model built from pixel coordinates bakes each frame's perspective into
+        its shape (at 0.5 m the nose is ~20% more magnified than the ears), so the model is
+        wrong in a way that changes with the head's turn and the poses fitted with it
+        disagree between frames. Like MediaPipe's own geometry pipeline, each frame is lifted
+        through the camera: depth ``Z = Z0 + a z`` with ``a`` metres per pixel at the face
+        (``Z0 = a f``), ``X, Y = (u - c) Z / f``, and ``a`` refined by a similarity fit of the
+        lifted points onto the layout's metric reference (its stable points).
+        """
+        from framework.geometry.rigid import kabsch
+
+        if self.points_3d is None:
+            raise InputError("unprojected: the landmark source gives no depth")
+        K = np.asarray(K, np.float64)
+        f, c = 0.5 * (K[0, 0] + K[1, 1]), K[:2, 2]
+        stable = np.asarray(self.layout.stable)
+        ref = np.asarray(self.layout.reference, np.float64)[stable]
+        P = np.asarray(self.points_3d, np.float64)
+        target = np.broadcast_to(ref, P[:, stable].shape).copy()
+
+        def scale_onto_reference(points):  # per frame: the similarity's scale
+            T, _ = kabsch(points[:, stable], target, scale=True)
+            return np.cbrt(np.linalg.det(np.asarray(T)[:, :3, :3]))[:, None]
+
+        a = scale_onto_reference(P)  # metres per pixel at the face, per frame
+        for _ in range(rounds):
+            Z = a * f + a * (P[..., 2] - P[..., 2].mean(1, keepdims=True))
+            lifted = np.concatenate([(P[..., :2] - c) * Z[..., None] / f, Z[..., None]], -1)
+            a = a * scale_onto_reference(lifted)
+        return replace(self, points_3d=lifted)
+
 
 class LandmarkSource(ABC):
     """``detect(image [H, W, 3] uint8 RGB) -> LandmarkResult | None`` (None: no face).
