@@ -7,6 +7,7 @@ defaults:
   - sampler: occupancy
   - field: nerf
   - pose: threedmm
+  - refiner: none
   - data: synthetic
   - task: main
   - _self_

@@ -363,6 +363,7 @@ class RoundtableConfig:
     sampler: Any = None
     field: Any = None
     pose: Any = None
+    refiner: Any = None
     train: TrainConfig = default(default_factory=TrainConfig)
     evaluate: EvaluateConfig = default(default_factory=EvaluateConfig)
     render: RenderConfig = default(default_factory=RenderConfig)

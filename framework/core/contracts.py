@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, Dict, Optional, Sequence, Tuple
+from typing import Any, Callable, ClassVar, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -350,6 +350,44 @@ class PoseEstimator(ABC):
         return None
 
 
+class Refiner(nn.Module, ABC):
+    """Per-frame corrections of the training clip, learnt jointly with the field: what the
+    tracker got wrong about each frame (its camera, its expression code) and what the frame
+    itself got wrong (exposure, white balance). Training only: held-out and live frames use
+    the tracker's cameras and codes, and every correction is zero-mean over the clip, so "no
+    correction" *is* the clip's mean appearance and head frame, and inference needs nothing.
+
+    Built as ``cls(cfg, frames=<train frames>, code_dim=C)``; ``frame [R]`` indexes the
+    train split.
+    """
+
+    @abstractmethod
+    def cameras(self, frame: torch.Tensor, camera_to_head: torch.Tensor) -> torch.Tensor:
+        """Corrected ``camera_to_head [R, 4, 4]`` of each ray's frame."""
+
+    @abstractmethod
+    def codes(self, frame: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
+        """Corrected (normalised) codes ``[R, C]``."""
+
+    @abstractmethod
+    def appearance(self, frame: torch.Tensor, rgb: torch.Tensor, opacity: torch.Tensor,
+                   background: torch.Tensor) -> torch.Tensor:
+        """Each frame's appearance applied to the avatar's pixels ``rgb [R, 3]`` (composited
+        over ``background`` with ``opacity [R]``); the background itself is not changed."""
+
+    @abstractmethod
+    def prior_loss(self) -> torch.Tensor:
+        """The corrections' priors (towards the tracker, towards the mean appearance)."""
+
+    @abstractmethod
+    def param_groups(self, lr: float) -> List[Dict[str, Any]]:
+        """Optimiser groups with the refiner's own learning rates (none: nothing learns)."""
+
+    def summary(self) -> Dict[str, Any]:
+        """Per-frame corrections for the user (plots, metrics): name -> array [F, ...]."""
+        return {}
+
+
 class Task(ABC):
     """A job of ``python -m framework.run task=<name>``: ``run(cfg, output_dir) -> metrics``.
 
@@ -377,4 +415,4 @@ class Task(ABC):
 
 #: the base class every registered component of a kind must subclass (checked by register())
 KIND_BASES = {"encoder": Encoder, "deformer": Deformer, "sampler": Sampler, "field": Field,
-              "pose": PoseEstimator, "task": Task}
+              "pose": PoseEstimator, "refiner": Refiner, "task": Task}

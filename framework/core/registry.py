@@ -32,7 +32,7 @@ from omegaconf.errors import OmegaConfBaseException
 from framework.core.errors import ConfigError, RegistryError
 
 #: The kinds of component. Each is a Hydra config group of the same name.
-KINDS = ("encoder", "deformer", "sampler", "field", "pose", "task")
+KINDS = ("encoder", "deformer", "sampler", "field", "pose", "refiner", "task")
 
 
 @dataclass

@@ -30,6 +30,9 @@ class DataConfig:
     #: share of the frames (the last ones, by order) held out as ``val``: the field's
     #: self-reenactment protocol holds out the end of the clip (``held_out_split``).
     val_fraction: float = 0.1
+    #: which frames are held out: ``last`` (the end of the clip, as INSTA/FlashAvatar) or
+    #: ``yaw`` (the most turned to one side: scores the seats' angles on a real clip).
+    held_out: str = "last"
     #: where the dataset is written; null: ``<run output dir>/dataset``.
     dataset_dir: Optional[str] = None
     #: the main job reuses a dataset preprocessed before from the same inputs, kept here
@@ -41,6 +44,8 @@ class DataConfig:
             raise ConfigError(f"data.image_size={self.image_size}: must be in [16, 4096] pixels")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"data.val_fraction={self.val_fraction}: must be in [0, 1)")
+        if self.held_out not in ("last", "yaw"):
+            raise ConfigError(f"data.held_out={self.held_out!r}: must be 'last' or 'yaw'")
 
 
 _SCHEMAS: Dict[str, Type[DataConfig]] = {}

@@ -68,7 +68,8 @@ class NovelViewRecord:
     intrinsics: np.ndarray  # [3, 3]
 
 
-def held_out_split(n_frames: int, val_fraction: float) -> List[str]:
+def held_out_split(n_frames: int, val_fraction: float,
+                   yaw: Optional[np.ndarray] = None) -> List[str]:
     """``train``/``val`` labels: the last ``val_fraction`` of the frames, consecutive, are held
     out (self-reenactment as INSTA and FlashAvatar evaluate it: the clip's own cameras and
     expressions, after everything training saw).
@@ -82,7 +83,18 @@ def held_out_split(n_frames: int, val_fraction: float) -> List[str]:
     n_val = math.floor(n_frames * val_fraction + 0.5)
     if val_fraction > 0 and n_frames >= 2:
         n_val = min(max(n_val, 1), n_frames - 1)
-    return ["train"] * (n_frames - n_val) + ["val"] * n_val
+    if yaw is None:
+        return ["train"] * (n_frames - n_val) + ["val"] * n_val
+    # held out by angle: the n_val frames most turned towards the side the clip turns most,
+    # the nearest a monocular clip has to a seat's view (``data.held_out=yaw``)
+    yaw = np.asarray(yaw, np.float64).reshape(-1)
+    if yaw.shape != (n_frames,):
+        raise InputError(f"held_out_split: {yaw.shape[0]} yaw values for {n_frames} frames")
+    turn = yaw - np.median(yaw)
+    side = 1.0 if turn.max() >= -turn.min() else -1.0
+    labels = np.array(["train"] * n_frames, dtype=object)
+    labels[np.argsort(-side * turn, kind="stable")[:n_val]] = "val"
+    return labels.tolist()
 
 
 # ----------------------------------------------------------------------------------- writing

@@ -170,3 +170,12 @@ def pixel_rays(K, camera_to_head, height: int, width: int, pixels=None, aabb=Non
         n = torch.full_like(dirs[:, 0], near)
         f = torch.full_like(dirs[:, 0], far)
     return Rays(origins=origins, directions=dirs, near=n, far=f)
+
+
+def camera_angles(camera_to_head: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Yaw and pitch (degrees) of camera centres ``[..., 4, 4]`` about the head frame's
+    origin: 0/0 is a frontal camera, pitch > 0 a camera above the head (head y is down)."""
+    c = np.asarray(camera_to_head, np.float64)[..., :3, 3]
+    yaw = np.degrees(np.arctan2(c[..., 0], -c[..., 2]))
+    pitch = np.degrees(np.arctan2(-c[..., 1], np.hypot(c[..., 0], c[..., 2])))
+    return yaw, pitch

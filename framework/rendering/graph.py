@@ -14,7 +14,7 @@ deformer(x, code) -> canonical x -> field (encoder + MLP heads) -> compositor ->
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Dict, Optional
 
 import torch
@@ -176,6 +176,10 @@ class AvatarGraph(nn.Module):
         density_fn = None if frame is None else self._early_stop_query(frame)
         with PROFILER.section("render.raymarching"):
             samples = self.sampler.sample(rays, training=training, density_fn=density_fn)
+        # intervals carry no gradient: a camera being refined (refiner=) learns through the
+        # sample positions and directions, as NeRF camera optimisers do
+        samples = replace(samples, t_starts=samples.t_starts.detach(),
+                          t_ends=samples.t_ends.detach())
         idx = samples.ray_indices
         sample_codes = None if codes is None else codes[idx]
         if self.field.shading == "deferred" and self.backend is None:

@@ -18,7 +18,16 @@ Metric keys (``metrics.json``; the main job returns the same keys):
 - ``psnr_novel``, ``ssim_novel``, ``psnr_masked_novel``, ``ssim_masked_novel``, ``l1_novel``,
   ``views_novel``: the same on the ground-truth novel views from the round table's other seats
   (synthetic data only; ``evaluate.max_novel_views``; views of excluded frames are skipped);
-- ``ms_per_frame`` (median, after one untimed render), ``samples_per_ray``, ``peak_memory_mb``.
+- ``ms_per_frame`` (median, after one untimed render), ``samples_per_ray``, ``peak_memory_mb``;
+- the seats (``framework/inference/seat_scores.py``, the table of ``render.*``):
+  ``coverage_yaw_deg`` (and ``coverage_yaw_min_deg`` / ``_max_deg``, pitch likewise): the head
+  yaw range of the train cameras; ``seat_<k>_yaw_deg``; ``seats_extrapolated``: seats beyond
+  the covered range (a warning names them); ``seat_<k>_depth_error_mm`` and
+  ``seat_depth_error_mm_max``: the median |rendered - face-model depth| at the landmarks each
+  seat sees.
+
+Held out by angle instead of by time: preprocess with ``data.held_out=yaw`` (the most turned
+frames to one side are held out); ``psnr_val`` then scores them.
 """
 
 from framework.core.contracts import Task
@@ -43,5 +52,11 @@ class EvaluateTask(Task):
             raise InputError(f"checkpoint {avatar.path} takes {codes}-value expression codes; "
                              f"dataset {dataset.root} has {dataset.expression_dim}-value ones "
                              "(another face model): evaluate it on its own kind of dataset")
-        return evaluate(avatar, renderer, dataset, output_dir, opts.max_frames,
-                        opts.max_novel_views)
+        from framework.inference.seat_scores import score_seats
+
+        metrics = evaluate(avatar, renderer, dataset, output_dir, opts.max_frames,
+                           opts.max_novel_views)
+        seat_metrics, warning = score_seats(avatar, renderer, dataset, cfg.render)
+        if warning:
+            print(f"evaluate: {warning}")
+        return {**metrics, **seat_metrics}

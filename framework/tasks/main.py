@@ -34,6 +34,7 @@ class MainTask(Task):
         from framework.inference.avatar import load_for_inference
         from framework.data.dataset import Dataset
         from framework.inference.evaluation import evaluate
+        from framework.inference.seat_scores import score_seats
         from framework.tasks.render import render_all
         from framework.training.trainer import Trainer
 
@@ -54,8 +55,12 @@ class MainTask(Task):
         avatar, renderer = load_for_inference(trainer.ckpt_path, cfg)
         metrics.update(evaluate(avatar, renderer, dataset, stages["evaluate"],
                                 cfg.evaluate.max_frames, cfg.evaluate.max_novel_views))
+        seat_metrics, warning = score_seats(avatar, renderer, dataset, cfg.render)
+        metrics.update(seat_metrics)
         metrics.update(render_all(avatar, renderer, cfg.render, stages["render"]))
         print(headline(metrics, output_dir))
+        if warning:
+            print(warning)
         return metrics
 
     @staticmethod
@@ -96,6 +101,9 @@ def headline(metrics, output_dir: Path) -> str:
         f"(masked: {fmt('psnr_masked_val', ' dB')}, {fmt('ssim_masked_val')})",
         f"  novel views:      PSNR {fmt('psnr_novel', ' dB')}, SSIM {fmt('ssim_novel')} "
         f"(masked: {fmt('psnr_masked_novel', ' dB')}, {fmt('ssim_masked_novel')})",
+        f"  seats:            clip covers {fmt('coverage_yaw_deg', ' deg')} of yaw, "
+        f"{fmt('seats_extrapolated')} seats extrapolated, depth error at the seats "
+        f"<= {fmt('seat_depth_error_mm_max', ' mm')}",
         f"  render:           {fmt('ms_per_frame', ' ms')}/frame, "
         f"{fmt('samples_per_ray')} samples/ray",
         f"  outputs:          {output_dir / 'evaluate'} (side-by-side PNGs), "

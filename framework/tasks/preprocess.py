@@ -201,7 +201,13 @@ def _pipeline(task_cfg, data, estimator, source: _Source, out: Path, run_dir: Pa
     boxes = crop_boxes(track.points_2d, getattr(data, "crop_scale", 1.9),
                        getattr(data, "crop_shift_up", 0.12),
                        getattr(data, "crop_smoothing", 2.0))
-    splits = held_out_split(len(observations), data.val_fraction)
+    from framework.geometry.cameras import camera_angles
+
+    yaw, pitch = camera_angles(cameras)
+    print(f"preprocess: the clip's cameras cover head yaw {yaw.min():+.1f} to {yaw.max():+.1f} "
+          f"deg, pitch {pitch.min():+.1f} to {pitch.max():+.1f} deg")
+    splits = held_out_split(len(observations), data.val_fraction,
+                            yaw if data.held_out == "yaw" else None)
     records: List = []
     index = {int(i): k for k, i in enumerate(track.frame_ids)}
     unwrap = FaceUnwrap(np.median(track.points_2d, axis=0))
@@ -245,7 +251,7 @@ def _pipeline(task_cfg, data, estimator, source: _Source, out: Path, run_dir: Pa
     _contact_sheet(run_dir / "contact_sheet.png", records, model, aabb, size, source.description)
 
     metrics = {"frames": len(records), "skipped_frames": len(track.skipped),
-               "excluded_frames": len(excluded),
+               "excluded_frames": len(excluded), "coverage_yaw_deg": float(np.ptp(yaw)),
                "expression_dim": model.expression_dim,
                "reprojection_rms_px": float(rms.mean()),
                "residual_before_mm": 1e3 * float(corr.residual_before.mean()),

@@ -19,7 +19,8 @@ from omegaconf import OmegaConf
 
 from framework.core import checkpoint
 from framework.core.config import InferenceConfig, TrainConfig, device_of
-from framework.core.contracts import Encoder
+from framework.core import registry
+from framework.core.contracts import Encoder, Refiner
 from framework.data.dataset import Dataset
 from framework.core.errors import ConfigError, InputError, RoundtableError
 from framework.geometry.cameras import pixel_rays
@@ -76,7 +77,9 @@ class RayBatcher:
         self.foreground_fraction = foreground_fraction
         self.generator = torch.Generator().manual_seed(seed)
 
-    def sample(self, n: int):
+    def sample(self, n: int, refiner: Refiner):
+        """``n`` rays with their codes, targets and mask values, and the train-split frame of
+        each ray; cameras and codes pass through ``refiner`` (differentiably)."""
         g = self.generator
         chosen = torch.randperm(self.n_frames, generator=g)[:self.frames_per_batch]
         frame = chosen[torch.randint(len(chosen), (n,), generator=g)]
@@ -88,12 +91,13 @@ class RayBatcher:
         pixel = torch.where(from_fg, self.fg_pixels[fg_pick.clamp(max=len(self.fg_pixels) - 1)]
                             if len(self.fg_pixels) else uniform, uniform)
         row, col = pixel // self.width, pixel % self.width
-        rays = pixel_rays(self.intrinsics[frame], self.cameras[frame], self.height, self.width,
-                          pixels=torch.stack([col, row], dim=1), aabb=self.aabb)
+        rays = pixel_rays(self.intrinsics[frame], refiner.cameras(frame, self.cameras[frame]),
+                          self.height, self.width, pixels=torch.stack([col, row], dim=1),
+                          aabb=self.aabb)
         mask = self.masks[frame, row, col]
         target = self.images[frame, row, col] * mask[:, None] + \
             self.background * (1.0 - mask[:, None])
-        return rays, self.codes[frame], target, mask
+        return rays, refiner.codes(frame, self.codes[frame]), target, mask, frame
 
 
 class Trainer:
@@ -133,7 +137,14 @@ class Trainer:
                                   self.opts.foreground_fraction, self.opts.frames_per_batch,
                                   cfg.seed)
         self.code_bank = farthest_codes(self.codes, self.opts.occupancy_codes)
-        self.optimizer = torch.optim.Adam(param_groups or self.graph.parameters(),
+        #: per-frame corrections (``refiner=``); a distillation refines nothing
+        self.refiner_config = {"name": "none"} if self.distilling or cfg.get("refiner") is None \
+            else OmegaConf.to_container(cfg.refiner, resolve=True)
+        self.refiner: Refiner = registry.build(
+            "refiner", self.refiner_config, where="refiner", frames=len(self.codes),
+            code_dim=dataset.expression_dim).to(device)
+        groups = param_groups or [{"params": list(self.graph.parameters())}]
+        self.optimizer = torch.optim.Adam(groups + self.refiner.param_groups(self.opts.lr),
                                           lr=self.opts.lr, betas=(0.9, 0.99), eps=1e-15)
         gamma = self.opts.lr_final_ratio ** (1.0 / self.opts.steps)
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma)
@@ -150,6 +161,7 @@ class Trainer:
                 "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
                 "rng_torch": torch.get_rng_state(), "rng_batch": self.batcher.generator.get_state(),
                 "model_config": checkpoint.model_config(self.cfg),
+                "refiner": self.refiner.state_dict(), "refiner_config": self.refiner_config,
                 "aabb": self.aabb.cpu(), "code_dim": self.dataset.expression_dim,
                 "expression_mean": self.code_mean, "expression_std": self.code_std,
                 "background": self.background.cpu(), "dataset": str(self.dataset.root),
@@ -162,6 +174,11 @@ class Trainer:
         saved = checkpoint.load(self.ckpt_path)
         checkpoint.check_same_model(saved["model_config"], self.cfg, self.ckpt_path)
         self.graph.load_state_dict(saved["model"])
+        if saved.get("refiner_config", {"name": "none"}) != self.refiner_config:
+            raise ConfigError(f"{self.ckpt_path} was trained with refiner "
+                              f"{saved.get('refiner_config')}, not {self.refiner_config}: "
+                              "resume with the same refiner= or train anew")
+        self.refiner.load_state_dict(saved.get("refiner", {}))
         self.optimizer.load_state_dict(saved["optimizer"])
         self.scheduler.load_state_dict(saved["scheduler"])
         torch.set_rng_state(saved["rng_torch"])
@@ -177,7 +194,7 @@ class Trainer:
             for module in graph.modules():
                 if isinstance(module, Encoder):
                     module.set_step(self.step)
-        rays, codes, target, mask = self.batcher.sample(opts.batch_rays)
+        rays, codes, target, mask, frame = self.batcher.sample(opts.batch_rays, self.refiner)
         try:
             out = graph.render_rays(rays, codes, training=True, background=self.background,
                                     kernels=opts.kernels)
@@ -187,8 +204,10 @@ class Trainer:
             # the same inputs rendered fine before this run's first step: the weights now make
             # the field's outputs non-finite (the compositor refuses them)
             self.diverged(f"the field's outputs became invalid ({err})")
-        photometric = F.mse_loss(out["rgb"], target)
-        loss = photometric + opts.mask_weight * F.mse_loss(out["opacity"], mask) + out["aux_loss"]
+        rgb = self.refiner.appearance(frame, out["rgb"], out["opacity"], self.background)
+        photometric = F.mse_loss(rgb, target)
+        loss = photometric + opts.mask_weight * F.mse_loss(out["opacity"], mask) + \
+            out["aux_loss"] + self.refiner.prior_loss().to(photometric)
         if not torch.isfinite(loss):
             self.diverged(f"the loss became {loss.item()}")
         self.optimizer.zero_grad(set_to_none=True)
@@ -244,12 +263,39 @@ class Trainer:
         self.save()
         seconds = time.perf_counter() - begin
         saturation = self.check_saturation(None)
-        return {"train_steps": self.step, "train_seconds": seconds,
+        return {**self.report_refinement(), "train_steps": self.step, "train_seconds": seconds,
                 "train_color_saturation": saturation,
                 "train_loss": float(np.mean(history[-20:])) if history else float("nan"),
                 "train_psnr": stats.get("psnr", float("nan")),
                 "train_samples_per_ray": stats.get("samples_per_ray", float("nan")),
                 "parameters": sum(p.numel() for p in self.graph.parameters())}
+
+    def report_refinement(self) -> Dict[str, float]:
+        """The refiner's per-frame corrections: ``refinement.png`` (each over the clip) and
+        their means as metrics (``refine_<name>_mean``)."""
+        summary = {k: v.detach().cpu().numpy() for k, v in self.refiner.summary().items()}
+        if not summary:
+            return {}
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from framework.core.io import atomic_path
+
+        ids = self.dataset.ids("train")
+        fig, axes = plt.subplots(len(summary), 1, figsize=(7, 1.8 * len(summary)), sharex=True,
+                                 squeeze=False)
+        for ax, (name, values) in zip(axes[:, 0], summary.items()):
+            ax.plot(ids, values, ".-", ms=3)
+            ax.set_ylabel(name, fontsize=8)
+        axes[-1, 0].set_xlabel("frame")
+        fig.suptitle(f"per-frame corrections ({self.refiner_config['name']})", fontsize=9)
+        fig.tight_layout()
+        with atomic_path(self.output_dir / "refinement.png") as tmp:
+            fig.savefig(tmp, format="png", dpi=90)
+        plt.close(fig)
+        return {f"refine_{name}_mean": float(values.mean()) for name, values in summary.items()}
 
     def check_saturation(self, bar) -> float:
         """The colour head's saturated share (framework/training/saturation.py), warned about
