@@ -54,6 +54,11 @@ class TrainConfig:
     mask_weight: float = 0.1
     #: composite colour behind the avatar (targets are composited onto it through the mask).
     background: List[float] = default(default_factory=lambda: [0.0, 0.0, 0.0])
+    #: weight of the face-surface prior (framework/training/face_prior.py): each ray that hits
+    #: the frame's fitted face model keeps its weights within ``face_prior_tolerance`` metres
+    #: of that surface (0: off; real clips only, the landmarks must be MediaPipe's mesh).
+    face_prior: float = 0.0
+    face_prior_tolerance: float = 0.005
     #: expression codes whose maximum density the occupancy grid keeps.
     occupancy_codes: int = 4
     val_every: int = 250
@@ -72,6 +77,8 @@ class TrainConfig:
                   "frames_per_batch": self.frames_per_batch >= 0,
                   "lr_final_ratio": 0 < self.lr_final_ratio <= 1,
                   "mask_weight": self.mask_weight >= 0, "occupancy_codes": self.occupancy_codes >= 1,
+                  "face_prior": self.face_prior >= 0,
+                  "face_prior_tolerance": 0 < self.face_prior_tolerance <= 0.1,
                   "val_every": self.val_every >= 1, "checkpoint_every": self.checkpoint_every >= 1,
                   "log_every": self.log_every >= 1, "chunk": self.chunk >= 1,
                   "kernels": self.kernels in KERNELS,

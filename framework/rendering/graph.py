@@ -162,8 +162,9 @@ class AvatarGraph(nn.Module):
                     kernels: str = "torch") -> Dict[str, torch.Tensor]:
         """Composite ``rays`` with one code per ray ``codes [R, C]`` (or None).
 
-        Returns rgb [R,3], opacity [R], depth [R], samples per ray [R] and summed regulariser
-        terms ``aux_loss`` (0 when there are none). At inference ``frame`` (one frame, one
+        Returns rgb [R,3], opacity [R], depth [R], samples per ray [R], the per-sample
+        ``weights``, ``sample_t`` and ``sample_ray`` [M], and summed regulariser terms
+        ``aux_loss`` (0 when there are none). At inference ``frame`` (one frame, one
         code) supplies the per-frame work and lets the sampler drop samples behind opaque ones.
         ``kernels`` picks the compositor's implementation (``train.kernels``,
         ``inference.kernels``).
@@ -200,6 +201,9 @@ class AvatarGraph(nn.Module):
         counts = torch.zeros(len(rays), device=rays.origins.device)
         counts.index_add_(0, idx, torch.ones_like(idx, dtype=counts.dtype))
         out["samples_per_ray"] = counts
+        # per sample, for losses on the weights' distribution along each ray
+        out["sample_t"] = 0.5 * (samples.t_starts + samples.t_ends)
+        out["sample_ray"] = idx
         out["aux_loss"] = sum(aux.values()) if aux else torch.zeros((), device=counts.device)
         return out
 

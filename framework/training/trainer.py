@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, NamedTuple, Optional
 
 import numpy as np
 import torch
@@ -26,6 +26,7 @@ from framework.core.errors import ConfigError, InputError, RoundtableError
 from framework.geometry.cameras import pixel_rays
 from framework.rendering.graph import AvatarGraph
 from framework.rendering.renderer import Renderer
+from framework.training.face_prior import MESH_LAYOUT, face_depth_loss, face_depth_maps
 from framework.core.images import psnr, write_png
 from framework.core.io import require_writable
 from framework.core.memory import require_memory
@@ -53,6 +54,19 @@ def farthest_codes(codes: torch.Tensor, k: int) -> torch.Tensor:
     return codes[chosen]
 
 
+class Batch(NamedTuple):
+    """One training batch: rays and, per ray, its code, target colour, mask value, train-split
+    frame and pixel."""
+
+    rays: Any
+    codes: torch.Tensor
+    target: torch.Tensor
+    mask: torch.Tensor
+    frame: torch.Tensor
+    row: torch.Tensor
+    col: torch.Tensor
+
+
 class RayBatcher:
     """Draws training rays with their targets from the train frames of a dataset.
 
@@ -77,9 +91,8 @@ class RayBatcher:
         self.foreground_fraction = foreground_fraction
         self.generator = torch.Generator().manual_seed(seed)
 
-    def sample(self, n: int, refiner: Refiner):
-        """``n`` rays with their codes, targets and mask values, and the train-split frame of
-        each ray; cameras and codes pass through ``refiner`` (differentiably)."""
+    def sample(self, n: int, refiner: Refiner) -> Batch:
+        """``n`` rays; cameras and codes pass through ``refiner`` (differentiably)."""
         g = self.generator
         chosen = torch.randperm(self.n_frames, generator=g)[:self.frames_per_batch]
         frame = chosen[torch.randint(len(chosen), (n,), generator=g)]
@@ -97,7 +110,7 @@ class RayBatcher:
         mask = self.masks[frame, row, col]
         target = self.images[frame, row, col] * mask[:, None] + \
             self.background * (1.0 - mask[:, None])
-        return rays, refiner.codes(frame, self.codes[frame]), target, mask, frame
+        return Batch(rays, refiner.codes(frame, self.codes[frame]), target, mask, frame, row, col)
 
 
 class Trainer:
@@ -143,6 +156,15 @@ class Trainer:
         self.refiner: Refiner = registry.build(
             "refiner", self.refiner_config, where="refiner", frames=len(self.codes),
             code_dim=dataset.expression_dim).to(device)
+        #: each train frame's depth to its fitted face surface (framework/training/face_prior.py)
+        self.face_depth = None
+        if self.opts.face_prior > 0 and not self.distilling:
+            maps = face_depth_maps(dataset)
+            if maps is None:
+                print("train: train.face_prior needs a face model on MediaPipe's mesh "
+                      f"({MESH_LAYOUT}); this dataset's has none, so the prior is off")
+            else:
+                self.face_depth = torch.from_numpy(maps).to(device)
         groups = param_groups or [{"params": list(self.graph.parameters())}]
         self.optimizer = torch.optim.Adam(groups + self.refiner.param_groups(self.opts.lr),
                                           lr=self.opts.lr, betas=(0.9, 0.99), eps=1e-15)
@@ -194,20 +216,26 @@ class Trainer:
             for module in graph.modules():
                 if isinstance(module, Encoder):
                     module.set_step(self.step)
-        rays, codes, target, mask, frame = self.batcher.sample(opts.batch_rays, self.refiner)
+        batch = self.batcher.sample(opts.batch_rays, self.refiner)
         try:
-            out = graph.render_rays(rays, codes, training=True, background=self.background,
-                                    kernels=opts.kernels)
+            out = graph.render_rays(batch.rays, batch.codes, training=True,
+                                    background=self.background, kernels=opts.kernels)
         except InputError as err:
             if self.step == self.first_step:  # a real input or config problem
                 raise
             # the same inputs rendered fine before this run's first step: the weights now make
             # the field's outputs non-finite (the compositor refuses them)
             self.diverged(f"the field's outputs became invalid ({err})")
-        rgb = self.refiner.appearance(frame, out["rgb"], out["opacity"], self.background)
-        photometric = F.mse_loss(rgb, target)
-        loss = photometric + opts.mask_weight * F.mse_loss(out["opacity"], mask) + \
+        rgb = self.refiner.appearance(batch.frame, out["rgb"], out["opacity"], self.background)
+        photometric = F.mse_loss(rgb, batch.target)
+        loss = photometric + opts.mask_weight * F.mse_loss(out["opacity"], batch.mask) + \
             out["aux_loss"] + self.refiner.prior_loss().to(photometric)
+        if self.face_depth is not None:
+            target = self.face_depth[batch.frame, batch.row, batch.col]
+            target = torch.where(batch.mask > 0.5, target, torch.full_like(target, float("nan")))
+            loss = loss + opts.face_prior * face_depth_loss(
+                out["weights"], out["sample_t"], out["sample_ray"], target,
+                opts.face_prior_tolerance)
         if not torch.isfinite(loss):
             self.diverged(f"the loss became {loss.item()}")
         self.optimizer.zero_grad(set_to_none=True)

@@ -327,6 +327,9 @@ class CanonicalFace:
     points: np.ndarray
     stable: np.ndarray
     weights: np.ndarray
+    #: the canonical mesh's triangles ``[T, 3]`` (indices into ``points``): a fitted face
+    #: model's landmarks are a surface with them (the face-surface prior in training)
+    triangles: np.ndarray
 
 
 def canonical_face(model_path: "str | Path") -> CanonicalFace:
@@ -354,15 +357,29 @@ def _canonical_face(bundle: zipfile.ZipFile, where: str) -> CanonicalFace:
         basis = [dict((f, v) for f, _, v in _protobuf_fields(v)) for f, _, v in fields if f == 2]
         stable = np.array([b[1] for b in basis], np.int64)
         weights = np.array([np.frombuffer(b[2], "<f4")[0] for b in basis], np.float64)
+        triangles = np.array([v for f, wt, v in _protobuf_fields(mesh) if f == 4 and wt == 0],
+                             np.int64).reshape(-1, 3)
     except (StopIteration, ValueError, KeyError, IndexError) as err:
         raise InputError(f"face landmarker model {where}: damaged {GEOMETRY} ({err})") from None
-    if vertices.shape[0] != 468 or len(stable) < 3:
+    if vertices.shape[0] != 468 or len(stable) < 3 or not len(triangles) or \
+            triangles.max() >= 468:
         raise InputError(f"face landmarker model {where}: {GEOMETRY} holds {vertices.shape[0]} "
-                         f"vertices and {len(stable)} basis points, expected 468 and >= 3")
+                         f"vertices, {len(stable)} basis points and {len(triangles)} triangles, "
+                         "expected 468 vertices indexed by the triangles and >= 3 points")
     points = np.full((NUM_LANDMARKS, 3), np.nan)
     points[:468] = vertices * np.array([0.01, -0.01, -0.01])
     points[:468] -= [0.0, points[[33, 263], 1].mean(), points[4, 2] - NOSE_TIP_DEPTH]
-    return CanonicalFace(points, stable, weights)
+    return CanonicalFace(points, stable, weights, triangles)
+
+
+def packaged_face_triangles() -> np.ndarray:
+    """The canonical mesh's triangles from the packaged FaceLandmarker bundle (verified)."""
+    from framework.data.models import FACE_LANDMARKER, model_content
+
+    path, content = model_content(None, FACE_LANDMARKER, "face landmarker model",
+                                  "set data.landmark_model or ROUNDTABLE_FACE_LANDMARKER")
+    with zipfile.ZipFile(io.BytesIO(content)) as bundle:
+        return _canonical_face(bundle, path).triangles
 
 
 def _protobuf_fields(blob: bytes):
