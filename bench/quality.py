@@ -28,7 +28,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 SHARED = REPO.parent / "shared" / "data"
 
-#: row name -> (clip: "synthetic" or a file under ../shared/data, overrides, perturb (deg, mm))
+#: row name -> (clip, overrides, perturb (deg, mm)); the clip is "synthetic" (data=synthetic),
+#: "synthetic.mp4" (the synthetic head rendered to a video and captured as a real clip:
+#: MediaPipe, the clip-built face model, the pose fit) or a file under ../shared/data
 ROWS = {
     "synthetic": ("synthetic", [], None),
     "synthetic_pose": ("synthetic", ["refiner=pose"], None),
@@ -40,6 +42,11 @@ ROWS = {
     "carphone_full": ("carphone.mp4", ["refiner=full"], None),
     "single_face": ("single_face.mp4", [], None),
     "single_face_full": ("single_face.mp4", ["refiner=full"], None),
+    "synthetic_by_angle": ("synthetic", ["data.held_out=yaw"], None),
+    "synthetic_video": ("synthetic.mp4", [], None),
+    "carphone_face_prior": ("carphone.mp4", ["train.face_prior=1e-3"], None),
+    "carphone_mirror": ("carphone.mp4", ["train.mirror=0.5"], None),
+    "single_face_face_prior": ("single_face.mp4", ["train.face_prior=1e-3"], None),
 }
 KEYS = ["train_steps", "train_psnr", "psnr_val", "ssim_val", "psnr_masked_val",
         "psnr_novel", "psnr_angle", "coverage_yaw_deg", "seat_depth_error_mm_max",
@@ -111,8 +118,17 @@ def run_row(name: str, preset: str, out: Path, extra) -> dict:
     run_dir = out / name
     if run_dir.exists():
         shutil.rmtree(run_dir)
-    data = ["data=synthetic"] if clip == "synthetic" else \
-        ["data=video", f"data.source={SHARED / clip}"]
+    if clip == "synthetic":
+        data = ["data=synthetic"]
+    elif clip == "synthetic.mp4":
+        from bench.capture_cameras import synthetic_video
+
+        video = out / "synthetic.mp4"
+        if not video.exists():
+            synthetic_video(video, frames=120, yaw=40.0)
+        data = ["data=video", f"data.source={video}", "pose.fov_deg=55"]
+    else:
+        data = ["data=video", f"data.source={SHARED / clip}"]
     common = [*data, f"preset={preset}", f"data.cache_dir={out / 'cache'}", *extra]
     started = time.perf_counter()
     if perturb:

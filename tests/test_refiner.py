@@ -83,14 +83,14 @@ def test_only_the_switched_on_corrections_learn():
 
 
 def test_refiner_through_the_checkpoint_round_trip(sphere, tmp_path):
-    cfg = make_cfg(sphere, tmp_path, "train.steps=3", "refiner=full")
+    cfg = make_cfg(sphere, tmp_path, "train.steps=3", "refiner=full", "refiner.start_step=0")
     trainer = Trainer(cfg, sphere, tmp_path, "cpu")
     metrics = trainer.run()
     assert (tmp_path / "refinement.png").is_file()
     assert metrics["refine_rotation_deg_mean"] > 0  # three steps moved the cameras a little
     state = {k: v.clone() for k, v in trainer.refiner.state_dict().items()}
     again = Trainer(make_cfg(sphere, tmp_path, "train.steps=3", "refiner=full",
-                             "train.resume=true"), sphere, tmp_path, "cpu")
+                             "refiner.start_step=0", "train.resume=true"), sphere, tmp_path, "cpu")
     again.resume()
     for k, v in again.refiner.state_dict().items():
         assert torch.equal(v, state[k]), k
@@ -100,8 +100,12 @@ def test_refiner_through_the_checkpoint_round_trip(sphere, tmp_path):
         other.resume()
 
 
-def test_pose_refinement_receives_gradient(sphere, tmp_path):
-    cfg = make_cfg(sphere, tmp_path, "train.steps=1", "refiner=pose")
+def test_pose_refinement_learns_from_its_start_step(sphere, tmp_path):
+    cfg = make_cfg(sphere, tmp_path, "train.steps=4", "refiner=pose", "refiner.start_step=2")
     trainer = Trainer(cfg, sphere, tmp_path, "cpu")
+    for _ in range(2):
+        trainer.train_step()
+        assert trainer.refiner.xi.grad is None and not trainer.refiner.xi.any()
     trainer.train_step()
     assert trainer.refiner.xi.grad is not None and trainer.refiner.xi.grad.abs().sum() > 0
+    assert trainer.refiner.xi.any()

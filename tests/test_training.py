@@ -151,3 +151,23 @@ def test_farthest_codes_cover_the_extremes():
     chosen = farthest_codes(codes, 3)
     # starts nearest the mean (0.175), then the two farthest extremes
     assert chosen.flatten().tolist() == pytest.approx([0.1, 5.0, -4.0])
+
+
+def test_mirrored_rays_are_the_rays_seen_in_the_sagittal_mirror(sphere):
+    from framework.training.trainer import RayBatcher
+    from plugins.refiners.per_frame import NoRefiner
+
+    train = sphere.tensors("train")
+    aabb = torch.tensor(sphere.scene_aabb, dtype=torch.float32)
+    codes = torch.zeros(len(train["images"]), sphere.expression_dim)
+
+    def batch(mirror):
+        return RayBatcher(train, codes, aabb, torch.zeros(3), 0.75, 0, seed=3,
+                          mirror=mirror).sample(64, NoRefiner(NoRefiner.Config(), 1, 0))
+
+    plain, mirrored = batch(0.0), batch(1.0)
+    flip = torch.tensor([-1.0, 1.0, 1.0])
+    assert torch.allclose(mirrored.rays.origins, plain.rays.origins * flip)
+    assert torch.allclose(mirrored.rays.directions, plain.rays.directions * flip)
+    assert torch.equal(mirrored.target, plain.target)
+    assert (mirrored.rays.far >= mirrored.rays.near).all()

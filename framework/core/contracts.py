@@ -381,7 +381,8 @@ class Refiner(nn.Module, ABC):
 
     @abstractmethod
     def param_groups(self, lr: float) -> List[Dict[str, Any]]:
-        """Optimiser groups with the refiner's own learning rates (none: nothing learns)."""
+        """Optimiser groups with the refiner's own learning rates (none: nothing learns); a
+        group's ``start_step`` is the training step from which it learns."""
 
     def summary(self) -> Dict[str, Any]:
         """Per-frame corrections for the user (plots, metrics): name -> array [F, ...]."""

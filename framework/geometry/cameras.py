@@ -163,13 +163,16 @@ def pixel_rays(K, camera_to_head, height: int, width: int, pixels=None, aabb=Non
     origins = t.expand_as(dirs) if t.ndim == 1 else t
     origins = origins.contiguous()
     if aabb is not None:
-        t_enter, t_exit = ray_aabb(origins, dirs, check_aabb(aabb).to(dirs))
-        n = t_enter.clamp_min(0.0)
-        f = torch.maximum(t_exit, n)  # a miss: near == far, an empty interval
-    else:
-        n = torch.full_like(dirs[:, 0], near)
-        f = torch.full_like(dirs[:, 0], far)
-    return Rays(origins=origins, directions=dirs, near=n, far=f)
+        return rays_in_box(origins, dirs, aabb)
+    return Rays(origins=origins, directions=dirs, near=torch.full_like(dirs[:, 0], near),
+                far=torch.full_like(dirs[:, 0], far))
+
+
+def rays_in_box(origins: torch.Tensor, dirs: torch.Tensor, aabb) -> Rays:
+    """Rays with ``near/far`` clipped to the box ``aabb [6]`` (a miss: near == far)."""
+    t_enter, t_exit = ray_aabb(origins, dirs, check_aabb(aabb).to(dirs))
+    n = t_enter.clamp_min(0.0)
+    return Rays(origins=origins, directions=dirs, near=n, far=torch.maximum(t_exit, n))
 
 
 def camera_angles(camera_to_head: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:

@@ -23,7 +23,7 @@ from framework.core import registry
 from framework.core.contracts import Encoder, Refiner
 from framework.data.dataset import Dataset
 from framework.core.errors import ConfigError, InputError, RoundtableError
-from framework.geometry.cameras import pixel_rays
+from framework.geometry.cameras import pixel_rays, rays_in_box
 from framework.rendering.graph import AvatarGraph
 from framework.rendering.renderer import Renderer
 from framework.training.face_prior import MESH_LAYOUT, face_depth_loss, face_depth_maps
@@ -77,7 +77,7 @@ class RayBatcher:
 
     def __init__(self, data: Dict[str, torch.Tensor], codes: torch.Tensor, aabb: torch.Tensor,
                  background: torch.Tensor, foreground_fraction: float, frames_per_batch: int,
-                 seed: int):
+                 seed: int, mirror: float = 0.0):
         self.images, self.masks = data["images"], data["masks"]
         self.cameras, self.intrinsics, self.codes = data["cameras"], data["intrinsics"], codes
         self.aabb, self.background = aabb, background
@@ -89,6 +89,7 @@ class RayBatcher:
         self.fg_count = flat.sum(dim=1)
         self.fg_offset = torch.cumsum(self.fg_count, 0) - self.fg_count
         self.foreground_fraction = foreground_fraction
+        self.mirror = mirror
         self.generator = torch.Generator().manual_seed(seed)
 
     def sample(self, n: int, refiner: Refiner) -> Batch:
@@ -107,6 +108,13 @@ class RayBatcher:
         rays = pixel_rays(self.intrinsics[frame], refiner.cameras(frame, self.cameras[frame]),
                           self.height, self.width, pixels=torch.stack([col, row], dim=1),
                           aabb=self.aabb)
+        if self.mirror > 0:
+            # the ray seen in a mirror about the head's sagittal plane (x = 0), same colour and
+            # code: a near-symmetric face turned one way teaches the other way
+            flip = torch.where(torch.rand(n, generator=g) < self.mirror, -1.0, 1.0)
+            sign = torch.stack([flip, torch.ones_like(flip), torch.ones_like(flip)], 1)
+            rays = rays_in_box(rays.origins * sign.to(rays.origins),
+                               rays.directions * sign.to(rays.origins), self.aabb)
         mask = self.masks[frame, row, col]
         target = self.images[frame, row, col] * mask[:, None] + \
             self.background * (1.0 - mask[:, None])
@@ -148,7 +156,7 @@ class Trainer:
         self.codes = self.normalise(train["expressions"])
         self.batcher = RayBatcher(train, self.codes, self.aabb, self.background,
                                   self.opts.foreground_fraction, self.opts.frames_per_batch,
-                                  cfg.seed)
+                                  cfg.seed, 0.0 if self.distilling else self.opts.mirror)
         self.code_bank = farthest_codes(self.codes, self.opts.occupancy_codes)
         #: per-frame corrections (``refiner=``); a distillation refines nothing
         self.refiner_config = {"name": "none"} if self.distilling or cfg.get("refiner") is None \
@@ -240,6 +248,10 @@ class Trainer:
             self.diverged(f"the loss became {loss.item()}")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        for group in self.optimizer.param_groups:  # a refiner's groups wait for the field
+            if self.step < group.get("start_step", 0):
+                for p in group["params"]:
+                    p.grad = None
         self.optimizer.step()
         graph.field.after_optimizer_step()
         # a finite loss can still take a step to inf weights (a huge lr): stop before they are

@@ -72,7 +72,7 @@ class PerFrameRefiner(Refiner):
         expression: bool = False
         appearance: bool = False
         #: learning rates relative to ``train.lr``.
-        pose_lr: float = 0.1
+        pose_lr: float = 0.02
         expression_lr: float = 0.1
         appearance_lr: float = 0.1
         #: L2 prior weights: on the rotation (rad^2) + translation (in cm^2), on the code
@@ -80,13 +80,17 @@ class PerFrameRefiner(Refiner):
         pose_prior: float = 1e-3
         expression_prior: float = 1e-2
         appearance_prior: float = 1e-2
+        #: training step from which the corrections learn: before it the field is too rough
+        #: for its gradient to say where a camera should move (BARF's coarse-to-fine).
+        start_step: int = 100
 
         def __post_init__(self) -> None:
             require_in_range("refiner", self, {
                 "pose_lr": self.pose_lr > 0, "expression_lr": self.expression_lr > 0,
                 "appearance_lr": self.appearance_lr > 0, "pose_prior": self.pose_prior >= 0,
                 "expression_prior": self.expression_prior >= 0,
-                "appearance_prior": self.appearance_prior >= 0})
+                "appearance_prior": self.appearance_prior >= 0,
+                "start_step": self.start_step >= 0})
 
     def __init__(self, cfg: Config, frames: int, code_dim: int):
         super().__init__()
@@ -143,7 +147,8 @@ class PerFrameRefiner(Refiner):
         groups = [(cfg.pose, self.xi, cfg.pose_lr), (cfg.expression, self.code_offset,
                                                       cfg.expression_lr),
                   (cfg.appearance, self.affine, cfg.appearance_lr)]
-        return [{"params": [p], "lr": lr * scale} for on, p, scale in groups if on]
+        return [{"params": [p], "lr": lr * scale, "start_step": cfg.start_step}
+                for on, p, scale in groups if on]
 
     @torch.no_grad()
     def summary(self) -> Dict[str, Any]:
