@@ -59,6 +59,10 @@ class TrainConfig:
     #: of that surface (0: off; real clips only, the landmarks must be MediaPipe's mesh).
     face_prior: float = 0.0
     face_prior_tolerance: float = 0.005
+    #: weight of mip-NeRF 360's distortion loss (framework/training/distortion.py; distances
+    #: in units of the scene box's diagonal): weights gathered into one short interval per ray,
+    #: against floaters and soft density (0: off).
+    distortion: float = 0.0
     #: share of training rays mirrored about the head's sagittal plane (x = 0) with the same
     #: colour and code: a clip turning one way teaches the other (0: off).
     mirror: float = 0.0
@@ -81,6 +85,7 @@ class TrainConfig:
                   "lr_final_ratio": 0 < self.lr_final_ratio <= 1,
                   "mask_weight": self.mask_weight >= 0, "occupancy_codes": self.occupancy_codes >= 1,
                   "face_prior": self.face_prior >= 0, "mirror": 0 <= self.mirror <= 1,
+                  "distortion": self.distortion >= 0,
                   "face_prior_tolerance": 0 < self.face_prior_tolerance <= 0.1,
                   "val_every": self.val_every >= 1, "checkpoint_every": self.checkpoint_every >= 1,
                   "log_every": self.log_every >= 1, "chunk": self.chunk >= 1,

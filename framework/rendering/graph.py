@@ -163,7 +163,7 @@ class AvatarGraph(nn.Module):
         """Composite ``rays`` with one code per ray ``codes [R, C]`` (or None).
 
         Returns rgb [R,3], opacity [R], depth [R], samples per ray [R], the per-sample
-        ``weights``, ``sample_t`` and ``sample_ray`` [M], and summed regulariser terms
+        ``weights``, ``sample_t_start``, ``sample_t_end`` and ``sample_ray`` [M], and summed regulariser terms
         ``aux_loss`` (0 when there are none). At inference ``frame`` (one frame, one
         code) supplies the per-frame work and lets the sampler drop samples behind opaque ones.
         ``kernels`` picks the compositor's implementation (``train.kernels``,
@@ -202,7 +202,7 @@ class AvatarGraph(nn.Module):
         counts.index_add_(0, idx, torch.ones_like(idx, dtype=counts.dtype))
         out["samples_per_ray"] = counts
         # per sample, for losses on the weights' distribution along each ray
-        out["sample_t"] = 0.5 * (samples.t_starts + samples.t_ends)
+        out["sample_t_start"], out["sample_t_end"] = samples.t_starts, samples.t_ends
         out["sample_ray"] = idx
         out["aux_loss"] = sum(aux.values()) if aux else torch.zeros((), device=counts.device)
         return out

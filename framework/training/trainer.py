@@ -26,6 +26,7 @@ from framework.core.errors import ConfigError, InputError, RoundtableError
 from framework.geometry.cameras import pixel_rays, rays_in_box
 from framework.rendering.graph import AvatarGraph
 from framework.rendering.renderer import Renderer
+from framework.training.distortion import distortion_loss
 from framework.training.face_prior import MESH_LAYOUT, face_depth_loss, face_depth_maps
 from framework.core.images import psnr, write_png
 from framework.core.io import require_writable
@@ -143,6 +144,7 @@ class Trainer:
         self.code_mean = torch.tensor(dataset.expression_mean, dtype=torch.float32)
         self.code_std = torch.tensor(dataset.expression_std, dtype=torch.float32)
         self.aabb = torch.tensor(dataset.scene_aabb, dtype=torch.float32, device=device)
+        self.box_diagonal = float((self.aabb[3:] - self.aabb[:3]).norm())
         self.graph = graph if graph is not None else \
             AvatarGraph(cfg, self.aabb, dataset.expression_dim).to(device)
         self.distilling = param_groups is not None
@@ -242,8 +244,12 @@ class Trainer:
             target = self.face_depth[batch.frame, batch.row, batch.col]
             target = torch.where(batch.mask > 0.5, target, torch.full_like(target, float("nan")))
             loss = loss + opts.face_prior * face_depth_loss(
-                out["weights"], out["sample_t"], out["sample_ray"], target,
-                opts.face_prior_tolerance)
+                out["weights"], 0.5 * (out["sample_t_start"] + out["sample_t_end"]),
+                out["sample_ray"], target, opts.face_prior_tolerance)
+        if opts.distortion > 0:
+            loss = loss + opts.distortion * distortion_loss(
+                out["weights"], out["sample_t_start"], out["sample_t_end"], out["sample_ray"],
+                len(batch.target)) / self.box_diagonal
         if not torch.isfinite(loss):
             self.diverged(f"the loss became {loss.item()}")
         self.optimizer.zero_grad(set_to_none=True)
