@@ -72,18 +72,19 @@ def test_outside_mask_is_the_share_of_the_hull_left_out():
 
 
 def test_fit_ratio_is_against_the_clip_median_with_a_floor():
-    rows = frame_quality(np.zeros(5), np.zeros(5), np.array([1.0, 1.1, 0.9, 1.0, 3.0]))
+    rows = frame_quality(np.zeros(5), np.zeros(5), np.zeros(5),
+                         np.array([1.0, 1.1, 0.9, 1.0, 3.0]))
     assert [r["fit_ratio"] for r in rows] == pytest.approx([1.0, 1.1, 0.9, 1.0, 3.0])
     assert exclusion(rows[4], Limits()).startswith("poor pose fit: 3.0x")
     assert exclusion(rows[0], Limits()) is None
-    tiny = frame_quality(np.zeros(3), np.zeros(3), np.array([0.01, 0.02, 0.6]))
+    tiny = frame_quality(np.zeros(3), np.zeros(3), np.zeros(3), np.array([0.01, 0.02, 0.6]))
     assert tiny[2]["fit_ratio"] == pytest.approx(0.6 / FIT_FLOOR_PX)  # sub-pixel: not poor
     assert exclusion(tiny[2], Limits()) is None
 
 
 def test_exclusion_names_every_limit_exceeded():
-    reason = exclusion({"appearance_change": 0.4, "outside_mask": 0.3, "fit_rms_px": 2.0,
-                        "fit_ratio": 1.0}, Limits())
+    reason = exclusion({"appearance_change": 0.4, "region_change": 0.5, "outside_mask": 0.3,
+                        "fit_rms_px": 2.0, "fit_ratio": 1.0}, Limits())
     assert reason == "occluded: 40% of the face unlike the clip; face outside the mask: 30%"
 
 
@@ -173,7 +174,10 @@ def test_every_occluded_frame_is_flagged_and_none_is_learnt(occluded_clip, tmp_p
     assert not set(ds.ids("train")) & occluded
     batcher = RayBatcher(train, torch.zeros(len(train["images"]), ds.expression_dim),
                          torch.from_numpy(ds.scene_aabb), torch.zeros(3), 0.75, 0, seed=0)
-    origins = batcher.sample(4096)[0].origins.double()  # a ray starts at its frame's camera
+    from plugins.refiners.per_frame import NoRefiner
+
+    no_refiner = NoRefiner(NoRefiner.Config(), len(train["images"]), ds.expression_dim)
+    origins = batcher.sample(4096, no_refiner).rays.origins.double()  # at its frame's camera
     all_ids, all_cams = ds.ids(), torch.from_numpy(ds.cameras()[:, :3, 3]).double()
     same = torch.cdist(origins, all_cams) < 1e-6
     assert same.any(1).all()
@@ -183,3 +187,46 @@ def test_every_occluded_frame_is_flagged_and_none_is_learnt(occluded_clip, tmp_p
     sheet = cv2.imread(str(tmp_path / "contact_sheet.png"))[..., ::-1].astype(int)
     red = (sheet[..., 0] > 240) & (sheet[..., 1] < 30) & (sheet[..., 2] < 30)  # pure red
     assert red.sum() > 500
+
+
+def _paste_small(image, landmarks, kind):
+    """A skin-coloured blob over the mouth, one eye or the chin alone (MediaPipe indices:
+    13 upper lip, 159 an upper eyelid, 152 the chin)."""
+    import cv2
+
+    out = image.copy()
+    (x0, y0), (x1, y1) = landmarks.min(0), landmarks.max(0)
+    w, h = x1 - x0, y1 - y0
+    centre, axes = {"mouth": (landmarks[13], (0.22, 0.12)), "eye": (landmarks[159], (0.14, 0.09)),
+                    "chin": (landmarks[152] - [0, 0.06 * h], (0.2, 0.1))}[kind]
+    cv2.ellipse(out, (int(centre[0]), int(centre[1])), (int(axes[0] * w), int(axes[1] * h)),
+                0, 0, 360, (224, 172, 140), -1)
+    return out
+
+
+@pytest.mark.parametrize("clip", ["single_face.mp4", "carphone.mp4"])
+def test_a_hand_over_the_mouth_an_eye_or_the_chin_alone_is_flagged(clip):
+    from framework.data.landmarks.mediapipe import MediaPipeLandmarks
+    from framework.data.quality import FaceUnwrap, region_change
+    from framework.data.video import read_frames
+
+    landmarker = MediaPipeLandmarks(blendshapes=False)
+    images, points = [], []
+    for frame in read_frames(shared_file(clip)):
+        found = landmarker.detect(frame.image)
+        if found is not None:
+            images.append(frame.image)
+            points.append(found.points_2d)
+    kinds = {i: ("mouth", "eye", "chin")[k % 3] for k, i in enumerate(range(10, len(images), 12))}
+    for i, kind in kinds.items():
+        images[i] = _paste_small(images[i], points[i], kind)
+    unwrap = FaceUnwrap(np.median(np.stack(points), axis=0))
+    stacked = [np.stack(x) for x in zip(*(unwrap(im, p) for im, p in zip(images, points)))]
+    whole = appearance_change(*stacked)
+    regions = region_change(*stacked, unwrap.texel_cell)
+    limits = Limits()
+    occluded = np.array(sorted(kinds))
+    clean = np.setdiff1d(np.arange(len(images)), occluded)
+    assert (whole[occluded] < limits.appearance_change).all()  # the whole face cannot tell
+    assert (regions[occluded] > limits.region_change).all(), regions[occluded]
+    assert (regions[clean] <= limits.region_change).all(), regions[clean].max()

@@ -10,6 +10,14 @@ Three signals per frame, each a share or a ratio, so no threshold depends on the
   median by more than ``TEXEL_TOLERANCE``, or when it falls outside the image. Texels of
   triangles foreshortened below ``FORESHORTENED`` of their usual area (the far side of a turned
   face) do not count in that frame.
+- ``region_change``: the same, within the face's regions where a hand goes (the texture's
+  4x4 grid without its top row: the eyes, nose, mouth and chin, left to right); the largest
+  share. A hand over the mouth, one eye or the chin changes a third to two thirds of its
+  region but only 5-15% of the face, which ``appearance_change`` cannot tell from a talking
+  face. The top row is left out: on a turning clip (``carphone.mp4``) hair and background at
+  the top edge change up to a quarter of a clean frame's region there. Measured with pasted
+  skin-coloured blobs on the shared clips (``tests/test_frame_quality.py``): clean frames at
+  most 0.15, occluded ones at least 0.33; the limit is 0.25.
 - ``outside_mask``: the share of the landmark hull that the person mask leaves out (a
   segmentation that cut into the face, or an object in front of it that the segmenter calls
   background).
@@ -43,6 +51,11 @@ TEXEL_TOLERANCE = 30.0
 FORESHORTENED = 0.5
 #: the clip's median RMS is floored at this many pixels, so a sub-pixel fit never counts as poor.
 FIT_FLOOR_PX = 0.5
+#: the face texture's grid of regions per side (``region_change``), the rows that count (the
+#: forehead row does not), and the least share of the face's texels a region must hold.
+REGIONS = 4
+REGION_ROWS = (1, 2, 3)
+REGION_MIN_SHARE = 0.03
 #: frames the clip's median texture is taken from (spread over the clip): enough for a robust
 #: median, and the memory stays bounded on long clips.
 REFERENCE_FRAMES = 256
@@ -53,6 +66,7 @@ class Limits:
     """Above these a frame is excluded from training and from the held-out scores."""
 
     appearance_change: float = 0.25
+    region_change: float = 0.25
     outside_mask: float = 0.2
     fit_ratio: float = 2.0
 
@@ -88,6 +102,9 @@ class FaceUnwrap:
         affine = tri.transform[simplex[inside]]
         b = np.einsum("nij,nj->ni", affine[:, :2], grid[inside] - affine[:, 2])
         self.triangles = tri.simplices
+        #: each texel's cell of the texture's REGIONS x REGIONS grid (row-major, top row 0)
+        cell = np.minimum((grid[inside] / size * REGIONS).astype(int), REGIONS - 1)
+        self.texel_cell = cell[:, 1] * REGIONS + cell[:, 0]
         self.texel_triangle = simplex[inside]
         self.barycentric = np.concatenate([b, 1.0 - b.sum(1, keepdims=True)], 1)
         self.reference_area = _signed_areas(points, self.triangles)
@@ -119,14 +136,11 @@ def _signed_areas(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return 0.5 * ((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
 
 
-def appearance_change(texels: np.ndarray, visible: np.ndarray, counted: np.ndarray
-                      ) -> np.ndarray:
-    """Per frame, the share of its counted texels unlike the clip's median texture ``[F]``.
-
-    ``texels [F, N, 3]``, ``visible`` / ``counted`` ``[F, N]`` from :class:`FaceUnwrap`. The
-    median is taken twice: once raw, to match each frame's gain (exposure drift is not an
-    occluder), then over the gain-matched frames.
-    """
+def _changed_texels(texels: np.ndarray, visible: np.ndarray, counted: np.ndarray
+                    ) -> Tuple[np.ndarray, np.ndarray]:
+    """``(changed, counts)`` ``[F, N]``: texels unlike the clip's median texture, and the
+    texels that count. The median is taken twice: once raw, to match each frame's gain
+    (exposure drift is not an occluder), then over the gain-matched frames."""
     values = np.asarray(texels, np.float32)
     seen = np.asarray(visible, bool) & np.asarray(counted, bool)
     pick = np.unique(np.linspace(0, len(values) - 1, min(len(values), REFERENCE_FRAMES))
@@ -149,8 +163,30 @@ def appearance_change(texels: np.ndarray, visible: np.ndarray, counted: np.ndarr
     known = np.isfinite(reference).all(-1)
     differs = np.abs(matched - np.nan_to_num(reference)).max(-1) > TEXEL_TOLERANCE
     counts = np.asarray(counted, bool) & known
-    changed = (differs | ~np.asarray(visible, bool)) & counts
+    return (differs | ~np.asarray(visible, bool)) & counts, counts
+
+
+def appearance_change(texels: np.ndarray, visible: np.ndarray, counted: np.ndarray
+                      ) -> np.ndarray:
+    """Per frame, the share of its counted texels unlike the clip's median texture ``[F]``.
+    ``texels [F, N, 3]``, ``visible`` / ``counted`` ``[F, N]`` from :class:`FaceUnwrap`."""
+    changed, counts = _changed_texels(texels, visible, counted)
     return changed.sum(1) / np.maximum(counts.sum(1), 1)
+
+
+def region_change(texels: np.ndarray, visible: np.ndarray, counted: np.ndarray,
+                  texel_cell: np.ndarray) -> np.ndarray:
+    """Per frame, the largest share of a region's counted texels unlike the clip ``[F]`` over
+    the regions of ``REGION_ROWS`` (``texel_cell`` from :class:`FaceUnwrap`)."""
+    changed, counts = _changed_texels(texels, visible, counted)
+    cell = np.asarray(texel_cell)
+    shares = [np.zeros(len(changed))]
+    for row in REGION_ROWS:
+        for col in range(REGIONS):
+            sel = cell == row * REGIONS + col
+            if sel.sum() >= REGION_MIN_SHARE * len(cell):
+                shares.append(changed[:, sel].sum(1) / np.maximum(counts[:, sel].sum(1), 1))
+    return np.max(np.stack(shares), axis=0)
 
 
 def outside_mask(landmarks: np.ndarray, mask: np.ndarray) -> float:
@@ -166,13 +202,14 @@ def outside_mask(landmarks: np.ndarray, mask: np.ndarray) -> float:
     return float((np.asarray(mask)[inside] < 128).mean()) if inside.any() else 0.0
 
 
-def frame_quality(appearance: np.ndarray, outside: np.ndarray, rms_px: np.ndarray
-                  ) -> List[Dict[str, float]]:
+def frame_quality(appearance: np.ndarray, region: np.ndarray, outside: np.ndarray,
+                  rms_px: np.ndarray) -> List[Dict[str, float]]:
     """The per-frame ``quality`` records of the dataset (keys in ``docs/capture.md``)."""
     rms = np.asarray(rms_px, np.float64)
     ratio = rms / max(float(np.median(rms)), FIT_FLOOR_PX)
-    return [{"appearance_change": float(a), "outside_mask": float(o), "fit_rms_px": float(r),
-             "fit_ratio": float(q)} for a, o, r, q in zip(appearance, outside, rms, ratio)]
+    return [{"appearance_change": float(a), "region_change": float(g), "outside_mask": float(o),
+             "fit_rms_px": float(r), "fit_ratio": float(q)}
+            for a, g, o, r, q in zip(appearance, region, outside, rms, ratio)]
 
 
 def exclusion(quality: Dict[str, float], limits: Limits) -> Optional[str]:
@@ -181,6 +218,9 @@ def exclusion(quality: Dict[str, float], limits: Limits) -> Optional[str]:
     if quality["appearance_change"] > limits.appearance_change:
         reasons.append(f"occluded: {quality['appearance_change']:.0%} of the face unlike "
                        "the clip")
+    elif quality["region_change"] > limits.region_change:
+        reasons.append(f"occluded: {quality['region_change']:.0%} of an eye, nose, mouth or "
+                       "chin region unlike the clip")
     if quality["outside_mask"] > limits.outside_mask:
         reasons.append(f"face outside the mask: {quality['outside_mask']:.0%}")
     if quality["fit_ratio"] > limits.fit_ratio:

@@ -60,6 +60,8 @@ class PreprocessTask(Task):
         #: a frame is excluded (not learnt, not scored) when a larger share of its face than
         #: this looks unlike the rest of the clip (occluded) ...
         max_appearance_change: float = Limits.appearance_change
+        #: ... or of one of its eye, nose, mouth or chin regions (a hand over the mouth) ...
+        max_region_change: float = Limits.region_change
         #: ... or a larger share of its landmark hull lies outside the person mask ...
         #: (1.0 turns either check off)
         max_outside_mask: float = Limits.outside_mask
@@ -69,7 +71,7 @@ class PreprocessTask(Task):
         def __post_init__(self) -> None:
             if self.novel_every < 0:
                 raise ConfigError(f"task.novel_every={self.novel_every}: must be >= 0")
-            for key in ("max_appearance_change", "max_outside_mask"):
+            for key in ("max_appearance_change", "max_region_change", "max_outside_mask"):
                 if not 0.0 < getattr(self, key) <= 1.0:
                     raise ConfigError(f"task.{key}={getattr(self, key)}: must be in (0, 1]")
             if not self.max_fit_ratio > 1.0:
@@ -177,6 +179,7 @@ def _pipeline(task_cfg, data, estimator, source: _Source, out: Path, run_dir: Pa
     from framework.data.dataset import FrameRecord, held_out_split, write_dataset
     from framework.data.face_model import FaceModel
     from framework.data.quality import (FaceUnwrap, appearance_change, exclusion, frame_quality,
+                                        region_change,
                                         outside_mask)
     from framework.geometry.correction import correct_observations, plot_residuals
     from framework.geometry.rigid import invert_rigid
@@ -229,10 +232,13 @@ def _pipeline(task_cfg, data, estimator, source: _Source, out: Path, run_dir: Pa
             residual_before=float(corr.residual_before[k]),
             residual_after=float(corr.residual_after[k])))
     rms = np.array([float(observations[index[r.id]].extras["rms_px"]) for r in records])
-    limits = Limits(task_cfg.max_appearance_change, task_cfg.max_outside_mask,
+    limits = Limits(task_cfg.max_appearance_change, task_cfg.max_region_change,
+                    task_cfg.max_outside_mask,
                     task_cfg.max_fit_ratio)
-    appearance = appearance_change(*(np.stack(x) for x in zip(*unwrapped)))
-    for rec, quality in zip(records, frame_quality(appearance, outside, rms)):
+    stacked = [np.stack(x) for x in zip(*unwrapped)]
+    appearance = appearance_change(*stacked)
+    regions = region_change(*stacked, unwrap.texel_cell)
+    for rec, quality in zip(records, frame_quality(appearance, regions, outside, rms)):
         rec.quality, rec.excluded = quality, exclusion(quality, limits)
     excluded = [r for r in records if r.excluded]
     if excluded:
