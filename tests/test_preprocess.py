@@ -98,3 +98,23 @@ def test_synthetic_clip_preprocesses_with_ground_truth(tmp_path):
     assert metrics["camera_rotation_error_deg"] < 1.0
     assert metrics["camera_translation_error_mm"] < 2.0  # 1% of a 20 cm head
     assert metrics["expression_min_correlation"] > 0.95
+
+
+def test_blendshape_codes_drive_the_dataset(tmp_path):
+    from framework.data.dataset import Dataset
+
+    _run(tmp_path, _video(DATA / "single_face.mp4", stride=6, image_size=32, codes="blendshapes"),
+         pose={"name": "threedmm", "iterations": 10})
+    ds = Dataset.load(tmp_path / "dataset")
+    assert ds.code_source == "blendshapes"
+    assert ds.expression_dim == 52
+    codes = ds.expressions()
+    assert codes.min() >= 0.0 and codes.max() <= 1.0  # ARKit scores
+    assert codes[:, 25].std() > 0  # jawOpen moves in a talking clip
+
+
+def test_blendshape_codes_need_a_real_clip(tmp_path):
+    with pytest.raises(ConfigError, match="data.codes=blendshapes needs"):
+        _run(tmp_path, {"name": "synthetic", "num_frames": 2, "codes": "blendshapes"})
+    with pytest.raises(ConfigError, match="data.codes"):
+        _run(tmp_path, _video("x.mp4", codes="mood"))

@@ -251,3 +251,20 @@ def test_stream_and_bench_render_with_the_same_renderer_and_options(avatar_path,
     assert {repr(c) for c in streamed} == {repr(c) for c in calls}
     used = streamed[0][0]
     assert (used.scale, used.mask_radius, used.cull) == (2, 3, False)
+
+
+def test_a_blendshape_avatar_is_driven_by_the_live_scores(avatar_path, clip):
+    from framework.data.landmarks import LandmarkResult
+
+    def detector(frame):
+        return LandmarkResult(clip.observed_landmarks_2d[frame.index], 1.0,
+                              blendshapes=scores)
+
+    runner = _runner(avatar_path, clip, detector)
+    scores = np.linspace(0.1, 0.9, runner.avatar.graph.code_dim)
+    runner.avatar.code_source = "blendshapes"
+    assert runner.process(_frames(clip)[0]).status == "rendered"
+    expected = runner.avatar.normalise(torch.as_tensor(scores, dtype=torch.float32))
+    assert torch.allclose(runner.code, expected)
+    scores = None  # a detector that gives no scores: the frame counts as a lost face
+    assert runner.process(_frames(clip)[1]).status != "rendered"

@@ -33,6 +33,10 @@ class DataConfig:
     #: which frames are held out: ``last`` (the end of the clip, as INSTA/FlashAvatar) or
     #: ``yaw`` (the most turned to one side: scores the seats' angles on a real clip).
     held_out: str = "last"
+    #: the expression codes the avatar is driven by: ``fit`` (the face model's coefficients,
+    #: fitted with the poses) or ``blendshapes`` (MediaPipe's 52 ARKit scores, real clips
+    #: only; the live path then computes them too).
+    codes: str = "fit"
     #: where the dataset is written; null: ``<run output dir>/dataset``.
     dataset_dir: Optional[str] = None
     #: the main job reuses a dataset preprocessed before from the same inputs, kept here
@@ -44,9 +48,15 @@ class DataConfig:
             raise ConfigError(f"data.image_size={self.image_size}: must be in [16, 4096] pixels")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"data.val_fraction={self.val_fraction}: must be in [0, 1)")
+        if self.codes not in CODE_SOURCES:
+            raise ConfigError(f"data.codes={self.codes!r}: must be one of "
+                              f"{', '.join(CODE_SOURCES)}")
         if self.held_out not in ("last", "yaw"):
             raise ConfigError(f"data.held_out={self.held_out!r}: must be 'last' or 'yaw'")
 
+
+#: where a dataset's expression codes come from (``data.codes``)
+CODE_SOURCES = ("fit", "blendshapes")
 
 _SCHEMAS: Dict[str, Type[DataConfig]] = {}
 

@@ -352,6 +352,9 @@ class Dataset:
         self.expression_mean = np.asarray(norm["mean"], dtype=np.float32)
         self.expression_std = np.asarray(norm["std"], dtype=np.float32)
         self.provenance: Dict[str, Any] = meta["provenance"]
+        data = (self.provenance.get("config") or {}).get("data") or {}
+        #: where the expression codes came from (``data.codes``: ``fit`` or ``blendshapes``)
+        self.code_source: str = data.get("codes", "fit") if isinstance(data, dict) else "fit"
         self.ground_truth: Optional[Dict[str, Any]] = meta.get("ground_truth")
         self.face_model_path: Optional[Path] = (root / meta["face_model"]
                                                 if meta.get("face_model") else None)

@@ -48,6 +48,9 @@ class SyntheticConfig(DataConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.codes != "fit":
+            raise ConfigError("data.codes=blendshapes needs MediaPipe's scores of a real clip "
+                              "(data=video); the synthetic head has fitted codes only")
         checks = [("num_frames", self.num_frames >= 1, ">= 1"),
                   ("width", 16 <= self.width <= 4096, "in [16, 4096]"),
                   ("height", 16 <= self.height <= 4096, "in [16, 4096]"),

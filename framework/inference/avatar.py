@@ -31,6 +31,9 @@ class Avatar:
     dataset: Optional[str]
     step: int
     path: Path
+    #: ``fit`` (face-model coefficients, from the live pose fit) or ``blendshapes``
+    #: (MediaPipe's scores, from the live landmarker): what drives this avatar
+    code_source: str = "fit"
 
     def normalise(self, code: torch.Tensor) -> torch.Tensor:
         """Raw expression code(s) of the face model -> the network's normalised code."""
@@ -61,7 +64,18 @@ def load_avatar(path: "str | Path", device: str = "cpu") -> Avatar:
                   expression_std=saved["expression_std"].to(device),
                   background=saved["background"].to(device),
                   face_model=saved.get("face_model", {}), dataset=saved.get("dataset"),
-                  step=int(saved["step"]), path=Path(path))
+                  step=int(saved["step"]), path=Path(path),
+                  code_source=_code_source(saved, path))
+
+
+def _code_source(saved, path) -> str:
+    from framework.data.config import CODE_SOURCES
+
+    source = saved.get("code_source", "fit")
+    if source not in CODE_SOURCES:
+        raise InputError(f"checkpoint {path}: code_source {source!r} is not one of "
+                         f"{', '.join(CODE_SOURCES)}")
+    return source
 
 
 def checkpoint_of(cfg, section: str) -> str:

@@ -168,7 +168,11 @@ class LiveStream:
                                          confidence=float(found.confidence))
             except InputError:  # PnP found no pose: a lost face, not a broken stream
                 return None
-            code = torch.as_tensor(np.asarray(obs.expression), dtype=torch.float32)
+            scores = found.blendshapes if self.avatar.code_source == "blendshapes" \
+                else obs.expression
+            if scores is None:
+                return None
+            code = torch.as_tensor(np.asarray(scores), dtype=torch.float32)
             if not (torch.isfinite(code).all() and np.isfinite(obs.head_to_camera).all()):
                 return None
             return obs.head_to_camera, self.avatar.normalise(code), obs.intrinsics

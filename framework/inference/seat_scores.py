@@ -115,7 +115,9 @@ def score_seats(avatar, renderer, dataset, render_opts) -> Tuple[Dict[str, float
         code = val[0] if len(val) else dataset.expressions("train")[0]
         frame = renderer.prepare(avatar.normalise(
             torch.as_tensor(code, dtype=torch.float32, device=avatar.device)))
-        errors = seat_depth_errors(renderer, frame, model.shape(code), seats, render_opts.size,
+        # blendshape scores are not the model's coefficients: its neutral shape then
+        shape = model.shape(code) if dataset.code_source == "fit" else model.shape()
+        errors = seat_depth_errors(renderer, frame, shape, seats, render_opts.size,
                                    avatar.device)
         metrics.update({f"seat_{k}_depth_error_mm": e for k, e in enumerate(errors, start=1)})
         finite = [e for e in errors if math.isfinite(e)]

@@ -213,6 +213,11 @@ def _pipeline(task_cfg, data, estimator, source: _Source, out: Path, run_dir: Pa
                             yaw if data.held_out == "yaw" else None)
     records: List = []
     index = {int(i): k for k, i in enumerate(track.frame_ids)}
+    if data.codes == "blendshapes" and track.blendshapes is None:
+        raise ConfigError("data.codes=blendshapes: the landmark source gave no blendshape "
+                          "scores")
+    codes = track.blendshapes if data.codes == "blendshapes" else \
+        [o.expression for o in observations]
     unwrap = FaceUnwrap(np.median(track.points_2d, axis=0))
     unwrapped, outside = [], []
     for frame_id, image in source.frames():
@@ -227,7 +232,7 @@ def _pipeline(task_cfg, data, estimator, source: _Source, out: Path, run_dir: Pa
         records.append(FrameRecord(
             id=int(frame_id), image=crop_image(image, box, size), mask=crop_mask,
             camera_to_head=cameras[k], intrinsics=crop_intrinsics_for(K, box, size),
-            expression=obs.expression, landmarks_2d=landmarks,
+            expression=codes[k], landmarks_2d=landmarks,
             confidence=float(np.clip(obs.confidence, 0.0, 1.0)), split=splits[k],
             residual_before=float(corr.residual_before[k]),
             residual_after=float(corr.residual_after[k])))

@@ -54,8 +54,9 @@ class ServeTask(Task):
             raise ConfigError(f"serve.marker needs stream.size >= {4 * webrtc.MARKER_BLOCKS} "
                               f"(4 pixels per marker block), got {opts.size}")
         checkpoint = checkpoint_of(cfg, "stream")
-        frames, detector, intrinsics, live_camera, fps = open_source(cfg, opts)
         avatar, renderer = load_for_inference(checkpoint, cfg)
+        frames, detector, intrinsics, live_camera, fps = open_source(cfg, opts,
+                                                                     avatar.code_source)
         runner = live_runner(avatar, renderer, cfg, opts, detector, intrinsics, live_camera)
         seats = list(opts.views) or list(range(1, cfg.render.seats))
         labels = (["own"] if opts.own_view else []) + [str(s) for s in seats]

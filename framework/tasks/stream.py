@@ -28,14 +28,15 @@ class StreamTask(Task):
 
         opts = OmegaConf.to_object(cfg.stream)
         checkpoint = checkpoint_of(cfg, "stream")
-        frames, detector, intrinsics, live, fps = open_source(cfg, opts)
         avatar, renderer = load_for_inference(checkpoint, cfg)
+        frames, detector, intrinsics, live, fps = open_source(cfg, opts, avatar.code_source)
         return stream(avatar, renderer, cfg, opts, frames, detector, intrinsics, live, fps,
                       Path(output_dir))
 
 
-def open_source(cfg, opts):
-    """(frames, detector, intrinsics | None, is a live camera, fps) for ``stream.source``."""
+def open_source(cfg, opts, code_source: str = "fit"):
+    """(frames, detector, intrinsics | None, is a live camera, fps) for ``stream.source``; the
+    detector computes MediaPipe's blendshape scores when the avatar is driven by them."""
     from framework.data.landmarks import LandmarkResult
     from framework.data.video import VideoSource
 
@@ -55,12 +56,16 @@ def open_source(cfg, opts):
         def detector(frame):
             return LandmarkResult(clip.observed_landmarks_2d[frame.index], 1.0)
 
+        if code_source != "fit":
+            raise ConfigError(f"stream: this avatar is driven by {code_source}, which the "
+                              "synthetic clip does not give: set stream.source=<video>")
         return frames, detector, clip.intrinsics, False, data.fps
     video = VideoSource(opts.source, stride=opts.stride, max_frames=opts.max_frames)
     from framework.data.landmarks.mediapipe import MediaPipeLandmarks
 
     landmarker = MediaPipeLandmarks(opts.landmark_model, opts.min_detection_confidence,
-                                    opts.min_presence_confidence, blendshapes=False)
+                                    opts.min_presence_confidence,
+                                    blendshapes=code_source == "blendshapes")
     return video, lambda frame: landmarker.detect(frame.image), None, \
         video.kind == "camera", video.fps / opts.stride
 

@@ -197,6 +197,7 @@ class Trainer:
                 "aabb": self.aabb.cpu(), "code_dim": self.dataset.expression_dim,
                 "expression_mean": self.code_mean, "expression_std": self.code_std,
                 "background": self.background.cpu(), "dataset": str(self.dataset.root),
+                "code_source": self.dataset.code_source,
                 "face_model": face_model_tensors(self.dataset)}
 
     def save(self) -> None:
