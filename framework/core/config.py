@@ -16,7 +16,6 @@ from typing import Any, Dict, List, Optional
 from omegaconf import DictConfig
 
 from framework.core.errors import ConfigError
-from framework.kernels import BACKENDS as KERNEL_BACKENDS
 
 
 def require_in_range(section: str, values: Any, checks: Dict[str, bool]) -> None:
@@ -96,9 +95,9 @@ class TrainConfig:
 
 #: radiance backends: the torch modules, or ONNX Runtime on an export (task=export)
 BACKENDS = ("torch", "onnx")
-#: implementations of the hot loops: fused Warp kernels, or the plain-torch reference (the
-#: kernel layer's own list; importing it loads no Warp)
-KERNELS = KERNEL_BACKENDS
+#: implementations of the hot loops: fused Warp kernels, or the plain-torch reference (the one
+#: list; ``framework/kernels`` checks against it too)
+KERNELS = ("torch", "warp")
 
 
 @dataclass

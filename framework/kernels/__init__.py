@@ -13,9 +13,8 @@ The kernel modules import ``warp`` when they are imported; this package itself d
 ``kernels=torch`` never needs it.
 """
 
+from framework.core.config import KERNELS as BACKENDS
 from framework.core.errors import ConfigError
-
-BACKENDS = ("torch", "warp")
 
 
 def check_backend(value: str, key: str = "kernels") -> str:

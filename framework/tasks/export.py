@@ -2,7 +2,7 @@
 
 Writes ``<export.output or run dir/onnx>/`` (radiance.onnx, density.onnx, frame.onnx for a
 deformer with per-frame work, export.json; see framework/inference/onnx_export.py). Render, evaluate and stream
-then take ``backend=onnx onnx_model=<that directory>``.
+then take ``inference.backend=onnx inference.onnx_model=<that directory>``.
 """
 
 from pathlib import Path
@@ -38,5 +38,5 @@ class ExportTask(Task):
                               tolerance=opts.tolerance, source=str(opts.checkpoint))
         print(f"export: {out} (max |d sigma| {metrics['sigma_max_abs_diff']:.2e}, "
               f"max |d rgb| {metrics['rgb_max_abs_diff']:.2e} on {metrics['samples']} random "
-              f"samples); use it with backend=onnx onnx_model={out}")
+              f"samples); use it with inference.backend=onnx inference.onnx_model={out}")
         return metrics
