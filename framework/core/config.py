@@ -148,6 +148,15 @@ class EvaluateConfig:
     #: held-out frames / novel views to evaluate (0: all).
     max_frames: int = 0
     max_novel_views: int = 0
+    #: an avatar trained with a refiner: Adam steps of the test-time fit of each held-out
+    #: frame's camera, code and colour on its left half, scored on its right half
+    #: (framework/inference/test_time_fit.py; 0: off).
+    test_time_fit_steps: int = 30
+
+    def __post_init__(self) -> None:
+        require_in_range("evaluate", self, {
+            "max_frames": self.max_frames >= 0, "max_novel_views": self.max_novel_views >= 0,
+            "test_time_fit_steps": 0 <= self.test_time_fit_steps <= 100000})
 
 
 @dataclass

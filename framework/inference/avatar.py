@@ -34,6 +34,8 @@ class Avatar:
     #: ``fit`` (face-model coefficients, from the live pose fit) or ``blendshapes``
     #: (MediaPipe's scores, from the live landmarker): what drives this avatar
     code_source: str = "fit"
+    #: the refiner it was trained with (``none``: no per-frame corrections)
+    refiner: str = "none"
 
     def normalise(self, code: torch.Tensor) -> torch.Tensor:
         """Raw expression code(s) of the face model -> the network's normalised code."""
@@ -65,7 +67,8 @@ def load_avatar(path: "str | Path", device: str = "cpu") -> Avatar:
                   background=saved["background"].to(device),
                   face_model=saved.get("face_model", {}), dataset=saved.get("dataset"),
                   step=int(saved["step"]), path=Path(path),
-                  code_source=_code_source(saved, path))
+                  code_source=_code_source(saved, path),
+                  refiner=str(saved.get("refiner_config", {}).get("name", "none")))
 
 
 def _code_source(saved, path) -> str:

@@ -19,6 +19,10 @@ Metric keys (``metrics.json``; the main job returns the same keys):
   ``views_novel``: the same on the ground-truth novel views from the round table's other seats
   (synthetic data only; ``evaluate.max_novel_views``; views of excluded frames are skipped);
 - ``ms_per_frame`` (median, after one untimed render), ``samples_per_ray``, ``peak_memory_mb``;
+- with refinement (``refiner=`` in training): ``psnr_ttf_val`` (and ``ssim_``, masked, ``l1_``)
+  after the test-time fit of each held-out frame's camera, code and colour on its left half,
+  scored on its right half; ``psnr_right_val`` etc. the same half without the fit
+  (``evaluate.test_time_fit_steps``);
 - the seats (``framework/inference/seat_scores.py``, the table of ``render.*``):
   ``coverage_yaw_deg`` (and ``coverage_yaw_min_deg`` / ``_max_deg``, pitch likewise): the head
   yaw range of the train cameras; ``seat_<k>_yaw_deg``; ``seats_extrapolated``: seats beyond
@@ -59,4 +63,13 @@ class EvaluateTask(Task):
         seat_metrics, warning = score_seats(avatar, renderer, dataset, cfg.render)
         if warning:
             print(f"evaluate: {warning}")
-        return {**metrics, **seat_metrics}
+        return {**metrics, **seat_metrics, **refined_scores(avatar, dataset, opts)}
+
+
+def refined_scores(avatar, dataset, opts):
+    """The test-time fit's right-half scores of an avatar trained with a refiner ({} else)."""
+    from framework.inference.test_time_fit import test_time_fit
+
+    if avatar.refiner == "none" or not opts.test_time_fit_steps:
+        return {}
+    return test_time_fit(avatar, dataset, opts.test_time_fit_steps, opts.max_frames)

@@ -35,6 +35,7 @@ class MainTask(Task):
         from framework.data.dataset import Dataset
         from framework.inference.evaluation import evaluate
         from framework.inference.seat_scores import score_seats
+        from framework.tasks.evaluate import refined_scores
         from framework.tasks.render import render_all
         from framework.training.trainer import Trainer
 
@@ -57,6 +58,7 @@ class MainTask(Task):
                                 cfg.evaluate.max_frames, cfg.evaluate.max_novel_views))
         seat_metrics, warning = score_seats(avatar, renderer, dataset, cfg.render)
         metrics.update(seat_metrics)
+        metrics.update(refined_scores(avatar, dataset, cfg.evaluate))
         metrics.update(render_all(avatar, renderer, cfg.render, stages["render"]))
         print(headline(metrics, output_dir))
         if warning:

@@ -80,6 +80,9 @@ class PerFrameRefiner(Refiner):
         pose_prior: float = 1e-3
         expression_prior: float = 1e-2
         appearance_prior: float = 1e-2
+        #: corrections are used zero-mean over the clip (training); a test-time fit of one
+        #: held-out frame (framework/inference/test_time_fit.py) uses them as they are.
+        zero_mean: bool = True
         #: training step from which the corrections learn: before it the field is too rough
         #: for its gradient to say where a camera should move (BARF's coarse-to-fine).
         start_step: int = 100
@@ -100,12 +103,11 @@ class PerFrameRefiner(Refiner):
                                         requires_grad=cfg.expression)
         self.affine = nn.Parameter(torch.zeros(frames, 3, 4), requires_grad=cfg.appearance)
 
-    @staticmethod
-    def _centred(p: torch.Tensor) -> torch.Tensor:
-        return p - p.mean(0, keepdim=True)
+    def _centred(self, p: torch.Tensor) -> torch.Tensor:
+        return p - p.mean(0, keepdim=True) if self.cfg.zero_mean else p
 
     def pose_corrections(self) -> torch.Tensor:
-        """Zero-mean se(3) corrections ``[F, 6]`` (rotation vector, translation in metres)."""
+        """se(3) corrections ``[F, 6]`` (rotation vector, translation in metres), zero-mean."""
         return self._centred(self.xi)
 
     def cameras(self, frame, camera_to_head):
