@@ -83,9 +83,14 @@ def test_fit_ratio_is_against_the_clip_median_with_a_floor():
 
 
 def test_exclusion_names_every_limit_exceeded():
-    reason = exclusion({"appearance_change": 0.4, "region_change": 0.5, "outside_mask": 0.3,
-                        "fit_rms_px": 2.0, "fit_ratio": 1.0}, Limits())
+    reason = exclusion({"appearance_change": 0.4, "region_change": 0.5, "region_ratio": 2.0,
+                        "outside_mask": 0.3, "fit_rms_px": 2.0, "fit_ratio": 1.0}, Limits())
     assert reason == "occluded: 40% of the face unlike the clip; face outside the mask: 30%"
+    region = {"appearance_change": 0.1, "region_change": 0.5, "region_ratio": 2.0,
+              "outside_mask": 0.0, "fit_rms_px": 1.0, "fit_ratio": 1.0}
+    assert exclusion(region, Limits()).startswith("occluded: 50% of an eye")
+    # the same share in a clip where every region changes that much is the clip, not a hand
+    assert exclusion({**region, "region_ratio": 0.4}, Limits()) is None
 
 
 # ------------------------------------------------------------------ the pasted-occluder clip
@@ -224,9 +229,8 @@ def test_a_hand_over_the_mouth_an_eye_or_the_chin_alone_is_flagged(clip):
     stacked = [np.stack(x) for x in zip(*(unwrap(im, p) for im, p in zip(images, points)))]
     whole = appearance_change(*stacked)
     regions = region_change(*stacked, unwrap.texel_cell)
-    limits = Limits()
-    occluded = np.array(sorted(kinds))
-    clean = np.setdiff1d(np.arange(len(images)), occluded)
-    assert (whole[occluded] < limits.appearance_change).all()  # the whole face cannot tell
-    assert (regions[occluded] > limits.region_change).all(), regions[occluded]
-    assert (regions[clean] <= limits.region_change).all(), regions[clean].max()
+    zeros = np.zeros(len(images))
+    flagged = {i for i, q in enumerate(frame_quality(whole, regions, zeros, zeros + 1.0))
+               if exclusion(q, Limits())}
+    assert (whole[sorted(kinds)] < Limits().appearance_change).all()  # the face cannot tell
+    assert flagged == set(kinds), (sorted(flagged), regions[sorted(kinds)])

@@ -17,7 +17,9 @@ Three signals per frame, each a share or a ratio, so no threshold depends on the
   face. The top row is left out: on a turning clip (``carphone.mp4``) hair and background at
   the top edge change up to a quarter of a clean frame's region there. Measured with pasted
   skin-coloured blobs on the shared clips (``tests/test_frame_quality.py``): clean frames at
-  most 0.15, occluded ones at least 0.33; the limit is 0.25.
+  most 0.15, occluded ones at least 0.33; the limit is 0.25, and also
+  ``REGION_MEDIAN_FACTOR`` times the clip's median (``region_ratio`` > 1), so a clip whose
+  texture never registers well (landmarks sliding as the head turns) is not all flagged.
 - ``outside_mask``: the share of the landmark hull that the person mask leaves out (a
   segmentation that cut into the face, or an object in front of it that the segmenter calls
   background).
@@ -56,6 +58,12 @@ FIT_FLOOR_PX = 0.5
 REGIONS = 4
 REGION_ROWS = (1, 2, 3)
 REGION_MIN_SHARE = 0.03
+#: ... and the least share of a region's texels that must count in a frame for it to be judged
+REGION_MIN_COUNTED = 0.5
+#: a region counts as occluded only beyond this many times the clip's median region share: a
+#: clip whose landmarks slide on the face as it turns (MediaPipe on the procedural head at 40
+#: degrees: median 0.34, 78 of 110 frames above 0.25) changes every region in every frame.
+REGION_MEDIAN_FACTOR = 4.0
 #: frames the clip's median texture is taken from (spread over the clip): enough for a robust
 #: median, and the memory stays bounded on long clips.
 REFERENCE_FRAMES = 256
@@ -184,8 +192,12 @@ def region_change(texels: np.ndarray, visible: np.ndarray, counted: np.ndarray,
     for row in REGION_ROWS:
         for col in range(REGIONS):
             sel = cell == row * REGIONS + col
-            if sel.sum() >= REGION_MIN_SHARE * len(cell):
-                shares.append(changed[:, sel].sum(1) / np.maximum(counts[:, sel].sum(1), 1))
+            if sel.sum() < REGION_MIN_SHARE * len(cell):
+                continue
+            counted_here = counts[:, sel].sum(1)
+            share = changed[:, sel].sum(1) / np.maximum(counted_here, 1)
+            # a region mostly turned away or foreshortened in a frame is not judged there
+            shares.append(np.where(counted_here >= REGION_MIN_COUNTED * sel.sum(), share, 0.0))
     return np.max(np.stack(shares), axis=0)
 
 
@@ -207,9 +219,12 @@ def frame_quality(appearance: np.ndarray, region: np.ndarray, outside: np.ndarra
     """The per-frame ``quality`` records of the dataset (keys in ``docs/capture.md``)."""
     rms = np.asarray(rms_px, np.float64)
     ratio = rms / max(float(np.median(rms)), FIT_FLOOR_PX)
-    return [{"appearance_change": float(a), "region_change": float(g), "outside_mask": float(o),
-             "fit_rms_px": float(r), "fit_ratio": float(q)}
-            for a, g, o, r, q in zip(appearance, region, outside, rms, ratio)]
+    region = np.asarray(region, np.float64)
+    region_ratio = region / max(REGION_MEDIAN_FACTOR * float(np.median(region)), 1e-6)
+    return [{"appearance_change": float(a), "region_change": float(g),
+             "region_ratio": float(gr), "outside_mask": float(o), "fit_rms_px": float(r),
+             "fit_ratio": float(q)}
+            for a, g, gr, o, r, q in zip(appearance, region, region_ratio, outside, rms, ratio)]
 
 
 def exclusion(quality: Dict[str, float], limits: Limits) -> Optional[str]:
@@ -218,7 +233,7 @@ def exclusion(quality: Dict[str, float], limits: Limits) -> Optional[str]:
     if quality["appearance_change"] > limits.appearance_change:
         reasons.append(f"occluded: {quality['appearance_change']:.0%} of the face unlike "
                        "the clip")
-    elif quality["region_change"] > limits.region_change:
+    elif quality["region_change"] > limits.region_change and quality["region_ratio"] > 1.0:
         reasons.append(f"occluded: {quality['region_change']:.0%} of an eye, nose, mouth or "
                        "chin region unlike the clip")
     if quality["outside_mask"] > limits.outside_mask:
