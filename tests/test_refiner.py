@@ -15,7 +15,7 @@ def test_se3_exp_is_the_identity_at_zero_and_rigid_elsewhere():
     assert torch.allclose(se3_exp(torch.zeros(3, 6, dtype=torch.float64)),
                           torch.eye(4, dtype=torch.float64).expand(3, 4, 4))
     T = se3_exp(torch.randn(5, 6, dtype=torch.float64))
-    assert is_rigid(T.numpy())
+    assert is_rigid(T.detach().numpy())
 
 
 def test_se3_exp_rotation_part_is_rodrigues():
@@ -60,7 +60,7 @@ def test_untrained_refiner_changes_nothing_and_costs_nothing():
     assert torch.allclose(r.cameras(frame, c2h), c2h)
     rgb, opacity, bg = torch.rand(3, 3), torch.rand(3), torch.tensor([0.2, 0.3, 0.4])
     assert torch.allclose(r.appearance(frame, rgb, opacity, bg), rgb)
-    assert float(r.prior_loss()) == 0.0
+    assert float(r.prior_loss().detach()) == 0.0
 
 
 def test_appearance_changes_the_avatar_not_the_background():

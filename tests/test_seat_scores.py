@@ -49,7 +49,7 @@ def test_a_frontal_clip_warns_about_the_turned_seats():
 def test_held_out_by_angle_takes_the_most_turned_side():
     yaw = np.array([0, 5, -20, 30, 2, 25, -1, 40, 3, 1.0])
     labels = held_out_split(10, 0.2, yaw)
-    assert [i for i, s in enumerate(labels) if s == "val"] == [7, 3]
+    assert [i for i, s in enumerate(labels) if s == "val"] == [3, 7]
     assert labels.count("val") == held_out_split(10, 0.2).count("val")
     mirrored = held_out_split(10, 0.2, -yaw)
     assert mirrored == labels
