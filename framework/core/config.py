@@ -58,6 +58,10 @@ class TrainConfig:
     #: of that surface (0: off; real clips only, the landmarks must be MediaPipe's mesh).
     face_prior: float = 0.0
     face_prior_tolerance: float = 0.005
+    #: the occupancy grid never occupies a cell outside the train masks' visual hull
+    #: (framework/geometry/carving.py, carved once at the start): no density, so no floater and
+    #: no sample, where some training view saw background.
+    carve: bool = False
     #: weight of mip-NeRF 360's distortion loss (framework/training/distortion.py; distances
     #: in units of the scene box's diagonal): weights gathered into one short interval per ray,
     #: against floaters and soft density (0: off).

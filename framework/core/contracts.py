@@ -116,6 +116,11 @@ class OccupancyGrid(ABC):
     def set_occupied(self, occupied: torch.Tensor) -> None:
         """Replace the grid by a known occupancy ``[res^3]`` (e.g. a visual hull)."""
 
+    @abstractmethod
+    def restrict(self, allowed: torch.Tensor) -> None:
+        """Never occupy a cell outside ``allowed [res^3]`` again, updates included (training
+        with ``train.carve``: the masks' visual hull)."""
+
 
 @dataclass
 class Rays:

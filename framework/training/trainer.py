@@ -175,6 +175,11 @@ class Trainer:
                       f"({MESH_LAYOUT}); this dataset's has none, so the prior is off")
             else:
                 self.face_depth = torch.from_numpy(maps).to(device)
+        occupancy = self.graph.sampler.occupancy_grid()
+        if self.opts.carve and not self.distilling and occupancy is not None:
+            from framework.geometry.carving import carve
+
+            occupancy.restrict(carve(dataset, occupancy.res).reshape(-1).to(device))
         groups = param_groups or [{"params": list(self.graph.parameters())}]
         self.optimizer = torch.optim.Adam(groups + self.refiner.param_groups(self.opts.lr),
                                           lr=self.opts.lr, betas=(0.9, 0.99), eps=1e-15)

@@ -105,6 +105,8 @@ class OccupancySampler(Sampler, OccupancyGrid):
         cells = cfg.resolution ** 3
         self.register_buffer("thickness", torch.zeros(cells))
         self.register_buffer("occupied", torch.ones(cells, dtype=torch.bool))
+        # not saved: ``occupied`` already obeys it; a training run sets it again (restrict)
+        self.register_buffer("allowed", torch.ones(cells, dtype=torch.bool), persistent=False)
         self._box: Optional[torch.Tensor] = None  # cache of occupied_box(), derived state
         self.register_load_state_dict_post_hook(lambda module, keys: module._forget_box())
 
@@ -143,6 +145,13 @@ class OccupancySampler(Sampler, OccupancyGrid):
             self._box = grid.cells_box(torch.nonzero(self.occupied).squeeze(1), self.aabb,
                                        self.res)
         return self._box
+
+    def restrict(self, allowed: torch.Tensor) -> None:
+        check_tensor("allowed cells", allowed, (self.res ** 3,), finite=False)
+        self.allowed.copy_(allowed.to(self.allowed))
+        self.occupied &= self.allowed
+        self.thickness[~self.allowed] = 0.0
+        self._forget_box()
 
     def set_occupied(self, occupied: torch.Tensor) -> None:
         """A known occupancy ``[res^3]`` (bool): thickness 1 where occupied, 0 elsewhere."""
@@ -193,7 +202,8 @@ class OccupancySampler(Sampler, OccupancyGrid):
             0, index, sigma.clamp(min=0) * self.step_size, "amax")
         seen = fresh >= 0
         self.thickness[seen] = torch.maximum(self.thickness[seen] * self.cfg.decay, fresh[seen])
-        self.occupied.copy_(self.thickness > min(self.cfg.threshold, float(self.thickness.mean())))
+        threshold = min(self.cfg.threshold, float(self.thickness.mean()))
+        self.occupied.copy_((self.thickness > threshold) & self.allowed)
         self._forget_box()
         self.last_update_step = step
 
