@@ -180,3 +180,100 @@ def test_export_refuses_to_replace_a_folder_that_is_not_an_export(exported, tmp_
     with pytest.raises(InputError, match="is not a Roundtable ONNX export; refusing"):
         export_onnx(_avatar(exported[0]).graph, tmp_path, 256)
     assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+# ------------------------------------------- an export is untrusted: every file verified
+
+def _foreign(onnx_dir, out, names=("radiance.onnx", "density.onnx", "frame.onnx")):
+    """``out``: a copy of ``onnx_dir`` whose ``names`` are another avatar's graphs (the same
+    structure, other weights: noise on every weight tensor), as another export would hold."""
+    import numpy as np
+    import onnx
+    from onnx import numpy_helper
+
+    shutil.copytree(onnx_dir, out)
+    rng = np.random.default_rng(1)
+    for name in names:
+        model = onnx.load(str(out / name))
+        for init in model.graph.initializer:
+            array = numpy_helper.to_array(init)
+            if array.dtype == np.float32 and array.size >= 16:
+                init.CopyFrom(numpy_helper.from_array(
+                    (array + rng.normal(0, 0.2, array.shape)).astype(np.float32), init.name))
+        onnx.save(model, str(out / name))
+    return out
+
+
+def _rewrite_manifest(root, **changes):
+    """Rewrite ``export.json`` as a forger would: ``changes`` applied, file digests recomputed."""
+    import hashlib
+
+    manifest = json.loads((root / "export.json").read_text())
+    manifest["files"] = {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+                         for p in root.glob("*.onnx")}
+    manifest.update(changes)
+    (root / "export.json").write_text(json.dumps(manifest))
+
+
+def _use(checkpoint, root):
+    use_backend(_avatar(checkpoint), InferenceConfig(backend="onnx", onnx_model=str(root)))
+
+
+@pytest.mark.slow
+def test_graphs_copied_from_another_export_are_refused(exported, tmp_path):
+    """Issue 21.1: another avatar's radiance.onnx (or all three graphs) under this avatar's
+    export.json, whose fingerprint matches the checkpoint, are refused by their digests."""
+    checkpoint, onnx_dir, _ = exported
+    _use(checkpoint, onnx_dir)  # the genuine export is accepted
+    for names in (["radiance.onnx"], ["radiance.onnx", "density.onnx", "frame.onnx"]):
+        root = _foreign(onnx_dir, tmp_path / "+".join(names), names)
+        with pytest.raises(InputError, match=f"{names[0]} does not match the digest in its "
+                                             "export.json"):
+            _use(checkpoint, root)
+
+
+@pytest.mark.slow
+def test_an_export_whose_manifest_was_forged_to_match_is_refused(exported, tmp_path):
+    """Issue 21.1: another avatar's whole export, its export.json's fingerprint (and digests)
+    rewritten to match this checkpoint: the graphs do not compute the checkpoint's radiance."""
+    checkpoint, onnx_dir, _ = exported
+    root = _foreign(onnx_dir, tmp_path / "other")
+    _rewrite_manifest(root)
+    with pytest.raises(InputError, match="does not compute this checkpoint's radiance"):
+        _use(checkpoint, root)
+
+
+@pytest.mark.slow
+def test_a_graph_in_place_of_another_is_named(exported, tmp_path):
+    """Issue 21.11: density.onnx saved as radiance.onnx (digests recomputed) is one line that
+    says what the file gives, not an ONNX Runtime traceback."""
+    checkpoint, onnx_dir, _ = exported
+    root = tmp_path / "swapped"
+    shutil.copytree(onnx_dir, root)
+    shutil.copyfile(root / "density.onnx", root / "radiance.onnx")
+    _rewrite_manifest(root)
+    with pytest.raises(InputError, match=r"radiance.onnx is not an export's radiance.onnx: it "
+                                         r"takes .* and gives \['sigma'\]"):
+        _use(checkpoint, root)
+
+
+@pytest.mark.parametrize("change, field", [
+    ({"code_dim": "3"}, "code_dim"), ({"frame_state": None}, "frame_state"),
+    ({"aabb": [0, 0, 0, 1, 1]}, "aabb"), ({"aabb": [0, 0, 0, 1, 1, float("inf")]}, "aabb"),
+    ({"fingerprint": 7}, "fingerprint"), ({"files": {"radiance.onnx": "x"}}, "files"),
+    ({"files": None}, "files")])
+def test_a_manifest_field_of_the_wrong_type_or_missing_is_named(tmp_path, change, field):
+    """Issue 21.11: export.json with a wrong type or a missing key names the key."""
+    manifest = {"format": "roundtable-onnx-export", "version": 2, "code_dim": 3,
+                "aabb": [0, 0, 0, 1, 1, 1], "frame_state": False, "fingerprint": "ab",
+                "files": {"radiance.onnx": "a", "density.onnx": "b"}}
+    read_manifest(_write(tmp_path / "ok", manifest))
+    for broken in ({**manifest, **change}, {k: v for k, v in manifest.items() if k != field}):
+        with pytest.raises(InputError, match=f"is damaged: {field} is"):
+            read_manifest(_write(tmp_path / "bad", broken))
+
+
+def _write(root, manifest):
+    root.mkdir(exist_ok=True)
+    (root / "export.json").write_text(json.dumps(manifest))
+    return root

@@ -18,13 +18,20 @@ as input.
 
 An export is a directory: ``radiance.onnx``, ``density.onnx``, optionally ``frame.onnx``, and
 ``export.json`` (format, the avatar's code size and scene box, a fingerprint of the weights it
-was made from, and the verification against PyTorch on random samples).
+was made from, the SHA-256 of every ``.onnx`` file, and the verification against PyTorch on
+random samples).
+
+An export is untrusted on load: every file must match its digest (a file copied from another
+export, or damaged, is refused), the manifest's fingerprint must be the checkpoint's weights, and
+because anyone can rewrite a manifest, the backend is checked against the checkpoint's own torch
+modules on fresh random samples before it renders (:meth:`OnnxRadiance.check_matches`).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import time
 from pathlib import Path
 from typing import Dict, Optional, Tuple
@@ -40,8 +47,18 @@ from framework.core.io import atomic_dir, atomic_path, write_json
 from framework.core.profiling import PROFILER
 
 FORMAT = "roundtable-onnx-export"
-VERSION = 1
+#: 2: the manifest holds the SHA-256 of every ``.onnx`` file (version 1 had none).
+VERSION = 2
 MANIFEST = "export.json"
+#: the graphs of an export: file -> (input names it may take, output names it must give)
+GRAPHS = {"radiance.onnx": ({"x", "dirs", "codes", "state"}, ["sigma", "rgb"]),
+          "density.onnx": ({"x", "dirs", "codes", "state"}, ["sigma"]),
+          "frame.onnx": ({"code"}, ["state"])}
+#: random samples on which a loaded export is checked against the checkpoint's torch modules,
+#: and the difference it may show: ten times the export's default tolerance, far below what
+#: another avatar's (or a perturbed) function differs by.
+LOAD_CHECK_SAMPLES = 2048
+LOAD_TOLERANCE = 1e-2
 
 
 def weights_fingerprint(graph: nn.Module) -> str:
@@ -185,11 +202,22 @@ def export_onnx(graph, out_dir: "str | Path", verify_samples: int = 65536, seed:
                          "replace it (choose another export.output)")
     with atomic_dir(out) as work:  # a kill leaves the previous export whole
         report, seconds = _write_export(graph, work, verify_samples, seed, source)
-    if report["rgb_max_abs_diff"] > tolerance or report["sigma_max_rel_diff"] > tolerance:
-        raise RoundtableError(f"ONNX export in {out} does not match PyTorch: max |d rgb| = "
-                              f"{report['rgb_max_abs_diff']:.3g}, max relative |d sigma| = "
-                              f"{report['sigma_max_rel_diff']:.3g} (tolerance {tolerance})")
+    if _mismatch(report, tolerance):
+        raise RoundtableError(f"ONNX export in {out} does not match PyTorch: "
+                              f"{_mismatch(report, tolerance)}")
     return {**report, "export_seconds": seconds}
+
+
+def _mismatch(report: Dict[str, float], tolerance: float) -> str:
+    """What of a :func:`verify` report exceeds ``tolerance`` ('' when nothing does)."""
+    if report["rgb_max_abs_diff"] <= tolerance and report["sigma_max_rel_diff"] <= tolerance:
+        return ""
+    return (f"max |d rgb| = {report['rgb_max_abs_diff']:.3g}, max relative |d sigma| = "
+            f"{report['sigma_max_rel_diff']:.3g} (tolerance {tolerance:g})")
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
 
 
 def _write_export(graph, out: Path, verify_samples: int, seed: int, source: str
@@ -213,6 +241,7 @@ def _write_export(graph, out: Path, verify_samples: int, seed: int, source: str
     manifest = {"format": FORMAT, "version": VERSION, "code_dim": graph.code_dim,
                 "aabb": graph.aabb.cpu().tolist(), "frame_state": state is not None,
                 "fingerprint": weights_fingerprint(graph), "source": source,
+                "files": {p.name: _sha256(p.read_bytes()) for p in sorted(out.glob("*.onnx"))},
                 "versions": _versions()}
     write_json(out / MANIFEST, manifest)
     report = verify(graph, OnnxRadiance(out), verify_samples, seed + 1)
@@ -258,7 +287,8 @@ def _versions() -> Dict[str, str]:
 # -------------------------------------------------------------------------------- backend
 
 def read_manifest(path: "str | Path") -> Tuple[Path, Dict]:
-    """``(export dir, manifest)`` for an export directory or its ``export.json``."""
+    """``(export dir, manifest)`` for an export directory or its ``export.json``, every field's
+    presence and type checked (the manifest is untrusted)."""
     path = Path(path).expanduser()
     root = path.parent if path.name == MANIFEST else path
     file = root / MANIFEST
@@ -272,9 +302,37 @@ def read_manifest(path: "str | Path") -> Tuple[Path, Dict]:
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise InputError(f"{file} is not a Roundtable ONNX export manifest")
     if manifest.get("version") != VERSION:
-        raise InputError(f"ONNX export {file} has version {manifest.get('version')}; this "
-                         f"Roundtable reads version {VERSION}")
+        raise InputError(f"ONNX export {file} has version {manifest.get('version')!r}; this "
+                         f"Roundtable reads version {VERSION} (export it again with task=export)")
+    _check_fields(file, manifest)
     return root, manifest
+
+
+def _check_fields(file: Path, manifest: Dict) -> None:
+    def bad(key: str, expected: str) -> InputError:
+        return InputError(f"ONNX export manifest {file} is damaged: {key} is "
+                          f"{str(manifest.get(key))[:80]!r}, expected {expected}")
+
+    code_dim, aabb = manifest.get("code_dim"), manifest.get("aabb")
+    if isinstance(code_dim, bool) or not isinstance(code_dim, int) or code_dim < 0:
+        raise bad("code_dim", "a count >= 0")
+    if not isinstance(manifest.get("frame_state"), bool):
+        raise bad("frame_state", "true or false")
+    if not (isinstance(aabb, list) and len(aabb) == 6 and
+            all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+                for v in aabb)):
+        raise bad("aabb", "6 finite numbers")
+    if not isinstance(manifest.get("fingerprint"), str):
+        raise bad("fingerprint", "a SHA-256 in hex")
+    names = _graph_files(manifest)
+    files = manifest.get("files")
+    if not (isinstance(files, dict) and sorted(files) == sorted(names) and
+            all(isinstance(v, str) for v in files.values())):
+        raise bad("files", f"the SHA-256 of each of {', '.join(names)}")
+
+
+def _graph_files(manifest: Dict) -> list:
+    return ["radiance.onnx", "density.onnx"] + (["frame.onnx"] if manifest["frame_state"] else [])
 
 
 class OnnxRadiance(RadianceBackend):
@@ -305,14 +363,28 @@ class OnnxRadiance(RadianceBackend):
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
 
         def session(name):
+            # the bytes that were checked are the bytes that are loaded (no second read)
             file = self.root / name
             if not file.is_file():
                 raise InputError(f"ONNX export {self.root}: {name} is missing")
+            data = file.read_bytes()
+            if _sha256(data) != self.manifest["files"][name]:
+                raise InputError(f"ONNX export {self.root}: {name} does not match the digest in "
+                                 f"its {MANIFEST} (damaged, or copied from another export); "
+                                 "export it again with task=export")
             try:
-                return ort.InferenceSession(str(file), options,
-                                            providers=["CPUExecutionProvider"])
+                loaded = ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
             except Exception as err:
-                raise InputError(f"ONNX model {file} cannot be loaded: {err}") from None
+                raise InputError(f"ONNX model {file} cannot be loaded: "
+                                 f"{_first_line(err)}") from None
+            takes, gives = GRAPHS[name]
+            inputs = {i.name for i in loaded.get_inputs()}
+            outputs = [o.name for o in loaded.get_outputs()]
+            if not inputs <= takes or outputs != gives:
+                raise InputError(f"ONNX model {file} is not an export's {name}: it takes "
+                                 f"{sorted(inputs)} and gives {outputs}, expected inputs among "
+                                 f"{sorted(takes)} and outputs {gives}")
+            return loaded
 
         self._radiance = session("radiance.onnx")
         self._density = session("density.onnx")
@@ -321,11 +393,19 @@ class OnnxRadiance(RadianceBackend):
                         for s in (self._radiance, self._density)}
 
     def check_matches(self, graph) -> None:
-        """Refuse to stand in for a graph with other weights (a stale or foreign export)."""
+        """Refuse to stand in for a graph with other weights (a stale or foreign export): the
+        manifest must name its weights, and since a manifest can be edited, the graphs must
+        compute what its torch modules compute, on fresh random samples."""
         if weights_fingerprint(graph) != self.manifest["fingerprint"]:
             raise InputError(f"ONNX export {self.root} was made from other weights than this "
                              f"checkpoint ({self.manifest.get('source') or 'unknown source'}); "
                              "export it again with task=export")
+        seed = int.from_bytes(os.urandom(4), "little")  # samples a forged export cannot know
+        mismatch = _mismatch(verify(graph, self, LOAD_CHECK_SAMPLES, seed), LOAD_TOLERANCE)
+        if mismatch:
+            raise InputError(f"ONNX export {self.root} does not compute this checkpoint's "
+                             f"radiance ({mismatch}): its manifest was edited or its files "
+                             "replaced; export it again with task=export")
 
     # -- per frame
     def frame_state(self, code: Optional[torch.Tensor]) -> Optional[np.ndarray]:
@@ -334,7 +414,11 @@ class OnnxRadiance(RadianceBackend):
             return None
         check_tensor("onnx backend: one expression code", code, (self.code_dim,))
         with PROFILER.section("model.onnx"):
-            return self._frame.run(None, {"code": _numpy(code.reshape(1, -1))})[0]
+            try:
+                return self._frame.run(None, {"code": _numpy(code.reshape(1, -1))})[0]
+            except Exception as err:
+                raise InputError(f"ONNX export {self.root}: frame.onnx fails on a "
+                                 f"{self.code_dim}-value code: {_first_line(err)}") from None
 
     # -- per sample
     def radiance(self, x: torch.Tensor, dirs: torch.Tensor, codes: Optional[torch.Tensor],
@@ -379,9 +463,17 @@ class OnnxRadiance(RadianceBackend):
                 inputs = {k: _numpy(v[sl]) for k, v in feeds.items() if k in names}
                 if "state" in names:
                     inputs["state"] = state
-                parts.append(session.run(None, inputs))
+                try:
+                    parts.append(session.run(None, inputs))
+                except Exception as err:  # ONNX Runtime's own errors: a graph that does not fit
+                    raise InputError(f"ONNX export {self.root} fails on its inputs: "
+                                     f"{_first_line(err)}") from None
         return tuple(torch.from_numpy(np.concatenate([p[i] for p in parts]))
                      .to(device=like.device, dtype=like.dtype) for i in range(len(shapes)))
+
+
+def _first_line(err: Exception) -> str:
+    return f"{type(err).__name__}: {(str(err).strip().splitlines() or [''])[0][:200]}"
 
 
 def _numpy(t: torch.Tensor) -> np.ndarray:
