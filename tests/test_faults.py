@@ -10,11 +10,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from framework.core import io
+from framework.core.errors import InputError
 from framework.data.dataset import Dataset
 from tests.conftest import run_killed, run_main
 from tests.sphere_dataset import TINY_MODEL, write_sphere_dataset
@@ -154,3 +156,95 @@ def test_a_damaged_checkpoint_evaluates_or_fails_with_one_line(capsys, tmp_path,
         loaded, original = (torch.load(p, weights_only=True)["model"] for p in (path, saved))
         assert loaded.keys() == original.keys()
         assert all(torch.equal(loaded[k], original[k]) for k in original)
+
+
+# --------------------------------------- issue 21: sizes checked before anything is read
+
+def _resaved(saved, path, **changes):
+    """``saved``'s payload with ``changes`` (a key -> value, or a function of the payload),
+    written with a recomputed, valid digest: damage that only a field check can find."""
+    from framework.core import checkpoint
+
+    payload = torch.load(saved, weights_only=True)
+    for key, change in changes.items():
+        payload[key] = change(payload) if callable(change) else change
+    checkpoint.save(path, {k: v for k, v in payload.items()
+                           if k not in ("format", "version", "digest")})
+    return path
+
+
+def test_a_checkpoint_inflating_beyond_its_file_is_refused_before_it_is_read(tmp_path,
+                                                                              monkeypatch):
+    """Issue 21.2: records that declare more bytes than the file holds (a deflated tensor of
+    zeros: a memory bomb) are refused from the zip's central directory, before torch.load."""
+    import zipfile
+
+    from framework.core import checkpoint
+
+    plain, bomb = tmp_path / "plain.pt", tmp_path / "bomb.pt"
+    checkpoint.save(plain, {"model": {"w": torch.zeros(2 ** 22)}})
+    with zipfile.ZipFile(plain) as src, zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as dst:
+        for info in src.infolist():
+            dst.writestr(info.filename, src.read(info))
+    assert bomb.stat().st_size < 2 ** 20  # 16 MiB of records in a file of well under 1 MiB
+    monkeypatch.setattr(torch, "load", lambda *a, **k: pytest.fail("torch.load was called"))
+    with pytest.raises(InputError, match=r"bomb.pt is damaged: its records declare 0.0156 GiB "
+                                         r"in a .* GiB file"):
+        checkpoint.load(bomb)
+
+
+def test_a_checkpoint_larger_than_memory_is_refused_before_it_is_read(saved, monkeypatch):
+    from framework.core import checkpoint
+
+    monkeypatch.setattr(checkpoint, "available_memory_bytes", lambda: 1000, raising=False)
+    monkeypatch.setattr(torch, "load", lambda *a, **k: pytest.fail("torch.load was called"))
+    with pytest.raises(InputError, match=r"checkpoint .* needs .* GiB of memory to load and "
+                                         r"verify; 9.31e-07 GiB is available"):
+        checkpoint.load(saved)
+
+
+def test_a_tensor_claiming_more_than_its_storage_is_refused(tmp_path):
+    """Issue 21.2: a stride-0 view of one element declaring 2^20 of them (the digest would
+    materialise it: 2^40 would be 4 TiB) is refused before the digest is computed."""
+    from framework.core import checkpoint
+
+    checkpoint.save(tmp_path / "view.pt", {"model": {"w": torch.zeros(1).expand(2 ** 20)}})
+    with pytest.raises(InputError, match=r"payload\['model'\]\['w'\] claims \[1048576\] "
+                                         r"elements over a storage of 4 bytes"):
+        checkpoint.load(tmp_path / "view.pt")
+
+
+def test_a_model_memory_cannot_hold_is_refused_before_training(capsys, tmp_path, sphere,
+                                                                monkeypatch):
+    """Issue 21.2: the model's weights, gradients and Adam moments are sized (on the meta
+    device) against the memory available at start-up, like train.batch_rays."""
+    from framework.core import memory
+
+    monkeypatch.setattr(memory, "available_memory_bytes", lambda device="cpu": 400_000)
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={sphere.root}", "train.steps=1", *TINY_MODEL)
+    assert code == 2 and err.strip().splitlines() == [
+        line for line in err.strip().splitlines() if line.startswith("roundtable: error: ")]
+    assert "the model (its encoder/deformer/field/sampler settings) needs at least" in err
+    assert "the largest, field.pos_encoder.embeddings, is [" in err
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_a_checkpoint_config_asking_for_a_huge_table_is_refused_unallocated(saved, tmp_path,
+                                                                            monkeypatch):
+    """Issue 21.2: a valid digest over a config asking for a 2^30-row hash table at resolution
+    2048: its state is checked against the planned (meta) graph, before the graph is built."""
+    from framework.inference import avatar
+
+    def huge(payload):
+        cfg = payload["model_config"]
+        return {**cfg, "encoder": {**cfg["encoder"], "log2_table_size": 30,
+                                   "max_resolution": 2048}}
+
+    path = _resaved(saved, tmp_path / "huge.pt", model_config=huge)
+    monkeypatch.setattr(avatar, "AvatarGraph", lambda *a: pytest.fail("the graph was built"))
+    with pytest.raises(InputError, match=r"huge.pt: model does not fit its model config: size "
+                                         r"mismatch for field.pos_encoder.embeddings: copying a "
+                                         r"param with shape torch.Size\(\[\d+, 2\]\) from "
+                                         r"checkpoint, the shape in current model is"):
+        avatar.load_avatar(path)

@@ -11,6 +11,12 @@ containers, never arbitrary pickled objects.
 carries a SHA-256 digest of everything in it (keys, values, tensor dtypes, shapes and bytes),
 computed at save and verified at load, and the model's weights must be finite. Every error
 names the file.
+
+Sizes are checked before anything is read: a torch checkpoint is a zip file, whose central
+directory states every record's uncompressed size, so a small file that inflates to gigabytes
+(Roundtable never compresses its records) or a checkpoint that memory cannot hold is refused
+before ``torch.load``; after it, no tensor may claim more elements than its storage holds (a
+stride-0 view would otherwise be materialised by the digest).
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import pickle
 import warnings
+import zipfile
 from pathlib import Path
 from typing import Any, Dict
 
@@ -26,6 +33,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from framework.core.errors import InputError
 from framework.core.io import atomic_path
+from framework.core.memory import available_memory_bytes, gib
 
 FORMAT = "roundtable-checkpoint"
 #: 2: the payload carries a digest (version 1 had none).
@@ -76,6 +84,7 @@ def load(path: "str | Path") -> Dict[str, Any]:
     if not path.is_file():
         raise InputError(f"checkpoint {path} does not exist; train one with task=train "
                          "(or point train.checkpoint / checkpoint= at an existing file)")
+    _check_declared_sizes(path)
     try:
         with warnings.catch_warnings():  # e.g. "pickle protocol 4": the error below says it all
             warnings.simplefilter("ignore")
@@ -93,6 +102,7 @@ def load(path: "str | Path") -> Dict[str, Any]:
     if payload.get("version") != VERSION:
         raise InputError(f"checkpoint {path} has format version {payload.get('version')!r}; "
                          f"this Roundtable reads version {VERSION} (train it again)")
+    _check_views(path, payload)
     if payload.get("digest") != digest(payload):
         raise InputError(f"checkpoint {path} is damaged: its contents do not match the digest "
                          "stored when it was written")
@@ -103,6 +113,65 @@ def load(path: "str | Path") -> Dict[str, Any]:
         raise InputError(f"checkpoint {path} holds NaN/inf weights ({', '.join(bad[:3])}); "
                          "it cannot be rendered or resumed")
     return payload
+
+
+def _check_declared_sizes(path: Path) -> None:
+    """Refuse, before reading them, records larger than the file (compressed) or than memory:
+    loading takes the records' size, and the digest one copy of the largest record on top."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            sizes = [info.file_size for info in archive.infolist()]
+    except Exception as err:  # whatever damaged bytes make zipfile raise
+        raise InputError(f"checkpoint {path} cannot be read ({type(err).__name__}: "
+                         f"{str(err)[:160]}); it is damaged or not a Roundtable checkpoint") from None
+    declared, on_disk = sum(sizes), path.stat().st_size
+    if declared > on_disk:
+        raise InputError(f"checkpoint {path} is damaged: its records declare {gib(declared)} "
+                         f"in a {gib(on_disk)} file (Roundtable writes them uncompressed)")
+    needed = declared + max(sizes, default=0)
+    available = available_memory_bytes()
+    if available is not None and needed > available:
+        raise InputError(f"checkpoint {path} needs {gib(needed)} of memory to load and "
+                         f"verify; {gib(available)} is available")
+
+
+def _check_views(path: Path, payload: Any) -> None:
+    """No tensor may address more bytes than its storage holds (an expanded, stride-0 view)."""
+    for where, t in _tensors(payload, "payload"):
+        if t.numel() * t.element_size() > t.untyped_storage().nbytes():
+            raise InputError(f"checkpoint {path} is damaged: {where} claims {list(t.shape)} "
+                             f"elements over a storage of {t.untyped_storage().nbytes()} bytes")
+
+
+def _tensors(value: Any, where: str):
+    """``(where, tensor)`` for every tensor in nested dicts and lists."""
+    if isinstance(value, torch.Tensor):
+        yield where, value
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            yield from _tensors(item, f"{where}[{key!r}]")
+    elif isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            yield from _tensors(item, f"{where}[{i}]")
+
+
+def load_state(path: "str | Path", module: Any, state: Any, what: str) -> None:
+    """``module.load_state_dict(state)`` (a module, optimizer or scheduler), refused as one line
+    naming the file, the field and the first mismatch (a key and both shapes), not torch's
+    multi-line dump or a traceback from inside it."""
+    if not isinstance(state, dict):
+        raise InputError(f"checkpoint {path}: {what} is a {type(state).__name__}, not a state "
+                         "dict")
+    try:
+        with warnings.catch_warnings():  # "copying into a meta parameter is a no-op": intended
+            warnings.simplefilter("ignore")
+            module.load_state_dict(state)
+    except (RuntimeError, ValueError, TypeError, KeyError, IndexError, AttributeError) as err:
+        lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+        first = lines[1] if len(lines) > 1 and lines[0].startswith("Error(s) in loading") \
+            else (lines or [type(err).__name__])[0]
+        raise InputError(f"checkpoint {path}: {what} does not fit its model config: "
+                         f"{first[:240]}") from None
 
 
 def check_same_model(saved: Dict[str, Any], cfg: DictConfig, path: "str | Path") -> None:

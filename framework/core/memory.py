@@ -61,17 +61,18 @@ def available_memory_bytes(device: "torch.device | str" = "cpu") -> Optional[int
     return available
 
 
-def require_memory(setting: str, value: object, nbytes: float, what: str,
+def require_memory(subject: str, nbytes: float, what: str,
                    device: "torch.device | str" = "cpu") -> None:
     """Refuse a size whose allocation (``nbytes``, a lower bound: ``what``) exceeds the memory
-    available, before it is allocated: the alternative is minutes of swapping, then a kill."""
+    available, before it is allocated: the alternative is minutes of swapping, then a kill.
+    ``subject`` names the setting(s) responsible, e.g. ``train.batch_rays=8192``."""
     available = available_memory_bytes(device)
     if available is not None and nbytes > available:
-        raise ConfigError(f"{setting}={value} needs at least {_gib(nbytes)} of memory ({what}); "
-                          f"{device} has {_gib(available)} available: lower it")
+        raise ConfigError(f"{subject} needs at least {gib(nbytes)} of memory ({what}); "
+                          f"{device} has {gib(available)} available: lower it")
 
 
-def _gib(nbytes: float) -> str:
+def gib(nbytes: float) -> str:
     return f"{nbytes / 2**30:.3g} GiB"
 
 

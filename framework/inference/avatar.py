@@ -16,8 +16,8 @@ from omegaconf import OmegaConf
 
 from framework.core import checkpoint
 from framework.core.config import InferenceConfig, inference_options
-from framework.core.errors import ConfigError, InputError
-from framework.rendering.graph import AvatarGraph
+from framework.core.errors import ConfigError
+from framework.rendering.graph import AvatarGraph, planned_graph
 from framework.rendering.renderer import Renderer
 
 
@@ -51,11 +51,12 @@ def load_avatar(path: "str | Path", device: str = "cpu") -> Avatar:
     load_plugins()
     saved = checkpoint.load(path)
     cfg = OmegaConf.create(saved["model_config"])
+    # the state is checked against the graph its config plans before that graph is allocated
+    planned = planned_graph(cfg, saved["aabb"], int(saved["code_dim"]))
+    if planned is not None:
+        checkpoint.load_state(path, planned, saved["model"], "model")
     graph = AvatarGraph(cfg, saved["aabb"], int(saved["code_dim"]))
-    try:
-        graph.load_state_dict(saved["model"])
-    except RuntimeError as err:
-        raise InputError(f"checkpoint {path} does not fit its own model config: {err}") from None
+    checkpoint.load_state(path, graph, saved["model"], "model")
     graph.to(device).eval()
     return Avatar(graph=graph, expression_mean=saved["expression_mean"].to(device),
                   expression_std=saved["expression_std"].to(device),

@@ -19,6 +19,7 @@ from typing import Any, Dict, Optional
 
 import torch
 from torch import nn
+from torch.overrides import TorchFunctionMode
 
 from framework.core import registry
 from framework.core.contracts import (SHADINGS, DeferredField, RadianceBackend, Rays,
@@ -232,3 +233,46 @@ class AvatarGraph(nn.Module):
         bg = torch.as_tensor(background, dtype=color.dtype, device=color.device)
         out["rgb"] = out["opacity"][:, None] * color + (1.0 - out["opacity"])[:, None] * bg
         return out, aux
+
+
+# ------------------------------------------------------------------ sizing before building
+
+#: tensors of more elements than this are made on the meta device by :func:`planned_graph`
+_PLANNED_REAL_MAX = 2 ** 16
+_FACTORIES = {torch.empty, torch.zeros, torch.ones, torch.full, torch.rand, torch.randn,
+              torch.randint, torch.arange, torch.linspace, torch.eye}
+
+
+class _LargeOnMeta(TorchFunctionMode):
+    """Factory calls that make a large tensor make it on the meta device (shape, no memory);
+    small ones (a scene box, index tables) stay real, so components can read their values."""
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func in _FACTORIES and kwargs.get("device") is None:
+            shaped = func(*args, **{**kwargs, "device": "meta"})
+            if shaped.numel() > _PLANNED_REAL_MAX:
+                return shaped
+        return func(*args, **kwargs)
+
+
+def planned_graph(cfg, aabb: torch.Tensor, code_dim: int) -> Optional[AvatarGraph]:
+    """The graph ``cfg`` builds, its large tensors shapes without memory: what its parameters
+    and buffers will take, and whether a state dict fits it, before a byte is allocated (a
+    2^30-row hash table is otherwise a raw allocation error, or minutes of swapping).
+
+    None when a component's construction needs the values of a large tensor (the meta device
+    has none): the caller then learns the sizes only by building. Config errors propagate.
+    """
+    try:
+        with _LargeOnMeta():
+            return AvatarGraph(cfg, aabb, code_dim)
+    except (NotImplementedError, RuntimeError):
+        return None
+
+
+def graph_bytes(graph: nn.Module) -> Dict[str, int]:
+    """Bytes of a graph's ``parameters`` and ``buffers`` (meta tensors counted by shape)."""
+    def size(tensors):
+        return sum(t.numel() * t.element_size() for t in tensors)
+    return {"parameters": size(graph.parameters()), "buffers": size(graph.buffers())}

@@ -91,7 +91,7 @@ def check_render_size(cfg) -> None:
     from framework.core.memory import require_memory
 
     size = cfg.render.size
-    require_memory("render.size", size, float(size) ** 2 * PIXEL_BYTES,
+    require_memory(f"render.size={size}", float(size) ** 2 * PIXEL_BYTES,
                    f"{PIXEL_BYTES} bytes per pixel of a {size}x{size} view", device_of(cfg))
 
 

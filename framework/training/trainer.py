@@ -23,7 +23,7 @@ from framework.core.contracts import Encoder
 from framework.data.dataset import Dataset
 from framework.core.errors import ConfigError, InputError, RoundtableError
 from framework.geometry.cameras import pixel_rays
-from framework.rendering.graph import AvatarGraph
+from framework.rendering.graph import AvatarGraph, graph_bytes, planned_graph
 from framework.rendering.renderer import Renderer
 from framework.core.images import psnr, write_png
 from framework.core.io import require_writable
@@ -293,8 +293,25 @@ def check_training(cfg, output_dir: Path) -> None:
         raise ConfigError(f"{path} already holds a checkpoint: continue it with "
                           "train.resume=true, replace it with train.overwrite=true, or train "
                           "into another train.checkpoint / hydra.run.dir")
-    require_memory("train.batch_rays", opts.batch_rays, opts.batch_rays * RAY_BYTES,
+    require_memory(f"train.batch_rays={opts.batch_rays}", opts.batch_rays * RAY_BYTES,
                    f"{RAY_BYTES} bytes per ray before its samples", device_of(cfg))
+    check_model_memory(cfg)
+
+
+def check_model_memory(cfg) -> None:
+    """Refuse a model whose training state memory cannot hold (``encoder.log2_table_size=30``
+    trained to 9 GB of RSS and a 4.2 GB checkpoint), sized on the meta device, before the
+    dataset loads: its weights, their gradients and Adam's two moments, plus its buffers."""
+    graph = planned_graph(cfg, torch.tensor([-1.0] * 3 + [1.0] * 3), code_dim=1)
+    if graph is None:
+        return
+    size = graph_bytes(graph)
+    largest = max(graph.named_parameters(), key=lambda item: item[1].numel(), default=None)
+    detail = f"; the largest, {largest[0]}, is {list(largest[1].shape)}" if largest else ""
+    require_memory("the model (its encoder/deformer/field/sampler settings)",
+                   4 * size["parameters"] + size["buffers"],
+                   f"{sum(p.numel() for p in graph.parameters()):,} parameters{detail}, with "
+                   "their gradients and Adam's two moments", device_of(cfg))
 
 
 def load_dataset(path: Optional[str]) -> Dataset:
