@@ -248,3 +248,66 @@ def test_a_checkpoint_config_asking_for_a_huge_table_is_refused_unallocated(save
                                          r"param with shape torch.Size\(\[\d+, 2\]\) from "
                                          r"checkpoint, the shape in current model is"):
         avatar.load_avatar(path)
+
+
+# ------------------------------------- issue 21.3: a checkpoint's dataset is not followed anywhere
+
+def test_a_checkpoint_names_its_dataset_relative_to_itself(saved, sphere):
+    payload = torch.load(saved, weights_only=True)
+    assert not Path(payload["dataset"]).is_absolute()
+    assert (saved.parent / payload["dataset"]).resolve() == sphere.root.resolve()
+    assert Dataset.named_by(saved, payload).digest == sphere.digest
+
+
+def test_a_checkpoint_naming_another_folder_is_refused_before_it_is_read(capsys, saved, sphere,
+                                                                         tmp_path, monkeypatch):
+    """Issue 21.3: a checkpoint (valid digest) whose dataset field names another dataset, /etc
+    or ../../../../etc: evaluate refuses it in one line, opening nothing there."""
+    import builtins
+
+    other = write_sphere_dataset(tmp_path / "other", size=24, frames=9)
+    opened = []
+    real_open = builtins.open
+    monkeypatch.setattr(builtins, "open", lambda file, *a, **k: (
+        opened.append(str(file)), real_open(file, *a, **k))[1])
+    for name in (str(other), os.path.relpath(other, tmp_path), "/etc", "../../../../etc"):
+        path = _resaved(saved, tmp_path / "checkpoint.pt", dataset=name)
+        code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=evaluate",
+                                f"evaluate.checkpoint={path}", "evaluate.max_frames=1",
+                                "evaluate.max_novel_views=1")
+        assert code == 2 and err.count("roundtable: error: ") == 1, err[-2000:]
+        assert f"checkpoint {path} names" in err and "give the dataset" in err, err
+        assert not [f for f in opened if f.startswith("/etc") or f.startswith(str(other))]
+
+
+# --------------------------------------------- issue 21.6: what a run saves is checked first
+
+def _damaged_face_model(path, how):
+    if how == "object array":
+        np.savez(path, format=np.array("roundtable-face-model"), version=np.array(1),
+                 mean=np.array([object()] * 3, dtype=object))
+    elif how == "text":
+        path.write_text("mean: [0, 0, 0]\n")
+    else:  # a zip cut short
+        data = path.read_bytes()
+        path.write_bytes(data[:len(data) // 2])
+
+
+@pytest.mark.parametrize("how", ["object array", "text", "truncated"])
+def test_a_bad_face_model_is_refused_before_the_first_step(capsys, tmp_path, sphere,
+                                                            monkeypatch, how):
+    """Issue 21.6: a damaged face_model.npz in the dataset failed only at the first checkpoint
+    save, after all the steps, with a traceback: now one line naming it, before step one."""
+    from framework.training.trainer import Trainer
+
+    dataset = Path(shutil.copytree(sphere.root, tmp_path / "dataset"))
+    _damaged_face_model(dataset / "face_model.npz", how)
+    steps = []
+    real_step = Trainer.train_step
+    monkeypatch.setattr(Trainer, "train_step", lambda self: (steps.append(self.step),
+                                                             real_step(self))[1])
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={dataset}", "train.steps=2", *TINY_MODEL)
+    _assert_success_or_one_error_line(code, err)
+    assert code == 2 and f"face model {dataset / 'face_model.npz'}" in err, err[-2000:]
+    assert steps == []

@@ -302,14 +302,12 @@ def tiny_avatar(tmp_path_factory):
 
 
 def test_shading_reuses_the_early_termination_geometry(tiny_avatar):
-    from framework.data.dataset import Dataset
-
     from framework.core.config import InferenceConfig
 
     graph = tiny_avatar.graph
     # the graph's torch path (kernels=warp marches a nerf in rounds, without this query)
     renderer = tiny_avatar.renderer(InferenceConfig(warp_grid=False, kernels="torch"))
-    val = Dataset.load(tiny_avatar.dataset).tensors("val")
+    val = tiny_avatar.training_dataset().tensors("val")
     code = tiny_avatar.normalise(val["expressions"][0])
     encoded = []
     hook = graph.field.pos_encoder.register_forward_hook(

@@ -9,6 +9,7 @@ file or field when something is missing or damaged, instead of failing later ins
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import numbers
@@ -328,9 +329,11 @@ class Dataset:
     order.
     """
 
-    def __init__(self, root: Path, meta: Dict[str, Any]):
+    def __init__(self, root: Path, meta: Dict[str, Any], digest: str = ""):
         self.root = root
         self.meta = meta
+        #: SHA-256 of the dataset.json this was read from: what a checkpoint pins it by
+        self.digest = digest
         H, W = meta["image_size"]
         self.image_size: Tuple[int, int] = (int(H), int(W))
         self.expression_dim: int = int(meta["expression_dim"])
@@ -346,14 +349,27 @@ class Dataset:
 
     # -- loading and validation
     @classmethod
-    def load(cls, path: "str | os.PathLike[str]") -> "Dataset":
+    def load(cls, path: "str | os.PathLike[str]", digest: Optional[str] = None,
+             named_by: str = "") -> "Dataset":
+        """The dataset at ``path``; with ``digest``, only if its dataset.json has that SHA-256
+        (the one a checkpoint was trained on, ``named_by`` says which), checked on the bytes
+        that are then parsed."""
         root = Path(path)
         index = root / "dataset.json"
         if not index.is_file():
             raise InputError(f"{root} is not a dataset: {index} is missing")
         try:
-            meta = json.loads(index.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            data = index.read_bytes()
+        except OSError as err:
+            raise InputError(f"{index} cannot be read: {err.strerror}") from None
+        found = hashlib.sha256(data).hexdigest()
+        if digest is not None and found != digest:
+            raise InputError(f"{named_by} names the dataset {root}, but that is not the dataset "
+                             "it was trained on (its dataset.json differs); give the dataset "
+                             "to use explicitly")
+        try:
+            meta = json.loads(data.decode())
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
             raise InputError(f"{index} is damaged: {err}") from None
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             raise InputError(f"{index} is not a {FORMAT} file (format="
@@ -367,7 +383,31 @@ class Dataset:
                                  "split): run task=preprocess on its source again" if older
                                  else "(a newer Roundtable wrote it?)"))
         cls._validate(root, index, meta)
-        return cls(root, meta)
+        return cls(root, meta, found)
+
+    @classmethod
+    def named_by(cls, checkpoint: Path, reference: Dict[str, Any]) -> "Dataset":
+        """The dataset a checkpoint was trained on: named relative to the checkpoint's folder
+        and pinned by its digest (:meth:`reference`). A checkpoint is untrusted: an absolute
+        path, or a folder holding another dataset, is refused before anything there is read."""
+        name, digest = reference.get("dataset"), reference.get("dataset_digest")
+        if not isinstance(name, str) or not name or not isinstance(digest, str):
+            raise InputError(f"checkpoint {checkpoint} names no dataset; give the dataset to "
+                             "use explicitly")
+        if Path(name).is_absolute():
+            raise InputError(f"checkpoint {checkpoint} names its dataset by the absolute path "
+                             f"{name}; a checkpoint names it relative to itself (written by an "
+                             "older Roundtable, or edited): give the dataset explicitly")
+        root = checkpoint.parent / name
+        if not (root / "dataset.json").is_file():
+            raise InputError(f"checkpoint {checkpoint} names the dataset {root}, which is gone "
+                             "(no dataset.json there); give the dataset to use explicitly")
+        return cls.load(root, digest, f"checkpoint {checkpoint}")
+
+    def reference(self, checkpoint: Path) -> Dict[str, str]:
+        """How a checkpoint at ``checkpoint`` names this dataset (see :meth:`named_by`)."""
+        return {"dataset": os.path.relpath(self.root.resolve(), checkpoint.parent.resolve()),
+                "dataset_digest": self.digest}
 
     @staticmethod
     def _validate(root: Path, index: Path, meta: Dict[str, Any]) -> None:

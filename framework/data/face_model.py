@@ -31,7 +31,7 @@ from __future__ import annotations
 import io
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Any, Dict, Mapping, Optional
 
 import numpy as np
 
@@ -128,13 +128,17 @@ class FaceModel:
 
     # -- file ---------------------------------------------------------------------------------
 
+    def arrays(self) -> Dict[str, np.ndarray]:
+        """The numeric arrays of the ``.npz`` layout (what :meth:`from_arrays` reads back)."""
+        return {"mean": self.mean, "identity_basis": self.identity_basis,
+                "expression_basis": self.expression_basis, "stable": self.stable,
+                "stable_weights": self.stable_weights, "identity": self.identity}
+
     def save(self, path: "str | Path") -> None:
         """Write the ``.npz`` atomically (layout above)."""
         buf = io.BytesIO()
-        np.savez(buf, format=np.array(FORMAT), version=np.array(VERSION), mean=self.mean,
-                 identity_basis=self.identity_basis, expression_basis=self.expression_basis,
-                 stable=self.stable, stable_weights=self.stable_weights, identity=self.identity,
-                 layout=np.array(self.layout))
+        np.savez(buf, format=np.array(FORMAT), version=np.array(VERSION),
+                 layout=np.array(self.layout), **self.arrays())
         with atomic_path(path) as tmp:
             tmp.write_bytes(buf.getvalue())
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Optional
+from typing import TYPE_CHECKING, Any, Dict
 
 import torch
 from omegaconf import OmegaConf
@@ -20,6 +20,9 @@ from framework.core.errors import ConfigError
 from framework.rendering.graph import AvatarGraph, planned_graph
 from framework.rendering.renderer import Renderer
 
+if TYPE_CHECKING:
+    from framework.data.dataset import Dataset
+
 
 @dataclass
 class Avatar:
@@ -28,9 +31,17 @@ class Avatar:
     expression_std: torch.Tensor
     background: torch.Tensor
     face_model: Dict[str, torch.Tensor]
-    dataset: Optional[str]
+    #: how the checkpoint names its training dataset (``Dataset.reference``), untrusted
+    dataset_reference: Dict[str, Any]
     step: int
     path: Path
+
+    def training_dataset(self) -> "Dataset":
+        """The dataset this avatar was trained on, if the checkpoint still finds it (relative to
+        itself, with the same dataset.json), else an InputError saying why."""
+        from framework.data.dataset import Dataset
+
+        return Dataset.named_by(self.path, self.dataset_reference)
 
     def normalise(self, code: torch.Tensor) -> torch.Tensor:
         """Raw expression code(s) of the face model -> the network's normalised code."""
@@ -61,7 +72,8 @@ def load_avatar(path: "str | Path", device: str = "cpu") -> Avatar:
     return Avatar(graph=graph, expression_mean=saved["expression_mean"].to(device),
                   expression_std=saved["expression_std"].to(device),
                   background=saved["background"].to(device),
-                  face_model=saved.get("face_model", {}), dataset=saved.get("dataset"),
+                  face_model=saved.get("face_model", {}),
+                  dataset_reference={k: saved.get(k) for k in ("dataset", "dataset_digest")},
                   step=int(saved["step"]), path=Path(path))
 
 

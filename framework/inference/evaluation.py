@@ -92,12 +92,12 @@ def interleaved_ms_per_frame(checkpoints: Mapping[str, Path], rounds: int, frame
     avatars = {name: load_avatar(path, device) for name, path in checkpoints.items()}
     renderers = {name: a.renderer(options or InferenceConfig()) for name, a in avatars.items()}
     loaded: Dict[str, Tuple[Dict, Tuple[int, int]]] = {}  # one load per distinct dataset
-    for avatar in avatars.values():
-        if str(avatar.dataset) not in loaded:
-            dataset = Dataset.load(avatar.dataset)
-            loaded[str(avatar.dataset)] = (dataset.tensors("val", device=device),
-                                           dataset.image_size)
-    views = {name: loaded[str(avatar.dataset)] for name, avatar in avatars.items()}
+    views = {}
+    for name, avatar in avatars.items():
+        dataset = avatar.training_dataset()
+        if dataset.digest not in loaded:
+            loaded[dataset.digest] = (dataset.tensors("val", device=device), dataset.image_size)
+        views[name] = loaded[dataset.digest]
     seconds: Dict[str, List[float]] = {name: [] for name in avatars}
     for name, avatar in avatars.items():  # untimed warm-up
         val, size = views[name]

@@ -282,12 +282,9 @@ def _on_slider(value) -> float:
 def clip_codes(avatar) -> Optional[torch.Tensor]:
     """The training clip's normalised codes ``[N, C]``, or None when its dataset is gone."""
     from framework.core.errors import RoundtableError
-    from framework.data.dataset import Dataset
 
-    if not avatar.dataset:
-        return None
     try:
-        codes = Dataset.load(avatar.dataset).expressions()
+        codes = avatar.training_dataset().expressions()
     except RoundtableError:
         return None
     return avatar.normalise(torch.from_numpy(np.asarray(codes, dtype=np.float32)))

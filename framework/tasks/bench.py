@@ -39,7 +39,7 @@ from omegaconf import OmegaConf
 
 from framework.core.config import BenchConfig, device_of, inference_options
 from framework.core.contracts import Task
-from framework.core.errors import InputError
+from framework.core.errors import InputError, RoundtableError
 from framework.core.io import write_json
 from framework.core.profiling import CATEGORIES, PROFILER, Profiler
 from framework.core.registry import register
@@ -94,11 +94,12 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
 
         avatar, renderer = load_for_inference(opts.checkpoint, cfg)
         graph, background, normalise = avatar.graph, avatar.background, avatar.normalise
-        path = opts.dataset or avatar.dataset
-        if path and not opts.dataset and not Path(path).is_dir():
-            print(f"bench: the checkpoint's dataset {path} is gone; rendering round-table seats")
-            path = None
-        dataset = Dataset.load(path) if path else None
+        dataset = Dataset.load(opts.dataset) if opts.dataset else None
+        if dataset is None:
+            try:
+                dataset = avatar.training_dataset()
+            except RoundtableError as err:
+                print(f"bench: {err}; rendering round-table seats")
         what = f"checkpoint {opts.checkpoint} (step {avatar.step})"
     else:
         from framework.rendering.graph import AvatarGraph

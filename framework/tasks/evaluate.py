@@ -37,7 +37,7 @@ class EvaluateTask(Task):
 
         opts = cfg.evaluate
         avatar, renderer = load_for_inference(checkpoint_of(cfg, "evaluate"), cfg)
-        dataset = Dataset.load(opts.dataset or avatar.dataset)
+        dataset = Dataset.load(opts.dataset) if opts.dataset else avatar.training_dataset()
         codes = avatar.expression_mean.numel()
         if dataset.expression_dim != codes:
             raise InputError(f"checkpoint {avatar.path} takes {codes}-value expression codes; "

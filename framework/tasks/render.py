@@ -22,11 +22,7 @@ from framework.core.registry import register
 
 
 def _codes_from_dataset(avatar, frames: List[int]) -> List[torch.Tensor]:
-    from framework.data.dataset import Dataset
-
-    if not avatar.dataset:
-        raise ConfigError("the checkpoint names no dataset; give render.expression_file")
-    dataset = Dataset.load(avatar.dataset)
+    dataset = avatar.training_dataset()
     ids = {int(i): k for k, i in enumerate(dataset.ids())}
     missing = [f for f in frames if f not in ids]
     if missing:

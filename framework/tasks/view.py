@@ -33,8 +33,8 @@ class ViewTask(Task):
         avatar, renderer = load_for_inference(checkpoint_of(cfg, "view"), cfg)
         codes = clip_codes(avatar)
         if codes is None:
-            print(f"view: the training dataset ({avatar.dataset}) is not readable; no "
-                  "scrubber, sliders only")
+            print("view: the checkpoint's training dataset is not readable; no scrubber, "
+                  "sliders only")
         viewer = Viewer(avatar, renderer, cfg.render, codes, opts)
         if not is_loopback(opts.host):
             print(f"view: listening on {opts.host}: the viewer has no access control, "

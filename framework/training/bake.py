@@ -30,7 +30,7 @@ from framework.core.contracts import SplitField
 from framework.core.errors import ConfigError, InputError
 from framework.geometry import grid
 from framework.inference.avatar import load_avatar
-from framework.training.trainer import Trainer, farthest_codes, load_dataset
+from framework.training.trainer import Trainer, farthest_codes
 
 
 @dataclass
@@ -128,7 +128,7 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path", resolut
     saved = checkpoint.load(checkpoint_path)
     avatar = load_avatar(checkpoint_path, device)
     graph = avatar.graph
-    dataset = load_dataset(avatar.dataset)
+    dataset = avatar.training_dataset()
     codes = avatar.normalise(dataset.tensors("train", device=device)["expressions"])
     graph.field, cells = bake_graph(graph, farthest_codes(codes, occupancy_codes), resolution,
                                     dilation, min_thickness)
@@ -146,9 +146,10 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path", resolut
                           param_groups=groups)
         loss0, loss1 = distil(trainer, steps)
     model_config = {**saved["model_config"], "field": asdict(graph.field.cfg)}
-    keep = ("aabb", "code_dim", "expression_mean", "expression_std", "background", "dataset",
+    keep = ("aabb", "code_dim", "expression_mean", "expression_std", "background",
             "face_model", "step")
     checkpoint.save(output, {**{k: saved[k] for k in keep if k in saved},
+                             **dataset.reference(Path(output)),
                              "model": graph.state_dict(), "model_config": model_config,
                              "baked_from": str(checkpoint_path)})
     return BakeReport(cells=cells, vertices=graph.field.stored_vertices,

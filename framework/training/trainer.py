@@ -21,6 +21,7 @@ from framework.core import checkpoint
 from framework.core.config import InferenceConfig, TrainConfig, device_of
 from framework.core.contracts import Encoder
 from framework.data.dataset import Dataset
+from framework.data.face_model import FaceModel
 from framework.core.errors import ConfigError, InputError, RoundtableError
 from framework.geometry.cameras import pixel_rays
 from framework.rendering.graph import AvatarGraph, graph_bytes, planned_graph
@@ -114,6 +115,7 @@ class Trainer:
         if not len(dataset.ids("train")):
             raise InputError(f"dataset {dataset.root} has no frame in the train split (every "
                              "frame is 'val'): there is nothing to train on")
+        self.face_model = face_model_tensors(dataset)  # everything a save needs, before step one
         torch.manual_seed(cfg.seed)
         self.code_mean = torch.tensor(dataset.expression_mean, dtype=torch.float32)
         self.code_std = torch.tensor(dataset.expression_std, dtype=torch.float32)
@@ -152,8 +154,8 @@ class Trainer:
                 "model_config": checkpoint.model_config(self.cfg),
                 "aabb": self.aabb.cpu(), "code_dim": self.dataset.expression_dim,
                 "expression_mean": self.code_mean, "expression_std": self.code_std,
-                "background": self.background.cpu(), "dataset": str(self.dataset.root),
-                "face_model": face_model_tensors(self.dataset)}
+                "background": self.background.cpu(),
+                **self.dataset.reference(self.ckpt_path), "face_model": self.face_model}
 
     def save(self) -> None:
         checkpoint.save(self.ckpt_path, self.state())
@@ -269,13 +271,14 @@ class Trainer:
 
 
 def face_model_tensors(dataset: Dataset) -> Dict[str, torch.Tensor]:
-    """The dataset's face model as tensors (numeric arrays only), so a checkpoint carries the
-    identity and expression basis the live pose estimator needs."""
+    """The dataset's face model as tensors (its numeric arrays), so a checkpoint carries the
+    identity and expression basis the live pose estimator needs. Read and validated by
+    :meth:`FaceModel.load` when training starts: a damaged file must not wait for the first
+    checkpoint save, after all the steps, to fail."""
     if dataset.face_model_path is None:
         return {}
-    with np.load(dataset.face_model_path, allow_pickle=False) as npz:
-        return {k: torch.from_numpy(np.array(npz[k])) for k in npz.files
-                if np.issubdtype(npz[k].dtype, np.number) or npz[k].dtype == bool}
+    model = FaceModel.load(dataset.face_model_path)
+    return {k: torch.from_numpy(np.array(v)) for k, v in model.arrays().items()}
 
 
 def checkpoint_path(opts, output_dir: Path) -> Path:
