@@ -160,14 +160,21 @@ def test_a_damaged_checkpoint_evaluates_or_fails_with_one_line(capsys, tmp_path,
 
 # --------------------------------------- issue 21: sizes checked before anything is read
 
+#: a change of :func:`_resaved` that removes the key
+DROP = object()
+
+
 def _resaved(saved, path, **changes):
-    """``saved``'s payload with ``changes`` (a key -> value, or a function of the payload),
-    written with a recomputed, valid digest: damage that only a field check can find."""
+    """``saved``'s payload with ``changes`` (a key -> value, a function of the payload, or
+    ``DROP``), written with a recomputed, valid digest: damage only a field check can find."""
     from framework.core import checkpoint
 
     payload = torch.load(saved, weights_only=True)
     for key, change in changes.items():
-        payload[key] = change(payload) if callable(change) else change
+        if change is DROP:
+            del payload[key]
+        else:
+            payload[key] = change(payload) if callable(change) else change
     checkpoint.save(path, {k: v for k, v in payload.items()
                            if k not in ("format", "version", "digest")})
     return path
@@ -311,3 +318,54 @@ def test_a_bad_face_model_is_refused_before_the_first_step(capsys, tmp_path, sph
     _assert_success_or_one_error_line(code, err)
     assert code == 2 and f"face model {dataset / 'face_model.npz'}" in err, err[-2000:]
     assert steps == []
+
+
+# -------------------- issue 21.9: damaged fields under a valid digest: one line naming the field
+
+def _first(payload):
+    return next(iter(payload["model"]))
+
+
+DAMAGED_FIELDS = {
+    "no aabb": ({"aabb": DROP}, "aabb is missing"),
+    "a string for an int": ({"step": "3"}, "step is str '3', expected a step count"),
+    "a list for a tensor": ({"aabb": [-1, -1, -1, 1, 1, 1]}, "aabb is list"),
+    "a non-dict state": ({"model": [1, 2]}, "model is list"),
+    "inf": ({"expression_mean": lambda p: p["expression_mean"] * float("inf")},
+            "expression_mean is a tensor [3] of torch.float32, expected 3 finite numbers"),
+    "a zero std": ({"expression_std": lambda p: p["expression_std"] * 0},
+                   "expression_std is a tensor [3] of torch.float32, expected 3 finite numbers "
+                   "above 0"),
+    "a shape mismatch": ({"model": lambda p: {**p["model"], _first(p): torch.zeros(2, 5)}},
+                         "model does not fit its model config: size mismatch for "),
+}
+
+
+@pytest.mark.parametrize("case", sorted(DAMAGED_FIELDS))
+def test_a_damaged_field_under_a_valid_digest_is_one_line(capsys, saved, tmp_path, case):
+    changes, message = DAMAGED_FIELDS[case]
+    path = _resaved(saved, tmp_path / "checkpoint.pt", **changes)
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=evaluate",
+                            f"evaluate.checkpoint={path}", "evaluate.max_frames=1")
+    _assert_success_or_one_error_line(code, err)
+    assert code == 2 and f"checkpoint {path}" in err and message in err, err[-2000:]
+    assert "Error(s) in loading" not in err and "\n\t" not in err
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"optimizer": lambda p: {**p["optimizer"], "param_groups": [
+        {**p["optimizer"]["param_groups"][0], "params": [0]}]}},
+     "optimizer does not fit its model config: loaded state dict contains a parameter group "
+     "that doesn't match the size of optimizer's group"),
+    ({"rng_torch": torch.zeros(10, dtype=torch.uint8)}, "rng_torch is not an RNG state"),
+    ({"rng_batch": torch.zeros(3)}, "rng_batch is a tensor [3] of torch.float32, expected an "
+                                    "RNG state"),
+])
+def test_a_damaged_resume_state_is_one_line(capsys, saved, sphere, tmp_path, changes,
+                                            message):
+    path = _resaved(saved, tmp_path / "checkpoint.pt", **changes)
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={sphere.root}", f"train.checkpoint={path}",
+                            "train.resume=true", "train.steps=1", *TINY_MODEL)
+    _assert_success_or_one_error_line(code, err)
+    assert code == 2 and f"checkpoint {path}" in err and message in err, err[-2000:]

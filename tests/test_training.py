@@ -118,7 +118,8 @@ class _NotAllowed:
     (_garbage_in_weights, "is damaged: its contents do not match the digest"),
     (lambda p: _resave(p, lambda c: c["model_config"]["field"].update(hidden_dim=8)),
      "is damaged: its contents do not match the digest"),
-    (lambda p: _resave(p, _nan_with_a_valid_digest), r"holds NaN/inf weights \(\w+"),
+    (lambda p: _resave(p, _nan_with_a_valid_digest),  # the model's aabb is the payload's
+     r"holds NaN/inf weights \(\w+|aabb is a tensor \[6\] of torch.float32, expected 6 finite"),
     (lambda p: _resave(p, lambda c: c.update(version=1)), "has format version 1; this "
      "Roundtable reads version 2"),
     (lambda p: p.unlink(), "does not exist"),

@@ -106,13 +106,67 @@ def load(path: "str | Path") -> Dict[str, Any]:
     if payload.get("digest") != digest(payload):
         raise InputError(f"checkpoint {path} is damaged: its contents do not match the digest "
                          "stored when it was written")
-    model = payload.get("model")
-    bad = [k for k, v in (model.items() if isinstance(model, dict) else ())
-           if isinstance(v, torch.Tensor) and v.is_floating_point() and not v.isfinite().all()]
+    _check_fields(path, payload)
+    bad = [k for k, v in payload["model"].items()
+           if v.is_floating_point() and not v.isfinite().all()]
     if bad:
         raise InputError(f"checkpoint {path} holds NaN/inf weights ({', '.join(bad[:3])}); "
                          "it cannot be rendered or resumed")
     return payload
+
+
+def _check_fields(path: Path, payload: Dict[str, Any]) -> None:
+    """Every field a reader uses, of the right type and shape: a file damaged and given a fresh,
+    valid digest is one line naming the field, not a traceback from the code that uses it."""
+    def need(key: str, ok: bool, expected: str) -> None:
+        if not ok:
+            value = payload.get(key)
+            found = "missing" if key not in payload else \
+                (f"a tensor {list(value.shape)} of {value.dtype}"
+                 if isinstance(value, torch.Tensor) else f"{type(value).__name__} "
+                 f"{str(value)[:40]!r}")
+            raise InputError(f"checkpoint {path} is damaged: {key} is {found}, expected "
+                             f"{expected}")
+
+    def count(key: str) -> bool:
+        value = payload.get(key)
+        return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+    def vector(key: str, size: int) -> bool:
+        value = payload.get(key)
+        return isinstance(value, torch.Tensor) and value.is_floating_point() and \
+            tuple(value.shape) == (size,) and bool(value.isfinite().all())
+
+    def tensors(key: str) -> bool:
+        value = payload.get(key)
+        return isinstance(value, dict) and all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                               for k, v in value.items())
+
+    need("step", count("step"), "a step count")
+    need("code_dim", count("code_dim"), "a code size")
+    need("model", tensors("model"), "a state dict (names -> tensors)")
+    config = payload.get("model_config")
+    need("model_config", isinstance(config, dict) and
+         all(isinstance(config.get(slot), dict) for slot in MODEL_SLOTS),
+         f"a mapping with the sections {', '.join(MODEL_SLOTS)}")
+    need("aabb", vector("aabb", 6) and bool((payload["aabb"][3:] > payload["aabb"][:3]).all()),
+         "6 finite numbers, max above min on every axis")
+    code_dim = payload["code_dim"]
+    need("expression_mean", vector("expression_mean", code_dim), f"{code_dim} finite numbers")
+    need("expression_std", vector("expression_std", code_dim) and
+         bool((payload["expression_std"] > 0).all()), f"{code_dim} finite numbers above 0")
+    need("background", vector("background", 3), "3 finite numbers (an RGB colour)")
+    need("face_model", "face_model" not in payload or tensors("face_model"),
+         "a mapping of names to tensors")
+    for key in ("dataset", "dataset_digest"):
+        need(key, isinstance(payload.get(key), (str, type(None))), "a path or null")
+    for key in ("optimizer", "scheduler"):  # the resume state, absent from bakes
+        need(key, key not in payload or isinstance(payload[key], dict), "a state dict")
+    for key in ("rng_torch", "rng_batch"):
+        value = payload.get(key)
+        need(key, key not in payload or (isinstance(value, torch.Tensor) and
+                                         value.dtype == torch.uint8 and value.dim() == 1),
+             "an RNG state (a uint8 vector)")
 
 
 def _check_declared_sizes(path: Path) -> None:
@@ -123,7 +177,8 @@ def _check_declared_sizes(path: Path) -> None:
             sizes = [info.file_size for info in archive.infolist()]
     except Exception as err:  # whatever damaged bytes make zipfile raise
         raise InputError(f"checkpoint {path} cannot be read ({type(err).__name__}: "
-                         f"{str(err)[:160]}); it is damaged or not a Roundtable checkpoint") from None
+                         f"{str(err)[:160]}): it is damaged or is not a Roundtable "
+                         "checkpoint") from None
     declared, on_disk = sum(sizes), path.stat().st_size
     if declared > on_disk:
         raise InputError(f"checkpoint {path} is damaged: its records declare {gib(declared)} "

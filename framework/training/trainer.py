@@ -161,14 +161,30 @@ class Trainer:
         checkpoint.save(self.ckpt_path, self.state())
 
     def resume(self) -> None:
-        saved = checkpoint.load(self.ckpt_path)
-        checkpoint.check_same_model(saved["model_config"], self.cfg, self.ckpt_path)
-        self.graph.load_state_dict(saved["model"])
-        self.optimizer.load_state_dict(saved["optimizer"])
-        self.scheduler.load_state_dict(saved["scheduler"])
-        torch.set_rng_state(saved["rng_torch"])
-        self.batcher.generator.set_state(saved["rng_batch"])
-        self.step = int(saved["step"])
+        path = self.ckpt_path
+        saved = checkpoint.load(path)
+        checkpoint.check_same_model(saved["model_config"], self.cfg, path)
+        checkpoint.load_state(path, self.graph, saved["model"], "model")
+        checkpoint.load_state(path, self.optimizer, saved.get("optimizer"), "optimizer")
+        for group in self.optimizer.param_groups:  # Adam's moments: the shapes of their weights
+            for p in group["params"]:
+                for name, value in self.optimizer.state.get(p, {}).items():
+                    if name != "step" and isinstance(value, torch.Tensor) and \
+                            value.shape != p.shape:
+                        raise InputError(f"checkpoint {path}: optimizer state {name} is "
+                                         f"{list(value.shape)} for a weight of "
+                                         f"{list(p.shape)}")
+        checkpoint.load_state(path, self.scheduler, saved.get("scheduler"), "scheduler")
+        for key, restore in (("rng_torch", torch.set_rng_state),
+                             ("rng_batch", self.batcher.generator.set_state)):
+            if key not in saved:
+                raise InputError(f"checkpoint {path} holds no {key}: it cannot be resumed")
+            try:
+                restore(saved[key])
+            except (RuntimeError, TypeError, ValueError) as err:
+                raise InputError(f"checkpoint {path}: {key} is not an RNG state "
+                                 f"({str(err).splitlines()[0][:160]})") from None
+        self.step = saved["step"]
 
     # -- the loop
     def train_step(self) -> Dict[str, float]:
