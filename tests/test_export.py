@@ -18,7 +18,7 @@ def test_bad_export_paths_fail_clearly(tmp_path):
     with pytest.raises(InputError, match="not found: expected a directory written by task=export"):
         OnnxRadiance(tmp_path / "nowhere")
     (tmp_path / "export.json").write_text("{not json")
-    with pytest.raises(InputError, match="cannot be read"):
+    with pytest.raises(InputError, match="export.json is not valid JSON"):
         read_manifest(tmp_path)
     (tmp_path / "export.json").write_text(json.dumps({"format": "something-else"}))
     with pytest.raises(InputError, match="not a Roundtable ONNX export"):

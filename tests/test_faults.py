@@ -369,3 +369,46 @@ def test_a_damaged_resume_state_is_one_line(capsys, saved, sphere, tmp_path, cha
                             "train.resume=true", "train.steps=1", *TINY_MODEL)
     _assert_success_or_one_error_line(code, err)
     assert code == 2 and f"checkpoint {path}" in err and message in err, err[-2000:]
+
+
+# ------------------------------- issue 21.10: every JSON read is bounded in depth and size
+
+DEEP = b"[" * 100_000
+
+
+def test_deeply_nested_or_non_utf8_json_is_one_line_wherever_it_is_read(capsys, tmp_path,
+                                                                         sphere):
+    """``[[[[...`` in dataset.json, export.json and a sweep's metrics.json (a RecursionError
+    before), and a metrics.json that is not UTF-8 (a UnicodeDecodeError): one line each."""
+    from framework.inference.onnx_export import read_manifest
+
+    dataset = Path(shutil.copytree(sphere.root, tmp_path / "dataset"))
+    (dataset / "dataset.json").write_bytes(DEEP)
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={dataset}", "train.steps=1", *TINY_MODEL)
+    _assert_success_or_one_error_line(code, err)
+    assert code == 2 and "nests 100000 levels deep; at most 64 are read" in err
+    (tmp_path / "export.json").write_bytes(DEEP)
+    with pytest.raises(InputError, match="export.json nests 100000 levels deep"):
+        read_manifest(tmp_path)
+    for content, message in ((DEEP, "nests 100000 levels deep"),
+                             (b'{"psnr_val": "\xff"}', "is not UTF-8 text (byte 14)")):
+        job = tmp_path / "sweep" / "0"
+        job.mkdir(parents=True, exist_ok=True)
+        (job / "metrics.json").write_bytes(content)
+        code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/report", "task=report",
+                                f"sweep_dir={tmp_path / 'sweep'}")
+        _assert_success_or_one_error_line(code, err)
+        assert code == 2 and f"metrics {job / 'metrics.json'} {message}" in err, err[-2000:]
+
+
+def test_the_json_reader_bounds_size_and_finds_depth_outside_strings(tmp_path):
+    from framework.core.jsonread import nesting_depth, parse_json, read_json
+
+    assert nesting_depth(b'{"a": [[1], {"b": "[[[[\\"[["}]}') == 3
+    assert parse_json(b'{"a": [[1]]}', "x") == {"a": [[1]]}
+    (tmp_path / "big.json").write_bytes(b"[" + b"0," * 600 + b"0]")
+    with pytest.raises(InputError, match=r"big.json is larger than 0 MiB"):
+        read_json(tmp_path / "big.json", "metrics", max_bytes=1000)
+    with pytest.raises(InputError, match="x is not valid JSON"):
+        parse_json(b'{"a": ', "x")

@@ -255,3 +255,19 @@ def test_serve_in_a_real_browser_then_ctrl_c(tiny_avatar, tmp_path, artefacts):
     assert metrics["rendered_frames"] >= 15 and metrics["no_face_frames"] == 0  # 30 / 2 seats
     log = json.loads((tmp_path / "run" / "stream_frames.json").read_text())
     assert {f["status"] for f in log} <= {"rendered", "dropped"}
+
+
+def test_hostile_offer_bodies_are_client_errors():
+    """Issue 21.10: a 60 kB ``[[[[...`` body (a RecursionError) and ``charset=foo`` (a
+    LookupError) were HTTP 500s; both are one-line 400s, and the server carries on."""
+    async def check(client):
+        for response in (await client.post("/offer", data=b"[" * 60_000),
+                         await client.post("/offer", data=json.dumps({"type": "offer"}),
+                                           headers={"Content-Type":
+                                                    "application/json; charset=foo"})):
+            body = await response.text()
+            assert response.status == 400, body
+            assert body.count("\n") == 1 and body.startswith("roundtable: error: offer")
+        assert (await client.get("/")).status == 200
+
+    _with_client(_table(), check)

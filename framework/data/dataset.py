@@ -24,6 +24,7 @@ import numpy as np
 
 from framework.core.errors import ConfigError, InputError
 from framework.core.io import atomic_dir
+from framework.core.jsonread import parse_json, read_bytes
 
 FORMAT = "roundtable-dataset"
 #: 2: per-frame ``quality`` and ``excluded`` (frames the field must not learn). A version-1
@@ -36,6 +37,8 @@ STD_FLOOR = 1e-6
 #: principal point beyond this many pixels captures no head: the value is damaged.
 MAX_CAMERA_OFFSET_M = 100.0
 MAX_INTRINSICS_PX = 1e6
+#: the largest dataset.json read (a frame's entry is about 2 kB: half a million frames)
+MAX_INDEX_BYTES = 2 ** 30
 
 
 @dataclass
@@ -358,19 +361,13 @@ class Dataset:
         index = root / "dataset.json"
         if not index.is_file():
             raise InputError(f"{root} is not a dataset: {index} is missing")
-        try:
-            data = index.read_bytes()
-        except OSError as err:
-            raise InputError(f"{index} cannot be read: {err.strerror}") from None
+        data = read_bytes(index, "dataset index", MAX_INDEX_BYTES)
         found = hashlib.sha256(data).hexdigest()
         if digest is not None and found != digest:
             raise InputError(f"{named_by} names the dataset {root}, but that is not the dataset "
                              "it was trained on (its dataset.json differs); give the dataset "
                              "to use explicitly")
-        try:
-            meta = json.loads(data.decode())
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise InputError(f"{index} is damaged: {err}") from None
+        meta = parse_json(data, f"{index} (damaged?)", MAX_INDEX_BYTES)
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             raise InputError(f"{index} is not a {FORMAT} file (format="
                              f"{meta.get('format') if isinstance(meta, dict) else None!r})")

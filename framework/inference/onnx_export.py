@@ -30,7 +30,6 @@ modules on fresh random samples before it renders (:meth:`OnnxRadiance.check_mat
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import time
 from pathlib import Path
@@ -44,6 +43,7 @@ from framework.core.config import InferenceConfig
 from framework.core.contracts import RadianceBackend, check_tensor
 from framework.core.errors import ConfigError, InputError, RoundtableError
 from framework.core.io import atomic_dir, atomic_path, write_json
+from framework.core.jsonread import read_json
 from framework.core.profiling import PROFILER
 
 FORMAT = "roundtable-onnx-export"
@@ -295,10 +295,7 @@ def read_manifest(path: "str | Path") -> Tuple[Path, Dict]:
     if not file.is_file():
         raise InputError(f"ONNX export {path} not found: expected a directory written by "
                          f"task=export (with {MANIFEST})")
-    try:
-        manifest = json.loads(file.read_text())
-    except (OSError, ValueError) as err:
-        raise InputError(f"ONNX export manifest {file} cannot be read: {err}") from None
+    manifest = read_json(file, "ONNX export manifest", 2 ** 20)
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise InputError(f"{file} is not a Roundtable ONNX export manifest")
     if manifest.get("version") != VERSION:

@@ -37,6 +37,8 @@ from aiohttp import web
 from aiortc import MediaStreamTrack, RTCPeerConnection, RTCSessionDescription
 from av import VideoFrame
 
+from framework.core.errors import InputError
+from framework.core.jsonread import parse_json
 from framework.inference.access import is_loopback, token_ok
 from framework.inference.live import STAGES, FrameRecord, pad_even
 
@@ -318,10 +320,11 @@ class Table:
         if len(self.peers) >= self.max_peers:
             return one_line(503, f"the table is full: {self.max_peers} peers at most "
                                  "(serve.max_peers)")
-        try:
-            body = await request.json()
-        except ValueError:  # not JSON, or not UTF-8
-            body = None
+        try:  # the bytes, not request.json(): its charset (e.g. charset=foo) is the client's
+            body = parse_json(await request.read(), "offer: the body", MAX_BODY)
+        except InputError as err:
+            return one_line(400, f"{err}; expected a JSON body {{\"type\": \"offer\", "
+                                 f"\"sdp\": \"...\"}}")
         if not isinstance(body, dict) or body.get("type") != "offer" or \
                 not isinstance(body.get("sdp"), str):
             return one_line(400, 'offer: expected a JSON body {"type": "offer", "sdp": "..."}')

@@ -7,7 +7,6 @@ per seat, ``turntable.mp4``, ``path.mp4`` for a camera-path file, and ``interpol
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from pathlib import Path
@@ -18,6 +17,7 @@ import torch
 
 from framework.core.contracts import Task
 from framework.core.errors import ConfigError, InputError
+from framework.core.jsonread import read_json
 from framework.core.registry import register
 
 
@@ -38,7 +38,9 @@ def _code_from_file(path: str, dim: int) -> torch.Tensor:
         raise InputError(f"expression file {file} does not exist")
     try:
         values = np.load(file, allow_pickle=False) if file.suffix == ".npy" \
-            else np.asarray(json.loads(file.read_text()), dtype=np.float32)
+            else np.asarray(read_json(file, "expression file"), dtype=np.float32)
+    except InputError:
+        raise
     except Exception as err:
         raise InputError(f"expression file {file} cannot be read: {err}") from None
     values = np.asarray(values, dtype=np.float32).reshape(-1)
@@ -52,8 +54,8 @@ def _camera_path(path: str) -> List[Tuple[np.ndarray, np.ndarray]]:
     file = Path(path)
     if not file.is_file():
         raise InputError(f"camera path {file} does not exist")
+    entries = read_json(file, "camera path")
     try:
-        entries = json.loads(file.read_text())
         cams = [(np.asarray(e["intrinsics"], dtype=np.float32).reshape(3, 3),
                  np.asarray(e["camera_to_head"], dtype=np.float32).reshape(4, 4))
                 for e in entries]

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 from dataclasses import dataclass
 from dataclasses import field as default
@@ -33,6 +32,7 @@ from framework.core.config import require_in_range
 from framework.core.contracts import Task
 from framework.core.errors import ConfigError, InputError
 from framework.core.io import atomic_path, write_json, write_text
+from framework.core.jsonread import read_json
 from framework.core.registry import ComponentConfig, register
 
 #: columns of the Markdown table after the label (when some job reports them).
@@ -79,10 +79,7 @@ def collect(sweep_dir: "str | Path", exclude: "str | Path | None" = None
         job_dir = path.parent  # shallowest first, so a job's own stage directories are skipped
         if ours(job_dir) or any(j.path in job_dir.parents for j in jobs):
             continue
-        try:
-            metrics = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as err:
-            raise InputError(f"{path} is damaged: {err}") from None
+        metrics = read_json(path, "metrics")
         if not isinstance(metrics, dict):
             raise InputError(f"{path}: expected a JSON object of metrics")
         overrides_file = job_dir / ".hydra" / "overrides.yaml"
