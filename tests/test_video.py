@@ -104,3 +104,33 @@ def test_a_video_that_ends_early_warns_with_both_counts(tmp_path):
         warnings.simplefilter("error")
         assert len(read_frames(whole)) == 24
         assert len(read_frames(cut, max_frames=len(frames))) == len(frames)  # asked for no more
+
+
+@pytest.mark.parametrize("layout", ["pipe", "pipe in a folder"])
+def test_a_named_pipe_is_refused_not_waited_on(tmp_path, layout):
+    """Issue 21.4: a FIFO as data.source / stream.source (or among a folder's images) hung the
+    reader in open(); it is refused before it is opened."""
+    import os
+    import threading
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    fifo = folder / "clip.mp4" if layout == "pipe" else folder / "00001.png"
+    os.mkfifo(fifo)
+    source = fifo if layout == "pipe" else folder
+    outcome = []
+
+    def read():
+        try:
+            read_frames(source)
+        except Exception as err:
+            outcome.append(err)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    reader.join(timeout=20)
+    if reader.is_alive():  # let the blocked open() return, then fail
+        os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+        pytest.fail(f"reading {source} hangs on the named pipe")
+    assert len(outcome) == 1 and isinstance(outcome[0], InputError), outcome
+    assert f"{fifo} is not a regular file" in str(outcome[0])

@@ -3,6 +3,11 @@
 One iterator for all three, so the preprocess task and the live stream read frames the same way.
 Frames are RGB ``uint8 [H, W, 3]`` (OpenCV decodes BGR; the conversion happens here, once).
 A source that cannot be opened, or yields no frame, raises :class:`InputError` naming it.
+
+Anything else is refused before it is opened: a named pipe, a device or a socket would block
+the reader forever (``open`` waits for a writer), so a path must be a regular file or a folder
+of them. Opening and reading a file or a camera time out (``OPEN_TIMEOUT_S``) instead of
+waiting forever for a first frame that never comes.
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ from framework.core.errors import ConfigError, InputError
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+#: how long opening a video (or camera) and reading one frame may take
+OPEN_TIMEOUT_S = 10.0
 
 
 @dataclass
@@ -57,6 +64,8 @@ class VideoSource:
             self._files = sorted(p for p in self.source.iterdir()
                                  if p.suffix.lower() in IMAGE_SUFFIXES) \
                 if self.source.is_dir() else [self.source]
+            for path in self._files:
+                _require_regular(path, "image")
             if not self._files:
                 raise InputError(f"image folder {self.source} holds no images "
                                  f"({', '.join(IMAGE_SUFFIXES)})")
@@ -83,7 +92,10 @@ class VideoSource:
     def _open_capture(self):
         import cv2
 
-        cap = cv2.VideoCapture(self.source if self.kind == "camera" else str(self.source))
+        ms = int(OPEN_TIMEOUT_S * 1000)
+        cap = cv2.VideoCapture(self.source if self.kind == "camera" else str(self.source),
+                               cv2.CAP_ANY, [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, ms,
+                                             cv2.CAP_PROP_READ_TIMEOUT_MSEC, ms])
         if not cap.isOpened():
             what = "camera" if self.kind == "camera" else "video file"
             raise InputError(f"cannot open {what} {self.source!s}: OpenCV could not open it "
@@ -166,12 +178,20 @@ def _classify(source: Union[str, int, Path]) -> tuple:
     path = Path(str(source)).expanduser()
     if not path.exists():
         raise InputError(f"video source {path} does not exist")
+    if not path.is_dir():
+        _require_regular(path, "video source")
     if path.is_dir() or path.suffix.lower() in IMAGE_SUFFIXES:
         return "folder", path  # a single image is a folder of one
     if path.suffix.lower() not in VIDEO_SUFFIXES:
         raise InputError(f"video source {path}: unknown file type '{path.suffix}' "
                          f"(expected one of {', '.join(VIDEO_SUFFIXES)})")
     return "file", path
+
+
+def _require_regular(path: Path, what: str) -> None:
+    if not path.is_file():  # a FIFO, a device, a socket (links are followed)
+        raise InputError(f"{what} {path} is not a regular file (a named pipe, a device or a "
+                         "socket?); give a video file, an image folder or a camera index")
 
 
 def read_frames(source: Union[str, int, Path], **options) -> List[Frame]:
