@@ -15,11 +15,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from framework.core import registry
 from framework.core.discovery import load_plugins
-from framework.core.errors import ConfigError, RoundtableError
+from framework.core.errors import ConfigError, Interrupted, RoundtableError
 from framework.core.io import require_writable, write_json, write_text
 
 #: Installed (and checked-out) configs; ``conf`` is shipped as a package for non-editable installs.
 CONFIG_PATH = "pkg://conf"
+#: the exit code after Ctrl-C (128 + SIGINT, as shells report it)
+INTERRUPTED = 130
 
 
 def _parse_cli(argv: List[str]) -> Any:
@@ -114,7 +116,7 @@ def run_task(cfg: DictConfig) -> Any:
     """Run the configured task in Hydra's output dir; returns the sweeper's objectives, if any."""
     from hydra.core.hydra_config import HydraConfig
 
-    from framework.core.config import device_of
+    from framework.core.config import check_seed, device_of
     from framework.core.memory import reset_peak_memory
 
     report = load_plugins()  # again: joblib workers are fresh processes
@@ -123,6 +125,7 @@ def run_task(cfg: DictConfig) -> Any:
         raise ConfigError(f"missing required value(s): {', '.join(missing)}; set them on the "
                           f"command line, e.g. {missing[0]}=...")
     registry.check_finite(cfg)
+    check_seed(cfg.seed)
     device = device_of(cfg)
     output_dir = Path(HydraConfig.get().runtime.output_dir)
     task = registry.build("task", cfg.task, where="task")
@@ -147,9 +150,12 @@ def run_task(cfg: DictConfig) -> Any:
 def _hydra_entry(cfg: DictConfig) -> Any:
     try:
         return run_task(cfg)
+    except KeyboardInterrupt:  # outside a task that says more (training names its checkpoint)
+        print("roundtable: error: interrupted", file=sys.stderr)
+        sys.exit(INTERRUPTED)
     except RoundtableError as err:
         print(f"roundtable: error: {err}", file=sys.stderr)
-        sys.exit(2)
+        sys.exit(INTERRUPTED if isinstance(err, Interrupted) else 2)
 
 
 def main() -> None:

@@ -412,3 +412,41 @@ def test_the_json_reader_bounds_size_and_finds_depth_outside_strings(tmp_path):
         read_json(tmp_path / "big.json", "metrics", max_bytes=1000)
     with pytest.raises(InputError, match="x is not valid JSON"):
         parse_json(b'{"a": ', "x")
+
+
+# ------------------------------------------- issue 21.12: a huge seed, Ctrl-C mid-write
+
+def test_a_seed_beyond_64_bits_is_one_line(capsys, tmp_path, sphere):
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={sphere.root}", "train.steps=1", f"seed={2 ** 65}",
+                            *TINY_MODEL)
+    _assert_success_or_one_error_line(code, err)
+    assert code == 2 and f"seed={2 ** 65}: must be an integer in [0, 2^63)" in err
+
+
+def test_ctrl_c_during_a_checkpoint_write_names_the_last_checkpoint(capsys, tmp_path, sphere,
+                                                                     monkeypatch):
+    """Issue 21.12: Ctrl-C while the second checkpoint is written (after step 2): one line
+    naming the checkpoint on disk (step 1), which is whole; no temporary is left."""
+    from framework.core import checkpoint
+
+    real_save, calls = torch.save, []
+
+    def interrupted_save(obj, f, *args, **kwargs):
+        calls.append(f)
+        real_save(obj, f, *args, **kwargs)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", interrupted_save)
+    try:
+        code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                                f"train.dataset={sphere.root}", "train.steps=3",
+                                *TINY_MODEL, "train.checkpoint_every=1")
+    except KeyboardInterrupt:
+        pytest.fail("Ctrl-C escaped as a KeyboardInterrupt traceback")
+    path = tmp_path / "run" / "checkpoint.pt"
+    assert code == 130 and err.count("roundtable: error: ") == 1 and "Traceback" not in err
+    assert f"interrupted at step 2; last checkpoint at step 1: {path}" in err, err[-2000:]
+    assert checkpoint.load(path)["step"] == 1
+    assert _temporaries(path.parent) == []

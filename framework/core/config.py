@@ -393,6 +393,13 @@ def inference_options(cfg: DictConfig) -> InferenceConfig:
     return InferenceConfig() if node is None else OmegaConf.to_object(node)
 
 
+def check_seed(seed: Any) -> None:
+    """A seed every RNG takes (torch's are 64-bit, numpy's non-negative): beyond them the job
+    would fail at its first use of the seed with an OverflowError."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2 ** 63:
+        raise ConfigError(f"seed={seed}: must be an integer in [0, 2^63)")
+
+
 def device_of(cfg: DictConfig) -> str:
     """The configured device, checked: a name torch knows, and present on this machine."""
     import torch

@@ -20,3 +20,8 @@ class RegistryError(ConfigError):
 
 class InputError(RoundtableError):
     """An input file or stream is missing, unreadable, damaged or of another format version."""
+
+
+class Interrupted(RoundtableError):
+    """Ctrl-C stopped the work; the message says what on disk is whole (e.g. the last
+    checkpoint's step), instead of a KeyboardInterrupt traceback."""

@@ -22,7 +22,7 @@ from framework.core.config import InferenceConfig, TrainConfig, device_of
 from framework.core.contracts import Encoder
 from framework.data.dataset import Dataset
 from framework.data.face_model import FaceModel
-from framework.core.errors import ConfigError, InputError, RoundtableError
+from framework.core.errors import ConfigError, InputError, Interrupted, RoundtableError
 from framework.geometry.cameras import pixel_rays
 from framework.rendering.graph import AvatarGraph, graph_bytes, planned_graph
 from framework.rendering.renderer import Renderer
@@ -141,6 +141,7 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma)
         self.step = 0
         self.first_step = 0  # of this run (after a resume): its inputs are not yet known good
+        self.saved_step: Optional[int] = None  # of the checkpoint on disk, once known
 
     def normalise(self, codes: torch.Tensor) -> torch.Tensor:
         mean, std = self.code_mean.to(codes.device), self.code_std.to(codes.device)
@@ -159,6 +160,7 @@ class Trainer:
 
     def save(self) -> None:
         checkpoint.save(self.ckpt_path, self.state())
+        self.saved_step = self.step
 
     def resume(self) -> None:
         path = self.ckpt_path
@@ -184,7 +186,7 @@ class Trainer:
             except (RuntimeError, TypeError, ValueError) as err:
                 raise InputError(f"checkpoint {path}: {key} is not an RNG state "
                                  f"({str(err).splitlines()[0][:160]})") from None
-        self.step = saved["step"]
+        self.step = self.saved_step = saved["step"]
 
     # -- the loop
     def train_step(self) -> Dict[str, float]:
@@ -256,9 +258,13 @@ class Trainer:
                     stats["val_psnr"] = self.preview()
                 if self.step % opts.checkpoint_every == 0:
                     self.save()
+            self.save()
+        except KeyboardInterrupt:  # a checkpoint write in progress leaves the previous one whole
+            raise Interrupted(f"interrupted at step {self.step}; " + (
+                f"last checkpoint at step {self.saved_step}: {self.ckpt_path}"
+                if self.saved_step is not None else "no checkpoint written yet")) from None
         finally:
             bar.close()
-        self.save()
         seconds = time.perf_counter() - begin
         return {"train_steps": self.step, "train_seconds": seconds,
                 "train_loss": float(np.mean(history[-20:])) if history else float("nan"),
