@@ -4,6 +4,7 @@ files users hand us, which ends in success or one ``roundtable: error:`` line, n
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -450,3 +451,67 @@ def test_ctrl_c_during_a_checkpoint_write_names_the_last_checkpoint(capsys, tmp_
     assert f"interrupted at step 2; last checkpoint at step 1: {path}" in err, err[-2000:]
     assert checkpoint.load(path)["step"] == 1
     assert _temporaries(path.parent) == []
+
+
+# ------------------------------------------------------- issue 21.13: clearer refusals
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda m: m["frames"][1].update(id=m["frames"][0]["id"]), "frame id 0 is used by 2 frames"),
+    (lambda m: m.update(scene_aabb=[-1e30] * 3 + [1e30] * 3), "scene_aabb [-1e+30, "),
+    (lambda m: m["frames"][0].update(confidence=5), "frames[0] (id 0).confidence=5: must be in"),
+])
+def test_implausible_dataset_values_are_refused(tmp_path, sphere, damage, message):
+    dataset = Path(shutil.copytree(sphere.root, tmp_path / "dataset"))
+    meta = json.loads((dataset / "dataset.json").read_text())
+    damage(meta)
+    (dataset / "dataset.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match=re.escape(message)):
+        Dataset.load(dataset)
+
+
+def test_a_folder_as_checkpoint_is_named_as_one(saved):
+    from framework.core import checkpoint
+
+    with pytest.raises(InputError, match=f"checkpoint {saved.parent} is a folder, not a "
+                                         f"checkpoint file \\(it holds {saved}: give that\\)"):
+        checkpoint.load(saved.parent)
+
+
+def test_a_camera_path_gets_the_dataset_camera_checks(tmp_path):
+    """Issue 21.13: a non-rigid camera 1e9 m away in render.camera_path rendered with rc 0."""
+    from framework.geometry.cameras import intrinsics_from_fov, look_at
+    from framework.tasks.render import _camera_path
+
+    K = intrinsics_from_fov(30.0, 16, 16).tolist()
+    good = look_at(np.array([0.0, 0.0, -0.6]), np.zeros(3))
+    far = good.copy()
+    far[:3, 3] = 1e9
+    sheared = good.copy()
+    sheared[0, 1] += 0.5
+    path = tmp_path / "path.json"
+    path.write_text(json.dumps([{"intrinsics": K, "camera_to_head": good.tolist()}]))
+    assert len(_camera_path(str(path))) == 1
+    for camera, message in ((far, "translation"), (sheared, "is not a rigid transform")):
+        path.write_text(json.dumps([{"intrinsics": K, "camera_to_head": good.tolist()},
+                                    {"intrinsics": K, "camera_to_head": camera.tolist()}]))
+        with pytest.raises(InputError, match=f"camera path {path}: \\[1\\].camera_to_head.*"
+                                             f"{message}"):
+            _camera_path(str(path))
+
+
+def test_preprocess_into_an_existing_dataset_needs_overwrite(capsys, tmp_path, sphere):
+    """Issue 21.13: task=preprocess replaced an existing dataset without the guard task=train
+    has for checkpoints; data.overwrite=true replaces it."""
+    dataset = Path(shutil.copytree(sphere.root, tmp_path / "dataset"))
+    before = (dataset / "dataset.json").read_bytes()
+    args = [f"hydra.run.dir={tmp_path}/run", "task=preprocess", "data=synthetic",
+            "data.num_frames=4", "data.image_size=16", "task.novel_every=0", "pose=landmark",
+            f"data.dataset_dir={dataset}"]
+    code, _, err = run_main(capsys, *args)
+    _assert_success_or_one_error_line(code, err)
+    assert code == 2 and f"{dataset} already holds a dataset: replace it with " \
+        "data.overwrite=true" in err
+    assert (dataset / "dataset.json").read_bytes() == before
+    code, _, err = run_main(capsys, *args, "data.overwrite=true")
+    assert code == 0, err[-2000:]
+    assert (dataset / "dataset.json").read_bytes() != before

@@ -81,6 +81,10 @@ def save(path: "str | Path", payload: Dict[str, Any]) -> None:
 def load(path: "str | Path") -> Dict[str, Any]:
     """A verified checkpoint payload, or an :class:`InputError` naming ``path`` and the cause."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"checkpoint {path} is a folder, not a checkpoint file" + (
+            f" (it holds {path / 'checkpoint.pt'}: give that)"
+            if (path / "checkpoint.pt").is_file() else ""))
     if not path.is_file():
         raise InputError(f"checkpoint {path} does not exist; train one with task=train "
                          "(or point train.checkpoint / checkpoint= at an existing file)")

@@ -42,7 +42,7 @@ def dataset_key(data: Any, pose: Any, preprocess: Any) -> str:
     import framework
 
     described: Dict[str, Any] = {k: v for k, v in _plain(data).items()
-                                 if k not in ("dataset_dir", "cache_dir")}
+                                 if k not in ("dataset_dir", "cache_dir", "overwrite")}
     source = described.get("source")
     if isinstance(source, str) and Path(source).is_file():
         stat = Path(source).stat()

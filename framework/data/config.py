@@ -35,6 +35,8 @@ class DataConfig:
     #: the main job reuses a dataset preprocessed before from the same inputs, kept here
     #: (``framework/data/cache.py``); null: always preprocess. The sweeps set it.
     cache_dir: Optional[str] = None
+    #: replace a dataset already at the output location (else ``task=preprocess`` refuses).
+    overwrite: bool = False
 
     def __post_init__(self) -> None:
         if not 16 <= self.image_size <= 4096:

@@ -15,6 +15,7 @@ import math
 import numbers
 import os
 import shutil
+from collections import Counter
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -100,7 +101,10 @@ def _matrix(value: Any, shape: Tuple[int, ...], where: str) -> np.ndarray:
     return arr
 
 
-def _check_camera(c2h: Any, K: Any, where: str) -> Tuple[np.ndarray, np.ndarray]:
+def check_camera(c2h: Any, K: Any, where: str) -> Tuple[np.ndarray, np.ndarray]:
+    """A plausible ``camera_to_head`` (rigid, within ``MAX_CAMERA_OFFSET_M``) and pinhole
+    intrinsics, as float64, or an InputError naming ``where``: for every camera from outside
+    (a dataset's frames and novel views, a render camera path)."""
     from framework.geometry.rigid import is_rigid
 
     T = _matrix(c2h, (4, 4), f"{where}.camera_to_head")
@@ -119,6 +123,16 @@ def _check_camera(c2h: Any, K: Any, where: str) -> Tuple[np.ndarray, np.ndarray]
         raise InputError(f"{where}.intrinsics is not a pinhole matrix [[fx,0,cx],[0,fy,cy],"
                          f"[0,0,1]] with fx, fy > 0: {Km.tolist()}")
     return T, Km
+
+
+def _check_box(value: Any, where: str) -> np.ndarray:
+    box = _matrix(value, (6,), where)
+    if not (box[3:] > box[:3]).all():
+        raise InputError(f"{where} {box.tolist()}: max must exceed min on every axis")
+    if np.abs(box).max() > MAX_CAMERA_OFFSET_M:
+        raise InputError(f"{where} {box.tolist()} is outside the plausible range (within "
+                         f"{MAX_CAMERA_OFFSET_M:g} m of the head)")
+    return box
 
 
 def _mask_u8(mask: np.ndarray, size: Tuple[int, int], where: str) -> np.ndarray:
@@ -201,9 +215,7 @@ def write_dataset(path: "str | os.PathLike[str]", frames: Sequence[FrameRecord],
     size = tuple(np.asarray(first.image).shape[:2])
     n_expr = np.asarray(first.expression).reshape(-1).shape[0]
     n_lmk = np.asarray(first.landmarks_2d).reshape(-1, 2).shape[0]
-    box = _matrix(scene_aabb, (6,), "scene_aabb")
-    if not (box[3:] > box[:3]).all():
-        raise InputError(f"scene_aabb {box.tolist()}: max must exceed min on every axis")
+    box = _check_box(scene_aabb, "scene_aabb")
     ids = [int(f.id) for f in frames]
     if len(set(ids)) != len(ids):
         raise InputError("write_dataset: frame ids are not unique")
@@ -219,7 +231,7 @@ def write_dataset(path: "str | os.PathLike[str]", frames: Sequence[FrameRecord],
     entries, expressions = [], []
     for f in frames:
         where = f"frame {f.id}"
-        T, K = _check_camera(f.camera_to_head, f.intrinsics, where)
+        T, K = check_camera(f.camera_to_head, f.intrinsics, where)
         e = _matrix(np.asarray(f.expression).reshape(-1), (n_expr,), f"{where}.expression")
         lm = _matrix(f.landmarks_2d, (n_lmk, 2), f"{where}.landmarks_2d")
         if f.split not in SPLITS:
@@ -253,7 +265,7 @@ def write_dataset(path: "str | os.PathLike[str]", frames: Sequence[FrameRecord],
         where = f"novel view (frame {v.frame}, seat {v.seat})"
         if int(v.frame) not in ids:
             raise InputError(f"{where}: frame {v.frame} is not a frame of the dataset")
-        T, K = _check_camera(v.camera_to_head, v.intrinsics, where)
+        T, K = check_camera(v.camera_to_head, v.intrinsics, where)
         _image_u8(v.image, size, where)
         _mask_u8(v.mask, size, where)
         stem = f"f{int(v.frame):05d}_s{int(v.seat)}"
@@ -419,9 +431,7 @@ class Dataset:
             C = int(meta["expression_dim"])
             if size.shape != (2,) or (size <= 0).any():
                 raise InputError(f"{index}: image_size {meta['image_size']} is not [H, W]")
-            box = _matrix(meta["scene_aabb"], (6,), f"{index}: scene_aabb")
-            if not (box[3:] > box[:3]).all():
-                raise InputError(f"{index}: scene_aabb {box.tolist()} has max <= min")
+            _check_box(meta["scene_aabb"], f"{index}: scene_aabb")
             norm = meta["expression_normalisation"]
             _matrix(norm["mean"], (C,), f"{index}: expression_normalisation.mean")
             std = _matrix(norm["std"], (C,), f"{index}: expression_normalisation.std")
@@ -436,10 +446,13 @@ class Dataset:
                 if not isinstance(fr, dict):
                     raise InputError(f"{index}: frames[{i}] is {fr!r}, not a frame record")
                 where = f"{index}: frames[{i}] (id {fr.get('id')})"
-                _check_camera(fr["camera_to_head"], fr["intrinsics"], where)
+                check_camera(fr["camera_to_head"], fr["intrinsics"], where)
                 _matrix(fr["expression"], (C,), f"{where}.expression")
                 _matrix(fr["landmarks_2d"], (n_lmk, 2), f"{where}.landmarks_2d")
-                float(fr["confidence"])
+                confidence = float(fr["confidence"])
+                if not 0.0 <= confidence <= 1.0:  # NaN included
+                    raise InputError(f"{where}.confidence={fr['confidence']!r}: must be in "
+                                     "[0, 1]")
                 int(fr["id"])
                 for key in ("residual_before", "residual_after"):
                     None if fr[key] is None else float(fr[key])
@@ -450,10 +463,15 @@ class Dataset:
                     raise InputError(f"{where}.excluded must be a reason (text) or null")
                 for key in ("image", "mask"):
                     _file_inside(root, fr[key], f"{where}: {key}")
-            ids = {int(fr["id"]) for fr in frames}
+            uses = Counter(int(fr["id"]) for fr in frames)
+            repeated = sorted(i for i, n in uses.items() if n > 1)
+            if repeated:
+                raise InputError(f"{index}: frame id {repeated[0]} is used by "
+                                 f"{uses[repeated[0]]} frames; ids must be unique")
+            ids = set(uses)
             for i, v in enumerate(meta["novel_views"]):
                 where = f"{index}: novel_views[{i}]"
-                _check_camera(v["camera_to_head"], v["intrinsics"], where)
+                check_camera(v["camera_to_head"], v["intrinsics"], where)
                 if int(v["frame"]) not in ids:
                     raise InputError(f"{where}: frame {v['frame']} is not a frame of the dataset")
                 int(v["seat"])

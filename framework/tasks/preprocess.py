@@ -76,11 +76,19 @@ class PreprocessTask(Task):
                 raise ConfigError(f"task.max_fit_ratio={self.max_fit_ratio}: must be > 1")
 
     def check(self, cfg, output_dir) -> None:
+        """An unwritable output, and (like ``task=train`` with a checkpoint) a dataset already
+        there: preprocessing would replace it without a word."""
         from framework.core.io import require_writable
 
-        dataset_dir = cfg.get("data") and cfg.data.get("dataset_dir")
+        data = cfg.get("data")
+        dataset_dir = data and data.get("dataset_dir")
         if dataset_dir:
             require_writable("data.dataset_dir", Path(dataset_dir).parent)
+        out = Path(dataset_dir or Path(output_dir) / "dataset")
+        if (out / "dataset.json").is_file() and not (data and data.get("overwrite")):
+            raise ConfigError(f"{out} already holds a dataset: replace it with "
+                              "data.overwrite=true, or preprocess into another data.dataset_dir "
+                              "/ hydra.run.dir")
 
     def run(self, cfg, output_dir) -> Dict[str, float]:
         from omegaconf import OmegaConf

@@ -54,14 +54,21 @@ def _camera_path(path: str) -> List[Tuple[np.ndarray, np.ndarray]]:
     file = Path(path)
     if not file.is_file():
         raise InputError(f"camera path {file} does not exist")
+    from framework.data.dataset import check_camera
+
     entries = read_json(file, "camera path")
-    try:
-        cams = [(np.asarray(e["intrinsics"], dtype=np.float32).reshape(3, 3),
-                 np.asarray(e["camera_to_head"], dtype=np.float32).reshape(4, 4))
-                for e in entries]
-    except Exception as err:
+    if not isinstance(entries, list) or not entries or \
+            not all(isinstance(e, dict) for e in entries):
         raise InputError(f"camera path {file}: expected a JSON list of {{'intrinsics': 3x3, "
-                         f"'camera_to_head': 4x4}} ({err})") from None
+                         "'camera_to_head': 4x4}}")
+    cams = []
+    for i, entry in enumerate(entries):
+        try:
+            T, K = check_camera(entry.get("camera_to_head"), entry.get("intrinsics"),
+                                f"camera path {file}: [{i}]")
+        except (TypeError, ValueError) as err:
+            raise InputError(f"camera path {file}: [{i}] is not a camera ({err})") from None
+        cams.append((K.astype(np.float32), T.astype(np.float32)))
     return cams
 
 
