@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import pickle
+import shutil
 import warnings
 import zipfile
 from pathlib import Path
@@ -32,7 +33,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from framework.core.errors import InputError
-from framework.core.io import atomic_path
+from framework.core.io import atomic_path, no_space
 from framework.core.memory import available_memory_bytes, gib
 
 FORMAT = "roundtable-checkpoint"
@@ -72,10 +73,21 @@ def _hash(h: "hashlib._Hash", value: Any) -> None:
 
 
 def save(path: "str | Path", payload: Dict[str, Any]) -> None:
+    path = Path(path)
     payload = {"format": FORMAT, "version": VERSION, **payload}
     payload["digest"] = digest(payload)
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+    try:
+        with atomic_path(path) as tmp:
+            torch.save(payload, tmp)
+    except RuntimeError:  # torch's writer reports a full disk as "basic_ios::clear"
+        if shutil.disk_usage(path.parent).free < size_of(payload):
+            raise no_space(path) from None
+        raise
+
+
+def size_of(payload: Any) -> int:
+    """The bytes of a payload's tensors: about the size of its checkpoint file."""
+    return sum(t.numel() * t.element_size() for _, t in _tensors(payload, ""))
 
 
 def load(path: "str | Path") -> Dict[str, Any]:

@@ -5,11 +5,16 @@ A writer works on a temporary beside its target, named ``.<target name>.<pid>-<r
 folder so the rename itself survives a power cut. A writer killed before the rename leaves its
 temporary behind; the next writer of the same target removes it (only when the process named in
 it is gone, so two live writers never delete each other's work).
+
+A full disk is named as such ("no space left on <folder>"): at start-up, an output folder with
+less than ``MIN_FREE_BYTES`` free (or less than what the run will write, :func:`require_space`)
+is refused, and a write that fails with ``ENOSPC`` is one line, not an ``OSError`` traceback.
 """
 
 from __future__ import annotations
 
 import ctypes
+import errno
 import json
 import os
 import re
@@ -19,7 +24,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
 
-from framework.core.errors import ConfigError
+from framework.core.errors import ConfigError, InputError
+
+#: free space below which a folder counts as full: a job writes its config and log first
+MIN_FREE_BYTES = 2 ** 20
 
 
 def temp_prefix(path: Path) -> str:
@@ -86,6 +94,10 @@ def atomic_path(path: "str | os.PathLike[str]") -> Iterator[Path]:
         fsync_path(Path(tmp))
         os.replace(tmp, path)
         fsync_path(path.parent)
+    except OSError as err:
+        if err.errno != errno.ENOSPC:
+            raise
+        raise no_space(path) from None
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
@@ -144,6 +156,33 @@ def _exchange(a: Path, b: Path) -> bool:
     return renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
 
 
+def no_space(path: Path) -> InputError:
+    """The one-line error of a write to ``path`` that found its disk full."""
+    return InputError(f"no space left on {path.parent}: {path.name} was not written (the "
+                      "previous one, if any, is intact); free some space and run again")
+
+
+def _mib(nbytes: float) -> str:
+    return f"{nbytes / 2 ** 20:.3g} MiB"
+
+
+def require_space(setting: str, folder: "str | os.PathLike[str]", nbytes: float,
+                  what: str) -> None:
+    """Refuse, before the work, a folder whose disk cannot hold ``nbytes`` (``what``): the write
+    would otherwise fail after it (a checkpoint after all the training steps)."""
+    existing = _nearest_existing(Path(folder))
+    free = shutil.disk_usage(existing).free
+    if free < nbytes:
+        raise ConfigError(f"{setting}: no space left on {existing}: {what} needs "
+                          f"{_mib(nbytes)}, {_mib(free)} are free")
+
+
+def _nearest_existing(folder: Path) -> Path:
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    return folder
+
+
 def require_writable(setting: str, folder: "str | os.PathLike[str]") -> None:
     """Refuse, with one line naming ``setting``, a folder that files cannot be written into.
 
@@ -152,9 +191,7 @@ def require_writable(setting: str, folder: "str | os.PathLike[str]") -> None:
     creating a file in it, which also catches read-only mounts that permission bits do not show.
     """
     folder = Path(folder)
-    existing = folder
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
+    existing = _nearest_existing(folder)
     if not existing.is_dir():
         raise ConfigError(f"{setting}: {folder} cannot be created: {existing} is a file, not a "
                           "folder")
@@ -165,6 +202,7 @@ def require_writable(setting: str, folder: "str | os.PathLike[str]") -> None:
                           f"{existing}); choose a writable location") from None
     os.close(fd)
     os.unlink(probe)
+    require_space(setting, folder, MIN_FREE_BYTES, "a job's first files")
 
 
 def write_text(path: "str | os.PathLike[str]", text: str) -> None:

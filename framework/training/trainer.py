@@ -27,7 +27,7 @@ from framework.geometry.cameras import pixel_rays
 from framework.rendering.graph import AvatarGraph, graph_bytes, planned_graph
 from framework.rendering.renderer import Renderer
 from framework.core.images import psnr, write_png
-from framework.core.io import require_writable
+from framework.core.io import require_space, require_writable
 from framework.core.memory import require_memory
 
 #: A lower bound of what one training ray holds before any of its samples: origin, direction,
@@ -320,17 +320,21 @@ def check_training(cfg, output_dir: Path) -> None:
                           "into another train.checkpoint / hydra.run.dir")
     require_memory(f"train.batch_rays={opts.batch_rays}", opts.batch_rays * RAY_BYTES,
                    f"{RAY_BYTES} bytes per ray before its samples", device_of(cfg))
-    check_model_memory(cfg)
+    check_model_size(cfg, path)
 
 
-def check_model_memory(cfg) -> None:
+def check_model_size(cfg, checkpoint_file: Path) -> None:
     """Refuse a model whose training state memory cannot hold (``encoder.log2_table_size=30``
-    trained to 9 GB of RSS and a 4.2 GB checkpoint), sized on the meta device, before the
-    dataset loads: its weights, their gradients and Adam's two moments, plus its buffers."""
+    trained to 9 GB of RSS and a 4.2 GB checkpoint), or whose checkpoint the disk cannot hold,
+    sized on the meta device before the dataset loads: in memory its weights, their gradients
+    and Adam's two moments plus its buffers; on disk the same less the gradients."""
     graph = planned_graph(cfg, torch.tensor([-1.0] * 3 + [1.0] * 3), code_dim=1)
     if graph is None:
         return
     size = graph_bytes(graph)
+    require_space("train.checkpoint", checkpoint_file.parent,
+                  3 * size["parameters"] + size["buffers"],
+                  "its checkpoint (weights, Adam's two moments, buffers)")
     largest = max(graph.named_parameters(), key=lambda item: item[1].numel(), default=None)
     detail = f"; the largest, {largest[0]}, is {list(largest[1].shape)}" if largest else ""
     require_memory("the model (its encoder/deformer/field/sampler settings)",
