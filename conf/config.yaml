@@ -42,6 +42,10 @@ hydra:
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S.%f}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  callbacks:
+    # a sweep's failed jobs, listed when it ends (exit code 2); framework/run.py
+    sweep_summary:
+      _target_: framework.run.SweepSummary
   job:
     config:
       override_dirname:

@@ -2,6 +2,10 @@
 
 Plugins (built-in and third-party) are loaded *before* Hydra composes, so their schemas and
 config directories take part in composition, ``--help`` and override checking.
+
+In a sweep, a job's error does not end the sweep: it is printed as one line naming the job,
+written to the job's ``error.txt``, and the jobs after it run; :class:`SweepSummary` lists the
+failed jobs when the sweep ends and exits with code 2.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from pathlib import Path
 from typing import Any, List
 
 import hydra
+from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 from framework.core import registry
@@ -22,6 +27,8 @@ from framework.core.io import require_writable, write_json, write_text
 CONFIG_PATH = "pkg://conf"
 #: the exit code after Ctrl-C (128 + SIGINT, as shells report it)
 INTERRUPTED = 130
+#: a sweep job's one-line error, in its output folder
+JOB_ERROR = "error.txt"
 
 
 def _parse_cli(argv: List[str]) -> Any:
@@ -148,14 +155,41 @@ def run_task(cfg: DictConfig) -> Any:
 
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="config")
 def _hydra_entry(cfg: DictConfig) -> Any:
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
     try:
         return run_task(cfg)
     except KeyboardInterrupt:  # outside a task that says more (training names its checkpoint)
         print("roundtable: error: interrupted", file=sys.stderr)
         sys.exit(INTERRUPTED)
     except RoundtableError as err:
-        print(f"roundtable: error: {err}", file=sys.stderr)
-        sys.exit(INTERRUPTED if isinstance(err, Interrupted) else 2)
+        hydra_cfg = HydraConfig.get()
+        if hydra_cfg.mode != RunMode.MULTIRUN or isinstance(err, Interrupted):
+            print(f"roundtable: error: {err}", file=sys.stderr)
+            sys.exit(INTERRUPTED if isinstance(err, Interrupted) else 2)
+        job = f"job {hydra_cfg.job.num} ({' '.join(hydra_cfg.overrides.task)})"
+        print(f"roundtable: error: {job}: {err}", file=sys.stderr)
+        write_text(Path(hydra_cfg.runtime.output_dir) / JOB_ERROR, f"{job}: {err}\n")
+        # the next jobs run; a sweeper that reads objectives sees this one's as failed
+        nan = tuple(float("nan") for _ in cfg.objectives)
+        return None if not nan else nan[0] if len(nan) == 1 else nan
+
+
+class SweepSummary(Callback):
+    """When a sweep ends: the failed jobs (their ``error.txt``) in one line each, then exit
+    code 2, so a sweep with a bad job does not look like a success. Configured in
+    ``conf/config.yaml``; Hydra calls end-of-sweep callbacks last-configured first, so the
+    report callbacks of the experiments run before this one exits."""
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        failed = sorted(Path(config.hydra.sweep.dir).rglob(JOB_ERROR))
+        if not failed:
+            return
+        print(f"roundtable: sweep: {len(failed)} job(s) failed:", file=sys.stderr)
+        for path in failed:
+            print(f"  {path.read_text().strip()}", file=sys.stderr)
+        sys.exit(2)
 
 
 def main() -> None:
