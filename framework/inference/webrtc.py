@@ -34,7 +34,8 @@ from typing import Callable, Dict, Iterable, List, Optional
 
 import numpy as np
 from aiohttp import web
-from aiortc import MediaStreamTrack, RTCPeerConnection, RTCSessionDescription
+from aiortc import (MediaStreamTrack, RTCConfiguration, RTCPeerConnection,
+                    RTCSessionDescription)
 from av import VideoFrame
 
 from framework.core.errors import InputError
@@ -240,6 +241,9 @@ class Table:
 
     ``tracks`` video tracks per peer (1 tiled, or one per seat); ``page`` is what the page is
     told (seat labels, sizes, marker geometry); ``on_peers(n)`` hears the peer count change.
+    ``loopback``: the table is served on loopback, so its media stays there too: an offer's
+    ICE candidates elsewhere are dropped (the server would send STUN checks to any address a
+    client names) and no STUN server is asked (``media_on`` keeps the local gathering there).
     """
 
     tracks: int
@@ -248,6 +252,7 @@ class Table:
     max_peers: int
     idle_timeout_s: float
     token: Optional[str] = None
+    loopback: bool = False
     on_peers: Callable[[int], None] = lambda n: None
     peers: List[Peer] = field(default_factory=list)
     served: int = 0
@@ -334,10 +339,12 @@ class Table:
                                  f"{self.tracks} video track(s) (offer one recvonly "
                                  "transceiver each)")
         loop = asyncio.get_running_loop()
-        peer = Peer(RTCPeerConnection(), loop.time())
+        sdp = loopback_candidates(body["sdp"]) if self.loopback else body["sdp"]
+        peer = Peer(RTCPeerConnection(RTCConfiguration(iceServers=[]) if self.loopback
+                                      else None), loop.time())
         self.peers.append(peer)  # the seat is taken before the first await
         try:
-            await peer.pc.setRemoteDescription(RTCSessionDescription(body["sdp"], "offer"))
+            await peer.pc.setRemoteDescription(RTCSessionDescription(sdp, "offer"))
             for k in range(self.tracks):
                 peer.pc.addTrack(ViewTrack(self, None if self.tiled else k))
             await peer.pc.setLocalDescription(await peer.pc.createAnswer())
@@ -387,6 +394,15 @@ class ViewTrack(MediaStreamTrack):
         frame = VideoFrame.from_ndarray(image, format="rgb24")
         frame.pts, frame.time_base = result.pts, Fraction(1, VIDEO_CLOCK)
         return frame
+
+
+def loopback_candidates(sdp: str) -> str:
+    """``sdp`` without its ICE candidates whose address is not loopback (``a=candidate:<f> <c>
+    <transport> <priority> <address> ...``; mDNS names included)."""
+    kept = [line for line in sdp.splitlines()
+            if not line.startswith("a=candidate:") or
+            (len(line.split()) > 4 and is_loopback(line.split()[4]))]
+    return "\r\n".join(kept) + "\r\n"
 
 
 # ------------------------------------------------------------------------ running it

@@ -40,7 +40,7 @@ class ServeTask(Task):
     def run(self, cfg, output_dir) -> Dict[str, float]:
         from omegaconf import OmegaConf
 
-        from framework.inference.access import token_for
+        from framework.inference.access import is_loopback, token_for
         from framework.kernels.warp_runtime import shutdown_pool
         from framework.inference.avatar import checkpoint_of, load_for_inference
         from framework.tasks.stream import live_runner, open_source, write_frame_log
@@ -65,7 +65,7 @@ class ServeTask(Task):
         page = {"tracks": 1 if door.tiled else len(labels), "tiled": door.tiled,
                 "seats": labels, "size": size, "marker": marker}
         table = webrtc.Table(page["tracks"], door.tiled, page, door.max_peers,
-                             door.idle_timeout_s, token)
+                             door.idle_timeout_s, token, loopback=is_loopback(door.host))
 
         def announce(url: str) -> None:
             if token:
