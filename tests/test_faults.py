@@ -515,3 +515,185 @@ def test_preprocess_into_an_existing_dataset_needs_overwrite(capsys, tmp_path, s
     code, _, err = run_main(capsys, *args, "data.overwrite=true")
     assert code == 0, err[-2000:]
     assert (dataset / "dataset.json").read_bytes() != before
+
+
+# ------------------------------------------------------------ issue 21.7: a full disk
+
+def _disk_with(free):
+    real = shutil.disk_usage
+
+    def disk_usage(path):
+        return real(path)._replace(free=free)
+    return disk_usage
+
+
+def test_a_full_disk_is_refused_at_start_up(capsys, tmp_path, sphere, monkeypatch):
+    """Issue 21.7: at 100% full the start-up probe passed (an empty file fits) and Hydra then
+    failed with OSError Errno 28; now one line naming the folder, before the run folder."""
+    monkeypatch.setattr(shutil, "disk_usage", _disk_with(0))
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={sphere.root}", "train.steps=1", *TINY_MODEL)
+    _assert_success_or_one_error_line(code, err)
+    assert code == 2 and f"hydra.run.dir: no space left on {tmp_path}" in err, err[-2000:]
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_disk_too_small_for_the_checkpoint_is_refused_at_start_up(capsys, tmp_path, sphere,
+                                                                     monkeypatch):
+    """The checkpoint's size (weights, Adam's moments, buffers: sized on the meta device) is
+    checked against the free space before training: here about 2.6 MiB, 1.5 MiB free."""
+    monkeypatch.setattr(shutil, "disk_usage", _disk_with(3 * 2 ** 19))
+    model = [o for o in TINY_MODEL if not o.startswith("encoder.log2_table_size=")]
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={sphere.root}", "train.steps=1", *model,
+                            "encoder.log2_table_size=16")
+    _assert_success_or_one_error_line(code, err)
+    needed = re.search(r"train.checkpoint: no space left on .*: its checkpoint \(weights, "
+                       r"Adam's two moments, buffers\) needs ([\d.]+) MiB, 1.5 MiB are free", err)
+    assert code == 2 and needed and float(needed.group(1)) > 1.5, err[-2000:]
+
+
+def test_a_disk_filling_up_during_a_write_is_one_line(tmp_path, monkeypatch):
+    """A checkpoint save on a full disk (torch: "basic_ios::clear: iostream error") and any
+    other atomic write failing with ENOSPC: "no space left on <folder>", nothing left behind."""
+    import errno
+
+    from framework.core import checkpoint
+
+    def full(*args, **kwargs):
+        raise RuntimeError("[enforce fail at inline_container.cc:664] . unexpected pos 64 vs 0"
+                           "basic_ios::clear: iostream error")
+
+    monkeypatch.setattr(torch, "save", full)
+    monkeypatch.setattr(shutil, "disk_usage", _disk_with(1000))
+    with pytest.raises(InputError, match=f"no space left on {tmp_path}: checkpoint.pt was not "
+                                         "written"):
+        checkpoint.save(tmp_path / "checkpoint.pt", {"model": {"w": torch.zeros(1000)}})
+
+    def enospc(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", enospc)
+    with pytest.raises(InputError, match=f"no space left on {tmp_path}: metrics.json was not "
+                                         "written"):
+        io.write_json(tmp_path / "metrics.json", {"a": 1})
+    assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------ issue 21.8: one bad sweep job, the others run
+
+def test_a_bad_sweep_job_does_not_stop_the_sweep(capsys, tmp_path, sphere):
+    """``-m train.lr=0.01,-1,0.02``: the job after the bad one ran too; the bad one is one line
+    naming it, kept in its error.txt and listed when the sweep ends (exit code 2)."""
+    model = [o for o in TINY_MODEL if not o.startswith("train.lr=")]
+    code, _, err = run_main(capsys, "-m", f"hydra.sweep.dir={tmp_path}/sweep", "task=train",
+                            f"train.dataset={sphere.root}", "train.steps=1", *model,
+                            "train.lr=0.01,-1,0.02")
+    jobs = sorted(p.name for p in (tmp_path / "sweep").iterdir() if p.is_dir())
+    assert "Traceback" not in err and code == 2, err[-3000:]
+    assert [(tmp_path / "sweep" / j / "metrics.json").is_file() for j in jobs] == \
+        [True, False, True], jobs
+    error = (tmp_path / "sweep" / jobs[1] / "error.txt").read_text()
+    assert error.startswith("job 1 (") and "train.lr=-1" in error and "train.lr" in error
+    assert f"roundtable: error: {error.strip()}" in err
+    assert f"roundtable: sweep: 1 job(s) failed:\n  {error.strip()}" in err
+
+
+# ---------------- issue 21: the property tests extend to export.json, face_model.npz and
+# camera paths (the server's JSON: tests/test_serve.py)
+
+@pytest.fixture(scope="module")
+def export_of_saved(saved, tmp_path_factory):
+    """An ONNX export of ``saved`` (a rigid model: radiance.onnx and density.onnx)."""
+    from framework.inference.avatar import load_avatar
+    from framework.inference.onnx_export import export_onnx
+
+    out = tmp_path_factory.mktemp("export") / "onnx"
+    export_onnx(load_avatar(saved).graph, out, verify_samples=256)
+    return out
+
+
+@PROPERTY
+@given(data=st.data())
+def test_a_damaged_export_json_loads_or_fails_with_one_line(tmp_path, saved, export_of_saved,
+                                                            data):
+    """export.json damaged anywhere: the ONNX backend is refused with a RoundtableError (one
+    line), or it loads and computes the checkpoint's radiance, never another exception."""
+    import tempfile
+
+    from framework.core.config import InferenceConfig
+    from framework.core.errors import RoundtableError
+    from framework.inference.avatar import load_avatar
+    from framework.inference.onnx_export import use_backend
+
+    root = Path(shutil.copytree(export_of_saved, Path(tempfile.mkdtemp(dir=tmp_path)) / "x"))
+    manifest = json.loads((root / "export.json").read_text())
+    for _ in range(data.draw(st.integers(1, 3), label="mutations")):
+        _mutate(data, manifest)
+    (root / "export.json").write_text(json.dumps(manifest))
+    avatar = load_avatar(saved)
+    try:
+        use_backend(avatar, InferenceConfig(backend="onnx", onnx_model=str(root)))
+    except RoundtableError as err:
+        assert "\n" not in str(err)
+        return
+    assert avatar.graph.backend is not None  # loaded: check_matches ran on random samples
+
+
+@PROPERTY
+@given(damage=st.one_of(
+    st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.integers(0, 255)), min_size=1,
+             max_size=4),
+    st.floats(0, 1, exclude_max=True)))
+def test_a_damaged_face_model_trains_or_fails_with_one_line(tmp_path, sphere, damage):
+    """face_model.npz with bytes overwritten (or cut short): training refuses it before step
+    one (one line naming it), or the face model it carries is one the live path can use."""
+    import tempfile
+
+    from framework.core.errors import RoundtableError
+    from framework.data.face_model import FaceModel
+    from framework.training.trainer import Trainer
+    from tests.sphere_dataset import make_cfg
+
+    work = Path(tempfile.mkdtemp(dir=tmp_path))
+    dataset = Path(shutil.copytree(sphere.root, work / "dataset"))
+    data = bytearray((dataset / "face_model.npz").read_bytes())
+    if isinstance(damage, float):
+        data = data[:int(damage * len(data))]
+    else:
+        for where, byte in damage:
+            data[int(where * len(data))] = byte
+    (dataset / "face_model.npz").write_bytes(bytes(data))
+    loaded = Dataset.load(dataset)
+    try:
+        trainer = Trainer(make_cfg(loaded, work), loaded, work, "cpu")
+    except RoundtableError as err:
+        assert "\n" not in str(err) and "face_model.npz" in str(err)
+        return
+    FaceModel.from_arrays(trainer.face_model)
+
+
+@PROPERTY
+@given(data=st.data())
+def test_a_damaged_camera_path_is_read_or_fails_with_one_line(tmp_path, sphere, data):
+    """A render.camera_path damaged anywhere: one line, or cameras that pass the dataset's
+    camera checks."""
+    import tempfile
+
+    from framework.core.errors import RoundtableError
+    from framework.data.dataset import check_camera
+    from framework.tasks.render import _camera_path
+
+    cameras = [{"camera_to_head": c.tolist(), "intrinsics": k.tolist()}
+               for c, k in zip(sphere.cameras()[:3], sphere.intrinsics()[:3])]
+    for _ in range(data.draw(st.integers(1, 3), label="mutations")):
+        _mutate(data, cameras)
+    path = Path(tempfile.mkdtemp(dir=tmp_path)) / "path.json"
+    path.write_text(json.dumps(cameras))
+    try:
+        read = _camera_path(str(path))
+    except RoundtableError as err:
+        assert "\n" not in str(err)
+        return
+    for K, c2h in read:
+        check_camera(c2h.astype(np.float64), K.astype(np.float64), "read back")

@@ -8,6 +8,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 pytest.importorskip("aiortc", reason="task=serve needs the live extra: pip install '.[live]'")
 
@@ -269,5 +271,56 @@ def test_hostile_offer_bodies_are_client_errors():
             assert response.status == 400, body
             assert body.count("\n") == 1 and body.startswith("roundtable: error: offer")
         assert (await client.get("/")).status == 200
+
+    _with_client(_table(), check)
+
+
+def test_a_table_on_loopback_drops_an_offers_other_candidates():
+    """Issue 21.5: bound to 127.0.0.1, a client's offer naming another address of the host made
+    the server send STUN checks there; only loopback candidates are kept."""
+    from framework.inference.webrtc import loopback_candidates
+
+    foreign = ["a=candidate:9 1 udp 2130706431 192.0.2.7 40000 typ host",
+               "a=candidate:8 1 udp 2130706431 2001:db8::7 40001 typ host",
+               "a=candidate:7 1 udp 2130706431 6c3e4a10-aa.local 40002 typ host"]
+    mine = "a=candidate:1 1 udp 2130706431 127.0.0.1 40003 typ host"
+    sdp = "\r\n".join(["v=0", "m=video 9 UDP/TLS/RTP/SAVPF 96", mine, *foreign, "a=end"])
+    assert loopback_candidates(sdp) == "\r\n".join(["v=0", "m=video 9 UDP/TLS/RTP/SAVPF 96",
+                                                    mine, "a=end"]) + "\r\n"
+
+    async def check(client):
+        pc, offer = await _offer()
+        lines = offer["sdp"].split("\r\n")
+        at = next(i for i, line in enumerate(lines) if line.startswith("a=candidate:"))
+        offer["sdp"] = "\r\n".join(lines[:at + 1] + foreign + lines[at + 1:])
+        response = await client.post("/offer", json=offer)
+        assert response.status == 200, await response.text()
+        remote = table.peers[0].pc.remoteDescription.sdp
+        assert "127.0.0.1" in remote and not any(c.split()[4] in remote for c in foreign)
+        await pc.close()
+
+    table = _table(loopback=True)
+    _with_client(table, check)
+
+
+JSON = st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(),
+                    lambda inner: st.lists(inner, max_size=4) |
+                    st.dictionaries(st.sampled_from(["type", "sdp", "x"]) | st.text(), inner,
+                                    max_size=4), max_leaves=12)
+
+
+@settings(max_examples=12, derandomize=True, deadline=None, database=None)
+@given(body=st.one_of(JSON.map(lambda v: json.dumps(v).encode()), st.binary(max_size=200),
+                      st.fixed_dictionaries({"type": st.just("offer"), "sdp": st.text()})
+                      .map(lambda v: json.dumps(v).encode())))
+def test_any_offer_body_gets_one_line_never_a_server_error(body):
+    """The property of tests/test_faults.py for the server's JSON: whatever the body, a
+    one-line client error (or an answer), never a 500."""
+    async def check(client):
+        response = await client.post("/offer", data=body)
+        text = await response.text()
+        assert response.status in (200, 400), (response.status, text)
+        if response.status == 400:
+            assert text.count("\n") == 1 and text.startswith("roundtable: error: offer")
 
     _with_client(_table(), check)
