@@ -586,7 +586,8 @@ def test_a_bad_sweep_job_does_not_stop_the_sweep(capsys, tmp_path, sphere):
     """``-m train.lr=0.01,-1,0.02``: the job after the bad one ran too; the bad one is one line
     naming it, kept in its error.txt and listed when the sweep ends (exit code 2)."""
     model = [o for o in TINY_MODEL if not o.startswith("train.lr=")]
-    code, _, err = run_main(capsys, "-m", f"hydra.sweep.dir={tmp_path}/sweep", "task=train",
+    code, _, err = run_main(capsys, "-m", f"hydra.sweep.dir={tmp_path}/sweep",
+                            "hydra.sweep.subdir=${hydra.job.num}", "task=train",
                             f"train.dataset={sphere.root}", "train.steps=1", *model,
                             "train.lr=0.01,-1,0.02")
     jobs = sorted(p.name for p in (tmp_path / "sweep").iterdir() if p.is_dir())
