@@ -4,17 +4,20 @@ files users hand us, which ends in success or one ``roundtable: error:`` line, n
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from framework.core import io
+from framework.core.errors import InputError
 from framework.data.dataset import Dataset
 from tests.conftest import run_killed, run_main
 from tests.sphere_dataset import TINY_MODEL, write_sphere_dataset
@@ -154,3 +157,544 @@ def test_a_damaged_checkpoint_evaluates_or_fails_with_one_line(capsys, tmp_path,
         loaded, original = (torch.load(p, weights_only=True)["model"] for p in (path, saved))
         assert loaded.keys() == original.keys()
         assert all(torch.equal(loaded[k], original[k]) for k in original)
+
+
+# --------------------------------------- issue 21: sizes checked before anything is read
+
+#: a change of :func:`_resaved` that removes the key
+DROP = object()
+
+
+def _resaved(saved, path, **changes):
+    """``saved``'s payload with ``changes`` (a key -> value, a function of the payload, or
+    ``DROP``), written with a recomputed, valid digest: damage only a field check can find."""
+    from framework.core import checkpoint
+
+    payload = torch.load(saved, weights_only=True)
+    for key, change in changes.items():
+        if change is DROP:
+            del payload[key]
+        else:
+            payload[key] = change(payload) if callable(change) else change
+    checkpoint.save(path, {k: v for k, v in payload.items()
+                           if k not in ("format", "version", "digest")})
+    return path
+
+
+def test_a_checkpoint_inflating_beyond_its_file_is_refused_before_it_is_read(tmp_path,
+                                                                              monkeypatch):
+    """Issue 21.2: records that declare more bytes than the file holds (a deflated tensor of
+    zeros: a memory bomb) are refused from the zip's central directory, before torch.load."""
+    import zipfile
+
+    from framework.core import checkpoint
+
+    plain, bomb = tmp_path / "plain.pt", tmp_path / "bomb.pt"
+    checkpoint.save(plain, {"model": {"w": torch.zeros(2 ** 22)}})
+    with zipfile.ZipFile(plain) as src, zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as dst:
+        for info in src.infolist():
+            dst.writestr(info.filename, src.read(info))
+    assert bomb.stat().st_size < 2 ** 20  # 16 MiB of records in a file of well under 1 MiB
+    monkeypatch.setattr(torch, "load", lambda *a, **k: pytest.fail("torch.load was called"))
+    with pytest.raises(InputError, match=r"bomb.pt is damaged: its records declare 0.0156 GiB "
+                                         r"in a .* GiB file"):
+        checkpoint.load(bomb)
+
+
+def test_a_checkpoint_larger_than_memory_is_refused_before_it_is_read(saved, monkeypatch):
+    from framework.core import checkpoint
+
+    monkeypatch.setattr(checkpoint, "available_memory_bytes", lambda: 1000, raising=False)
+    monkeypatch.setattr(torch, "load", lambda *a, **k: pytest.fail("torch.load was called"))
+    with pytest.raises(InputError, match=r"checkpoint .* needs .* GiB of memory to load and "
+                                         r"verify; 9.31e-07 GiB is available"):
+        checkpoint.load(saved)
+
+
+def test_a_tensor_claiming_more_than_its_storage_is_refused(tmp_path):
+    """Issue 21.2: a stride-0 view of one element declaring 2^20 of them (the digest would
+    materialise it: 2^40 would be 4 TiB) is refused before the digest is computed."""
+    from framework.core import checkpoint
+
+    checkpoint.save(tmp_path / "view.pt", {"model": {"w": torch.zeros(1).expand(2 ** 20)}})
+    with pytest.raises(InputError, match=r"payload\['model'\]\['w'\] claims \[1048576\] "
+                                         r"elements over a storage of 4 bytes"):
+        checkpoint.load(tmp_path / "view.pt")
+
+
+def test_a_model_memory_cannot_hold_is_refused_before_training(capsys, tmp_path, sphere,
+                                                                monkeypatch):
+    """Issue 21.2: the model's weights, gradients and Adam moments are sized (on the meta
+    device) against the memory available at start-up, like train.batch_rays."""
+    from framework.core import memory
+
+    monkeypatch.setattr(memory, "available_memory_bytes", lambda device="cpu": 400_000)
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={sphere.root}", "train.steps=1", *TINY_MODEL)
+    assert code == 2 and err.strip().splitlines() == [
+        line for line in err.strip().splitlines() if line.startswith("roundtable: error: ")]
+    assert "the model (its encoder/deformer/field/sampler settings) needs at least" in err
+    assert "the largest, field.pos_encoder.embeddings, is [" in err
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_a_checkpoint_config_asking_for_a_huge_table_is_refused_unallocated(saved, tmp_path,
+                                                                            monkeypatch):
+    """Issue 21.2: a valid digest over a config asking for a 2^30-row hash table at resolution
+    2048: its state is checked against the planned (meta) graph, before the graph is built."""
+    from framework.inference import avatar
+
+    def huge(payload):
+        cfg = payload["model_config"]
+        return {**cfg, "encoder": {**cfg["encoder"], "log2_table_size": 30,
+                                   "max_resolution": 2048}}
+
+    path = _resaved(saved, tmp_path / "huge.pt", model_config=huge)
+    monkeypatch.setattr(avatar, "AvatarGraph", lambda *a: pytest.fail("the graph was built"))
+    with pytest.raises(InputError, match=r"huge.pt: model does not fit its model config: size "
+                                         r"mismatch for field.pos_encoder.embeddings: copying a "
+                                         r"param with shape torch.Size\(\[\d+, 2\]\) from "
+                                         r"checkpoint, the shape in current model is"):
+        avatar.load_avatar(path)
+
+
+# ------------------------------------- issue 21.3: a checkpoint's dataset is not followed anywhere
+
+def test_a_checkpoint_names_its_dataset_relative_to_itself(saved, sphere):
+    payload = torch.load(saved, weights_only=True)
+    assert not Path(payload["dataset"]).is_absolute()
+    assert (saved.parent / payload["dataset"]).resolve() == sphere.root.resolve()
+    assert Dataset.named_by(saved, payload).digest == sphere.digest
+
+
+def test_a_checkpoint_naming_another_folder_is_refused_before_it_is_read(capsys, saved, sphere,
+                                                                         tmp_path, monkeypatch):
+    """Issue 21.3: a checkpoint (valid digest) whose dataset field names another dataset, /etc
+    or ../../../../etc: evaluate refuses it in one line, opening nothing there."""
+    import builtins
+
+    other = write_sphere_dataset(tmp_path / "other", size=24, frames=9)
+    opened = []
+    real_open = builtins.open
+    monkeypatch.setattr(builtins, "open", lambda file, *a, **k: (
+        opened.append(str(file)), real_open(file, *a, **k))[1])
+    for name in (str(other), os.path.relpath(other, tmp_path), "/etc", "../../../../etc"):
+        path = _resaved(saved, tmp_path / "checkpoint.pt", dataset=name)
+        code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=evaluate",
+                                f"evaluate.checkpoint={path}", "evaluate.max_frames=1",
+                                "evaluate.max_novel_views=1")
+        assert code == 2 and err.count("roundtable: error: ") == 1, err[-2000:]
+        assert f"checkpoint {path} names" in err and "give the dataset" in err, err
+        assert not [f for f in opened if f.startswith("/etc") or f.startswith(str(other))]
+
+
+# --------------------------------------------- issue 21.6: what a run saves is checked first
+
+def _damaged_face_model(path, how):
+    if how == "object array":
+        np.savez(path, format=np.array("roundtable-face-model"), version=np.array(1),
+                 mean=np.array([object()] * 3, dtype=object))
+    elif how == "text":
+        path.write_text("mean: [0, 0, 0]\n")
+    else:  # a zip cut short
+        data = path.read_bytes()
+        path.write_bytes(data[:len(data) // 2])
+
+
+@pytest.mark.parametrize("how", ["object array", "text", "truncated"])
+def test_a_bad_face_model_is_refused_before_the_first_step(capsys, tmp_path, sphere,
+                                                            monkeypatch, how):
+    """Issue 21.6: a damaged face_model.npz in the dataset failed only at the first checkpoint
+    save, after all the steps, with a traceback: now one line naming it, before step one."""
+    from framework.training.trainer import Trainer
+
+    dataset = Path(shutil.copytree(sphere.root, tmp_path / "dataset"))
+    _damaged_face_model(dataset / "face_model.npz", how)
+    steps = []
+    real_step = Trainer.train_step
+    monkeypatch.setattr(Trainer, "train_step", lambda self: (steps.append(self.step),
+                                                             real_step(self))[1])
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={dataset}", "train.steps=2", *TINY_MODEL)
+    _assert_success_or_one_error_line(code, err)
+    assert code == 2 and f"face model {dataset / 'face_model.npz'}" in err, err[-2000:]
+    assert steps == []
+
+
+# -------------------- issue 21.9: damaged fields under a valid digest: one line naming the field
+
+def _first(payload):
+    return next(iter(payload["model"]))
+
+
+DAMAGED_FIELDS = {
+    "no aabb": ({"aabb": DROP}, "aabb is missing"),
+    "a string for an int": ({"step": "3"}, "step is str '3', expected a step count"),
+    "a list for a tensor": ({"aabb": [-1, -1, -1, 1, 1, 1]}, "aabb is list"),
+    "a non-dict state": ({"model": [1, 2]}, "model is list"),
+    "inf": ({"expression_mean": lambda p: p["expression_mean"] * float("inf")},
+            "expression_mean is a tensor [3] of torch.float32, expected 3 finite numbers"),
+    "a zero std": ({"expression_std": lambda p: p["expression_std"] * 0},
+                   "expression_std is a tensor [3] of torch.float32, expected 3 finite numbers "
+                   "above 0"),
+    "a shape mismatch": ({"model": lambda p: {**p["model"], _first(p): torch.zeros(2, 5)}},
+                         "model does not fit its model config: size mismatch for "),
+}
+
+
+@pytest.mark.parametrize("case", sorted(DAMAGED_FIELDS))
+def test_a_damaged_field_under_a_valid_digest_is_one_line(capsys, saved, tmp_path, case):
+    changes, message = DAMAGED_FIELDS[case]
+    path = _resaved(saved, tmp_path / "checkpoint.pt", **changes)
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=evaluate",
+                            f"evaluate.checkpoint={path}", "evaluate.max_frames=1")
+    _assert_success_or_one_error_line(code, err)
+    assert code == 2 and f"checkpoint {path}" in err and message in err, err[-2000:]
+    assert "Error(s) in loading" not in err and "\n\t" not in err
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"optimizer": lambda p: {**p["optimizer"], "param_groups": [
+        {**p["optimizer"]["param_groups"][0], "params": [0]}]}},
+     "optimizer does not fit its model config: loaded state dict contains a parameter group "
+     "that doesn't match the size of optimizer's group"),
+    ({"rng_torch": torch.zeros(10, dtype=torch.uint8)}, "rng_torch is not an RNG state"),
+    ({"rng_batch": torch.zeros(3)}, "rng_batch is a tensor [3] of torch.float32, expected an "
+                                    "RNG state"),
+])
+def test_a_damaged_resume_state_is_one_line(capsys, saved, sphere, tmp_path, changes,
+                                            message):
+    path = _resaved(saved, tmp_path / "checkpoint.pt", **changes)
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={sphere.root}", f"train.checkpoint={path}",
+                            "train.resume=true", "train.steps=1", *TINY_MODEL)
+    _assert_success_or_one_error_line(code, err)
+    assert code == 2 and f"checkpoint {path}" in err and message in err, err[-2000:]
+
+
+# ------------------------------- issue 21.10: every JSON read is bounded in depth and size
+
+DEEP = b"[" * 100_000
+
+
+def test_deeply_nested_or_non_utf8_json_is_one_line_wherever_it_is_read(capsys, tmp_path,
+                                                                         sphere):
+    """``[[[[...`` in dataset.json, export.json and a sweep's metrics.json (a RecursionError
+    before), and a metrics.json that is not UTF-8 (a UnicodeDecodeError): one line each."""
+    from framework.inference.onnx_export import read_manifest
+
+    dataset = Path(shutil.copytree(sphere.root, tmp_path / "dataset"))
+    (dataset / "dataset.json").write_bytes(DEEP)
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={dataset}", "train.steps=1", *TINY_MODEL)
+    _assert_success_or_one_error_line(code, err)
+    assert code == 2 and "nests 100000 levels deep; at most 64 are read" in err
+    (tmp_path / "export.json").write_bytes(DEEP)
+    with pytest.raises(InputError, match="export.json nests 100000 levels deep"):
+        read_manifest(tmp_path)
+    for content, message in ((DEEP, "nests 100000 levels deep"),
+                             (b'{"psnr_val": "\xff"}', "is not UTF-8 text (byte 14)")):
+        job = tmp_path / "sweep" / "0"
+        job.mkdir(parents=True, exist_ok=True)
+        (job / "metrics.json").write_bytes(content)
+        code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/report", "task=report",
+                                f"sweep_dir={tmp_path / 'sweep'}")
+        _assert_success_or_one_error_line(code, err)
+        assert code == 2 and f"metrics {job / 'metrics.json'} {message}" in err, err[-2000:]
+
+
+def test_the_json_reader_bounds_size_and_finds_depth_outside_strings(tmp_path):
+    from framework.core.jsonread import nesting_depth, parse_json, read_json
+
+    assert nesting_depth(b'{"a": [[1], {"b": "[[[[\\"[["}]}') == 3
+    assert parse_json(b'{"a": [[1]]}', "x") == {"a": [[1]]}
+    (tmp_path / "big.json").write_bytes(b"[" + b"0," * 600 + b"0]")
+    with pytest.raises(InputError, match=r"big.json is larger than 0 MiB"):
+        read_json(tmp_path / "big.json", "metrics", max_bytes=1000)
+    with pytest.raises(InputError, match="x is not valid JSON"):
+        parse_json(b'{"a": ', "x")
+
+
+# ------------------------------------------- issue 21.12: a huge seed, Ctrl-C mid-write
+
+def test_a_seed_beyond_64_bits_is_one_line(capsys, tmp_path, sphere):
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={sphere.root}", "train.steps=1", f"seed={2 ** 65}",
+                            *TINY_MODEL)
+    _assert_success_or_one_error_line(code, err)
+    assert code == 2 and f"seed={2 ** 65}: must be an integer in [0, 2^63)" in err
+
+
+def test_ctrl_c_during_a_checkpoint_write_names_the_last_checkpoint(capsys, tmp_path, sphere,
+                                                                     monkeypatch):
+    """Issue 21.12: Ctrl-C while the second checkpoint is written (after step 2): one line
+    naming the checkpoint on disk (step 1), which is whole; no temporary is left."""
+    from framework.core import checkpoint
+
+    real_save, calls = torch.save, []
+
+    def interrupted_save(obj, f, *args, **kwargs):
+        calls.append(f)
+        real_save(obj, f, *args, **kwargs)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", interrupted_save)
+    try:
+        code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                                f"train.dataset={sphere.root}", "train.steps=3",
+                                *TINY_MODEL, "train.checkpoint_every=1")
+    except KeyboardInterrupt:
+        pytest.fail("Ctrl-C escaped as a KeyboardInterrupt traceback")
+    path = tmp_path / "run" / "checkpoint.pt"
+    assert code == 130 and err.count("roundtable: error: ") == 1 and "Traceback" not in err
+    assert f"interrupted at step 2; last checkpoint at step 1: {path}" in err, err[-2000:]
+    assert checkpoint.load(path)["step"] == 1
+    assert _temporaries(path.parent) == []
+
+
+# ------------------------------------------------------- issue 21.13: clearer refusals
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda m: m["frames"][1].update(id=m["frames"][0]["id"]), "frame id 0 is used by 2 frames"),
+    (lambda m: m.update(scene_aabb=[-1e30] * 3 + [1e30] * 3), "scene_aabb [-1e+30, "),
+    (lambda m: m["frames"][0].update(confidence=5), "frames[0] (id 0).confidence=5: must be in"),
+])
+def test_implausible_dataset_values_are_refused(tmp_path, sphere, damage, message):
+    dataset = Path(shutil.copytree(sphere.root, tmp_path / "dataset"))
+    meta = json.loads((dataset / "dataset.json").read_text())
+    damage(meta)
+    (dataset / "dataset.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match=re.escape(message)):
+        Dataset.load(dataset)
+
+
+def test_a_folder_as_checkpoint_is_named_as_one(saved):
+    from framework.core import checkpoint
+
+    with pytest.raises(InputError, match=f"checkpoint {saved.parent} is a folder, not a "
+                                         f"checkpoint file \\(it holds {saved}: give that\\)"):
+        checkpoint.load(saved.parent)
+
+
+def test_a_camera_path_gets_the_dataset_camera_checks(tmp_path):
+    """Issue 21.13: a non-rigid camera 1e9 m away in render.camera_path rendered with rc 0."""
+    from framework.geometry.cameras import intrinsics_from_fov, look_at
+    from framework.tasks.render import _camera_path
+
+    K = intrinsics_from_fov(30.0, 16, 16).tolist()
+    good = look_at(np.array([0.0, 0.0, -0.6]), np.zeros(3))
+    far = good.copy()
+    far[:3, 3] = 1e9
+    sheared = good.copy()
+    sheared[0, 1] += 0.5
+    path = tmp_path / "path.json"
+    path.write_text(json.dumps([{"intrinsics": K, "camera_to_head": good.tolist()}]))
+    assert len(_camera_path(str(path))) == 1
+    for camera, message in ((far, "translation"), (sheared, "is not a rigid transform")):
+        path.write_text(json.dumps([{"intrinsics": K, "camera_to_head": good.tolist()},
+                                    {"intrinsics": K, "camera_to_head": camera.tolist()}]))
+        with pytest.raises(InputError, match=f"camera path {path}: \\[1\\].camera_to_head.*"
+                                             f"{message}"):
+            _camera_path(str(path))
+
+
+def test_preprocess_into_an_existing_dataset_needs_overwrite(capsys, tmp_path, sphere):
+    """Issue 21.13: task=preprocess replaced an existing dataset without the guard task=train
+    has for checkpoints; data.overwrite=true replaces it."""
+    dataset = Path(shutil.copytree(sphere.root, tmp_path / "dataset"))
+    before = (dataset / "dataset.json").read_bytes()
+    args = [f"hydra.run.dir={tmp_path}/run", "task=preprocess", "data=synthetic",
+            "data.num_frames=4", "data.image_size=16", "task.novel_every=0", "pose=landmark",
+            f"data.dataset_dir={dataset}"]
+    code, _, err = run_main(capsys, *args)
+    _assert_success_or_one_error_line(code, err)
+    assert code == 2 and f"{dataset} already holds a dataset: replace it with " \
+        "data.overwrite=true" in err
+    assert (dataset / "dataset.json").read_bytes() == before
+    code, _, err = run_main(capsys, *args, "data.overwrite=true")
+    assert code == 0, err[-2000:]
+    assert (dataset / "dataset.json").read_bytes() != before
+
+
+# ------------------------------------------------------------ issue 21.7: a full disk
+
+def _disk_with(free):
+    real = shutil.disk_usage
+
+    def disk_usage(path):
+        return real(path)._replace(free=free)
+    return disk_usage
+
+
+def test_a_full_disk_is_refused_at_start_up(capsys, tmp_path, sphere, monkeypatch):
+    """Issue 21.7: at 100% full the start-up probe passed (an empty file fits) and Hydra then
+    failed with OSError Errno 28; now one line naming the folder, before the run folder."""
+    monkeypatch.setattr(shutil, "disk_usage", _disk_with(0))
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={sphere.root}", "train.steps=1", *TINY_MODEL)
+    _assert_success_or_one_error_line(code, err)
+    assert code == 2 and f"hydra.run.dir: no space left on {tmp_path}" in err, err[-2000:]
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_disk_too_small_for_the_checkpoint_is_refused_at_start_up(capsys, tmp_path, sphere,
+                                                                     monkeypatch):
+    """The checkpoint's size (weights, Adam's moments, buffers: sized on the meta device) is
+    checked against the free space before training: here about 2.6 MiB, 1.5 MiB free."""
+    monkeypatch.setattr(shutil, "disk_usage", _disk_with(3 * 2 ** 19))
+    model = [o for o in TINY_MODEL if not o.startswith("encoder.log2_table_size=")]
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={sphere.root}", "train.steps=1", *model,
+                            "encoder.log2_table_size=16")
+    _assert_success_or_one_error_line(code, err)
+    needed = re.search(r"train.checkpoint: no space left on .*: its checkpoint \(weights, "
+                       r"Adam's two moments, buffers\) needs ([\d.]+) MiB, 1.5 MiB are free", err)
+    assert code == 2 and needed and float(needed.group(1)) > 1.5, err[-2000:]
+
+
+def test_a_disk_filling_up_during_a_write_is_one_line(tmp_path, monkeypatch):
+    """A checkpoint save on a full disk (torch: "basic_ios::clear: iostream error") and any
+    other atomic write failing with ENOSPC: "no space left on <folder>", nothing left behind."""
+    import errno
+
+    from framework.core import checkpoint
+
+    def full(*args, **kwargs):
+        raise RuntimeError("[enforce fail at inline_container.cc:664] . unexpected pos 64 vs 0"
+                           "basic_ios::clear: iostream error")
+
+    monkeypatch.setattr(torch, "save", full)
+    monkeypatch.setattr(shutil, "disk_usage", _disk_with(1000))
+    with pytest.raises(InputError, match=f"no space left on {tmp_path}: checkpoint.pt was not "
+                                         "written"):
+        checkpoint.save(tmp_path / "checkpoint.pt", {"model": {"w": torch.zeros(1000)}})
+
+    def enospc(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", enospc)
+    with pytest.raises(InputError, match=f"no space left on {tmp_path}: metrics.json was not "
+                                         "written"):
+        io.write_json(tmp_path / "metrics.json", {"a": 1})
+    assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------ issue 21.8: one bad sweep job, the others run
+
+def test_a_bad_sweep_job_does_not_stop_the_sweep(capsys, tmp_path, sphere):
+    """``-m train.lr=0.01,-1,0.02``: the job after the bad one ran too; the bad one is one line
+    naming it, kept in its error.txt and listed when the sweep ends (exit code 2)."""
+    model = [o for o in TINY_MODEL if not o.startswith("train.lr=")]
+    code, _, err = run_main(capsys, "-m", f"hydra.sweep.dir={tmp_path}/sweep",
+                            "hydra.sweep.subdir=${hydra.job.num}", "task=train",
+                            f"train.dataset={sphere.root}", "train.steps=1", *model,
+                            "train.lr=0.01,-1,0.02")
+    jobs = sorted(p.name for p in (tmp_path / "sweep").iterdir() if p.is_dir())
+    assert "Traceback" not in err and code == 2, err[-3000:]
+    assert [(tmp_path / "sweep" / j / "metrics.json").is_file() for j in jobs] == \
+        [True, False, True], jobs
+    error = (tmp_path / "sweep" / jobs[1] / "error.txt").read_text()
+    assert error.startswith("job 1 (") and "train.lr=-1" in error and "train.lr" in error
+    assert f"roundtable: error: {error.strip()}" in err
+    assert f"roundtable: sweep: 1 job(s) failed:\n  {error.strip()}" in err
+
+
+# ---------------- issue 21: the property tests extend to export.json, face_model.npz and
+# camera paths (the server's JSON: tests/test_serve.py)
+
+@pytest.fixture(scope="module")
+def export_of_saved(saved, tmp_path_factory):
+    """An ONNX export of ``saved`` (a rigid model: radiance.onnx and density.onnx)."""
+    from framework.inference.avatar import load_avatar
+    from framework.inference.onnx_export import export_onnx
+
+    out = tmp_path_factory.mktemp("export") / "onnx"
+    export_onnx(load_avatar(saved).graph, out, verify_samples=256)
+    return out
+
+
+@PROPERTY
+@given(data=st.data())
+def test_a_damaged_export_json_loads_or_fails_with_one_line(tmp_path, saved, export_of_saved,
+                                                            data):
+    """export.json damaged anywhere: the ONNX backend is refused with a RoundtableError (one
+    line), or it loads and computes the checkpoint's radiance, never another exception."""
+    import tempfile
+
+    from framework.core.config import InferenceConfig
+    from framework.core.errors import RoundtableError
+    from framework.inference.avatar import load_avatar
+    from framework.inference.onnx_export import use_backend
+
+    root = Path(shutil.copytree(export_of_saved, Path(tempfile.mkdtemp(dir=tmp_path)) / "x"))
+    manifest = json.loads((root / "export.json").read_text())
+    for _ in range(data.draw(st.integers(1, 3), label="mutations")):
+        _mutate(data, manifest)
+    (root / "export.json").write_text(json.dumps(manifest))
+    avatar = load_avatar(saved)
+    try:
+        use_backend(avatar, InferenceConfig(backend="onnx", onnx_model=str(root)))
+    except RoundtableError as err:
+        assert "\n" not in str(err)
+        return
+    assert avatar.graph.backend is not None  # loaded: check_matches ran on random samples
+
+
+@PROPERTY
+@given(damage=st.one_of(
+    st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.integers(0, 255)), min_size=1,
+             max_size=4),
+    st.floats(0, 1, exclude_max=True)))
+def test_a_damaged_face_model_trains_or_fails_with_one_line(tmp_path, sphere, damage):
+    """face_model.npz with bytes overwritten (or cut short): training refuses it before step
+    one (one line naming it), or the face model it carries is one the live path can use."""
+    import tempfile
+
+    from framework.core.errors import RoundtableError
+    from framework.data.face_model import FaceModel
+    from framework.training.trainer import Trainer
+    from tests.sphere_dataset import make_cfg
+
+    work = Path(tempfile.mkdtemp(dir=tmp_path))
+    dataset = Path(shutil.copytree(sphere.root, work / "dataset"))
+    data = bytearray((dataset / "face_model.npz").read_bytes())
+    if isinstance(damage, float):
+        data = data[:int(damage * len(data))]
+    else:
+        for where, byte in damage:
+            data[int(where * len(data))] = byte
+    (dataset / "face_model.npz").write_bytes(bytes(data))
+    loaded = Dataset.load(dataset)
+    try:
+        trainer = Trainer(make_cfg(loaded, work), loaded, work, "cpu")
+    except RoundtableError as err:
+        assert "\n" not in str(err) and "face_model.npz" in str(err)
+        return
+    FaceModel.from_arrays(trainer.face_model)
+
+
+@PROPERTY
+@given(data=st.data())
+def test_a_damaged_camera_path_is_read_or_fails_with_one_line(tmp_path, sphere, data):
+    """A render.camera_path damaged anywhere: one line, or cameras that pass the dataset's
+    camera checks."""
+    import tempfile
+
+    from framework.core.errors import RoundtableError
+    from framework.data.dataset import check_camera
+    from framework.tasks.render import _camera_path
+
+    cameras = [{"camera_to_head": c.tolist(), "intrinsics": k.tolist()}
+               for c, k in zip(sphere.cameras()[:3], sphere.intrinsics()[:3])]
+    for _ in range(data.draw(st.integers(1, 3), label="mutations")):
+        _mutate(data, cameras)
+    path = Path(tempfile.mkdtemp(dir=tmp_path)) / "path.json"
+    path.write_text(json.dumps(cameras))
+    try:
+        read = _camera_path(str(path))
+    except RoundtableError as err:
+        assert "\n" not in str(err)
+        return
+    for K, c2h in read:
+        check_camera(c2h.astype(np.float64), K.astype(np.float64), "read back")

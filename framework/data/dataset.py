@@ -9,11 +9,13 @@ file or field when something is missing or damaged, instead of failing later ins
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import numbers
 import os
 import shutil
+from collections import Counter
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -23,6 +25,7 @@ import numpy as np
 
 from framework.core.errors import ConfigError, InputError
 from framework.core.io import atomic_dir
+from framework.core.jsonread import parse_json, read_bytes
 
 FORMAT = "roundtable-dataset"
 #: 2: per-frame ``quality`` and ``excluded`` (frames the field must not learn). A version-1
@@ -35,6 +38,8 @@ STD_FLOOR = 1e-6
 #: principal point beyond this many pixels captures no head: the value is damaged.
 MAX_CAMERA_OFFSET_M = 100.0
 MAX_INTRINSICS_PX = 1e6
+#: the largest dataset.json read (a frame's entry is about 2 kB: half a million frames)
+MAX_INDEX_BYTES = 2 ** 30
 
 
 @dataclass
@@ -108,7 +113,10 @@ def _matrix(value: Any, shape: Tuple[int, ...], where: str) -> np.ndarray:
     return arr
 
 
-def _check_camera(c2h: Any, K: Any, where: str) -> Tuple[np.ndarray, np.ndarray]:
+def check_camera(c2h: Any, K: Any, where: str) -> Tuple[np.ndarray, np.ndarray]:
+    """A plausible ``camera_to_head`` (rigid, within ``MAX_CAMERA_OFFSET_M``) and pinhole
+    intrinsics, as float64, or an InputError naming ``where``: for every camera from outside
+    (a dataset's frames and novel views, a render camera path)."""
     from framework.geometry.rigid import is_rigid
 
     T = _matrix(c2h, (4, 4), f"{where}.camera_to_head")
@@ -127,6 +135,16 @@ def _check_camera(c2h: Any, K: Any, where: str) -> Tuple[np.ndarray, np.ndarray]
         raise InputError(f"{where}.intrinsics is not a pinhole matrix [[fx,0,cx],[0,fy,cy],"
                          f"[0,0,1]] with fx, fy > 0: {Km.tolist()}")
     return T, Km
+
+
+def _check_box(value: Any, where: str) -> np.ndarray:
+    box = _matrix(value, (6,), where)
+    if not (box[3:] > box[:3]).all():
+        raise InputError(f"{where} {box.tolist()}: max must exceed min on every axis")
+    if np.abs(box).max() > MAX_CAMERA_OFFSET_M:
+        raise InputError(f"{where} {box.tolist()} is outside the plausible range (within "
+                         f"{MAX_CAMERA_OFFSET_M:g} m of the head)")
+    return box
 
 
 def _mask_u8(mask: np.ndarray, size: Tuple[int, int], where: str) -> np.ndarray:
@@ -209,9 +227,7 @@ def write_dataset(path: "str | os.PathLike[str]", frames: Sequence[FrameRecord],
     size = tuple(np.asarray(first.image).shape[:2])
     n_expr = np.asarray(first.expression).reshape(-1).shape[0]
     n_lmk = np.asarray(first.landmarks_2d).reshape(-1, 2).shape[0]
-    box = _matrix(scene_aabb, (6,), "scene_aabb")
-    if not (box[3:] > box[:3]).all():
-        raise InputError(f"scene_aabb {box.tolist()}: max must exceed min on every axis")
+    box = _check_box(scene_aabb, "scene_aabb")
     ids = [int(f.id) for f in frames]
     if len(set(ids)) != len(ids):
         raise InputError("write_dataset: frame ids are not unique")
@@ -227,7 +243,7 @@ def write_dataset(path: "str | os.PathLike[str]", frames: Sequence[FrameRecord],
     entries, expressions = [], []
     for f in frames:
         where = f"frame {f.id}"
-        T, K = _check_camera(f.camera_to_head, f.intrinsics, where)
+        T, K = check_camera(f.camera_to_head, f.intrinsics, where)
         e = _matrix(np.asarray(f.expression).reshape(-1), (n_expr,), f"{where}.expression")
         lm = _matrix(f.landmarks_2d, (n_lmk, 2), f"{where}.landmarks_2d")
         if f.split not in SPLITS:
@@ -261,7 +277,7 @@ def write_dataset(path: "str | os.PathLike[str]", frames: Sequence[FrameRecord],
         where = f"novel view (frame {v.frame}, seat {v.seat})"
         if int(v.frame) not in ids:
             raise InputError(f"{where}: frame {v.frame} is not a frame of the dataset")
-        T, K = _check_camera(v.camera_to_head, v.intrinsics, where)
+        T, K = check_camera(v.camera_to_head, v.intrinsics, where)
         _image_u8(v.image, size, where)
         _mask_u8(v.mask, size, where)
         stem = f"f{int(v.frame):05d}_s{int(v.seat)}"
@@ -340,9 +356,11 @@ class Dataset:
     order.
     """
 
-    def __init__(self, root: Path, meta: Dict[str, Any]):
+    def __init__(self, root: Path, meta: Dict[str, Any], digest: str = ""):
         self.root = root
         self.meta = meta
+        #: SHA-256 of the dataset.json this was read from: what a checkpoint pins it by
+        self.digest = digest
         H, W = meta["image_size"]
         self.image_size: Tuple[int, int] = (int(H), int(W))
         self.expression_dim: int = int(meta["expression_dim"])
@@ -361,15 +379,22 @@ class Dataset:
 
     # -- loading and validation
     @classmethod
-    def load(cls, path: "str | os.PathLike[str]") -> "Dataset":
+    def load(cls, path: "str | os.PathLike[str]", digest: Optional[str] = None,
+             named_by: str = "") -> "Dataset":
+        """The dataset at ``path``; with ``digest``, only if its dataset.json has that SHA-256
+        (the one a checkpoint was trained on, ``named_by`` says which), checked on the bytes
+        that are then parsed."""
         root = Path(path)
         index = root / "dataset.json"
         if not index.is_file():
             raise InputError(f"{root} is not a dataset: {index} is missing")
-        try:
-            meta = json.loads(index.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise InputError(f"{index} is damaged: {err}") from None
+        data = read_bytes(index, "dataset index", MAX_INDEX_BYTES)
+        found = hashlib.sha256(data).hexdigest()
+        if digest is not None and found != digest:
+            raise InputError(f"{named_by} names the dataset {root}, but that is not the dataset "
+                             "it was trained on (its dataset.json differs); give the dataset "
+                             "to use explicitly")
+        meta = parse_json(data, f"{index} (damaged?)", MAX_INDEX_BYTES)
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             raise InputError(f"{index} is not a {FORMAT} file (format="
                              f"{meta.get('format') if isinstance(meta, dict) else None!r})")
@@ -382,7 +407,31 @@ class Dataset:
                                  "split): run task=preprocess on its source again" if older
                                  else "(a newer Roundtable wrote it?)"))
         cls._validate(root, index, meta)
-        return cls(root, meta)
+        return cls(root, meta, found)
+
+    @classmethod
+    def named_by(cls, checkpoint: Path, reference: Dict[str, Any]) -> "Dataset":
+        """The dataset a checkpoint was trained on: named relative to the checkpoint's folder
+        and pinned by its digest (:meth:`reference`). A checkpoint is untrusted: an absolute
+        path, or a folder holding another dataset, is refused before anything there is read."""
+        name, digest = reference.get("dataset"), reference.get("dataset_digest")
+        if not isinstance(name, str) or not name or not isinstance(digest, str):
+            raise InputError(f"checkpoint {checkpoint} names no dataset; give the dataset to "
+                             "use explicitly")
+        if Path(name).is_absolute():
+            raise InputError(f"checkpoint {checkpoint} names its dataset by the absolute path "
+                             f"{name}; a checkpoint names it relative to itself (written by an "
+                             "older Roundtable, or edited): give the dataset explicitly")
+        root = checkpoint.parent / name
+        if not (root / "dataset.json").is_file():
+            raise InputError(f"checkpoint {checkpoint} names the dataset {root}, which is gone "
+                             "(no dataset.json there); give the dataset to use explicitly")
+        return cls.load(root, digest, f"checkpoint {checkpoint}")
+
+    def reference(self, checkpoint: Path) -> Dict[str, str]:
+        """How a checkpoint at ``checkpoint`` names this dataset (see :meth:`named_by`)."""
+        return {"dataset": os.path.relpath(self.root.resolve(), checkpoint.parent.resolve()),
+                "dataset_digest": self.digest}
 
     @staticmethod
     def _validate(root: Path, index: Path, meta: Dict[str, Any]) -> None:
@@ -397,9 +446,7 @@ class Dataset:
             C = int(meta["expression_dim"])
             if size.shape != (2,) or (size <= 0).any():
                 raise InputError(f"{index}: image_size {meta['image_size']} is not [H, W]")
-            box = _matrix(meta["scene_aabb"], (6,), f"{index}: scene_aabb")
-            if not (box[3:] > box[:3]).all():
-                raise InputError(f"{index}: scene_aabb {box.tolist()} has max <= min")
+            _check_box(meta["scene_aabb"], f"{index}: scene_aabb")
             norm = meta["expression_normalisation"]
             _matrix(norm["mean"], (C,), f"{index}: expression_normalisation.mean")
             std = _matrix(norm["std"], (C,), f"{index}: expression_normalisation.std")
@@ -414,10 +461,13 @@ class Dataset:
                 if not isinstance(fr, dict):
                     raise InputError(f"{index}: frames[{i}] is {fr!r}, not a frame record")
                 where = f"{index}: frames[{i}] (id {fr.get('id')})"
-                _check_camera(fr["camera_to_head"], fr["intrinsics"], where)
+                check_camera(fr["camera_to_head"], fr["intrinsics"], where)
                 _matrix(fr["expression"], (C,), f"{where}.expression")
                 _matrix(fr["landmarks_2d"], (n_lmk, 2), f"{where}.landmarks_2d")
-                float(fr["confidence"])
+                confidence = float(fr["confidence"])
+                if not 0.0 <= confidence <= 1.0:  # NaN included
+                    raise InputError(f"{where}.confidence={fr['confidence']!r}: must be in "
+                                     "[0, 1]")
                 int(fr["id"])
                 for key in ("residual_before", "residual_after"):
                     None if fr[key] is None else float(fr[key])
@@ -428,10 +478,15 @@ class Dataset:
                     raise InputError(f"{where}.excluded must be a reason (text) or null")
                 for key in ("image", "mask"):
                     _file_inside(root, fr[key], f"{where}: {key}")
-            ids = {int(fr["id"]) for fr in frames}
+            uses = Counter(int(fr["id"]) for fr in frames)
+            repeated = sorted(i for i, n in uses.items() if n > 1)
+            if repeated:
+                raise InputError(f"{index}: frame id {repeated[0]} is used by "
+                                 f"{uses[repeated[0]]} frames; ids must be unique")
+            ids = set(uses)
             for i, v in enumerate(meta["novel_views"]):
                 where = f"{index}: novel_views[{i}]"
-                _check_camera(v["camera_to_head"], v["intrinsics"], where)
+                check_camera(v["camera_to_head"], v["intrinsics"], where)
                 if int(v["frame"]) not in ids:
                     raise InputError(f"{where}: frame {v['frame']} is not a frame of the dataset")
                 int(v["seat"])

@@ -9,16 +9,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Optional
+from typing import TYPE_CHECKING, Any, Dict
 
 import torch
 from omegaconf import OmegaConf
 
 from framework.core import checkpoint
 from framework.core.config import InferenceConfig, inference_options
-from framework.core.errors import ConfigError, InputError
-from framework.rendering.graph import AvatarGraph
+from framework.core.errors import ConfigError
+from framework.rendering.graph import AvatarGraph, planned_graph
 from framework.rendering.renderer import Renderer
+
+if TYPE_CHECKING:
+    from framework.data.dataset import Dataset
 
 
 @dataclass
@@ -28,7 +31,8 @@ class Avatar:
     expression_std: torch.Tensor
     background: torch.Tensor
     face_model: Dict[str, torch.Tensor]
-    dataset: Optional[str]
+    #: how the checkpoint names its training dataset (``Dataset.reference``), untrusted
+    dataset_reference: Dict[str, Any]
     step: int
     path: Path
     #: ``fit`` (face-model coefficients, from the live pose fit) or ``blendshapes``
@@ -36,6 +40,13 @@ class Avatar:
     code_source: str = "fit"
     #: the refiner it was trained with (``none``: no per-frame corrections)
     refiner: str = "none"
+
+    def training_dataset(self) -> "Dataset":
+        """The dataset this avatar was trained on, if the checkpoint still finds it (relative to
+        itself, with the same dataset.json), else an InputError saying why."""
+        from framework.data.dataset import Dataset
+
+        return Dataset.named_by(self.path, self.dataset_reference)
 
     def normalise(self, code: torch.Tensor) -> torch.Tensor:
         """Raw expression code(s) of the face model -> the network's normalised code."""
@@ -56,19 +67,21 @@ def load_avatar(path: "str | Path", device: str = "cpu") -> Avatar:
     load_plugins()
     saved = checkpoint.load(path)
     cfg = OmegaConf.create(saved["model_config"])
+    # the state is checked against the graph its config plans before that graph is allocated
+    planned = planned_graph(cfg, saved["aabb"], int(saved["code_dim"]))
+    if planned is not None:
+        checkpoint.load_state(path, planned, saved["model"], "model")
     graph = AvatarGraph(cfg, saved["aabb"], int(saved["code_dim"]))
-    try:
-        graph.load_state_dict(saved["model"])
-    except RuntimeError as err:
-        raise InputError(f"checkpoint {path} does not fit its own model config: {err}") from None
+    checkpoint.load_state(path, graph, saved["model"], "model")
     graph.to(device).eval()
     return Avatar(graph=graph, expression_mean=saved["expression_mean"].to(device),
                   expression_std=saved["expression_std"].to(device),
                   background=saved["background"].to(device),
-                  face_model=saved.get("face_model", {}), dataset=saved.get("dataset"),
+                  face_model=saved.get("face_model", {}),
+                  dataset_reference={k: saved.get(k) for k in ("dataset", "dataset_digest")},
                   step=int(saved["step"]), path=Path(path),
                   code_source=_code_source(saved, path),
-                  refiner=str(saved.get("refiner_config", {}).get("name", "none")))
+                  refiner=saved.get("refiner_config", {"name": "none"})["name"])
 
 
 def _code_source(saved, path) -> str:

@@ -7,7 +7,6 @@ per seat, ``turntable.mp4``, ``path.mp4`` for a camera-path file, and ``interpol
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from pathlib import Path
@@ -18,15 +17,12 @@ import torch
 
 from framework.core.contracts import Task
 from framework.core.errors import ConfigError, InputError
+from framework.core.jsonread import read_json
 from framework.core.registry import register
 
 
 def _codes_from_dataset(avatar, frames: List[int]) -> List[torch.Tensor]:
-    from framework.data.dataset import Dataset
-
-    if not avatar.dataset:
-        raise ConfigError("the checkpoint names no dataset; give render.expression_file")
-    dataset = Dataset.load(avatar.dataset)
+    dataset = avatar.training_dataset()
     ids = {int(i): k for k, i in enumerate(dataset.ids())}
     missing = [f for f in frames if f not in ids]
     if missing:
@@ -42,7 +38,9 @@ def _code_from_file(path: str, dim: int) -> torch.Tensor:
         raise InputError(f"expression file {file} does not exist")
     try:
         values = np.load(file, allow_pickle=False) if file.suffix == ".npy" \
-            else np.asarray(json.loads(file.read_text()), dtype=np.float32)
+            else np.asarray(read_json(file, "expression file"), dtype=np.float32)
+    except InputError:
+        raise
     except Exception as err:
         raise InputError(f"expression file {file} cannot be read: {err}") from None
     values = np.asarray(values, dtype=np.float32).reshape(-1)
@@ -56,14 +54,21 @@ def _camera_path(path: str) -> List[Tuple[np.ndarray, np.ndarray]]:
     file = Path(path)
     if not file.is_file():
         raise InputError(f"camera path {file} does not exist")
-    try:
-        entries = json.loads(file.read_text())
-        cams = [(np.asarray(e["intrinsics"], dtype=np.float32).reshape(3, 3),
-                 np.asarray(e["camera_to_head"], dtype=np.float32).reshape(4, 4))
-                for e in entries]
-    except Exception as err:
+    from framework.data.dataset import check_camera
+
+    entries = read_json(file, "camera path")
+    if not isinstance(entries, list) or not entries or \
+            not all(isinstance(e, dict) for e in entries):
         raise InputError(f"camera path {file}: expected a JSON list of {{'intrinsics': 3x3, "
-                         f"'camera_to_head': 4x4}} ({err})") from None
+                         "'camera_to_head': 4x4}}")
+    cams = []
+    for i, entry in enumerate(entries):
+        try:
+            T, K = check_camera(entry.get("camera_to_head"), entry.get("intrinsics"),
+                                f"camera path {file}: [{i}]")
+        except (TypeError, ValueError) as err:
+            raise InputError(f"camera path {file}: [{i}] is not a camera ({err})") from None
+        cams.append((K.astype(np.float32), T.astype(np.float32)))
     return cams
 
 
@@ -91,7 +96,7 @@ def check_render_size(cfg) -> None:
     from framework.core.memory import require_memory
 
     size = cfg.render.size
-    require_memory("render.size", size, float(size) ** 2 * PIXEL_BYTES,
+    require_memory(f"render.size={size}", float(size) ** 2 * PIXEL_BYTES,
                    f"{PIXEL_BYTES} bytes per pixel of a {size}x{size} view", device_of(cfg))
 
 

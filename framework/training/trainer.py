@@ -22,14 +22,15 @@ from framework.core.config import InferenceConfig, TrainConfig, device_of
 from framework.core import registry
 from framework.core.contracts import Encoder, Refiner
 from framework.data.dataset import Dataset
-from framework.core.errors import ConfigError, InputError, RoundtableError
+from framework.data.face_model import FaceModel
+from framework.core.errors import ConfigError, InputError, Interrupted, RoundtableError
 from framework.geometry.cameras import pixel_rays, rays_in_box
-from framework.rendering.graph import AvatarGraph
+from framework.rendering.graph import AvatarGraph, graph_bytes, planned_graph
 from framework.rendering.renderer import Renderer
 from framework.training.distortion import distortion_loss
 from framework.training.face_prior import MESH_LAYOUT, face_depth_loss, face_depth_maps
 from framework.core.images import psnr, write_png
-from framework.core.io import require_writable
+from framework.core.io import require_space, require_writable
 from framework.core.memory import require_memory
 
 #: A lower bound of what one training ray holds before any of its samples: origin, direction,
@@ -140,6 +141,7 @@ class Trainer:
         if not len(dataset.ids("train")):
             raise InputError(f"dataset {dataset.root} has no frame in the train split (every "
                              "frame is 'val'): there is nothing to train on")
+        self.face_model = face_model_tensors(dataset)  # everything a save needs, before step one
         torch.manual_seed(cfg.seed)
         self.code_mean = torch.tensor(dataset.expression_mean, dtype=torch.float32)
         self.code_std = torch.tensor(dataset.expression_std, dtype=torch.float32)
@@ -187,6 +189,7 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma)
         self.step = 0
         self.first_step = 0  # of this run (after a resume): its inputs are not yet known good
+        self.saved_step: Optional[int] = None  # of the checkpoint on disk, once known
 
     def normalise(self, codes: torch.Tensor) -> torch.Tensor:
         mean, std = self.code_mean.to(codes.device), self.code_std.to(codes.device)
@@ -201,27 +204,43 @@ class Trainer:
                 "refiner": self.refiner.state_dict(), "refiner_config": self.refiner_config,
                 "aabb": self.aabb.cpu(), "code_dim": self.dataset.expression_dim,
                 "expression_mean": self.code_mean, "expression_std": self.code_std,
-                "background": self.background.cpu(), "dataset": str(self.dataset.root),
-                "code_source": self.dataset.code_source,
-                "face_model": face_model_tensors(self.dataset)}
+                "background": self.background.cpu(), "code_source": self.dataset.code_source,
+                **self.dataset.reference(self.ckpt_path), "face_model": self.face_model}
 
     def save(self) -> None:
         checkpoint.save(self.ckpt_path, self.state())
+        self.saved_step = self.step
 
     def resume(self) -> None:
-        saved = checkpoint.load(self.ckpt_path)
-        checkpoint.check_same_model(saved["model_config"], self.cfg, self.ckpt_path)
-        self.graph.load_state_dict(saved["model"])
+        path = self.ckpt_path
+        saved = checkpoint.load(path)
+        checkpoint.check_same_model(saved["model_config"], self.cfg, path)
+        checkpoint.load_state(path, self.graph, saved["model"], "model")
         if saved.get("refiner_config", {"name": "none"}) != self.refiner_config:
-            raise ConfigError(f"{self.ckpt_path} was trained with refiner "
+            raise ConfigError(f"{path} was trained with refiner "
                               f"{saved.get('refiner_config')}, not {self.refiner_config}: "
                               "resume with the same refiner= or train anew")
-        self.refiner.load_state_dict(saved.get("refiner", {}))
-        self.optimizer.load_state_dict(saved["optimizer"])
-        self.scheduler.load_state_dict(saved["scheduler"])
-        torch.set_rng_state(saved["rng_torch"])
-        self.batcher.generator.set_state(saved["rng_batch"])
-        self.step = int(saved["step"])
+        checkpoint.load_state(path, self.refiner, saved.get("refiner", {}), "refiner")
+        checkpoint.load_state(path, self.optimizer, saved.get("optimizer"), "optimizer")
+        for group in self.optimizer.param_groups:  # Adam's moments: the shapes of their weights
+            for p in group["params"]:
+                for name, value in self.optimizer.state.get(p, {}).items():
+                    if name != "step" and isinstance(value, torch.Tensor) and \
+                            value.shape != p.shape:
+                        raise InputError(f"checkpoint {path}: optimizer state {name} is "
+                                         f"{list(value.shape)} for a weight of "
+                                         f"{list(p.shape)}")
+        checkpoint.load_state(path, self.scheduler, saved.get("scheduler"), "scheduler")
+        for key, restore in (("rng_torch", torch.set_rng_state),
+                             ("rng_batch", self.batcher.generator.set_state)):
+            if key not in saved:
+                raise InputError(f"checkpoint {path} holds no {key}: it cannot be resumed")
+            try:
+                restore(saved[key])
+            except (RuntimeError, TypeError, ValueError) as err:
+                raise InputError(f"checkpoint {path}: {key} is not an RNG state "
+                                 f"({str(err).splitlines()[0][:160]})") from None
+        self.step = self.saved_step = saved["step"]
 
     # -- the loop
     def train_step(self) -> Dict[str, float]:
@@ -310,9 +329,13 @@ class Trainer:
                     self.check_saturation(bar)
                 if self.step % opts.checkpoint_every == 0:
                     self.save()
+            self.save()
+        except KeyboardInterrupt:  # a checkpoint write in progress leaves the previous one whole
+            raise Interrupted(f"interrupted at step {self.step}; " + (
+                f"last checkpoint at step {self.saved_step}: {self.ckpt_path}"
+                if self.saved_step is not None else "no checkpoint written yet")) from None
         finally:
             bar.close()
-        self.save()
         seconds = time.perf_counter() - begin
         saturation = self.check_saturation(None)
         return {**self.report_refinement(), "train_steps": self.step, "train_seconds": seconds,
@@ -385,13 +408,14 @@ class Trainer:
 
 
 def face_model_tensors(dataset: Dataset) -> Dict[str, torch.Tensor]:
-    """The dataset's face model as tensors (numeric arrays only), so a checkpoint carries the
-    identity and expression basis the live pose estimator needs."""
+    """The dataset's face model as tensors (its numeric arrays), so a checkpoint carries the
+    identity and expression basis the live pose estimator needs. Read and validated by
+    :meth:`FaceModel.load` when training starts: a damaged file must not wait for the first
+    checkpoint save, after all the steps, to fail."""
     if dataset.face_model_path is None:
         return {}
-    with np.load(dataset.face_model_path, allow_pickle=False) as npz:
-        return {k: torch.from_numpy(np.array(npz[k])) for k in npz.files
-                if np.issubdtype(npz[k].dtype, np.number) or npz[k].dtype == bool}
+    model = FaceModel.load(dataset.face_model_path)
+    return {k: torch.from_numpy(np.array(v)) for k, v in model.arrays().items()}
 
 
 def checkpoint_path(opts, output_dir: Path) -> Path:
@@ -409,8 +433,29 @@ def check_training(cfg, output_dir: Path) -> None:
         raise ConfigError(f"{path} already holds a checkpoint: continue it with "
                           "train.resume=true, replace it with train.overwrite=true, or train "
                           "into another train.checkpoint / hydra.run.dir")
-    require_memory("train.batch_rays", opts.batch_rays, opts.batch_rays * RAY_BYTES,
+    require_memory(f"train.batch_rays={opts.batch_rays}", opts.batch_rays * RAY_BYTES,
                    f"{RAY_BYTES} bytes per ray before its samples", device_of(cfg))
+    check_model_size(cfg, path)
+
+
+def check_model_size(cfg, checkpoint_file: Path) -> None:
+    """Refuse a model whose training state memory cannot hold (``encoder.log2_table_size=30``
+    trained to 9 GB of RSS and a 4.2 GB checkpoint), or whose checkpoint the disk cannot hold,
+    sized on the meta device before the dataset loads: in memory its weights, their gradients
+    and Adam's two moments plus its buffers; on disk the same less the gradients."""
+    graph = planned_graph(cfg, torch.tensor([-1.0] * 3 + [1.0] * 3), code_dim=1)
+    if graph is None:
+        return
+    size = graph_bytes(graph)
+    require_space("train.checkpoint", checkpoint_file.parent,
+                  3 * size["parameters"] + size["buffers"],
+                  "its checkpoint (weights, Adam's two moments, buffers)")
+    largest = max(graph.named_parameters(), key=lambda item: item[1].numel(), default=None)
+    detail = f"; the largest, {largest[0]}, is {list(largest[1].shape)}" if largest else ""
+    require_memory("the model (its encoder/deformer/field/sampler settings)",
+                   4 * size["parameters"] + size["buffers"],
+                   f"{sum(p.numel() for p in graph.parameters()):,} parameters{detail}, with "
+                   "their gradients and Adam's two moments", device_of(cfg))
 
 
 def load_dataset(path: Optional[str]) -> Dataset:
