@@ -93,3 +93,9 @@ def test_the_warning_names_the_share_and_the_step():
     assert saturation_warning(float("nan"), 10) == ""
     line = saturation_warning(0.83, 250)
     assert "83%" in line and "step 250" in line and "train.lr" in line
+
+
+def test_an_empty_batch_has_an_empty_gradient():
+    x = torch.zeros(0, 3, requires_grad=True)
+    color_activation(x).sum().backward()
+    assert x.grad.shape == (0, 3)

@@ -106,7 +106,7 @@ class _GuardedSigmoid(torch.autograd.Function):
         s = torch.sigmoid(x)
         excess = x - x.clamp(-COLOR_MARGIN, COLOR_MARGIN)
         return grad * (1.0 + 2.0 * COLOR_PAD) * s * (1.0 - s) + \
-            (COLOR_GUARD_WEIGHT / x.numel()) * excess
+            (COLOR_GUARD_WEIGHT / max(x.numel(), 1)) * excess
 
 
 def color_activation(x: torch.Tensor) -> torch.Tensor:
