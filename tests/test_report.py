@@ -114,6 +114,12 @@ def test_the_issue_command_line(sweep, tmp_path):
 
 
 @pytest.mark.slow
+def _dataset_reference(checkpoint) -> str:
+    from framework.core import checkpoint as ckpt
+
+    return ckpt.load(checkpoint)["dataset"]
+
+
 def test_retime_times_trained_jobs_side_by_side_and_keeps_their_own_timing(tmp_path):
     import shutil
 
@@ -125,6 +131,10 @@ def test_retime_times_trained_jobs_side_by_side_and_keeps_their_own_timing(tmp_p
         job = _job(root, name, [name.split("_", 1)[1]], {"psnr_val": 20.0, "ms_per_frame": ms})
         (job / "train").mkdir()
         shutil.copy(checkpoint, job / "train" / "checkpoint.pt")
+        # a checkpoint names its dataset relative to itself: the job keeps the same layout
+        reference = _dataset_reference(checkpoint)
+        shutil.copytree((checkpoint.parent / reference).resolve(),
+                        (job / "train" / reference).resolve())
     _job(root, "2_untrained", ["deformer=offset"], {"psnr_val": 1.0, "ms_per_frame": 5.0})
     write_report(root, tmp_path / "report", retime_rounds=2, retime_frames=1)
     rows = {r["job"]: r["metrics"] for r in
