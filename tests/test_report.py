@@ -125,6 +125,8 @@ def test_retime_times_trained_jobs_side_by_side_and_keeps_their_own_timing(tmp_p
         job = _job(root, name, [name.split("_", 1)[1]], {"psnr_val": 20.0, "ms_per_frame": ms})
         (job / "train").mkdir()
         shutil.copy(checkpoint, job / "train" / "checkpoint.pt")
+        # a checkpoint names its dataset relative to itself: the same layout beside it
+        shutil.copytree(checkpoint.parent.parent / "pre" / "dataset", job / "pre" / "dataset")
     _job(root, "2_untrained", ["deformer=offset"], {"psnr_val": 1.0, "ms_per_frame": 5.0})
     write_report(root, tmp_path / "report", retime_rounds=2, retime_frames=1)
     rows = {r["job"]: r["metrics"] for r in
