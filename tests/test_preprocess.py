@@ -100,6 +100,7 @@ def test_synthetic_clip_preprocesses_with_ground_truth(tmp_path):
     assert metrics["expression_min_correlation"] > 0.95
 
 
+@needs_data
 def test_blendshape_codes_drive_the_dataset(tmp_path):
     from framework.data.dataset import Dataset
 
