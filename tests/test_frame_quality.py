@@ -212,7 +212,7 @@ def _paste_small(image, landmarks, kind):
 @pytest.mark.parametrize("clip", ["single_face.mp4", "carphone.mp4"])
 def test_a_hand_over_the_mouth_an_eye_or_the_chin_alone_is_flagged(clip):
     from framework.data.landmarks.mediapipe import MediaPipeLandmarks
-    from framework.data.quality import FaceUnwrap, region_change
+    from framework.data.quality import FaceUnwrap, face_changes
     from framework.data.video import read_frames
 
     landmarker = MediaPipeLandmarks(blendshapes=False)
@@ -227,8 +227,7 @@ def test_a_hand_over_the_mouth_an_eye_or_the_chin_alone_is_flagged(clip):
         images[i] = _paste_small(images[i], points[i], kind)
     unwrap = FaceUnwrap(np.median(np.stack(points), axis=0))
     stacked = [np.stack(x) for x in zip(*(unwrap(im, p) for im, p in zip(images, points)))]
-    whole = appearance_change(*stacked)
-    regions = region_change(*stacked, unwrap.texel_cell)
+    whole, regions = face_changes(*stacked, unwrap.texel_cell)
     zeros = np.zeros(len(images))
     flagged = {i for i, q in enumerate(frame_quality(whole, regions, zeros, zeros + 1.0))
                if exclusion(q, Limits())}

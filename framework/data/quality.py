@@ -182,11 +182,13 @@ def appearance_change(texels: np.ndarray, visible: np.ndarray, counted: np.ndarr
     return changed.sum(1) / np.maximum(counts.sum(1), 1)
 
 
-def region_change(texels: np.ndarray, visible: np.ndarray, counted: np.ndarray,
-                  texel_cell: np.ndarray) -> np.ndarray:
-    """Per frame, the largest share of a region's counted texels unlike the clip ``[F]`` over
-    the regions of ``REGION_ROWS`` (``texel_cell`` from :class:`FaceUnwrap`)."""
+def face_changes(texels: np.ndarray, visible: np.ndarray, counted: np.ndarray,
+                 texel_cell: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Per frame ``[F]`` each: :func:`appearance_change`, and the largest share of a region's
+    counted texels unlike the clip over the regions of ``REGION_ROWS`` (``texel_cell`` from
+    :class:`FaceUnwrap`); the clip's median texture is computed once for both."""
     changed, counts = _changed_texels(texels, visible, counted)
+    whole = changed.sum(1) / np.maximum(counts.sum(1), 1)
     cell = np.asarray(texel_cell)
     shares = [np.zeros(len(changed))]
     for row in REGION_ROWS:
@@ -198,7 +200,7 @@ def region_change(texels: np.ndarray, visible: np.ndarray, counted: np.ndarray,
             share = changed[:, sel].sum(1) / np.maximum(counted_here, 1)
             # a region mostly turned away or foreshortened in a frame is not judged there
             shares.append(np.where(counted_here >= REGION_MIN_COUNTED * sel.sum(), share, 0.0))
-    return np.max(np.stack(shares), axis=0)
+    return whole, np.max(np.stack(shares), axis=0)
 
 
 def outside_mask(landmarks: np.ndarray, mask: np.ndarray) -> float:

@@ -186,8 +186,7 @@ def _pipeline(task_cfg, data, estimator, source: _Source, out: Path, run_dir: Pa
     from framework.data.crop import crop_boxes, crop_image, crop_intrinsics_for
     from framework.data.dataset import FrameRecord, held_out_split, write_dataset
     from framework.data.face_model import FaceModel
-    from framework.data.quality import (FaceUnwrap, appearance_change, exclusion, frame_quality,
-                                        region_change,
+    from framework.data.quality import (FaceUnwrap, exclusion, face_changes, frame_quality,
                                         outside_mask)
     from framework.geometry.correction import correct_observations, plot_residuals
     from framework.geometry.rigid import invert_rigid
@@ -248,9 +247,8 @@ def _pipeline(task_cfg, data, estimator, source: _Source, out: Path, run_dir: Pa
     limits = Limits(task_cfg.max_appearance_change, task_cfg.max_region_change,
                     task_cfg.max_outside_mask,
                     task_cfg.max_fit_ratio)
-    stacked = [np.stack(x) for x in zip(*unwrapped)]
-    appearance = appearance_change(*stacked)
-    regions = region_change(*stacked, unwrap.texel_cell)
+    appearance, regions = face_changes(*(np.stack(x) for x in zip(*unwrapped)),
+                                       unwrap.texel_cell)
     for rec, quality in zip(records, frame_quality(appearance, regions, outside, rms)):
         rec.quality, rec.excluded = quality, exclusion(quality, limits)
     excluded = [r for r in records if r.excluded]
