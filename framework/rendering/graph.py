@@ -164,8 +164,8 @@ class AvatarGraph(nn.Module):
         """Composite ``rays`` with one code per ray ``codes [R, C]`` (or None).
 
         Returns rgb [R,3], opacity [R], depth [R], samples per ray [R], the per-sample
-        ``weights``, ``sample_t_start``, ``sample_t_end`` and ``sample_ray`` [M], and summed regulariser terms
-        ``aux_loss`` (0 when there are none). At inference ``frame`` (one frame, one
+        ``weights``, ``sample_t_start``, ``sample_t_end`` and ``sample_ray`` [M], and summed
+        regulariser terms ``aux_loss`` (0 when there are none). At inference ``frame`` (one frame, one
         code) supplies the per-frame work and lets the sampler drop samples behind opaque ones.
         ``kernels`` picks the compositor's implementation (``train.kernels``,
         ``inference.kernels``).
