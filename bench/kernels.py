@@ -212,12 +212,11 @@ def view_rays(size: int) -> Rays:
 
 def march_cases(size: int, baked_res: int, features: int, repeats: int) -> List[Dict]:
     from framework.kernels.march import march_baked, march_rounds
-    from framework.rendering.warp_grid import WarpLattice
+    from framework.geometry.warp_lattice import WarpLattice
 
     sampler, field = head_scene(baked_res, features)
     rays = view_rays(size)
     warp = WarpLattice.of(sampler).sample(lambda x: Twist()(x, None)[0])
-    tables = (field.density_table.detach(), field.feature_table.detach())
 
     def product(with_warp: bool):
         """Today's torch path for the same view (the graph's deferred branch)."""
@@ -234,10 +233,7 @@ def march_cases(size: int, baked_res: int, features: int, repeats: int) -> List[
         return [acc, out["opacity"], out["depth"] * out["opacity"], n]
 
     def fused(with_warp: bool, backend: str = "warp"):
-        r = march_baked(rays.origins, rays.directions, rays.near, rays.far, sampler.occupied,
-                        sampler.aabb, sampler.res, field.index, *tables, field.aabb, field.res,
-                        sampler.step_size, warp.table if with_warp else None,
-                        warp.lattice.index if with_warp else None, occ_box=sampler.occupied_box(),
+        r = march_baked(rays, sampler, field.sparse_grid(), warp if with_warp else None,
                         backend=backend)
         return [r.features, r.opacity, r.depth * r.opacity, r.samples]
 
@@ -273,10 +269,8 @@ def march_cases(size: int, baked_res: int, features: int, repeats: int) -> List[
         return [out["rgb"], out["opacity"], out["depth"] * out["opacity"]]
 
     def in_rounds():
-        r = march_rounds(rays.origins, rays.directions, rays.near, rays.far, sampler.occupied,
-                         sampler.aabb, sampler.res, sampler.step_size,
-                         lambda x, ids: (sigma_of(x), colour(x, rays.directions[ids])), 3,
-                         occ_box=sampler.occupied_box())
+        r = march_rounds(rays, sampler,
+                         lambda x, ids: (sigma_of(x), colour(x, rays.directions[ids])), 3)
         return [r.features, r.opacity, r.depth * r.opacity]
     rows.append(case(f"march in rounds {size}^2, analytic field vs sampler", sampled,
                      in_rounds, max_err, repeats, kernel="march_rounds", rays=len(rays),

@@ -191,3 +191,41 @@ def test_a_bake_killed_midway_keeps_the_previous_bake(tiny, tmp_path):
     bake_checkpoint(trained, output, resolution=8, steps=0)
     assert ckpt.load(output)["model_config"]["field"]["resolution"] == 8
     assert [p.name for p in tmp_path.iterdir()] == ["baked.pt"]
+
+
+def test_visibility_pruning_drops_only_cells_no_training_pixel_weighs(tiny, tmp_path):
+    """``seen_cells`` is 0 outside the occupied cells and in [0, 1]; a bake with
+    ``prune_weight`` keeps exactly the occupied cells some training pixel weighs at least
+    that much, and renders the training views nearly as before."""
+    from framework.core.config import InferenceConfig
+    from framework.inference.avatar import load_avatar
+    from framework.training.bake import bake_checkpoint, seen_cells
+
+    trained, baked, _ = tiny
+    avatar = load_avatar(baked)
+    graph, dataset = avatar.graph, avatar.training_dataset()
+    codes = avatar.normalise(dataset.tensors("train")["expressions"])
+    occupied = graph.sampler.occupancy_grid().occupied.clone()
+    seen = seen_cells(graph, dataset, codes, frames=3)
+    assert seen.shape == occupied.shape and (seen >= 0).all() and (seen <= 1).all()
+    assert (seen[~occupied] == 0).all() and (seen[occupied] > 0).any()
+
+    output = tmp_path / "pruned.pt"
+    threshold = float(seen[occupied].quantile(0.2))
+    report = bake_checkpoint(trained, output, resolution=24, steps=0, prune_weight=threshold,
+                             prune_frames=3)
+    pruned, full = load_avatar(output), load_avatar(output)
+    kept = pruned.graph.sampler.occupancy_grid().occupied
+    before = load_avatar(trained).graph.sampler.occupancy_grid().occupied
+    assert report.occupied_before == int(before.sum()) > report.occupied_after == int(kept.sum())
+    assert not (kept & ~before).any()
+    full.graph.sampler.set_occupied(before)  # the same bake, unpruned
+    views = dataset.tensors("train")
+    h, w = dataset.image_size
+    for i in (0, len(views["images"]) // 2):
+        images = []
+        for a in (full, pruned):
+            r = a.renderer(InferenceConfig())
+            images.append(r.render_view(views["intrinsics"][i], views["cameras"][i], h, w,
+                                        r.prepare(a.normalise(views["expressions"][i])))["rgb"])
+        assert (images[0] - images[1]).abs().mean() < 0.01

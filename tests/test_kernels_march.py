@@ -4,6 +4,7 @@ torch reference (same rule, every step tested, no DDA), and against the product 
 that miss, rays along grid faces, opaque densities, empty grids, bad input. In rounds (a field
 evaluated in torch between kernels): against the baked kernel and the sampler path."""
 
+import dataclasses
 import math
 
 import pytest
@@ -16,7 +17,7 @@ from framework.core.contracts import Deformer, Rays
 from framework.core.discovery import load_plugins
 from framework.core.errors import ConfigError, InputError
 from framework.kernels.march import march_baked, march_rounds
-from framework.rendering.warp_grid import WarpLattice
+from framework.geometry.warp_lattice import FrameWarp, WarpLattice, lattice_cells
 
 load_plugins()
 
@@ -93,14 +94,10 @@ def unit(d):
     return d / d.norm(dim=1, keepdim=True)
 
 
-def march(origins, dirs, sampler, field, backend="warp", warp=None, **kw):
+def march(origins, dirs, sampler, field, backend="warp", warp=None):
     n = len(origins)
-    return march_baked(origins, unit(dirs), torch.zeros(n), torch.full((n,), math.inf),
-                       sampler.occupied, sampler.aabb, sampler.res, field.index,
-                       field.density_table.detach(), field.feature_table.detach(), field.aabb,
-                       field.res, sampler.step_size,
-                       None if warp is None else warp.table,
-                       None if warp is None else warp.lattice.index, backend=backend, **kw)
+    rays = Rays(origins, unit(dirs), torch.zeros(n), torch.full((n,), math.inf))
+    return march_baked(rays, sampler, field.sparse_grid(), warp, backend=backend)
 
 
 def assert_close_depth(depth, opacity, ref_depth, ref_opacity, atol=1e-5):
@@ -121,15 +118,42 @@ def assert_same(a, b, atol=1e-5):
     assert_close_depth(a.depth, a.opacity, b.depth, b.opacity, atol)
 
 
-def prepared_warp(sampler):
-    """One frame's warp grid of the Twist over the sampler's occupied cells."""
-    return WarpLattice.of(sampler).sample(lambda x: Twist()(x, None)[0])
+def prepared_warp(sampler, res=None):
+    """One frame's warp grid of the Twist over the sampler's occupied cells (on a lattice of
+    ``res`` cells per side; None: the occupancy grid's own)."""
+    return WarpLattice.of(sampler, res).sample(lambda x: Twist()(x, None)[0])
 
 
-@pytest.mark.parametrize("with_warp", [False, True], ids=["rigid", "warp_grid"])
+@pytest.mark.parametrize("lattice_res", [3, 5, 7, 16])
+def test_a_coarse_lattice_stores_every_cell_an_occupied_cell_touches(lattice_res):
+    """Every point of an occupied cell (jittered, and just inside its corners: a point on a
+    face belongs to the next cell, as for the marcher) interpolates from 8 stored
+    vertices of the coarse lattice (no row 0), also where the lattice does not divide the
+    grid (16 cells over 3, 5, 7)."""
+    sampler, _ = scene()
+    lattice = WarpLattice.of(sampler, lattice_res)
+    assert lattice.res == lattice_res
+    cells = torch.nonzero(sampler.occupied).squeeze(1)
+    centres = sampler.cell_points(cells)
+    size = (AABB[3:] - AABB[:3]) / OCC_RES
+    corners = centres[:, None] + (grid.CORNERS - 0.5) * size * (1 - 1e-4)  # just inside
+    x = torch.cat([sampler.cell_points(cells.repeat(4), jitter=True), corners.reshape(-1, 3)])
+    rows, _ = grid.trilinear_corners(x, lattice.aabb, lattice.res, lattice.index)
+    assert (rows > 0).all()
+    stored = lattice_cells(sampler.occupied, OCC_RES, lattice_res)
+    assert len(stored) < lattice_res ** 3 or lattice_res < 5  # a shell, not the whole box
+
+
+def test_the_lattice_never_exceeds_the_grid():
+    sampler, _ = scene()
+    assert WarpLattice.of(sampler, 10 * OCC_RES).res == OCC_RES
+
+
+@pytest.mark.parametrize("with_warp", [False, True, 5], ids=["rigid", "warp_grid",
+                                                             "coarse_warp_grid"])
 def test_kernel_matches_the_torch_reference(with_warp):
     sampler, field = scene()
-    warp = prepared_warp(sampler) if with_warp else None
+    warp = prepared_warp(sampler, 5 if with_warp == 5 else None) if with_warp else None
     o, d = camera_rays()
     fast = march(o, d, sampler, field, warp=warp)
     ref = march(o, d, sampler, field, "torch", warp=warp)
@@ -179,19 +203,21 @@ def test_opaque_densities_stop_at_the_first_sample():
     with torch.no_grad():
         field.density_table[1:] = math.log(1e30)  # sigma = 1e30 wherever something is stored
     o, d = camera_rays()
-    fast = march(o, d, sampler, field, max_log_density=70.0)
-    assert_same(fast, march(o, d, sampler, field, "torch", max_log_density=70.0))
+    fast = march(o, d, sampler, field)  # sigma clamps to exp(15): opaque within one step
+    assert_same(fast, march(o, d, sampler, field, "torch"))
     hit = fast.samples > 0
     assert hit.any() and (fast.samples[hit] == 1).all()
     torch.testing.assert_close(fast.opacity[hit], torch.ones(int(hit.sum())))
 
 
-def test_early_termination_threshold_is_a_parameter():
+def test_early_termination_threshold_is_the_grids():
     sampler, field = scene(density_scale=8.0)  # translucent: rays run deep
     o, d = camera_rays()
-    loose = march(o, d, sampler, field, early_stop_eps=0.2)
-    tight = march(o, d, sampler, field, early_stop_eps=0.0)
-    assert_same(loose, march(o, d, sampler, field, "torch", early_stop_eps=0.2))
+    sampler.early_stop_eps = 0.2
+    loose = march(o, d, sampler, field)
+    assert_same(loose, march(o, d, sampler, field, "torch"))
+    sampler.early_stop_eps = 0.0
+    tight = march(o, d, sampler, field)
     assert (loose.samples <= tight.samples).all() and (loose.samples < tight.samples).any()
     assert (1 - loose.opacity[loose.samples < tight.samples] < 0.2).all()
 
@@ -240,7 +266,7 @@ def test_split_over_cpu_threads_matches_one_thread():
 def test_bad_input():
     sampler, field = scene()
     o, d = camera_rays(4)
-    with pytest.raises(InputError, match="dirs: expected shape"):
+    with pytest.raises(InputError, match="rays.directions: expected shape"):
         march(o, d[:-1], sampler, field)
     for backend in ("warp", "torch"):
         bad = o.clone()
@@ -249,11 +275,15 @@ def test_bad_input():
             march(bad, d, sampler, field, backend)
         with pytest.raises(InputError, match="rays contain NaN or inf"):
             rounds(bad, d, sampler, field.lookup, F)
-    with pytest.raises(InputError, match="warp_table and warp_index"):
-        march_baked(o, d, torch.zeros(len(o)), torch.ones(len(o)), sampler.occupied,
-                    sampler.aabb, sampler.res, field.index, field.density_table.detach(),
-                    field.feature_table.detach(), field.aabb, field.res, 0.1,
-                    warp_table=torch.zeros(1, 3))
+    warp = prepared_warp(sampler)
+    broken = FrameWarp(dataclasses.replace(warp.lattice, index=warp.lattice.index[:-1]),
+                       warp.table)
+    with pytest.raises(InputError, match="warp.lattice.index: expected shape"):
+        march(o, d, sampler, field, warp=broken)
+    with pytest.raises(InputError, match="cone_angle"):
+        sampler.cone_angle = 0.01
+        march(o, d, sampler, field)
+    sampler.cone_angle = 0.0
     with pytest.raises(ConfigError, match="backend 'numba' is not one of torch, warp"):
         march(o, d, sampler, field, "numba")
 
@@ -261,9 +291,8 @@ def test_bad_input():
 # --- in rounds -------------------------------------------------------------------------------
 def rounds(origins, dirs, sampler, field_fn, num_values, **kw):
     n = len(origins)
-    return march_rounds(origins, unit(dirs), torch.zeros(n), torch.full((n,), math.inf),
-                        sampler.occupied, sampler.aabb, sampler.res, sampler.step_size,
-                        field_fn, num_values, **kw)
+    rays = Rays(origins, unit(dirs), torch.zeros(n), torch.full((n,), math.inf))
+    return march_rounds(rays, sampler, field_fn, num_values, **kw)
 
 
 @pytest.mark.parametrize("per_round", [1, 8])

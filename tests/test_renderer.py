@@ -75,7 +75,7 @@ def test_dilated_mask_and_scaled_render(tiny):
 def test_frame_warp_grid_matches_the_deformer(tiny):
     """Exact at the lattice vertices, close (well under a cell) inside the occupied cells."""
     from framework.inference.avatar import load_avatar
-    from framework.rendering.warp_grid import WarpLattice
+    from framework.geometry.warp_lattice import WarpLattice
 
     avatar = load_avatar(tiny[0])
     graph = avatar.graph

@@ -69,6 +69,10 @@ class TrainConfig:
     #: in units of the scene box's diagonal): weights gathered into one short interval per ray,
     #: against floaters and soft density (0: off).
     distortion: float = 0.0
+    #: weight of the entropy of each ray's weights (framework/training/ray_entropy.py): one
+    #: sharp surface per ray instead of a soft shell, so inference stops after fewer samples
+    #: (0: off).
+    weight_entropy: float = 0.0
     #: share of training rays mirrored about the head's sagittal plane (x = 0) with the same
     #: colour and code: a clip turning one way teaches the other (0: off).
     mirror: float = 0.0
@@ -91,7 +95,7 @@ class TrainConfig:
                   "lr_final_ratio": 0 < self.lr_final_ratio <= 1,
                   "mask_weight": self.mask_weight >= 0, "occupancy_codes": self.occupancy_codes >= 1,
                   "face_prior": self.face_prior >= 0, "mirror": 0 <= self.mirror <= 1,
-                  "distortion": self.distortion >= 0,
+                  "distortion": self.distortion >= 0, "weight_entropy": self.weight_entropy >= 0,
                   "face_prior_tolerance": 0 < self.face_prior_tolerance <= 0.1,
                   "val_every": self.val_every >= 1, "checkpoint_every": self.checkpoint_every >= 1,
                   "log_every": self.log_every >= 1, "chunk": self.chunk >= 1,
@@ -115,9 +119,13 @@ class InferenceConfig:
 
     #: cast rays only inside the projection of the occupied box (exact: the same image).
     cull: bool = True
-    #: sample a non-rigid avatar's warp once per frame at the occupied cells' vertices and
-    #: interpolate it per sample (an approximation at the occupancy grid's cell size).
+    #: sample a non-rigid avatar's warp once per frame on a lattice around the occupied cells
+    #: and interpolate it per sample (framework/geometry/warp_lattice.py; an approximation at
+    #: the lattice's cell size).
     warp_grid: bool = True
+    #: that lattice's cells per side over the occupancy grid's box (at most the grid's own
+    #: resolution; 0: the grid's own). 32 by measurement: see docs/performance.md.
+    warp_grid_res: int = 32
     #: render at 1/scale of the resolution and upsample bilinearly.
     scale: int = 1
     #: live views: cast rays only within this many pixels of the previous frame's opacity
@@ -141,6 +149,7 @@ class InferenceConfig:
             raise ConfigError(f"inference.backend={self.backend!r} is not one of "
                               f"{', '.join(BACKENDS)}")
         checks = {"scale": 1 <= self.scale <= 16, "mask_radius": self.mask_radius >= 0,
+                  "warp_grid_res": self.warp_grid_res == 0 or 2 <= self.warp_grid_res <= 1024,
                   "chunk": 1 <= self.chunk <= 1 << 22}
         require_in_range("inference", self, checks)
 
@@ -369,9 +378,21 @@ class BakeConfig:
     frames_per_batch: int = 4
     lr: float = 1e-2
     mask_weight: float = 0.1
+    #: sharpening in the distillation: the weights of the distortion loss and of the ray
+    #: weights' entropy (``train.distortion``, ``train.weight_entropy``; 0: off).
+    distortion: float = 0.0
+    weight_entropy: float = 0.0
+    #: after distillation, empty every occupancy cell whose samples weigh less than this in
+    #: every pixel of ``prune_frames`` training frames rendered as inference renders
+    #: (framework/training/bake.py ``seen_cells``; 0: keep all): haze and unseen floaters
+    #: that rays would still step through.
+    prune_weight: float = 0.0
+    prune_frames: int = 32
 
     def __post_init__(self) -> None:
         checks = {"frames_per_batch": self.frames_per_batch >= 0,
+                  "distortion": self.distortion >= 0, "weight_entropy": self.weight_entropy >= 0,
+                  "prune_weight": 0 <= self.prune_weight < 1, "prune_frames": self.prune_frames >= 0,
                   "resolution": 2 <= self.resolution <= 1024, "dilation": self.dilation >= 0,
                   "min_thickness": self.min_thickness >= 0,
                   "steps": self.steps >= 0, "batch_rays": self.batch_rays >= 1,

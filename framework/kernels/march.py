@@ -13,8 +13,9 @@ The rule, per ray (``OccupancySampler.sample`` at inference, ``cone_angle = 0``,
 2. candidate steps ``k = 0 .. ceil(s1 - s0) - 1`` with ``s = t / step``: the interval
    ``[max((s0 + k) step, t0), min(min(s0 + k + 1, s1) step, t1)]``, kept if it is not empty and
    its midpoint's occupancy cell (``floor((x - lo) / (hi - lo) res)``, clamped) is occupied;
-3. the midpoint is warped by trilinear interpolation of the per-frame table of warped
-   occupied-cell vertices (``framework/rendering/warp_grid.py`` ``FrameWarp``), if given, then looked up in the baked grid
+3. the midpoint is warped by trilinear interpolation of the frame's warp grid (the warped
+   vertices of a lattice of its own resolution, ``framework/geometry/warp_lattice.py``
+   ``FrameWarp``), if given, then looked up in the baked grid
    (``trilinear_corners``: raw density and features; ``sigma = exp(min(raw, 15))``);
 4. front to back, a sample is composited while the transmittance in front of it is
    ``>= early_stop_eps`` (the sampler's ``early_stop_eps``; the composited weights, opacity
@@ -32,14 +33,17 @@ Outputs per ray: ``features`` = ``sum w f`` (not normalised: ``_deferred`` shade
 
 # No `from __future__ import annotations`: Warp evaluates the closure kernel's annotations,
 # which name the kernel factory's local types.
+import dataclasses
 import functools
 from dataclasses import dataclass
 from typing import Callable, Optional, Tuple
 
 import torch
 
+from framework.core.contracts import OccupancyGrid, Rays, SparseGrid
 from framework.core.errors import InputError
 from framework.geometry import grid
+from framework.geometry.warp_lattice import FrameWarp
 from framework.kernels import check_backend
 from framework.kernels.compositing import DEPTH_EPS, TAU_MAX, one_minus_exp
 from framework.kernels.warp_runtime import array, device_of, launch, warp
@@ -49,8 +53,6 @@ wp.set_module_options({"enable_backward": False})
 
 #: trunc_exp's clamp of the raw density (plugins/fields/nerf.py TRUNC_EXP_MAX).
 MAX_LOG_DENSITY = 15.0
-#: the occupancy sampler's default early-termination transmittance.
-EARLY_STOP_EPS = 1e-4
 #: the DDA lands this fraction of a step before a cell's computed exit (float rounding).
 _DDA_MARGIN = 1e-2
 _BAD_RAYS = "rays contain NaN or inf (origins, dirs, near; far may be inf, not NaN)"
@@ -71,12 +73,6 @@ class MarchResult:
     opacity: torch.Tensor
     depth: torch.Tensor
     samples: torch.Tensor
-
-
-def occupied_box(occ_mask: torch.Tensor, aabb: torch.Tensor, res: int) -> Optional[torch.Tensor]:
-    """The tightest box ``[6]`` around the occupied cells (``OccupancyGrid.occupied_box``),
-    None when none is occupied."""
-    return grid.cells_box(torch.nonzero(occ_mask).squeeze(1), aabb, res)
 
 
 @wp.func
@@ -215,8 +211,8 @@ def _baked_kernel(nf: int):
               near: wp.array(dtype=float), far: wp.array(dtype=float),
               box_lo: wp.vec3, box_hi: wp.vec3,
               occ: wp.array(dtype=wp.uint8), occ_lo: wp.vec3, occ_hi: wp.vec3, occ_res: int,
-              use_warp: int, warp_index: wp.array(dtype=wp.int32),
-              warp_table: wp.array(dtype=wp.vec3),
+              use_warp: int, warp_lo: wp.vec3, warp_hi: wp.vec3, warp_res: int,
+              warp_index: wp.array(dtype=wp.int32), warp_table: wp.array(dtype=wp.vec3),
               index: wp.array(dtype=wp.int32), density: wp.array(dtype=float),
               features: wp.array(dtype=vec), baked_lo: wp.vec3, baked_hi: wp.vec3,
               baked_res: int, step: float, early_stop_eps: float, max_log_density: float,
@@ -244,7 +240,7 @@ def _baked_kernel(nf: int):
             if k < count:
                 x = p
                 if use_warp != 0:
-                    wrows, wws = _corners(p, occ_lo, occ_hi, occ_res, warp_index,
+                    wrows, wws = _corners(p, warp_lo, warp_hi, warp_res, warp_index,
                                           warp_table.shape[0])
                     x = wp.vec3(0.0)
                     for c in range(8):
@@ -348,25 +344,34 @@ def _rounds_absorb(first: int, live: wp.array(dtype=int), emitted: wp.array(dtyp
     alive[j] = wp.where(t >= early_stop_eps and ks[r] < counts[r], 1, 0)
 
 
-def _check_shapes(origins, dirs, near, far, occ_mask, occ_res, index, density_rows, feature_rows,
-           baked_res, warp_table, warp_index) -> None:
-    r = origins.shape[0] if origins.ndim == 2 else -1
-    shapes = [("origins", origins, (r, 3)), ("dirs", dirs, (r, 3)), ("near", near, (r,)),
-              ("far", far, (r,)), ("occ_mask", occ_mask, (occ_res ** 3,)),
-              ("index", index, ((baked_res + 1) ** 3,)),
-              ("density_rows", density_rows, (feature_rows.shape[0],)),
-              ("feature_rows", feature_rows, (density_rows.shape[0], feature_rows.shape[-1]))]
-    if (warp_table is None) != (warp_index is None):
-        raise InputError("march_baked: give both warp_table and warp_index, or neither")
-    if warp_table is not None:
-        shapes += [("warp_index", warp_index, ((occ_res + 1) ** 3,)),
-                   ("warp_table", warp_table, (warp_table.shape[0], 3))]
+def _check_inputs(rays: Rays, occupancy: OccupancyGrid, baked: SparseGrid,
+                  warp: Optional[FrameWarp]) -> None:
+    """Shapes of the rays and tables, and the rule the kernel implements (fixed steps, the
+    trunc_exp density), as one line naming the input."""
+    r = rays.origins.shape[0] if rays.origins.ndim == 2 else -1
+    features = baked.features
+    shapes = [("rays.origins", rays.origins, (r, 3)), ("rays.directions", rays.directions, (r, 3)),
+              ("rays.near", rays.near, (r,)), ("rays.far", rays.far, (r,)),
+              ("occupancy.occupied", occupancy.occupied, (occupancy.res ** 3,)),
+              ("baked.index", baked.index, ((baked.res + 1) ** 3,)),
+              ("baked.density", baked.density, (features.shape[0],)),
+              ("baked.features", features, (baked.density.shape[0], features.shape[-1]))]
+    if warp is not None:
+        lattice = warp.lattice
+        shapes += [("warp.lattice.index", lattice.index, ((lattice.res + 1) ** 3,)),
+                   ("warp.table", warp.table, (warp.table.shape[0], 3))]
     for name, t, shape in shapes:
         if tuple(t.shape) != shape or min(shape) < 0:
             raise InputError(f"march_baked {name}: expected shape {list(shape)}, "
                              f"got {list(t.shape)}")
-    if density_rows.shape[0] == 0:
+    if baked.density.shape[0] == 0:
         raise InputError("march_baked: the baked tables need at least the empty row 0")
+    if baked.activation != "trunc_exp":
+        raise InputError(f"march_baked: the kernel's density is trunc_exp, the grid's is "
+                         f"{baked.activation!r}")
+    if occupancy.cone_angle != 0:
+        raise InputError(f"march_baked: the kernel marches fixed steps (cone_angle 0), the "
+                         f"occupancy grid's cone_angle is {occupancy.cone_angle}")
 
 
 def _raise_if_bad(bad: torch.Tensor, where: str) -> None:
@@ -382,36 +387,21 @@ def _check_rays(origins, dirs, near, far, where: str) -> None:
         raise InputError(f"{where}: {_BAD_RAYS}")
 
 
-def march_baked(origins: torch.Tensor, dirs: torch.Tensor, near: torch.Tensor,
-                far: torch.Tensor, occ_mask: torch.Tensor, occ_aabb: torch.Tensor,
-                occ_res: int, index: torch.Tensor, density_rows: torch.Tensor,
-                feature_rows: torch.Tensor, baked_aabb: torch.Tensor, baked_res: int,
-                step: float, warp_table: Optional[torch.Tensor] = None,
-                warp_index: Optional[torch.Tensor] = None, *,
-                occ_box: Optional[torch.Tensor] = None,
-                early_stop_eps: float = EARLY_STOP_EPS,
-                max_log_density: float = MAX_LOG_DENSITY, backend: str = "warp") -> MarchResult:
-    """Render ``R`` rays through a baked field (the module docstring's rule).
+def march_baked(rays: Rays, occupancy: OccupancyGrid, baked: SparseGrid,
+                warp: Optional[FrameWarp] = None, *, backend: str = "warp") -> MarchResult:
+    """Render ``rays`` through a baked field (the module docstring's rule).
 
-    Rays: ``origins, dirs [R, 3]``, ``near, far [R]``. Occupancy grid (observed space):
-    ``occ_mask [occ_res^3]`` bool, cell ``(i, j, k)`` at ``(i occ_res + j) occ_res + k``, over
-    ``occ_aabb [6]``; ``occ_box [6]`` its occupied box (computed when None). Baked grid
-    (canonical space, ``BakedField``): ``index [(baked_res + 1)^3]`` int32 vertex -> row,
-    ``density_rows [V]`` raw densities, ``feature_rows [V, F]``, row 0 the empty row, over
-    ``baked_aabb [6]``. ``step``: the sampler's ``step_size``. Optional per-frame warp
-    (``framework/rendering/warp_grid.py`` ``FrameWarp``, over the occupancy grid's lattice): ``warp_index [(occ_res + 1)^3]``
-    int32 vertex -> row of ``warp_table [W, 3]`` (canonical points). ``backend``: ``warp``
-    (the fused kernel) or ``torch`` (:func:`march_baked_torch`).
+    ``occupancy``: the sampler's grid in observed space (its cells, box, ``step_size`` and
+    ``early_stop_eps`` are the marching rule); ``baked``: the deferred field's sparse grid in
+    canonical space (``SparseGrid``, row 0 the empty row); ``warp``: the frame's warp grid
+    (``framework/geometry/warp_lattice.py`` ``FrameWarp``, on a lattice of its own resolution
+    over the occupancy grid's box), None for a rigid avatar. ``backend``: ``warp`` (the fused
+    kernel) or ``torch`` (:func:`march_baked_torch`).
     """
     check_backend(backend, "march_baked backend")
-    _check_shapes(origins, dirs, near, far, occ_mask, occ_res, index, density_rows, feature_rows,
-           baked_res, warp_table, warp_index)
-    if occ_box is None:
-        occ_box = occupied_box(occ_mask, occ_aabb, occ_res)
-    args = (origins, dirs, near, far, occ_mask, occ_aabb, occ_res, index, density_rows,
-            feature_rows, baked_aabb, baked_res, step, warp_table, warp_index, occ_box,
-            early_stop_eps, max_log_density)
-    return (_march_warp if backend == "warp" else march_baked_torch)(*args)
+    _check_inputs(rays, occupancy, baked, warp)
+    return (_march_warp if backend == "warp" else march_baked_torch)(rays, occupancy, baked,
+                                                                    warp)
 
 
 def _vec(t: torch.Tensor):
@@ -426,17 +416,16 @@ def _empty(origins: torch.Tensor, num_features: int) -> MarchResult:
                        torch.zeros(r, dtype=torch.int32, device=origins.device))
 
 
-def _march_warp(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, index, density_rows,
-                feature_rows, baked_aabb, baked_res, step, warp_table, warp_index, occ_box,
-                early_stop_eps, max_log_density) -> MarchResult:
-    r, nf = len(origins), feature_rows.shape[1]
+def _march_warp(rays: Rays, occupancy: OccupancyGrid, baked: SparseGrid,
+                warp: Optional[FrameWarp]) -> MarchResult:
+    origins, features = rays.origins, baked.features
+    r, nf = len(origins), features.shape[1]
+    occ_box = occupancy.occupied_box()
     if occ_box is None or r == 0:
         return _empty(origins, nf)
     if nf == 0:  # a vector(0) is no Warp type: march one zero feature, return none
-        out = _march_warp(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, index,
-                          density_rows, density_rows.new_zeros(len(density_rows), 1),
-                          baked_aabb, baked_res, step, warp_table, warp_index, occ_box,
-                          early_stop_eps, max_log_density)
+        one = dataclasses.replace(baked, features=features.new_zeros(len(features), 1))
+        out = _march_warp(rays, occupancy, one, warp)
         out.features = out.features[:, :0]
         return out
     out = MarchResult(origins.new_empty(r, nf), origins.new_empty(r), origins.new_empty(r),
@@ -447,17 +436,24 @@ def _march_warp(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, index, de
     def arr(t, dtype, wtype=None):
         return array(t.to(dtype).contiguous(), wtype)
 
-    use_warp = warp_table is not None
-    w_index = arr(warp_index if use_warp else index[:1], i32)
-    w_table = arr(warp_table if use_warp else origins[:1], f32, wp.vec3)
-    kernel, vec = _baked_kernel(feature_rows.shape[1])
-    launch(kernel, len(origins),
-           [arr(origins, f32, wp.vec3), arr(dirs, f32, wp.vec3), arr(near, f32), arr(far, f32),
-            _vec(occ_box[:3]), _vec(occ_box[3:]), arr(occ_mask, torch.uint8),
-            _vec(occ_aabb[:3]), _vec(occ_aabb[3:]), int(occ_res), int(use_warp), w_index,
-            w_table, arr(index, i32), arr(density_rows, f32), arr(feature_rows, f32, vec),
-            _vec(baked_aabb[:3]), _vec(baked_aabb[3:]), int(baked_res), float(step),
-            float(early_stop_eps), float(max_log_density), array(out.features, vec),
+    if warp is not None:
+        lattice = warp.lattice
+        warp_args = [1, _vec(lattice.aabb[:3]), _vec(lattice.aabb[3:]), int(lattice.res),
+                     arr(lattice.index, i32), arr(warp.table, f32, wp.vec3)]
+    else:
+        warp_args = [0, _vec(occupancy.aabb[:3]), _vec(occupancy.aabb[3:]), 1,
+                     arr(baked.index[:1], i32), arr(origins[:1], f32, wp.vec3)]
+    occ_aabb = occupancy.aabb
+    kernel, vec = _baked_kernel(nf)
+    launch(kernel, r,
+           [arr(origins, f32, wp.vec3), arr(rays.directions, f32, wp.vec3),
+            arr(rays.near, f32), arr(rays.far, f32),
+            _vec(occ_box[:3]), _vec(occ_box[3:]), arr(occupancy.occupied, torch.uint8),
+            _vec(occ_aabb[:3]), _vec(occ_aabb[3:]), int(occupancy.res), *warp_args,
+            arr(baked.index, i32), arr(baked.density, f32), arr(features, f32, vec),
+            _vec(baked.aabb[:3]), _vec(baked.aabb[3:]), int(baked.res),
+            float(occupancy.step_size), float(occupancy.early_stop_eps),
+            float(MAX_LOG_DENSITY), array(out.features, vec),
             array(out.opacity), array(out.depth), array(out.samples), array(bad)],
            device_of(origins))
     _raise_if_bad(bad, "march_baked")
@@ -465,47 +461,42 @@ def _march_warp(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, index, de
 
 
 @torch.no_grad()
-def march_baked_torch(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, index,
-                      density_rows, feature_rows, baked_aabb, baked_res, step,
-                      warp_table=None, warp_index=None, occ_box=None,
-                      early_stop_eps=EARLY_STOP_EPS,
-                      max_log_density=MAX_LOG_DENSITY) -> MarchResult:
+def march_baked_torch(rays: Rays, occupancy: OccupancyGrid, baked: SparseGrid,
+                      warp: Optional[FrameWarp] = None) -> MarchResult:
     """The same rule in plain torch, vectorised over rays one step ``k`` at a time, testing
     every step (no DDA): slow, the reference. Arguments as :func:`march_baked`."""
     from framework.geometry.aabb import ray_aabb
 
+    origins, dirs, near, far = rays.origins, rays.directions, rays.near, rays.far
     _check_rays(origins, dirs, near, far, "march_baked")
-    out = _empty(origins, feature_rows.shape[1])
-    if occ_box is None:
-        occ_box = occupied_box(occ_mask, occ_aabb, occ_res)
+    out = _empty(origins, baked.features.shape[1])
+    occ_box = occupancy.occupied_box()
     if occ_box is None or not len(origins):
         return out
+    step, eps = occupancy.step_size, occupancy.early_stop_eps
     t_enter, t_exit = ray_aabb(origins, dirs, occ_box)
     t0, t1 = torch.maximum(near, t_enter), torch.minimum(far, t_exit)
     s0, s1 = t0 / step, t1 / step
     count = torch.where(t1 > t0, torch.ceil(s1 - s0), torch.zeros_like(s0)).long()
     optical = origins.new_zeros(len(origins))
     depth_sum = origins.new_zeros(len(origins))
-    occupied = occ_mask.bool()
+    occupied = occupancy.occupied.bool()
     for k in range(int(count.max()) if len(count) else 0):
         sa = s0 + k
         ts = torch.maximum(sa * step, t0)
         te = torch.minimum(torch.minimum(sa + 1, s1) * step, t1)
         mid = 0.5 * (ts + te)
         pos = origins + dirs * mid[:, None]
-        cell = grid.cell_of(pos, occ_aabb, occ_res)
+        cell = grid.cell_of(pos, occupancy.aabb, occupancy.res)
         trans = torch.exp(-optical)
-        live = (k < count) & occupied[cell] & (te > ts) & (trans >= early_stop_eps)
+        live = (k < count) & occupied[cell] & (te > ts) & (trans >= eps)
         ids = torch.nonzero(live).squeeze(1)
         if not len(ids):
             continue
-        x = pos[ids]
-        if warp_table is not None:
-            rows, w = grid.trilinear_corners(x, occ_aabb, occ_res, warp_index)
-            x = torch.bmm(w[:, None, :], warp_table[rows]).squeeze(1)
-        rows, w = grid.trilinear_corners(x, baked_aabb, baked_res, index)
-        sigma = torch.exp((density_rows[rows] * w).sum(dim=1).clamp(max=max_log_density))
-        feats = torch.bmm(w[:, None, :], feature_rows[rows]).squeeze(1)
+        x = pos[ids] if warp is None else warp.apply(pos[ids])
+        rows, w = grid.trilinear_corners(x, baked.aabb, baked.res, baked.index)
+        sigma = torch.exp((baked.density[rows] * w).sum(dim=1).clamp(max=MAX_LOG_DENSITY))
+        feats = torch.bmm(w[:, None, :], baked.features[rows]).squeeze(1)
         tau = sigma * (te - ts)[ids]
         weight = trans[ids] * -torch.expm1(-tau)
         out.features.index_add_(0, ids, weight[:, None] * feats)
@@ -518,11 +509,8 @@ def march_baked_torch(origins, dirs, near, far, occ_mask, occ_aabb, occ_res, ind
 
 
 @torch.no_grad()
-def march_rounds(origins: torch.Tensor, dirs: torch.Tensor, near: torch.Tensor,
-                 far: torch.Tensor, occ_mask: torch.Tensor, occ_aabb: torch.Tensor,
-                 occ_res: int, step: float, field_fn: FieldFn, num_values: int, *,
-                 samples_per_round: int = 8, occ_box: Optional[torch.Tensor] = None,
-                 early_stop_eps: float = EARLY_STOP_EPS) -> MarchResult:
+def march_rounds(rays: Rays, occupancy: OccupancyGrid, field_fn: FieldFn, num_values: int, *,
+                 samples_per_round: int = 8) -> MarchResult:
     """The same march for a field evaluated in torch (``field=nerf``), in rounds: per round a
     kernel emits each live ray's next ``samples_per_round`` kept steps (rule 2, DDA), torch
     evaluates ``field_fn(midpoints [N, 3], ray_ids [N]) -> (sigma [N], values [N, C])`` on all
@@ -532,20 +520,25 @@ def march_rounds(origins: torch.Tensor, dirs: torch.Tensor, near: torch.Tensor,
     Equal to ``OccupancySampler.sample`` with early termination (its rounds are rounds of kept
     steps too) followed by compositing ``values`` like colour; ``features`` of the result is
     ``sum w values`` (add ``(1 - opacity) background`` for an image). The torch counterpart is
-    that sampler path. Arguments otherwise as :func:`march_baked`; inference only, float32.
+    that sampler path. ``occupancy`` as in :func:`march_baked`; inference only, float32.
     """
+    origins, dirs, near, far = rays.origins, rays.directions, rays.near, rays.far
+    occ_mask, occ_aabb, occ_res = occupancy.occupied, occupancy.aabb, occupancy.res
+    step, early_stop_eps = occupancy.step_size, occupancy.early_stop_eps
     r = origins.shape[0] if origins.ndim == 2 else -1
-    for name, t, shape in (("origins", origins, (r, 3)), ("dirs", dirs, (r, 3)),
-                           ("near", near, (r,)), ("far", far, (r,)),
-                           ("occ_mask", occ_mask, (occ_res ** 3,))):
+    for name, t, shape in (("rays.origins", origins, (r, 3)), ("rays.directions", dirs, (r, 3)),
+                           ("rays.near", near, (r,)), ("rays.far", far, (r,)),
+                           ("occupancy.occupied", occ_mask, (occ_res ** 3,))):
         if tuple(t.shape) != shape or r < 0:
             raise InputError(f"march_rounds {name}: expected shape {list(shape)}, "
                              f"got {list(t.shape)}")
+    if occupancy.cone_angle != 0:
+        raise InputError(f"march_rounds: the kernels march fixed steps (cone_angle 0), the "
+                         f"occupancy grid's cone_angle is {occupancy.cone_angle}")
     if samples_per_round < 1:
         raise InputError(f"march_rounds samples_per_round must be >= 1, got {samples_per_round}")
     out = _empty(origins, num_values)
-    if occ_box is None:
-        occ_box = occupied_box(occ_mask, occ_aabb, occ_res)
+    occ_box = occupancy.occupied_box()
     if occ_box is None or r == 0:
         return out
     device, f32 = device_of(origins), torch.float32

@@ -27,7 +27,7 @@ from framework.core.contracts import (SHADINGS, DeferredField, RadianceBackend, 
 from framework.core.errors import ConfigError
 from framework.core.profiling import PROFILER
 from framework.rendering.compositing import composite
-from framework.rendering.warp_grid import FrameWarp, WarpLattice
+from framework.geometry.warp_lattice import FrameWarp, WarpLattice
 
 
 @dataclass(frozen=True)

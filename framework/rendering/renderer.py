@@ -10,7 +10,7 @@ The options, each an acceleration a user trades for speed (measured in ``bench/r
 
 * ``cull``: rays only inside the occupied box's projection (exact: the same image);
 * ``warp_grid``: the deformer's warp sampled once per frame at the occupied cells' vertices
-  (framework/rendering/warp_grid.py; an approximation at the grid's cell size);
+  (framework/geometry/warp_lattice.py; an approximation at the grid's cell size);
 * ``scale > 1``: render ``H/scale x W/scale`` and upsample bilinearly;
 * ``mask``: a per-view pixel mask, e.g. the previous live frame's dilated opacity
   (``inference.mask_radius``, applied by the live loop);
@@ -40,7 +40,7 @@ from framework.core.profiling import PROFILER
 from framework.geometry.cameras import pixel_rays
 from framework.rendering.culling import projected_bounds
 from framework.rendering.graph import AvatarGraph, FrameContext
-from framework.rendering.warp_grid import WarpLattice
+from framework.geometry.warp_lattice import WarpLattice
 
 #: what a view render returns, each ``[H, W]`` but rgb ``[H, W, 3]``
 OUTPUTS = ("rgb", "opacity", "depth", "samples_per_ray")
@@ -55,8 +55,8 @@ class Renderer:
                                            device=graph.aabb.device)
         occupancy = graph.sampler.occupancy_grid()
         wants_warp = options.warp_grid and not graph.deformer.rigid and graph.backend is None
-        self.warp_lattice = WarpLattice.of(occupancy) if wants_warp and occupancy is not None \
-            else None
+        self.warp_lattice = WarpLattice.of(occupancy, options.warp_grid_res or None) \
+            if wants_warp and occupancy is not None else None
         box = occupancy.occupied_box() if occupancy is not None else None
         self.cull_box = (graph.aabb if box is None else box) if options.cull else None
         self.occupancy = occupancy
@@ -166,16 +166,8 @@ class Renderer:
         the frame's warp grid), then the field shades the composited features once per ray."""
         from framework.kernels.march import march_baked
 
-        sparse, occupancy, warp = self.fused, self.occupancy, frame.warp
         with PROFILER.section("render.raymarching"):
-            out = march_baked(rays.origins, rays.directions, rays.near, rays.far,
-                              occupancy.occupied, occupancy.aabb, occupancy.res, sparse.index,
-                              sparse.density, sparse.features, sparse.aabb, sparse.res,
-                              occupancy.step_size,
-                              None if warp is None else warp.table,
-                              None if warp is None else warp.lattice.index,
-                              occ_box=occupancy.occupied_box(),
-                              early_stop_eps=occupancy.early_stop_eps)
+            out = march_baked(rays, self.occupancy, self.fused, frame.warp)
         hit = torch.nonzero(out.samples > 0).squeeze(1)
         rgb = self.background.expand(len(rays), 3).clone()
         if len(hit):
@@ -193,7 +185,7 @@ class Renderer:
         each round's samples in one batch."""
         from framework.kernels.march import march_rounds
 
-        occupancy, graph = self.occupancy, self.graph
+        graph = self.graph
 
         def field_fn(x: torch.Tensor, ray_ids: torch.Tensor):
             sigma, rgb, _ = graph.radiance(x, rays.directions[ray_ids], frame.codes(len(x)),
@@ -201,11 +193,7 @@ class Renderer:
             return sigma, rgb
 
         with PROFILER.section("render.raymarching"):
-            out = march_rounds(rays.origins, rays.directions, rays.near, rays.far,
-                               occupancy.occupied, occupancy.aabb, occupancy.res,
-                               occupancy.step_size, field_fn, 3,
-                               occ_box=occupancy.occupied_box(),
-                               early_stop_eps=occupancy.early_stop_eps)
+            out = march_rounds(rays, self.occupancy, field_fn, 3)
         rgb = out.features + (1.0 - out.opacity)[:, None] * self.background
         return {"rgb": rgb, "opacity": out.opacity, "depth": out.depth,
                 "samples_per_ray": out.samples.to(rgb.dtype)}

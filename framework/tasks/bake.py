@@ -40,9 +40,13 @@ class BakeTask(Task):
                                  steps=opts.steps,
                                  batch_rays=opts.batch_rays,
                                  frames_per_batch=opts.frames_per_batch, lr=opts.lr,
-                                 mask_weight=opts.mask_weight, seed=cfg.seed,
+                                 mask_weight=opts.mask_weight, distortion=opts.distortion,
+                                 weight_entropy=opts.weight_entropy,
+                                 prune_weight=opts.prune_weight,
+                                 prune_frames=opts.prune_frames, seed=cfg.seed,
                                  device=device_of(cfg))
-        print(f"bake: {report.cells} cells, {report.vertices} stored vertices, distillation "
+        print(f"bake: {report.cells} cells, {report.vertices} stored vertices, occupancy "
+              f"{report.occupied_before} -> {report.occupied_after} cells, distillation "
               f"loss {report.loss_start:.5f} -> {report.loss_end:.5f} in {report.seconds:.1f} s; "
               f"wrote {output}")
         return {f"bake_{k}": float(v) for k, v in asdict(report).items()}

@@ -23,12 +23,15 @@ from typing import Tuple
 import torch
 import torch.nn.functional as F
 from omegaconf import OmegaConf
+from tqdm import tqdm
 
 from framework.core import checkpoint, registry
 from framework.core.config import TrainConfig
-from framework.core.contracts import SplitField
+from framework.core.contracts import Rays, SplitField
 from framework.core.errors import ConfigError, InputError
 from framework.geometry import grid
+from framework.geometry.cameras import pixel_rays
+from framework.geometry.warp_lattice import WarpLattice
 from framework.inference.avatar import load_avatar
 from framework.training.trainer import Trainer, farthest_codes
 
@@ -37,6 +40,9 @@ from framework.training.trainer import Trainer, farthest_codes
 class BakeReport:
     cells: int
     vertices: int
+    #: occupancy cells before and after ``prune_weight``'s pruning (equal without it)
+    occupied_before: int
+    occupied_after: int
     seconds: float
     loss_start: float
     loss_end: float
@@ -106,10 +112,47 @@ def bake_graph(graph, codes: torch.Tensor, resolution: int, dilation: int = 1,
     return baked, len(cells)
 
 
+@torch.no_grad()
+def seen_cells(graph, dataset, codes: torch.Tensor, frames: int = 0, warp_grid_res: int = 32,
+               chunk: int = 16384) -> torch.Tensor:
+    """The largest weight ``[res^3]`` any training pixel gives a sample in each occupancy
+    cell, rendered as inference renders (each frame's code and warp grid, early
+    termination): what a cell can contribute to an image the avatar was fitted to.
+    ``frames > 0``: that many training frames, evenly spaced (a clip's neighbouring frames
+    see the same cells); 0: all.
+
+    Why: a cell whose samples never weigh more than a fraction of a grey level in any
+    training pixel is haze or an unseen floater; rays still have to step through it (the
+    samples per pixel the fused marcher pays), and from the other seats it is speckle.
+    """
+    occupancy = graph.sampler.occupancy_grid()
+    lattice = None if graph.deformer.rigid else WarpLattice.of(occupancy, warp_grid_res)
+    data = dataset.tensors("train", device=occupancy.aabb.device)
+    height, width = dataset.image_size
+    seen = torch.zeros(occupancy.res ** 3, device=occupancy.aabb.device)
+    background = torch.zeros(3, device=seen.device)
+    count = len(data["images"])
+    chosen = range(count) if not frames or frames >= count else \
+        torch.linspace(0, count - 1, frames).round().long().tolist()
+    for i in tqdm(chosen, desc="bake: visibility", unit="frame", dynamic_ncols=True):
+        frame = graph.prepare(codes[i] if graph.code_dim else None, lattice)
+        rays = pixel_rays(data["intrinsics"][i], data["cameras"][i], height, width,
+                          aabb=graph.aabb)
+        for start in range(0, len(rays), chunk):
+            sl = slice(start, start + chunk)
+            part = Rays(rays.origins[sl], rays.directions[sl], rays.near[sl], rays.far[sl])
+            out = graph.render_rays(part, frame.codes(len(part)), training=False,
+                                    background=background, frame=frame)
+            ids = out["sample_ray"]
+            t = 0.5 * (out["sample_t_start"] + out["sample_t_end"])
+            x = part.origins[ids] + part.directions[ids] * t[:, None]
+            seen.scatter_reduce_(0, grid.cell_of(x, occupancy.aabb, occupancy.res),
+                                 out["weights"], "amax")
+    return seen
+
+
 def distil(trainer: Trainer, steps: int) -> Tuple[float, float]:
     """Fine-tune through the trainer; the photometric loss over the first and last 10 steps."""
-    from tqdm import tqdm
-
     losses = [trainer.train_step()["photometric"]
               for _ in tqdm(range(steps), desc="bake", unit="step", dynamic_ncols=True)]
     trainer.graph.requires_grad_(False)
@@ -121,6 +164,8 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path", resolut
                     dilation: int = 1, steps: int = 200, batch_rays: int = 2048,
                     lr: float = 1e-2, mask_weight: float = 0.1, occupancy_codes: int = 8,
                     min_thickness: float = 1e-3, frames_per_batch: int = 4,
+                    distortion: float = 0.0, weight_entropy: float = 0.0,
+                    prune_weight: float = 0.0, prune_frames: int = 32,
                     seed: int = 0, device: str = "cpu") -> BakeReport:
     """Bake a trained checkpoint into ``output`` (a checkpoint whose field is ``baked``)."""
     start = time.perf_counter()
@@ -140,11 +185,17 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path", resolut
                   {"params": list(field.color_head.parameters()), "lr": lr * 0.1}]
         opts = TrainConfig(steps=steps, batch_rays=batch_rays, lr=lr, lr_final_ratio=1.0,
                            mask_weight=mask_weight, frames_per_batch=frames_per_batch,
+                           distortion=distortion, weight_entropy=weight_entropy,
                            background=avatar.background.tolist())
         cfg = OmegaConf.create({**saved["model_config"], "seed": seed})
         trainer = Trainer(cfg, dataset, Path(output).parent, device, opts=opts, graph=graph,
                           param_groups=groups)
         loss0, loss1 = distil(trainer, steps)
+    occupancy = graph.sampler.occupancy_grid()
+    before = int(occupancy.occupied.sum())
+    if prune_weight > 0:
+        seen = seen_cells(graph, dataset, codes, prune_frames)
+        occupancy.set_occupied(occupancy.occupied & (seen >= prune_weight))
     model_config = {**saved["model_config"], "field": asdict(graph.field.cfg)}
     keep = ("aabb", "code_dim", "expression_mean", "expression_std", "background",
             "face_model", "step")
@@ -153,4 +204,5 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path", resolut
                              "model": graph.state_dict(), "model_config": model_config,
                              "baked_from": str(checkpoint_path)})
     return BakeReport(cells=cells, vertices=graph.field.stored_vertices,
+                      occupied_before=before, occupied_after=int(occupancy.occupied.sum()),
                       seconds=time.perf_counter() - start, loss_start=loss0, loss_end=loss1)

@@ -28,6 +28,7 @@ from framework.geometry.cameras import pixel_rays, rays_in_box
 from framework.rendering.graph import AvatarGraph, graph_bytes, planned_graph
 from framework.rendering.renderer import Renderer
 from framework.training.distortion import distortion_loss
+from framework.training.ray_entropy import weight_entropy_loss
 from framework.training.face_prior import MESH_LAYOUT, face_depth_loss, face_depth_maps
 from framework.core.images import psnr, write_png
 from framework.core.io import require_space, require_writable
@@ -275,6 +276,9 @@ class Trainer:
             loss = loss + opts.distortion * distortion_loss(
                 out["weights"], out["sample_t_start"], out["sample_t_end"], out["sample_ray"],
                 len(batch.target)) / self.box_diagonal
+        if opts.weight_entropy > 0:
+            loss = loss + opts.weight_entropy * weight_entropy_loss(
+                out["weights"], out["sample_ray"], len(batch.target))
         if not torch.isfinite(loss):
             self.diverged(f"the loss became {loss.item()}")
         self.optimizer.zero_grad(set_to_none=True)
