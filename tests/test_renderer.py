@@ -147,3 +147,32 @@ def test_inference_options_are_range_checked():
                 {"kernels": "cuda"}, {"backend": "tensorrt"}):
         with pytest.raises(ConfigError, match=f"inference.{next(iter(bad))}"):
             InferenceConfig(**bad)
+
+
+@pytest.mark.parametrize("which", [0, 1], ids=["nerf", "baked"])
+@pytest.mark.parametrize("scale", [1, 2])
+def test_views_of_one_frame_rendered_together_equal_each_alone(tiny, which, scale):
+    """``render_views`` marches all seats' rays in one pass (the fused path: one launch); each
+    view equals its own ``render_view``, with a mask on one of them and a view of no rays."""
+    from framework.inference.avatar import load_avatar
+    from framework.rendering.renderer import ViewRequest
+
+    avatar = load_avatar(tiny[which])
+    renderer = avatar.renderer(InferenceConfig(scale=scale))
+    K, c2h, code = _view(avatar, 24)
+    frame = renderer.prepare(code)
+    other = c2h.clone()
+    other[0, 3] += 0.05
+    mask = torch.zeros(24, 24, dtype=torch.bool)
+    mask[4:20, 6:18] = True
+    away = c2h.clone()
+    away[0, 3] += 50.0  # the head far off-screen: culled to no rays at all
+    views = [ViewRequest(K, c2h, 24, 24), ViewRequest(K, other, 24, 24, mask),
+             ViewRequest(K, away, 24, 24), ViewRequest(K, c2h, 16, 24)]
+    together = renderer.render_views(views, frame)
+    for view, out in zip(views, together):
+        alone = renderer.render_view(view.K, view.camera_to_head, view.height, view.width,
+                                     frame, view.mask)
+        for key in ("rgb", "opacity", "depth", "samples_per_ray"):
+            torch.testing.assert_close(out[key], alone[key], atol=1e-5, rtol=1e-5)
+    assert together[0]["opacity"].max() > 0.1 and together[2]["opacity"].max() == 0

@@ -29,6 +29,7 @@ from framework.core.profiling import PROFILER
 from framework.geometry.cameras import resize_intrinsics
 from framework.geometry.rigid import invert_rigid
 from framework.rendering.culling import dilated_mask
+from framework.rendering.renderer import ViewRequest
 
 #: stages reported per frame (ms), besides the render categories of framework/core/profiling.py
 STAGES = ("detect", "pose", "render", "total", "latency")
@@ -191,9 +192,9 @@ class LiveStream:
         views = []
         if self.own_view:
             views.append(self._own_view(image_shape, frame))
-        for s, (K, c2t) in enumerate(self.seats):
-            out = renderer.render_view(*self._camera(K, c2t, self.size, self.size), frame,
-                                       mask=self._masks[s])
+        seats = [ViewRequest(*self._camera(K, c2t, self.size, self.size), self._masks[s])
+                 for s, (K, c2t) in enumerate(self.seats)]
+        for s, out in enumerate(renderer.render_views(seats, frame)):  # one march, all seats
             if radius:
                 self._masks[s] = dilated_mask(out["opacity"], radius)
             views.append(_u8(out["rgb"]))

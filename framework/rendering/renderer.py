@@ -29,7 +29,7 @@ scene box; a rigid deformer needs no warp grid): :attr:`Renderer.active` says wh
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional
+from typing import Dict, List, NamedTuple, Optional, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -44,6 +44,17 @@ from framework.geometry.warp_lattice import WarpLattice
 
 #: what a view render returns, each ``[H, W]`` but rgb ``[H, W, 3]``
 OUTPUTS = ("rgb", "opacity", "depth", "samples_per_ray")
+
+
+class ViewRequest(NamedTuple):
+    """One view to render: intrinsics ``K [3, 3]``, ``camera_to_head [4, 4]``, its size, and
+    an optional pixel mask ``[H, W]`` (only its pixels get rays)."""
+
+    K: torch.Tensor
+    camera_to_head: torch.Tensor
+    height: int
+    width: int
+    mask: Optional[torch.Tensor] = None
 
 
 class Renderer:
@@ -96,59 +107,92 @@ class Renderer:
         """One view: rgb ``[H, W, 3]``, opacity, depth and samples per ray ``[H, W]``. With
         ``scale > 1`` ``samples_per_ray`` is per output pixel, so its mean stays the samples
         spent per pixel of the view."""
+        return self.render_views([ViewRequest(K, camera_to_head, height, width, mask)], frame)[0]
+
+    @torch.no_grad()
+    def render_views(self, views: Sequence[ViewRequest], frame: FrameContext
+                     ) -> List[Dict[str, torch.Tensor]]:
+        """Several views of one frame (a live frame's seats) in one pass: their rays are
+        marched together (the fused path: one kernel launch for all seats, one shading call),
+        so the per-launch and per-call overheads are paid once per frame, not per seat.
+        Each output as :meth:`render_view`'s."""
         scale = self.options.scale
         if scale == 1:
-            return self._render(K, camera_to_head, height, width, frame, mask)
-        h, w = max(1, height // scale), max(1, width // scale)
-        Ks = K.clone()
-        Ks[0] *= w / width
-        Ks[1] *= h / height
-        small_mask = None if mask is None else F.interpolate(
-            mask.float()[None, None], size=(h, w), mode="area")[0, 0] > 0
-        out = self._render(Ks, camera_to_head, h, w, frame, small_mask)
+            return self._render(views, frame)
+        small = [self._downscaled(v, scale) for v in views]
+        return [self._upsampled(out, v, s) for out, v, s in
+                zip(self._render(small, frame), views, small)]
+
+    @staticmethod
+    def _downscaled(view: ViewRequest, scale: int) -> ViewRequest:
+        h, w = max(1, view.height // scale), max(1, view.width // scale)
+        Ks = view.K.clone()
+        Ks[0] *= w / view.width
+        Ks[1] *= h / view.height
+        mask = None if view.mask is None else F.interpolate(
+            view.mask.float()[None, None], size=(h, w), mode="area")[0, 0] > 0
+        return ViewRequest(Ks, view.camera_to_head, h, w, mask)
+
+    @staticmethod
+    def _upsampled(out: Dict[str, torch.Tensor], view: ViewRequest, small: ViewRequest
+                   ) -> Dict[str, torch.Tensor]:
+        size = (view.height, view.width)
         up = {k: F.interpolate(v.permute(2, 0, 1)[None] if v.ndim == 3 else v[None, None],
-                               size=(height, width), mode="bilinear", align_corners=False)[0]
+                               size=size, mode="bilinear", align_corners=False)[0]
               for k, v in out.items()}
         up = {k: v.permute(1, 2, 0) if k == "rgb" else v[0] for k, v in up.items()}
-        up["samples_per_ray"] = up["samples_per_ray"] * (h * w / (height * width))
+        up["samples_per_ray"] = up["samples_per_ray"] * (
+            small.height * small.width / (view.height * view.width))
         return up
 
-    def _pixels(self, K, camera_to_head, height: int, width: int,
-                mask: Optional[torch.Tensor]) -> torch.Tensor:
+    def _pixels(self, view: ViewRequest) -> torch.Tensor:
         """Flat ids of the pixels that get rays (culling and the mask)."""
-        device = camera_to_head.device
+        height, width = view.height, view.width
+        device = view.camera_to_head.device
         select = torch.ones(height, width, dtype=torch.bool, device=device)
         if self.cull_box is not None:
-            bounds = projected_bounds(K, camera_to_head, self.cull_box, height, width)
+            bounds = projected_bounds(view.K, view.camera_to_head, self.cull_box, height, width)
             select.zero_()
             if bounds is not None:
                 x0, y0, x1, y1 = bounds
                 select[y0:y1, x0:x1] = True
-        if mask is not None:
-            check_tensor("mask", mask, (height, width), finite=False)
-            select &= mask.to(device=device, dtype=torch.bool)
+        if view.mask is not None:
+            check_tensor("mask", view.mask, (height, width), finite=False)
+            select &= view.mask.to(device=device, dtype=torch.bool)
         return torch.nonzero(select.reshape(-1)).squeeze(1)
 
-    def _render(self, K, camera_to_head, height: int, width: int, frame: FrameContext,
-                mask: Optional[torch.Tensor]) -> Dict[str, torch.Tensor]:
-        flat = self._pixels(K, camera_to_head, height, width, mask)
-        n = height * width
-        out = {"rgb": self.background.expand(n, 3).clone()}
-        out.update({k: out["rgb"].new_zeros(n) for k in OUTPUTS[1:]})
-        if len(flat):
-            pixels = torch.stack([flat % width, flat // width], dim=1)
-            rays = pixel_rays(K, camera_to_head, height, width, pixels=pixels,
-                              aabb=self.graph.aabb)
-            if self.fused is not None:
-                parts = [self._march(rays, frame)]
-            elif self.rounds:
-                parts = [self._march_rounds(rays, frame)]
-            else:
-                parts = self._chunks(rays, frame)
-            for k in OUTPUTS:
-                out[k][flat] = torch.cat([part[k] for part in parts])
-        return {k: v.reshape(height, width, 3) if k == "rgb" else v.reshape(height, width)
-                for k, v in out.items()}
+    def _render(self, views: Sequence[ViewRequest], frame: FrameContext
+                ) -> List[Dict[str, torch.Tensor]]:
+        flats, batches = [], []
+        for view in views:
+            flat = self._pixels(view)
+            pixels = torch.stack([flat % view.width, flat // view.width], dim=1)
+            flats.append(flat)
+            batches.append(pixel_rays(view.K, view.camera_to_head, view.height, view.width,
+                                      pixels=pixels, aabb=self.graph.aabb))
+        rays = Rays(*(torch.cat([getattr(b, k) for b in batches])
+                      for k in ("origins", "directions", "near", "far")))
+        if not len(rays):
+            traced = {}
+        elif self.fused is not None:
+            traced = self._march(rays, frame)
+        elif self.rounds:
+            traced = self._march_rounds(rays, frame)
+        else:
+            parts = self._chunks(rays, frame)
+            traced = {k: torch.cat([part[k] for part in parts]) for k in OUTPUTS}
+        outputs, start = [], 0
+        for view, flat in zip(views, flats):
+            n = view.height * view.width
+            out = {"rgb": self.background.expand(n, 3).clone()}
+            out.update({k: out["rgb"].new_zeros(n) for k in OUTPUTS[1:]})
+            if len(flat):
+                for k in OUTPUTS:
+                    out[k][flat] = traced[k][start:start + len(flat)]
+            start += len(flat)
+            outputs.append({k: v.reshape(view.height, view.width, 3) if k == "rgb"
+                            else v.reshape(view.height, view.width) for k, v in out.items()})
+        return outputs
 
     def _chunks(self, rays: Rays, frame: FrameContext) -> List[Dict[str, torch.Tensor]]:
         """The graph's torch path, ``inference.chunk`` rays at a time."""
