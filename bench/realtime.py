@@ -59,26 +59,34 @@ def configurations(args, plain, baked) -> Dict[str, Callable]:
                                  r.prepare(view.code), mask=mask)
         return render
 
+    from framework.inference.avatar import load_avatar
+
     off, torch_ = {"cull": False, "warp_grid": False}, {"kernels": "torch"}
-    out = {"baseline": renderer(plain, **off, **torch_),
-           "cull": renderer(plain, warp_grid=False, **torch_),
-           "cull+warp-grid": renderer(plain, **torch_),
-           "cull+warp-grid+warp-kernels": renderer(plain),
-           "baked": renderer(baked, **off, **torch_),
-           "baked+cull": renderer(baked, warp_grid=False, **torch_),
-           "baked+cull+warp-grid": renderer(baked, **torch_),
-           "baked+cull+warp-grid+warp-kernels": renderer(baked),
-           "baked+cull+warp-grid+warp-kernels+half-res": renderer(baked, scale=2)}
+    out = {"baseline": renderer(plain, **off, **torch_)}
+    if not args.fused_only:
+        out.update({"cull": renderer(plain, warp_grid=False, **torch_),
+                    "cull+warp-grid": renderer(plain, **torch_),
+                    "cull+warp-grid+warp-kernels": renderer(plain),
+                    "baked": renderer(baked, **off, **torch_),
+                    "baked+cull": renderer(baked, warp_grid=False, **torch_),
+                    "baked+cull+warp-grid": renderer(baked, **torch_)})
+    # the warp grid's lattice: the occupancy grid's own (one vertex set per occupied cell)
+    # against coarse ones (inference.warp_grid_res; the default is the plain row)
+    out["baked+cull+warp-grid@occupancy-res+warp-kernels"] = renderer(baked, warp_grid_res=0)
+    for res in args.lattices:
+        out[f"baked+cull+warp-grid@{res}+warp-kernels"] = renderer(baked, warp_grid_res=res)
+    out["baked+cull+warp-grid+warp-kernels"] = renderer(baked)
+    out["baked+cull+warp-grid+warp-kernels+half-res"] = renderer(baked, scale=2)
+    for spec in args.compare_baked:  # other bakes of the same avatar (e.g. unsharpened)
+        name, _, path = spec.partition("=")
+        out[f"{name}: baked+cull+warp-grid+warp-kernels"] = renderer(load_avatar(path))
     if args.onnx:
-        from framework.inference.avatar import load_avatar
         from framework.inference.onnx_export import use_backend
 
         onnx = load_avatar(args.checkpoint)
         use_backend(onnx, InferenceConfig(backend="onnx", onnx_model=args.onnx))
         out["onnx+cull"] = renderer(onnx, **torch_)
     if args.compile:
-        from framework.inference.avatar import load_avatar
-
         compiled = load_avatar(args.baked)
         field = compiled.graph.field
         field.lookup = torch.compile(field.lookup, dynamic=True)
@@ -221,6 +229,13 @@ def main() -> None:
     parser.add_argument("--baked", required=True)
     parser.add_argument("--onnx", help="directory written by task=export")
     parser.add_argument("--compile", action="store_true", help="also torch.compile the lookups")
+    parser.add_argument("--compare-baked", nargs="*", default=[], metavar="NAME=PATH",
+                        help="other bakes of the same avatar, one fused row each")
+    parser.add_argument("--lattices", nargs="*", type=int, default=[16, 64],
+                        help="warp-grid lattice resolutions to compare with the default")
+    parser.add_argument("--fused-only", action="store_true",
+                        help="only the torch baseline and the fused rows (skip the slow "
+                             "torch accelerations)")
     parser.add_argument("--size", type=int, default=224)
     parser.add_argument("--frames", type=int, default=8)
     parser.add_argument("--live-frames", type=int, default=10)

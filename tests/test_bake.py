@@ -195,8 +195,8 @@ def test_a_bake_killed_midway_keeps_the_previous_bake(tiny, tmp_path):
 
 def test_visibility_pruning_drops_only_cells_no_training_pixel_weighs(tiny, tmp_path):
     """``seen_cells`` is 0 outside the occupied cells and in [0, 1]; a bake with
-    ``prune_weight`` keeps exactly the occupied cells some training pixel weighs at least
-    that much, and renders the training views nearly as before."""
+    ``prune_weight`` keeps only occupied cells, fewer of them, renders the training views
+    nearly as before, and carries its ``early_stop_eps`` into the baked avatar."""
     from framework.core.config import InferenceConfig
     from framework.inference.avatar import load_avatar
     from framework.training.bake import bake_checkpoint, seen_cells
@@ -213,8 +213,9 @@ def test_visibility_pruning_drops_only_cells_no_training_pixel_weighs(tiny, tmp_
     output = tmp_path / "pruned.pt"
     threshold = float(seen[occupied].quantile(0.2))
     report = bake_checkpoint(trained, output, resolution=24, steps=0, prune_weight=threshold,
-                             prune_frames=3)
+                             prune_frames=3, early_stop_eps=0.02)
     pruned, full = load_avatar(output), load_avatar(output)
+    assert pruned.graph.sampler.occupancy_grid().early_stop_eps == 0.02  # the bake's own rule
     kept = pruned.graph.sampler.occupancy_grid().occupied
     before = load_avatar(trained).graph.sampler.occupancy_grid().occupied
     assert report.occupied_before == int(before.sum()) > report.occupied_after == int(kept.sum())

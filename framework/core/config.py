@@ -388,11 +388,15 @@ class BakeConfig:
     #: that rays would still step through.
     prune_weight: float = 0.0
     prune_frames: int = 32
+    #: the baked avatar's early-termination transmittance (``sampler.early_stop_eps``; null:
+    #: the trained avatar's): a ray stops once this little light is left behind it.
+    early_stop_eps: Optional[float] = None
 
     def __post_init__(self) -> None:
         checks = {"frames_per_batch": self.frames_per_batch >= 0,
                   "distortion": self.distortion >= 0, "weight_entropy": self.weight_entropy >= 0,
                   "prune_weight": 0 <= self.prune_weight < 1, "prune_frames": self.prune_frames >= 0,
+                  "early_stop_eps": self.early_stop_eps is None or 0 <= self.early_stop_eps < 1,
                   "resolution": 2 <= self.resolution <= 1024, "dilation": self.dilation >= 0,
                   "min_thickness": self.min_thickness >= 0,
                   "steps": self.steps >= 0, "batch_rays": self.batch_rays >= 1,

@@ -43,7 +43,8 @@ class BakeTask(Task):
                                  mask_weight=opts.mask_weight, distortion=opts.distortion,
                                  weight_entropy=opts.weight_entropy,
                                  prune_weight=opts.prune_weight,
-                                 prune_frames=opts.prune_frames, seed=cfg.seed,
+                                 prune_frames=opts.prune_frames,
+                                 early_stop_eps=opts.early_stop_eps, seed=cfg.seed,
                                  device=device_of(cfg))
         print(f"bake: {report.cells} cells, {report.vertices} stored vertices, occupancy "
               f"{report.occupied_before} -> {report.occupied_after} cells, distillation "

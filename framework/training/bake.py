@@ -18,7 +18,7 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Tuple
+from typing import Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -166,7 +166,7 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path", resolut
                     min_thickness: float = 1e-3, frames_per_batch: int = 4,
                     distortion: float = 0.0, weight_entropy: float = 0.0,
                     prune_weight: float = 0.0, prune_frames: int = 32,
-                    seed: int = 0, device: str = "cpu") -> BakeReport:
+                    early_stop_eps: Optional[float] = None, seed: int = 0, device: str = "cpu") -> BakeReport:
     """Bake a trained checkpoint into ``output`` (a checkpoint whose field is ``baked``)."""
     start = time.perf_counter()
     torch.manual_seed(seed)
@@ -197,6 +197,8 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path", resolut
         seen = seen_cells(graph, dataset, codes, prune_frames)
         occupancy.set_occupied(occupancy.occupied & (seen >= prune_weight))
     model_config = {**saved["model_config"], "field": asdict(graph.field.cfg)}
+    if early_stop_eps is not None:  # the baked avatar's own marching rule, rebuilt on load
+        model_config["sampler"] = {**model_config["sampler"], "early_stop_eps": early_stop_eps}
     keep = ("aabb", "code_dim", "expression_mean", "expression_std", "background",
             "face_model", "step")
     checkpoint.save(output, {**{k: saved[k] for k in keep if k in saved},
