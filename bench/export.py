@@ -42,7 +42,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from framework.core.config import InferenceConfig
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.inference.onnx_export import OnnxRadiance, export_onnx, random_samples, verify
     from framework.geometry.cameras import round_table_seats
     from framework.core.io import write_json

@@ -70,14 +70,14 @@ def configurations(args, plain, baked) -> Dict[str, Callable]:
            "baked+cull+warp-grid+warp-kernels": renderer(baked),
            "baked+cull+warp-grid+warp-kernels+half-res": renderer(baked, scale=2)}
     if args.onnx:
-        from framework.inference.avatar import load_avatar
+        from framework.rendering.avatar import load_avatar
         from framework.inference.onnx_export import use_backend
 
         onnx = load_avatar(args.checkpoint)
         use_backend(onnx, InferenceConfig(backend="onnx", onnx_model=args.onnx))
         out["onnx+cull"] = renderer(onnx, **torch_)
     if args.compile:
-        from framework.inference.avatar import load_avatar
+        from framework.rendering.avatar import load_avatar
 
         compiled = load_avatar(args.baked)
         field = compiled.graph.field
@@ -211,7 +211,7 @@ def plot(rows: Dict[str, Dict], path: Path, title: str) -> None:
 
 
 def main() -> None:
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.data.dataset import Dataset
     from framework.core.io import atomic_path, write_json
     from framework.tasks.bench import dataset_views

@@ -56,7 +56,7 @@ def main() -> None:
     from framework.core.config import InferenceConfig
     from framework.core.io import atomic_path, write_json
     from framework.data.dataset import Dataset
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.inference.evaluation import evaluate
     from framework.training.trainer import Trainer
 

@@ -15,13 +15,14 @@ from tests.conftest import run_killed
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """A tiny trained avatar and its bake (a few distillation steps)."""
+    from framework.core.config import BakeConfig
     from framework.training.bake import bake_checkpoint
     from tests.tiny_avatar import train_tiny_avatar
 
     root = tmp_path_factory.mktemp("bake")
     checkpoint = train_tiny_avatar(root)
-    report = bake_checkpoint(checkpoint, root / "baked.pt", resolution=24, steps=4,
-                             batch_rays=128)
+    report = bake_checkpoint(checkpoint, root / "baked.pt",
+                             BakeConfig(resolution=24, steps=4, batch_rays=128))
     return checkpoint, root / "baked.pt", report
 
 
@@ -93,7 +94,7 @@ def test_bad_config_and_shapes_fail_clearly():
 
 
 def test_bake_round_trip_loads_as_a_checkpoint(tiny):
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from plugins.fields.baked import BakedField
 
     checkpoint, baked_path, report = tiny
@@ -109,7 +110,7 @@ def test_bake_round_trip_loads_as_a_checkpoint(tiny):
 
 def test_bad_bake_files_fail_clearly(tiny, tmp_path):
     from framework.core import checkpoint as ckpt
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
 
     _, baked_path, _ = tiny
     broken = tmp_path / "broken.pt"
@@ -129,7 +130,7 @@ def test_bad_bake_files_fail_clearly(tiny, tmp_path):
 def test_baked_render_is_close_to_the_original(tiny):
     """The bake (sampled from the field, barely fine-tuned) renders the trained avatar's image
     within a PSNR bound; samples per ray are the same occupancy grid's."""
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
 
     checkpoint, baked_path, _ = tiny
     a, b = load_avatar(checkpoint), load_avatar(baked_path)
@@ -142,7 +143,7 @@ def test_baked_render_is_close_to_the_original(tiny):
 
 def test_bake_needs_a_bakeable_field(tiny):
     """Only a SplitField with a code-free density bakes; the colour head is shared, not copied."""
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.training.bake import bake_graph
     from plugins.fields.baked import BakedField
 
@@ -162,7 +163,7 @@ def test_bake_needs_a_bakeable_field(tiny):
 
 
 def test_min_thickness_prunes_cells_the_field_leaves_empty(tiny):
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.training.bake import bake_graph
 
     avatar = load_avatar(tiny[0])
@@ -178,16 +179,19 @@ def test_a_bake_killed_midway_keeps_the_previous_bake(tiny, tmp_path):
     """SIGKILL while the checkpoint is half written: the previous bake still loads, unchanged,
     and the next bake succeeds and leaves no temporaries."""
     from framework.core import checkpoint as ckpt
+    from framework.core.config import BakeConfig
     from framework.training.bake import bake_checkpoint
 
     trained, baked, _ = tiny
     output = tmp_path / "baked.pt"
     shutil.copy(baked, output)
-    run_killed(f"from framework.training.bake import bake_checkpoint\n"
-               f"bake_checkpoint({str(trained)!r}, {str(output)!r}, resolution=8, steps=0)",
+    run_killed(f"from framework.core.config import BakeConfig\n"
+               f"from framework.training.bake import bake_checkpoint\n"
+               f"bake_checkpoint({str(trained)!r}, {str(output)!r}, "
+               f"BakeConfig(resolution=8, steps=0))",
                "torch:save", path_arg=1)
     assert [p.name for p in tmp_path.iterdir()] != ["baked.pt"]  # the half-written temporary
     assert output.read_bytes() == baked.read_bytes() and ckpt.load(output)
-    bake_checkpoint(trained, output, resolution=8, steps=0)
+    bake_checkpoint(trained, output, BakeConfig(resolution=8, steps=0))
     assert ckpt.load(output)["model_config"]["field"]["resolution"] == 8
     assert [p.name for p in tmp_path.iterdir()] == ["baked.pt"]

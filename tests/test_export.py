@@ -55,7 +55,7 @@ def exported(tmp_path_factory):
 
 
 def _avatar(checkpoint):
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
 
     return load_avatar(checkpoint)
 
@@ -160,7 +160,7 @@ def test_an_export_killed_midway_keeps_the_previous_export(exported, tmp_path):
     out = tmp_path / "onnx"
     shutil.copytree(onnx_dir, out)
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    run_killed(f"from framework.inference.avatar import load_avatar\n"
+    run_killed(f"from framework.rendering.avatar import load_avatar\n"
                f"from framework.inference.onnx_export import export_onnx\n"
                f"export_onnx(load_avatar({str(checkpoint)!r}).graph, {str(out)!r}, 256)",
                "framework.inference.onnx_export:_export", path_arg=3)

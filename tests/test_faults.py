@@ -242,7 +242,7 @@ def test_a_checkpoint_config_asking_for_a_huge_table_is_refused_unallocated(save
                                                                             monkeypatch):
     """Issue 21.2: a valid digest over a config asking for a 2^30-row hash table at resolution
     2048: its state is checked against the planned (meta) graph, before the graph is built."""
-    from framework.inference import avatar
+    from framework.rendering import avatar
 
     def huge(payload):
         cfg = payload["model_config"]
@@ -608,7 +608,7 @@ def test_a_bad_sweep_job_does_not_stop_the_sweep(capsys, tmp_path, sphere):
 @pytest.fixture(scope="module")
 def export_of_saved(saved, tmp_path_factory):
     """An ONNX export of ``saved`` (a rigid model: radiance.onnx and density.onnx)."""
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.inference.onnx_export import export_onnx
 
     out = tmp_path_factory.mktemp("export") / "onnx"
@@ -626,7 +626,7 @@ def test_a_damaged_export_json_loads_or_fails_with_one_line(tmp_path, saved, exp
 
     from framework.core.config import InferenceConfig
     from framework.core.errors import RoundtableError
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.inference.onnx_export import use_backend
 
     root = Path(shutil.copytree(export_of_saved, Path(tempfile.mkdtemp(dir=tmp_path)) / "x"))

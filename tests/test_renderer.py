@@ -15,7 +15,7 @@ from tests.test_bake import _view, render, tiny  # noqa: F401  (the module-scope
 
 def test_projected_bounds_culling_gives_the_identical_image(tiny):
     """Rays outside the projected occupied box composite to the background anyway."""
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.rendering.culling import projected_bounds
 
     checkpoint, baked_path, _ = tiny
@@ -49,7 +49,7 @@ def test_projected_bounds_extremes():
 
 
 def test_dilated_mask_and_scaled_render(tiny):
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.rendering.culling import dilated_mask
 
     opacity = torch.zeros(9, 9)
@@ -74,7 +74,7 @@ def test_dilated_mask_and_scaled_render(tiny):
 
 def test_frame_warp_grid_matches_the_deformer(tiny):
     """Exact at the lattice vertices, close (well under a cell) inside the occupied cells."""
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.rendering.warp_grid import WarpLattice
 
     avatar = load_avatar(tiny[0])
@@ -100,7 +100,7 @@ def test_frame_context_is_immutable_and_per_frame(tiny):
     gives that frame's image (no hidden per-frame state on the modules)."""
     import dataclasses
 
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
 
     avatar = load_avatar(tiny[0])
     renderer = avatar.renderer(InferenceConfig())
@@ -120,7 +120,7 @@ def test_frame_context_is_immutable_and_per_frame(tiny):
 def test_fused_kernels_render_the_torch_image(tiny, warp_grid):
     """kernels=warp (the fused marcher for the bake; the march in rounds for the trained field)
     gives the torch path's image: the same samples, weights and shading."""
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
 
     for path, fused in ((tiny[1], warp_grid), (tiny[0], False)):  # dq_grid: needs the grid
         avatar = load_avatar(path)

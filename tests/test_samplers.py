@@ -295,7 +295,7 @@ def test_occupancy_rejects_a_bad_density_fn_and_bad_config():
 
 @pytest.fixture(scope="module")
 def tiny_avatar(tmp_path_factory):
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from tests.tiny_avatar import train_tiny_avatar
 
     return load_avatar(train_tiny_avatar(tmp_path_factory.mktemp("tiny")), "cpu")

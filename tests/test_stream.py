@@ -61,10 +61,10 @@ def clip():
 
 
 def _runner(avatar_path, clip, detector=None, **options):
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.data.face_model import FaceModel
     from framework.data.landmarks import LandmarkResult
-    from framework.tasks.stream import live_pose, seat_cameras
+    from framework.inference.live import live_pose, seat_cameras
 
     from framework.core.config import InferenceConfig
 

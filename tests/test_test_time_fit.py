@@ -6,7 +6,7 @@ import math
 import torch
 
 from framework.inference import test_time_fit as ttf
-from framework.inference.avatar import load_avatar
+from framework.rendering.avatar import load_avatar
 from framework.training.trainer import Trainer
 from tests.sphere_dataset import make_cfg
 

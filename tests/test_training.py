@@ -9,7 +9,7 @@ import torch
 from omegaconf import open_dict
 
 from framework.core import checkpoint
-from framework.inference.avatar import load_avatar
+from framework.rendering.avatar import load_avatar
 from framework.data.dataset import Dataset
 from framework.core.errors import InputError
 from framework.inference.evaluation import evaluate

@@ -26,7 +26,7 @@ def _wait(condition, what: str, timeout: float = 60.0):
 def test_viser_camera_is_the_renderers_camera():
     from scipy.spatial.transform import Rotation
 
-    from framework.tasks.stream import seat_cameras
+    from framework.inference.live import seat_cameras
 
     for _, c2h in seat_cameras(compose().render, [], 64):
         x, y, z, w = Rotation.from_matrix(c2h[:3, :3]).as_quat()
@@ -59,7 +59,7 @@ def test_viewer_in_a_real_browser(tiny_avatar, artefacts):
     """The page loads, renders arrive (previews, then a refined one), and a seat button puts
     the camera exactly on that seat of the round table."""
     from framework.core.config import inference_options
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.inference.viewer import Viewer, clip_codes
 
     cfg = compose(DATA + ["task=view", "view.port=0", "view.size=48", "view.preview_size=16",

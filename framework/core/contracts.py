@@ -15,8 +15,16 @@ import numpy as np
 import torch
 from torch import nn
 
+from omegaconf import MISSING
+
 from framework.core.errors import InputError
-from framework.core.registry import ComponentConfig
+
+
+@dataclass
+class ComponentConfig:
+    """Base of every component schema: ``name`` is the registry name that builds it."""
+
+    name: str = MISSING
 
 
 def check_tensor(name: str, x: torch.Tensor, shape: Tuple[Optional[int], ...],
@@ -353,6 +361,11 @@ class PoseEstimator(ABC):
         an object with ``face_model`` and ``observations``; None (the default): the estimator
         works frame by frame, and preprocessing calls ``estimate`` per frame."""
         return None
+
+    @abstractmethod
+    def intrinsics(self, image_size: tuple) -> "np.ndarray":
+        """The source camera's ``K [3, 3]`` for frames of ``image_size (H, W)``: the configured
+        intrinsics, or derived from the configured field of view."""
 
 
 class Refiner(nn.Module, ABC):

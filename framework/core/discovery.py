@@ -39,13 +39,15 @@ class LoadReport:
 _report: Optional[LoadReport] = None
 
 
+#: the packages whose every module registers built-in components; named, not imported, here:
+#: ``core`` stands below them (tests/test_layers.py), they are found like entry points
+BUILTIN_PACKAGES = ("plugins", "framework.tasks")
+
+
 def _import_builtin_plugins() -> None:
     """Import every module under ``plugins/`` and ``framework/tasks/``: dropping a file there
     registers its components."""
-    import framework.tasks
-    import plugins
-
-    for package in (plugins, framework.tasks):
+    for package in map(importlib.import_module, BUILTIN_PACKAGES):
         for info in pkgutil.walk_packages(package.__path__, prefix=f"{package.__name__}."):
             importlib.import_module(info.name)
 

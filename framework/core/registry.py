@@ -29,17 +29,11 @@ from typing import Any, Callable, Dict, List, Mapping, Type
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from framework.core.contracts import KIND_BASES, ComponentConfig
 from framework.core.errors import ConfigError, RegistryError
 
 #: The kinds of component. Each is a Hydra config group of the same name.
 KINDS = ("encoder", "deformer", "sampler", "field", "pose", "refiner", "task")
-
-
-@dataclass
-class ComponentConfig:
-    """Base of every component schema: ``name`` is the registry name that builds it."""
-
-    name: str = MISSING
 
 
 @dataclass(frozen=True)
@@ -79,10 +73,7 @@ def register(kind: str, name: str) -> Callable[[Type[Any]], Type[Any]]:
             raise TypeError(f"{cls.__qualname__}.Config must subclass "
                             "framework.core.registry.ComponentConfig")
         # the kind's contract, checked here so a wrong class fails where it is declared, not
-        # as an AttributeError when a graph first calls a method it lacks (imported here:
-        # framework.core.contracts itself imports this module for ComponentConfig)
-        from framework.core.contracts import KIND_BASES
-
+        # as an AttributeError when a graph first calls a method it lacks
         base = KIND_BASES[kind]
         if not issubclass(cls, base):
             raise TypeError(f"{cls.__qualname__}: a registered {kind} must subclass "

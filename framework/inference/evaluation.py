@@ -20,7 +20,7 @@ from framework.core.config import InferenceConfig
 from framework.core.images import psnr, write_png
 from framework.core.memory import peak_memory_mb
 from framework.data.dataset import Dataset
-from framework.inference.avatar import Avatar
+from framework.rendering.avatar import Avatar
 from framework.rendering.renderer import Renderer
 
 
@@ -87,7 +87,7 @@ def interleaved_ms_per_frame(checkpoints: Mapping[str, Path], rounds: int, frame
     configuration alike, so the ratios between them hold. Each avatar renders its own dataset's
     first ``frames`` held-out frames at the dataset's size, after one untimed warm-up render.
     """
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
 
     avatars = {name: load_avatar(path, device) for name, path in checkpoints.items()}
     renderers = {name: a.renderer(options or InferenceConfig()) for name, a in avatars.items()}

@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Dict, Iterable, Iterator, List, Optional
 
 import numpy as np
 import torch
 
-from framework.core.errors import InputError
+from framework.core.errors import ConfigError, InputError
 from framework.core.profiling import PROFILER
 from framework.geometry.cameras import resize_intrinsics
 from framework.geometry.rigid import invert_rigid
@@ -196,7 +197,7 @@ class LiveStream:
                                        mask=self._masks[s])
             if radius:
                 self._masks[s] = dilated_mask(out["opacity"], radius)
-            views.append(_u8(out["rgb"]))
+            views.append(to_u8(out["rgb"]))
         return views
 
     def _own_view(self, image_shape, frame) -> np.ndarray:
@@ -204,14 +205,14 @@ class LiveStream:
         h, w = image_shape[:2]
         height, width = self.size, max(1, round(w * self.size / h))
         if self.head_to_camera is None:
-            return np.broadcast_to(_u8(self.avatar.background), (height, width, 3)).copy()
+            return np.broadcast_to(to_u8(self.avatar.background), (height, width, 3)).copy()
         K = resize_intrinsics(self._webcam_K, width / w, height / h)
         device = self.avatar.device
         out = self.renderer.render_view(
             torch.as_tensor(K, dtype=torch.float32, device=device),
             torch.as_tensor(invert_rigid(self.head_to_camera), dtype=torch.float32,
                             device=device), height, width, frame)
-        return _u8(out["rgb"])
+        return to_u8(out["rgb"])
 
     def process(self, frame, fresh: bool = True) -> LiveFrame:
         """Detect -> pose -> render one frame now (``fresh=False``: with the previous pose and
@@ -287,5 +288,95 @@ def pad_even(image: np.ndarray) -> np.ndarray:
     return np.pad(image, ((0, image.shape[0] % 2), (0, image.shape[1] % 2), (0, 0)))
 
 
-def _u8(image: torch.Tensor) -> np.ndarray:
+def to_u8(image: torch.Tensor) -> np.ndarray:
     return (image.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+
+
+# ------------------------------------------------------------------ from stream.* to a stream
+
+def open_source(cfg, opts, code_source: str = "fit"):
+    """(frames, detector, intrinsics | None, is a live camera, fps) for ``stream.source``; the
+    detector computes MediaPipe's blendshape scores when the avatar is driven by them."""
+    from framework.data.landmarks import LandmarkResult
+    from framework.data.video import VideoSource
+
+    if opts.source is None:
+        from framework.data.config import resolve_data_config
+        from framework.data.synthetic import generate_clip
+        from framework.data.video import Frame
+
+        data = resolve_data_config(cfg.data) if cfg.get("data") is not None else None
+        if data is None or data.name != "synthetic":
+            raise ConfigError("stream.source is null, which streams the synthetic clip: set "
+                              "data=synthetic, or give stream.source=<video | folder | camera>")
+        clip = generate_clip(data)
+        picked = list(range(0, len(clip), opts.stride))[:opts.max_frames]
+        frames = [Frame(i, clip.images[i], i / data.fps) for i in picked]
+
+        def detector(frame):
+            return LandmarkResult(clip.observed_landmarks_2d[frame.index], 1.0)
+
+        if code_source != "fit":
+            raise ConfigError(f"stream: this avatar is driven by {code_source}, which the "
+                              "synthetic clip does not give: set stream.source=<video>")
+        return frames, detector, clip.intrinsics, False, data.fps
+    video = VideoSource(opts.source, stride=opts.stride, max_frames=opts.max_frames)
+    from framework.data.landmarks.mediapipe import MediaPipeLandmarks
+
+    landmarker = MediaPipeLandmarks(opts.landmark_model, opts.min_detection_confidence,
+                                    opts.min_presence_confidence,
+                                    blendshapes=code_source == "blendshapes")
+    return video, lambda frame: landmarker.detect(frame.image), None, \
+        video.kind == "camera", video.fps / opts.stride
+
+
+def live_pose(cfg, face_model):
+    """``pose=landmark`` with the checkpoint's face model; the camera fields (``fov_deg``,
+    ``intrinsics``, ``expression_ridge``) are read from the ``pose`` section whichever
+    estimator it names (training typically used ``threedmm``)."""
+    from framework.core import registry
+
+    pose = cfg.get("pose")
+    fields = {k: pose[k] for k in ("fov_deg", "intrinsics", "expression_ridge")
+              if pose is not None and k in pose}
+    return registry.build("pose", {"name": "landmark", **fields}, where="pose",
+                          face_model=face_model)
+
+
+def seat_cameras(render_opts, views, size):
+    """``(K, camera_to_table)`` of the chosen seats (``stream.views``; empty: all others)."""
+    from framework.geometry.cameras import round_table_seats
+
+    seats = round_table_seats(render_opts.seats, render_opts.table_radius,
+                              render_opts.seat_height, fov=render_opts.fov,
+                              image_size=(size, size))
+    bad = [v for v in views if not 1 <= v <= len(seats)]
+    if bad:
+        raise ConfigError(f"stream.views={list(views)}: seats are 1..{len(seats)} "
+                          f"(render.seats={render_opts.seats})")
+    return [seats[v - 1] for v in views] if views else seats
+
+
+def live_runner(avatar, renderer, cfg, opts, detector, intrinsics, live_camera):
+    """The ``LiveStream`` of ``stream.*`` for ``avatar`` and its renderer, posed with the
+    checkpoint's face model (task=stream and task=serve)."""
+    from framework.data.face_model import FaceModel
+    from framework.inference.live import LiveStream
+
+    if not avatar.face_model:
+        raise ConfigError(f"checkpoint {avatar.path} carries no face model; the live pose "
+                          "needs one (train on a dataset written by task=preprocess)")
+    face_model = FaceModel.from_arrays(avatar.face_model, where=f"{avatar.path} face model")
+    return LiveStream(avatar, renderer, live_pose(cfg, face_model), detector,
+                      seat_cameras(cfg.render, opts.views, opts.size), opts.size,
+                      intrinsics=intrinsics, own_view=opts.own_view,
+                      follow_head=opts.head_motion, realtime=opts.realtime,
+                      drop_late=opts.drop_late, live_camera=live_camera)
+
+
+def write_frame_log(stats, path: Path) -> None:
+    """``stream_frames.json``: per input frame its index, arrival ms, status and ms per stage."""
+    from framework.core.io import write_json
+
+    write_json(path, [{"index": f.index, "arrival_ms": f.arrival_ms, "status": f.status,
+                       "ms": f.ms} for f in stats.frames])

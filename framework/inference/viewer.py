@@ -22,7 +22,7 @@ from typing import Dict, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from framework.inference.live import _u8
+from framework.inference.live import to_u8
 
 #: the head frame's up (docs/capture.md): the viewer's orbit keeps it up
 HEAD_UP = (0.0, -1.0, 0.0)
@@ -105,7 +105,7 @@ class Viewer:
     def __init__(self, avatar, renderer, render_opts, clip_codes: Optional[torch.Tensor], opts):
         import viser
 
-        from framework.tasks.stream import seat_cameras
+        from framework.inference.live import seat_cameras
 
         self.avatar, self.renderer, self.clip_codes, self.opts = avatar, renderer, clip_codes, opts
         self.seats = [c2h for _, c2h in seat_cameras(render_opts, [], opts.size)]
@@ -264,7 +264,7 @@ class Viewer:
         with self._lock:
             if client.client_id not in self._tabs:  # the tab closed while it rendered
                 return
-        client.scene.set_background_image(_u8(out["rgb"]), format="jpeg", jpeg_quality=90)
+        client.scene.set_background_image(to_u8(out["rgb"]), format="jpeg", jpeg_quality=90)
         done = ViewRender(h, w, ms, float(out["samples_per_ray"].mean()), c2h)
         self.last[client.client_id] = done
         self.renders += 1

@@ -273,7 +273,7 @@ class AnalyzeTask(Task):
         dataset = Dataset.load(path)
         avatar = None
         if opts.checkpoint:
-            from framework.inference.avatar import load_avatar
+            from framework.rendering.avatar import load_avatar
 
             avatar = load_avatar(opts.checkpoint, "cpu")
         occupancy = occupancy_analysis(dataset, opts.resolution, opts.tolerance, avatar)

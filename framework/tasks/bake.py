@@ -33,14 +33,8 @@ class BakeTask(Task):
 
     def run(self, cfg, output_dir):
         opts: BakeConfig = OmegaConf.to_object(cfg.bake)
-        checkpoint_of(cfg, "bake")
         output = self._output(cfg, output_dir)
-        report = bake_checkpoint(opts.checkpoint, output, resolution=opts.resolution,
-                                 dilation=opts.dilation, min_thickness=opts.min_thickness,
-                                 steps=opts.steps,
-                                 batch_rays=opts.batch_rays,
-                                 frames_per_batch=opts.frames_per_batch, lr=opts.lr,
-                                 mask_weight=opts.mask_weight, seed=cfg.seed,
+        report = bake_checkpoint(checkpoint_of(cfg, "bake"), output, opts, seed=cfg.seed,
                                  device=device_of(cfg))
         print(f"bake: {report.cells} cells, {report.vertices} stored vertices, distillation "
               f"loss {report.loss_start:.5f} -> {report.loss_end:.5f} in {report.seconds:.1f} s; "

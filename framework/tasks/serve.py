@@ -43,7 +43,7 @@ class ServeTask(Task):
         from framework.inference.access import is_loopback, token_for
         from framework.kernels.warp_runtime import shutdown_pool
         from framework.inference.avatar import checkpoint_of, load_for_inference
-        from framework.tasks.stream import live_runner, open_source, write_frame_log
+        from framework.inference.live import live_runner, open_source, write_frame_log
 
         webrtc = import_live("framework.inference.webrtc", "task=serve")
         before = set(threading.enumerate())

@@ -25,11 +25,11 @@ import torch.nn.functional as F
 from omegaconf import OmegaConf
 
 from framework.core import checkpoint, registry
-from framework.core.config import TrainConfig
+from framework.core.config import BakeConfig, TrainConfig
 from framework.core.contracts import SplitField
 from framework.core.errors import ConfigError, InputError
 from framework.geometry import grid
-from framework.inference.avatar import load_avatar
+from framework.rendering.avatar import avatar_from
 from framework.training.trainer import Trainer, farthest_codes
 
 
@@ -117,34 +117,34 @@ def distil(trainer: Trainer, steps: int) -> Tuple[float, float]:
     return sum(head) / len(head), sum(tail) / len(tail)
 
 
-def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path", resolution: int = 128,
-                    dilation: int = 1, steps: int = 200, batch_rays: int = 2048,
-                    lr: float = 1e-2, mask_weight: float = 0.1, occupancy_codes: int = 8,
-                    min_thickness: float = 1e-3, frames_per_batch: int = 4,
-                    seed: int = 0, device: str = "cpu") -> BakeReport:
-    """Bake a trained checkpoint into ``output`` (a checkpoint whose field is ``baked``)."""
+def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path",
+                    opts: BakeConfig = BakeConfig(), seed: int = 0, device: str = "cpu",
+                    occupancy_codes: int = 8) -> BakeReport:
+    """Bake a trained checkpoint into ``output`` (a checkpoint whose field is ``baked``) with
+    the ``bake.*`` options ``opts``; ``occupancy_codes`` training codes decide the cells."""
     start = time.perf_counter()
     torch.manual_seed(seed)
     saved = checkpoint.load(checkpoint_path)
-    avatar = load_avatar(checkpoint_path, device)
+    avatar = avatar_from(saved, checkpoint_path, device)
     graph = avatar.graph
     dataset = avatar.training_dataset()
     codes = avatar.normalise(dataset.tensors("train", device=device)["expressions"])
-    graph.field, cells = bake_graph(graph, farthest_codes(codes, occupancy_codes), resolution,
-                                    dilation, min_thickness)
+    graph.field, cells = bake_graph(graph, farthest_codes(codes, occupancy_codes),
+                                    opts.resolution, opts.dilation, opts.min_thickness)
     loss0 = loss1 = float("nan")
-    if steps:
+    if opts.steps:
         field = graph.field
         # the tables learn at lr, the shared colour head (already trained) at a tenth of it
-        groups = [{"params": [field.density_table, field.feature_table], "lr": lr},
-                  {"params": list(field.color_head.parameters()), "lr": lr * 0.1}]
-        opts = TrainConfig(steps=steps, batch_rays=batch_rays, lr=lr, lr_final_ratio=1.0,
-                           mask_weight=mask_weight, frames_per_batch=frames_per_batch,
-                           background=avatar.background.tolist())
+        groups = [{"params": [field.density_table, field.feature_table], "lr": opts.lr},
+                  {"params": list(field.color_head.parameters()), "lr": opts.lr * 0.1}]
+        train = TrainConfig(steps=opts.steps, batch_rays=opts.batch_rays, lr=opts.lr,
+                            lr_final_ratio=1.0, mask_weight=opts.mask_weight,
+                            frames_per_batch=opts.frames_per_batch,
+                            background=avatar.background.tolist())
         cfg = OmegaConf.create({**saved["model_config"], "seed": seed})
-        trainer = Trainer(cfg, dataset, Path(output).parent, device, opts=opts, graph=graph,
+        trainer = Trainer(cfg, dataset, Path(output).parent, device, opts=train, graph=graph,
                           param_groups=groups)
-        loss0, loss1 = distil(trainer, steps)
+        loss0, loss1 = distil(trainer, opts.steps)
     model_config = {**saved["model_config"], "field": asdict(graph.field.cfg)}
     keep = ("aabb", "code_dim", "expression_mean", "expression_std", "background",
             "face_model", "step")

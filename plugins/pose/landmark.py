@@ -131,6 +131,9 @@ class LandmarkPose(PoseEstimator):
         self.cfg = cfg
         self.face_model = load_face_model(cfg, face_model)
 
+    def intrinsics(self, image_size) -> np.ndarray:
+        return camera_matrix(self.cfg, image_size)
+
     def estimate(self, landmarks, intrinsics=None, image_size=None,
                  confidence: float = 1.0) -> Optional[FaceObservation]:
         """One frame: ``landmarks [L, 2]`` pixels (None: no face -> None)."""

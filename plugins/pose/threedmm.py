@@ -84,6 +84,9 @@ class ThreeDMMPose(PoseEstimator):
         self.cfg = cfg
         self.face_model = load_face_model(cfg, face_model)
 
+    def intrinsics(self, image_size) -> np.ndarray:
+        return camera_matrix(self.cfg, image_size)
+
     # -- clip ---------------------------------------------------------------------------------
 
     def fit(self, track, intrinsics=None) -> ClipFit:
