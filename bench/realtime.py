@@ -214,7 +214,7 @@ def main() -> None:
     from framework.rendering.avatar import load_avatar
     from framework.data.dataset import Dataset
     from framework.core.io import atomic_path, write_json
-    from framework.tasks.bench import dataset_views
+    from framework.inference.frame_profile import dataset_views
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True)

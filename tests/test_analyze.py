@@ -9,7 +9,7 @@ from omegaconf import OmegaConf
 from framework.core import registry
 from framework.data.dataset import Dataset
 from framework.core.errors import ConfigError
-from framework.tasks.analyze import (detail_analysis, lattice_resolution, motion_analysis,
+from framework.data.scene_analysis import (detail_analysis, lattice_resolution, motion_analysis,
                                      recommend)
 from plugins.encoders.hash import level_resolutions
 from tests.conftest import REPO, compose, run_cli

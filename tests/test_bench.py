@@ -12,7 +12,7 @@ from framework.geometry.carving import carve
 from framework.data.dataset import Dataset
 from framework.core.errors import ConfigError
 from framework.core.profiling import CATEGORIES, Profiler
-from framework.tasks.bench import format_table
+from framework.inference.frame_profile import format_table
 from tests.conftest import compose
 from tests.sphere_dataset import BOX, RADIUS, write_sphere_dataset
 

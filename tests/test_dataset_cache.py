@@ -89,10 +89,9 @@ def test_main_job_preprocesses_once_per_distinct_input(tmp_path):
     results = []
     for size in (24, 24, 32):
         cfg = compose(DATA + [f"data.image_size={size}", f"data.cache_dir={cache}"])
-        metrics = {}
-        path = MainTask._preprocess(cfg, tmp_path / f"run{len(results)}", metrics)
+        path, metrics = MainTask.preprocess(cfg, tmp_path / f"run{len(results)}")
         results.append((path, metrics["preprocess_cache_hit"]))
-        assert cfg.data.dataset_dir == str(path) and (path / "dataset.json").is_file()
+        assert cfg.data.dataset_dir is None and (path / "dataset.json").is_file()
     (a, hit_a), (b, hit_b), (c, hit_c) = results
     assert (hit_a, hit_b, hit_c) == (0.0, 1.0, 0.0)
     assert a == b != c and a.parent == c.parent == cache

@@ -482,7 +482,7 @@ def test_a_folder_as_checkpoint_is_named_as_one(saved):
 def test_a_camera_path_gets_the_dataset_camera_checks(tmp_path):
     """Issue 21.13: a non-rigid camera 1e9 m away in render.camera_path rendered with rc 0."""
     from framework.geometry.cameras import intrinsics_from_fov, look_at
-    from framework.tasks.render import _camera_path
+    from framework.inference.render_outputs import camera_path_cameras
 
     K = intrinsics_from_fov(30.0, 16, 16).tolist()
     good = look_at(np.array([0.0, 0.0, -0.6]), np.zeros(3))
@@ -492,13 +492,13 @@ def test_a_camera_path_gets_the_dataset_camera_checks(tmp_path):
     sheared[0, 1] += 0.5
     path = tmp_path / "path.json"
     path.write_text(json.dumps([{"intrinsics": K, "camera_to_head": good.tolist()}]))
-    assert len(_camera_path(str(path))) == 1
+    assert len(camera_path_cameras(str(path))) == 1
     for camera, message in ((far, "translation"), (sheared, "is not a rigid transform")):
         path.write_text(json.dumps([{"intrinsics": K, "camera_to_head": good.tolist()},
                                     {"intrinsics": K, "camera_to_head": camera.tolist()}]))
         with pytest.raises(InputError, match=f"camera path {path}: \\[1\\].camera_to_head.*"
                                              f"{message}"):
-            _camera_path(str(path))
+            camera_path_cameras(str(path))
 
 
 def test_preprocess_into_an_existing_dataset_needs_overwrite(capsys, tmp_path, sphere):
@@ -685,7 +685,7 @@ def test_a_damaged_camera_path_is_read_or_fails_with_one_line(tmp_path, sphere, 
 
     from framework.core.errors import RoundtableError
     from framework.data.dataset import check_camera
-    from framework.tasks.render import _camera_path
+    from framework.inference.render_outputs import camera_path_cameras
 
     cameras = [{"camera_to_head": c.tolist(), "intrinsics": k.tolist()}
                for c, k in zip(sphere.cameras()[:3], sphere.intrinsics()[:3])]
@@ -694,7 +694,7 @@ def test_a_damaged_camera_path_is_read_or_fails_with_one_line(tmp_path, sphere, 
     path = Path(tempfile.mkdtemp(dir=tmp_path)) / "path.json"
     path.write_text(json.dumps(cameras))
     try:
-        read = _camera_path(str(path))
+        read = camera_path_cameras(str(path))
     except RoundtableError as err:
         assert "\n" not in str(err)
         return

@@ -129,7 +129,7 @@ def test_split_over_cpu_threads_matches_one_thread():
 
 
 def test_bad_kernels_option_and_dtype():
-    with pytest.raises(ConfigError, match="encoder.kernels 'cuda' is not one of torch, warp"):
+    with pytest.raises(ConfigError, match="encoder.kernels='cuda': must be one of torch, warp"):
         registry.build("encoder", {"name": "hash", "kernels": "cuda"}, in_dim=3)
     fast, _ = pair(**SMALL)
     with pytest.raises(ConfigError, match="float32/float64"):

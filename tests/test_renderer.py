@@ -147,3 +147,21 @@ def test_inference_options_are_range_checked():
                 {"kernels": "cuda"}, {"backend": "tensorrt"}):
         with pytest.raises(ConfigError, match=f"inference.{next(iter(bad))}"):
             InferenceConfig(**bad)
+
+
+def test_the_renderer_names_its_path_and_why_faster_ones_were_skipped(tiny):
+    """kernels=torch: neither march runs, each skipped for that reason; a baked avatar with the
+    Warp kernels takes the fused marcher and skips nothing."""
+    from framework.core.config import InferenceConfig
+    from framework.rendering.avatar import load_avatar
+
+    trained = load_avatar(tiny[0]).renderer(InferenceConfig(kernels="torch"))
+    assert trained.path == "torch_chunks"
+    assert set(trained.skipped) == {"fused_march", "march_rounds"}
+    assert all("inference.kernels=torch" in why for why in trained.skipped.values())
+    assert "render path torch_chunks (not fused_march: " in trained.path_report()
+    baked = load_avatar(tiny[1]).renderer(InferenceConfig(kernels="warp"))
+    assert (baked.path, baked.skipped) == ("fused_march", {})
+    nerf = load_avatar(tiny[0]).renderer(InferenceConfig(kernels="warp"))
+    assert nerf.path == "march_rounds"
+    assert "not a baked, deferred field" in nerf.skipped["fused_march"]

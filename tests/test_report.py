@@ -8,7 +8,7 @@ import pytest
 
 from framework.core import registry
 from framework.core.errors import ConfigError, InputError
-from framework.tasks.report import collect, pareto_front, write_report
+from framework.inference.sweep_report import ReportOptions, collect, pareto_front, write_report
 from tests.conftest import compose, run_cli
 
 
@@ -128,7 +128,7 @@ def test_retime_times_trained_jobs_side_by_side_and_keeps_their_own_timing(tmp_p
         # a checkpoint names its dataset relative to itself: the same layout beside it
         shutil.copytree(checkpoint.parent.parent / "pre" / "dataset", job / "pre" / "dataset")
     _job(root, "2_untrained", ["deformer=offset"], {"psnr_val": 1.0, "ms_per_frame": 5.0})
-    write_report(root, tmp_path / "report", retime_rounds=2, retime_frames=1)
+    write_report(root, tmp_path / "report", ReportOptions(retime_rounds=2, retime_frames=1))
     rows = {r["job"]: r["metrics"] for r in
             json.loads((tmp_path / "report" / "report.json").read_text())}
     for name, own in (("0_deformer=none", 1e6), ("1_deformer=dq_grid", 2e6)):

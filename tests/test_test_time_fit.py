@@ -36,7 +36,7 @@ def test_the_fit_never_sees_the_pixels_it_is_scored_on(sphere, tmp_path, monkeyp
 
 def test_an_avatar_without_refinement_gets_no_test_time_fit(sphere, tmp_path):
     from framework.core.config import EvaluateConfig
-    from framework.tasks.evaluate import refined_scores
+    from framework.inference.test_time_fit import refined_scores
 
     cfg = make_cfg(sphere, tmp_path, "train.steps=1")
     Trainer(cfg, sphere, tmp_path, "cpu").run()

@@ -11,18 +11,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from dataclasses import field as default
-from typing import Any, Dict, List, Optional
+from typing import Any, List, Optional
 
 from omegaconf import DictConfig
 
 from framework.core.errors import ConfigError
-
-
-def require_in_range(section: str, values: Any, checks: Dict[str, bool]) -> None:
-    """Raise a ConfigError naming the first failed check as ``<section>.<key>=<value>``."""
-    bad = [k for k, ok in checks.items() if not ok]
-    if bad:
-        raise ConfigError(f"{section}.{bad[0]}={getattr(values, bad[0])} is out of range")
+from framework.core.ranges import (above, at_least, box, check_ranges, each, length, one_of,
+                                   optional, within)
 
 
 @dataclass
@@ -84,20 +79,15 @@ class TrainConfig:
     kernels: str = "warp"
 
     def __post_init__(self) -> None:
-        checks = {"steps": self.steps >= 1, "batch_rays": self.batch_rays >= 1,
-                  "lr": self.lr > 0, "max_seconds": self.max_seconds >= 0,
-                  "foreground_fraction": 0 <= self.foreground_fraction <= 1,
-                  "frames_per_batch": self.frames_per_batch >= 0,
-                  "lr_final_ratio": 0 < self.lr_final_ratio <= 1,
-                  "mask_weight": self.mask_weight >= 0, "occupancy_codes": self.occupancy_codes >= 1,
-                  "face_prior": self.face_prior >= 0, "mirror": 0 <= self.mirror <= 1,
-                  "distortion": self.distortion >= 0,
-                  "face_prior_tolerance": 0 < self.face_prior_tolerance <= 0.1,
-                  "val_every": self.val_every >= 1, "checkpoint_every": self.checkpoint_every >= 1,
-                  "log_every": self.log_every >= 1, "chunk": self.chunk >= 1,
-                  "kernels": self.kernels in KERNELS,
-                  "background": len(self.background) == 3}
-        require_in_range("train", self, checks)
+        check_ranges("train", self, steps=at_least(1), batch_rays=at_least(1), lr=above(0),
+                     max_seconds=at_least(0), foreground_fraction=within(0, 1),
+                     frames_per_batch=at_least(0), lr_final_ratio=within(0, 1, low_open=True),
+                     mask_weight=at_least(0), occupancy_codes=at_least(1),
+                     face_prior=at_least(0), mirror=within(0, 1), distortion=at_least(0),
+                     face_prior_tolerance=within(0, 0.1, low_open=True),
+                     val_every=at_least(1), checkpoint_every=at_least(1),
+                     log_every=at_least(1), chunk=at_least(1), kernels=one_of(KERNELS),
+                     background=length(3))
 
 
 #: radiance backends: the torch modules, or ONNX Runtime on an export (task=export)
@@ -134,15 +124,8 @@ class InferenceConfig:
     chunk: int = 16384
 
     def __post_init__(self) -> None:
-        if self.kernels not in KERNELS:
-            raise ConfigError(f"inference.kernels={self.kernels!r} is not one of "
-                              f"{', '.join(KERNELS)}")
-        if self.backend not in BACKENDS:
-            raise ConfigError(f"inference.backend={self.backend!r} is not one of "
-                              f"{', '.join(BACKENDS)}")
-        checks = {"scale": 1 <= self.scale <= 16, "mask_radius": self.mask_radius >= 0,
-                  "chunk": 1 <= self.chunk <= 1 << 22}
-        require_in_range("inference", self, checks)
+        check_ranges("inference", self, kernels=one_of(KERNELS), backend=one_of(BACKENDS),
+                     scale=within(1, 16), mask_radius=at_least(0), chunk=within(1, 1 << 22))
 
 
 @dataclass
@@ -161,9 +144,8 @@ class EvaluateConfig:
     test_time_fit_steps: int = 30
 
     def __post_init__(self) -> None:
-        require_in_range("evaluate", self, {
-            "max_frames": self.max_frames >= 0, "max_novel_views": self.max_novel_views >= 0,
-            "test_time_fit_steps": 0 <= self.test_time_fit_steps <= 100000})
+        check_ranges("evaluate", self, max_frames=at_least(0), max_novel_views=at_least(0),
+                     test_time_fit_steps=within(0, 100000))
 
 
 @dataclass
@@ -214,11 +196,8 @@ class BenchConfig:
     pose: bool = False
 
     def __post_init__(self) -> None:
-        checks = {"frames": self.frames >= 1, "warmup": self.warmup >= 0, "size": self.size >= 0,
-                  "overhead_rounds": self.overhead_rounds >= 0,
-                  "code_dim": self.code_dim >= 0, "aabb": len(self.aabb) == 6 and all(
-                      hi > lo for lo, hi in zip(self.aabb[:3], self.aabb[3:]))}
-        require_in_range("bench", self, checks)
+        check_ranges("bench", self, frames=at_least(1), warmup=at_least(0), size=at_least(0),
+                     overhead_rounds=at_least(0), code_dim=at_least(0), aabb=box())
 
 
 @dataclass
@@ -259,12 +238,10 @@ class StreamConfig:
     write_video: bool = True
 
     def __post_init__(self) -> None:
-        checks = {"size": 8 <= self.size <= 4096, "stride": self.stride >= 1,
-                  "max_frames": self.max_frames is None or self.max_frames >= 1,
-                  "min_detection_confidence": 0 <= self.min_detection_confidence <= 1,
-                  "min_presence_confidence": 0 <= self.min_presence_confidence <= 1,
-                  "views": all(v >= 1 for v in self.views)}
-        require_in_range("stream", self, checks)
+        check_ranges("stream", self, size=within(8, 4096), stride=at_least(1),
+                     max_frames=optional(at_least(1)),
+                     min_detection_confidence=within(0, 1),
+                     min_presence_confidence=within(0, 1), views=each(at_least(1)))
 
 
 @dataclass
@@ -291,11 +268,9 @@ class ViewConfig:
     fps: float = 12.0
 
     def __post_init__(self) -> None:
-        checks = {"port": 0 <= self.port <= 65535, "size": 8 <= self.size <= 4096,
-                  "preview_size": 8 <= self.preview_size <= self.size,
-                  "settle_s": self.settle_s >= 0, "sliders": self.sliders >= 0,
-                  "fps": self.fps > 0}
-        require_in_range("view", self, checks)
+        check_ranges("view", self, port=within(0, 65535), size=within(8, 4096),
+                     preview_size=within(8, self.size), settle_s=at_least(0),
+                     sliders=at_least(0), fps=above(0))
 
 
 @dataclass
@@ -323,9 +298,8 @@ class ServeConfig:
     marker: bool = False
 
     def __post_init__(self) -> None:
-        checks = {"port": 0 <= self.port <= 65535, "max_peers": self.max_peers >= 1,
-                  "idle_timeout_s": self.idle_timeout_s > 0}
-        require_in_range("serve", self, checks)
+        check_ranges("serve", self, port=within(0, 65535), max_peers=at_least(1),
+                     idle_timeout_s=above(0))
 
 
 @dataclass
@@ -341,10 +315,7 @@ class ExportConfig:
     tolerance: float = 1e-3
 
     def __post_init__(self) -> None:
-        if self.verify_samples < 1:
-            raise ConfigError(f"export.verify_samples={self.verify_samples}: must be >= 1")
-        if not self.tolerance > 0:
-            raise ConfigError(f"export.tolerance={self.tolerance}: must be > 0")
+        check_ranges("export", self, verify_samples=at_least(1), tolerance=above(0))
 
 
 @dataclass
@@ -371,12 +342,9 @@ class BakeConfig:
     mask_weight: float = 0.1
 
     def __post_init__(self) -> None:
-        checks = {"frames_per_batch": self.frames_per_batch >= 0,
-                  "resolution": 2 <= self.resolution <= 1024, "dilation": self.dilation >= 0,
-                  "min_thickness": self.min_thickness >= 0,
-                  "steps": self.steps >= 0, "batch_rays": self.batch_rays >= 1,
-                  "lr": self.lr > 0, "mask_weight": self.mask_weight >= 0}
-        require_in_range("bake", self, checks)
+        check_ranges("bake", self, frames_per_batch=at_least(0), resolution=within(2, 1024),
+                     dilation=at_least(0), min_thickness=at_least(0), steps=at_least(0),
+                     batch_rays=at_least(1), lr=above(0), mask_weight=at_least(0))
 
 
 @dataclass

@@ -21,6 +21,7 @@ from typing import Any, Callable, Dict, List, Optional
 import numpy as np
 
 from framework.core.errors import ConfigError
+from framework.core.ranges import above, at_least, check_ranges, within
 from framework.core.registry import ComponentConfig
 from framework.data.quality import Limits
 
@@ -47,13 +48,9 @@ class CaptureOptions(ComponentConfig):
     max_fit_ratio: float = Limits.fit_ratio
 
     def __post_init__(self) -> None:
-        if self.novel_every < 0:
-            raise ConfigError(f"task.novel_every={self.novel_every}: must be >= 0")
-        for key in ("max_appearance_change", "max_region_change", "max_outside_mask"):
-            if not 0.0 < getattr(self, key) <= 1.0:
-                raise ConfigError(f"task.{key}={getattr(self, key)}: must be in (0, 1]")
-        if not self.max_fit_ratio > 1.0:
-            raise ConfigError(f"task.max_fit_ratio={self.max_fit_ratio}: must be > 1")
+        share = within(0, 1, low_open=True)
+        check_ranges("task", self, novel_every=at_least(0), max_appearance_change=share,
+                     max_region_change=share, max_outside_mask=share, max_fit_ratio=above(1))
 
 
 @dataclass

@@ -15,6 +15,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from framework.core.errors import ConfigError
+from framework.core.ranges import Rule, check_ranges, one_of, within
 
 T = TypeVar("T", bound="DataConfig")
 
@@ -46,15 +47,9 @@ class DataConfig:
     overwrite: bool = False
 
     def __post_init__(self) -> None:
-        if not 16 <= self.image_size <= 4096:
-            raise ConfigError(f"data.image_size={self.image_size}: must be in [16, 4096] pixels")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ConfigError(f"data.val_fraction={self.val_fraction}: must be in [0, 1)")
-        if self.codes not in CODE_SOURCES:
-            raise ConfigError(f"data.codes={self.codes!r}: must be one of "
-                              f"{', '.join(CODE_SOURCES)}")
-        if self.held_out not in ("last", "yaw"):
-            raise ConfigError(f"data.held_out={self.held_out!r}: must be 'last' or 'yaw'")
+        check_ranges("data", self, image_size=within(16, 4096),
+                     val_fraction=Rule(lambda v: 0.0 <= v < 1.0, "in [0, 1)"),
+                     codes=one_of(CODE_SOURCES), held_out=one_of(("last", "yaw")))
 
 
 #: where a dataset's expression codes come from (``data.codes``)

@@ -17,6 +17,7 @@ import numpy as np
 
 from framework.data.config import DataConfig, data_schema
 from framework.core.errors import ConfigError, InputError
+from framework.core.ranges import Rule, above, at_least, check_ranges, within
 
 
 @data_schema("synthetic")
@@ -51,27 +52,15 @@ class SyntheticConfig(DataConfig):
         if self.codes != "fit":
             raise ConfigError("data.codes=blendshapes needs MediaPipe's scores of a real clip "
                               "(data=video); the synthetic head has fitted codes only")
-        checks = [("num_frames", self.num_frames >= 1, ">= 1"),
-                  ("width", 16 <= self.width <= 4096, "in [16, 4096]"),
-                  ("height", 16 <= self.height <= 4096, "in [16, 4096]"),
-                  ("fps", self.fps > 0, "> 0"),
-                  ("fov", 5.0 <= self.fov <= 120.0, "in [5, 120] degrees"),
-                  ("distance", 0.25 <= self.distance <= 5.0, "in [0.25, 5] metres"),
-                  ("yaw_range", 0.0 <= self.yaw_range <= 80.0, "in [0, 80] degrees"),
-                  ("pitch_range", 0.0 <= self.pitch_range <= 45.0, "in [0, 45] degrees"),
-                  ("roll_range", 0.0 <= self.roll_range <= 45.0, "in [0, 45] degrees"),
-                  ("translation_range", 0.0 <= self.translation_range <= 0.2,
-                   "in [0, 0.2] metres"),
-                  ("landmark_noise_px", 0.0 <= self.landmark_noise_px <= 50.0,
-                   "in [0, 50] pixels"),
-                  ("background", len(self.background) == 3
-                   and all(0.0 <= c <= 1.0 for c in self.background), "3 values in [0, 1]"),
-                  ("seats", 2 <= self.seats <= 64, "in [2, 64]"),
-                  ("seat_radius", 0.2 <= self.seat_radius <= 5.0, "in [0.2, 5] metres"),
-                  ("seat_fov", 5.0 <= self.seat_fov <= 120.0, "in [5, 120] degrees")]
-        for key, ok, rule in checks:
-            if not ok:
-                raise ConfigError(f"data.{key}={getattr(self, key)}: must be {rule}")
+        colour = Rule(lambda v: len(v) == 3 and all(0.0 <= c <= 1.0 for c in v),
+                      "3 values in [0, 1]")
+        check_ranges("data", self, num_frames=at_least(1), width=within(16, 4096),
+                     height=within(16, 4096), fps=above(0), fov=within(5.0, 120.0),
+                     distance=within(0.25, 5.0), yaw_range=within(0.0, 80.0),
+                     pitch_range=within(0.0, 45.0), roll_range=within(0.0, 45.0),
+                     translation_range=within(0.0, 0.2), landmark_noise_px=within(0.0, 50.0),
+                     background=colour, seats=within(2, 64), seat_radius=within(0.2, 5.0),
+                     seat_fov=within(5.0, 120.0))
 
 
 def _smooth_signal(rng: np.random.Generator, t: np.ndarray, cycles: Tuple[float, float]

@@ -21,6 +21,7 @@ import numpy as np
 
 from framework.data.config import DataConfig, data_schema
 from framework.core.errors import ConfigError, InputError
+from framework.core.ranges import above, at_least, check_ranges, one_of
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -237,10 +238,6 @@ class VideoDataConfig(DataConfig):
         if str(self.source).strip() == "":
             raise ConfigError("data.source is empty: give a video file, an image folder or a "
                               "camera index (data.source=clip.mp4)")
-        if self.mask not in ("segmentation", "hull"):
-            raise ConfigError(f"data.mask={self.mask!r}: must be 'segmentation' or 'hull'")
-        if self.smoothing < 0 or self.crop_smoothing < 0:
-            raise ConfigError("data.smoothing and data.crop_smoothing must be >= 0 frames")
-        if self.crop_scale <= 0:
-            raise ConfigError(f"data.crop_scale={self.crop_scale}: must be > 0")
+        check_ranges("data", self, mask=one_of(("segmentation", "hull")),
+                     smoothing=at_least(0), crop_smoothing=at_least(0), crop_scale=above(0))
 

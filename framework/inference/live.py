@@ -79,6 +79,8 @@ class LiveFrame:
 @dataclass
 class LiveStats:
     frames: List[FrameRecord] = field(default_factory=list)
+    #: the renderer's render path and why faster ones were skipped (``Renderer.path_report``)
+    render_path: str = ""
 
     def count(self, status: str) -> int:
         return sum(f.status == status for f in self.frames)
@@ -115,6 +117,8 @@ class LiveStats:
         lines.append(f"frames {s['frames']}: rendered {s['rendered_frames']}, dropped "
                      f"{s['dropped_frames']}, reused pose {s['reused_pose_frames']}, no face "
                      f"{s['no_face_frames']}")
+        if self.render_path:
+            lines.append(self.render_path)
         return "\n".join(lines)
 
 
@@ -141,7 +145,7 @@ class LiveStream:
         self.seats, self.size, self.K = seats, size, intrinsics
         self.own_view, self.follow_head = own_view, follow_head
         self.realtime, self.drop_late, self.live_camera = realtime, drop_late, live_camera
-        self.stats = LiveStats()
+        self.stats = LiveStats(render_path=renderer.path_report())
         self._masks: List[Optional[torch.Tensor]] = [None] * len(seats)
         self.code = avatar.normalise(torch.zeros(avatar.graph.code_dim))  # neutral, until a face
         self.head_to_camera: Optional[np.ndarray] = None

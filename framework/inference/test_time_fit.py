@@ -87,3 +87,10 @@ def test_time_fit(avatar, dataset, steps: int, max_frames: int = 0) -> Dict[str,
     if not rows:
         return {}
     return {f"{k}_val": float(np.mean([r[k] for r in rows])) for k in rows[0]}
+
+
+def refined_scores(avatar, dataset, opts):
+    """The test-time fit's right-half scores of an avatar trained with a refiner ({} else)."""
+    if avatar.refiner == "none" or not opts.test_time_fit_steps:
+        return {}
+    return test_time_fit(avatar, dataset, opts.test_time_fit_steps, opts.max_frames)

@@ -16,7 +16,7 @@ with every ray), so it runs in float64, and ``tau`` is capped at ``TAU_MAX`` ins
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Dict, Optional, Union
+from typing import Callable, Dict, Optional, Union
 
 import torch
 
@@ -71,18 +71,11 @@ def _segment_sum(values: torch.Tensor, ray_indices: torch.Tensor, n_rays: int) -
 
 
 def composite(sigma: torch.Tensor, rgb: torch.Tensor, samples: Samples,
-              background: Union[torch.Tensor, float] = 0.0,
-              kernels: str = "torch") -> Dict[str, torch.Tensor]:
+              background: Union[torch.Tensor, float] = 0.0) -> Dict[str, torch.Tensor]:
     """Volume-render packed samples into ``rgb [R,3]``, ``opacity [R]``, ``depth [R]`` and the
     per-sample ``weights [M]``; rays without samples show ``background`` (a float, ``[3]`` or
-    ``[R, 3]``), blended by ``1 - opacity`` everywhere. ``kernels=warp`` runs the same
-    compositor (forward and backward) as one Warp thread per ray (framework/kernels/
-    compositing.py); this torch version is its reference."""
-    if kernels == "warp":
-        from framework.kernels.compositing import composite as fused
-
-        return fused(sigma, rgb, samples.t_starts, samples.t_ends, samples.ray_indices,
-                     samples.n_rays, background)
+    ``[R, 3]``), blended by ``1 - opacity`` everywhere. The reference :data:`Compositor`;
+    :func:`fused_composite` is the same as one Warp kernel."""
     m, r = len(samples), samples.n_rays
     check_tensor("composite sigma", sigma, (m,), finite=False)
     check_tensor("composite rgb", rgb, (m, 3))
@@ -108,3 +101,21 @@ def composite(sigma: torch.Tensor, rgb: torch.Tensor, samples: Samples,
                          f"got {list(bg.shape)}")
     color = color + (1.0 - opacity)[:, None] * bg
     return {"rgb": color, "opacity": opacity, "depth": depth, "weights": weights}
+
+
+#: ``(sigma [M], rgb [M, 3], samples, background) -> {rgb, opacity, depth, weights}``
+Compositor = Callable[..., Dict[str, torch.Tensor]]
+
+
+def fused_composite(sigma: torch.Tensor, rgb: torch.Tensor, samples: Samples,
+                    background: Union[torch.Tensor, float] = 0.0) -> Dict[str, torch.Tensor]:
+    """:func:`composite` (forward and backward) as one Warp thread per ray
+    (framework/kernels/compositing.py)."""
+    from framework.kernels.compositing import composite as fused
+
+    return fused(sigma, rgb, samples.t_starts, samples.t_ends, samples.ray_indices,
+                 samples.n_rays, background)
+
+
+#: the compositor each ``kernels`` value (``train.kernels``, ``inference.kernels``) names
+COMPOSITORS: Dict[str, Compositor] = {"torch": composite, "warp": fused_composite}

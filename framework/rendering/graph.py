@@ -26,7 +26,7 @@ from framework.core.contracts import (SHADINGS, DeferredField, RadianceBackend, 
                                       SplitField, check_tensor)
 from framework.core.errors import ConfigError
 from framework.core.profiling import PROFILER
-from framework.rendering.compositing import composite
+from framework.rendering.compositing import Compositor, composite
 from framework.rendering.warp_grid import FrameWarp, WarpLattice
 
 
@@ -160,15 +160,16 @@ class AvatarGraph(nn.Module):
     # -- rays to pixels
     def render_rays(self, rays: Rays, codes: Optional[torch.Tensor], training: bool,
                     background: torch.Tensor, frame: Optional[FrameContext] = None,
-                    kernels: str = "torch") -> Dict[str, torch.Tensor]:
+                    compositor: Compositor = composite) -> Dict[str, torch.Tensor]:
         """Composite ``rays`` with one code per ray ``codes [R, C]`` (or None).
 
         Returns rgb [R,3], opacity [R], depth [R], samples per ray [R], the per-sample
         ``weights``, ``sample_t_start``, ``sample_t_end`` and ``sample_ray`` [M], and summed
         regulariser terms ``aux_loss`` (0 when there are none). At inference ``frame`` (one frame, one
         code) supplies the per-frame work and lets the sampler drop samples behind opaque ones.
-        ``kernels`` picks the compositor's implementation (``train.kernels``,
-        ``inference.kernels``).
+        ``compositor``: the one the caller chose when it was built (the ``Trainer`` from
+        ``train.kernels``, the ``Renderer`` from ``inference.kernels``); the torch reference
+        for a direct call.
         """
         if codes is not None:
             check_tensor("codes", codes, (len(rays), self.code_dim))
@@ -186,19 +187,19 @@ class AvatarGraph(nn.Module):
         sample_codes = None if codes is None else codes[idx]
         if self.field.shading == "deferred" and self.backend is None:
             out, aux = self._deferred(rays, codes, samples, sample_codes, background, frame,
-                                      kernels)
+                                      compositor)
         elif samples.features is not None:  # geometry from the early-termination pass
             with PROFILER.section("model.field"):
                 rgb = self.field.color(samples.features[:, 1:], rays.directions[idx],
                                        sample_codes)
             aux = {}
             with PROFILER.section("render.composite"):
-                out = composite(samples.features[:, 0], rgb, samples, background, kernels)
+                out = compositor(samples.features[:, 0], rgb, samples, background)
         else:
             sigma, rgb, aux = self.radiance(samples.positions, rays.directions[idx],
                                             sample_codes, frame)
             with PROFILER.section("render.composite"):
-                out = composite(sigma, rgb, samples, background, kernels)
+                out = compositor(sigma, rgb, samples, background)
         counts = torch.zeros(len(rays), device=rays.origins.device)
         counts.index_add_(0, idx, torch.ones_like(idx, dtype=counts.dtype))
         out["samples_per_ray"] = counts
@@ -225,14 +226,15 @@ class AvatarGraph(nn.Module):
             return sigma, torch.cat([sigma[:, None], geometry], dim=1)
         return query
 
-    def _deferred(self, rays: Rays, codes, samples, sample_codes, background, frame, kernels):
+    def _deferred(self, rays: Rays, codes, samples, sample_codes, background, frame,
+                  compositor: Compositor):
         """Deferred shading (a baked field): composite per-sample features like colour, then
         shade once per ray on the opacity-normalised features."""
         x_canonical, aux = self.canonical(samples.positions, sample_codes, frame)
         with PROFILER.section("model.encoding"):
             sigma, features = self.field.lookup(x_canonical)
         with PROFILER.section("render.composite"):
-            out = composite(sigma, features.new_zeros(len(sigma), 3), samples, 0.0, kernels)
+            out = compositor(sigma, features.new_zeros(len(sigma), 3), samples, 0.0)
             acc = features.new_zeros(len(rays), features.shape[1]).index_add_(
                 0, samples.ray_indices, out["weights"][:, None] * features)
             acc = acc / out["opacity"].clamp(min=1e-6)[:, None]

@@ -24,12 +24,13 @@ The options, each an acceleration a user trades for speed (measured in ``bench/r
   path, ``inference.chunk`` rays at a time.
 
 each applies where the avatar supports it (a grid-less sampler has no warp grid and culls to the
-scene box; a rigid deformer needs no warp grid): :attr:`Renderer.active` says what runs.
+scene box; a rigid deformer needs no warp grid): :attr:`Renderer.active` says what runs, and
+:meth:`Renderer.path_report` which render path runs and what each faster one lacked.
 """
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -38,6 +39,7 @@ from framework.core.config import InferenceConfig
 from framework.core.contracts import DeferredField, Rays, SparseGrid, check_tensor
 from framework.core.profiling import PROFILER
 from framework.geometry.cameras import pixel_rays
+from framework.rendering.compositing import COMPOSITORS
 from framework.rendering.culling import projected_bounds
 from framework.rendering.graph import AvatarGraph, FrameContext
 from framework.rendering.warp_grid import WarpLattice
@@ -60,30 +62,60 @@ class Renderer:
         box = occupancy.occupied_box() if occupancy is not None else None
         self.cull_box = (graph.aabb if box is None else box) if options.cull else None
         self.occupancy = occupancy
-        self.fused = self._fused_grid(options)
-        self.rounds = self.fused is None and options.kernels == "warp" and \
-            occupancy is not None and occupancy.cone_angle == 0 and \
-            graph.field.shading == "per_sample"
+        self.compositor = COMPOSITORS[options.kernels]
+        self.path, self.skipped = self._choose_path(options)
+        #: the baked grid the fused marcher renders (``path == "fused_march"``)
+        self.fused: Optional[SparseGrid] = self.graph.field.sparse_grid() \
+            if self.path == "fused_march" else None
+        self.rounds = self.path == "march_rounds"
 
-    def _fused_grid(self, options: InferenceConfig) -> Optional[SparseGrid]:
-        """The baked grid the fused marcher renders, when everything it needs is there: a
-        deferred field exposing a trunc_exp sparse grid, torch modules (no ONNX backend), an
-        occupancy grid with fixed steps (the kernel's rule), and a deformation the kernel can
-        apply: none (rigid) or the frame's warp grid (the k-node blend is not in the kernel)."""
-        field, occupancy = self.graph.field, self.occupancy
-        if options.kernels != "warp" or self.graph.backend is not None or occupancy is None \
-                or occupancy.cone_angle != 0 or not isinstance(field, DeferredField) \
-                or not (self.graph.deformer.rigid or self.warp_lattice is not None):
-            return None
-        sparse = field.sparse_grid()
-        return sparse if sparse is not None and sparse.activation == "trunc_exp" else None
+    def _path_needs(self, options: InferenceConfig) -> Dict[str, List[Tuple[bool, str]]]:
+        """Each accelerated render path, fastest first, with what it needs: ``(holds, what is
+        missing)``; the graph's torch path (``torch_chunks``) needs nothing.
+        The fused marcher needs a deferred field exposing a trunc_exp sparse grid, torch modules
+        (no ONNX backend) and a deformation the kernel can apply: none (rigid) or the frame's
+        warp grid (the k-node blend is not in the kernel); both marches need Warp kernels and an
+        occupancy grid with fixed steps (the kernels' rule)."""
+        graph, field, occupancy = self.graph, self.graph.field, self.occupancy
+        deferred = isinstance(field, DeferredField)
+        sparse = field.sparse_grid() if deferred else None
+        march = [(options.kernels == "warp", f"inference.kernels={options.kernels}"),
+                 (occupancy is not None, "the sampler has no occupancy grid"),
+                 (occupancy is None or occupancy.cone_angle == 0,
+                  "the occupancy grid's cone_angle > 0 (the kernels march fixed steps)")]
+        return {
+            "fused_march": march + [
+                (graph.backend is None, f"inference.backend={options.backend}"),
+                (deferred, "the field shades per sample (not a baked, deferred field)"),
+                (not deferred or (sparse is not None and sparse.activation == "trunc_exp"),
+                 "the field exposes no trunc_exp sparse grid"),
+                (graph.deformer.rigid or self.warp_lattice is not None,
+                 "a non-rigid deformer without a warp grid (inference.warp_grid)")],
+            "march_rounds": march + [
+                (field.shading == "per_sample", "the field shades once per ray (deferred)")]}
+
+    def _choose_path(self, options: InferenceConfig) -> Tuple[str, Dict[str, str]]:
+        """The first path whose needs hold, and for each faster one what it lacked."""
+        skipped = {}
+        for path, needs in self._path_needs(options).items():
+            missing = [why for ok, why in needs if not ok]
+            if not missing:
+                return path, skipped
+            skipped[path] = "; ".join(missing)
+        return "torch_chunks", skipped
+
+    def path_report(self) -> str:
+        """One line: the render path taken and why each faster one was skipped."""
+        why = ", ".join(f"not {path}: {reason}" for path, reason in self.skipped.items())
+        return f"render path {self.path}" + (f" ({why})" if why else "")
 
     @property
     def active(self) -> Dict[str, object]:
         """The accelerations that run for this avatar (reported beside timings)."""
         return {"cull": self.cull_box is not None, "warp_grid": self.warp_lattice is not None,
                 "scale": self.options.scale, "backend": self.options.backend,
-                "fused_march": self.fused is not None, "march_rounds": self.rounds}
+                "path": self.path, "fused_march": self.fused is not None,
+                "march_rounds": self.rounds}
 
     def prepare(self, code: Optional[torch.Tensor]) -> FrameContext:
         """The frame context for one normalised code ``[C]`` (None for a code-free model)."""
@@ -158,7 +190,7 @@ class Renderer:
             batch = Rays(rays.origins[sl], rays.directions[sl], rays.near[sl], rays.far[sl])
             parts.append(self.graph.render_rays(batch, frame.codes(len(batch)), training=False,
                                                 background=self.background, frame=frame,
-                                                kernels=self.options.kernels))
+                                                compositor=self.compositor))
         return parts
 
     def _march(self, rays: Rays, frame: FrameContext) -> Dict[str, torch.Tensor]:

@@ -47,6 +47,7 @@ class EvaluateTask(Task):
         from framework.inference.avatar import checkpoint_of, load_for_inference
         from framework.data.dataset import Dataset
         from framework.inference.evaluation import evaluate
+        from framework.inference.test_time_fit import refined_scores
 
         opts = cfg.evaluate
         avatar, renderer = load_for_inference(checkpoint_of(cfg, "evaluate"), cfg)
@@ -65,11 +66,3 @@ class EvaluateTask(Task):
             print(f"evaluate: {warning}")
         return {**metrics, **seat_metrics, **refined_scores(avatar, dataset, opts)}
 
-
-def refined_scores(avatar, dataset, opts):
-    """The test-time fit's right-half scores of an avatar trained with a refiner ({} else)."""
-    from framework.inference.test_time_fit import test_time_fit
-
-    if avatar.refiner == "none" or not opts.test_time_fit_steps:
-        return {}
-    return test_time_fit(avatar, dataset, opts.test_time_fit_steps, opts.max_frames)

@@ -8,8 +8,7 @@ The metrics are the stages' own keys: evaluation's are listed in ``framework/tas
 """
 
 from pathlib import Path
-
-from omegaconf import open_dict
+from typing import Dict
 
 from framework.core import registry
 from framework.core.config import device_of
@@ -22,7 +21,7 @@ class MainTask(Task):
     """Preprocess -> train -> evaluate -> render, in one run directory."""
 
     def check(self, cfg, output_dir):
-        from framework.tasks.render import check_render_size
+        from framework.inference.render_outputs import check_render_size
         from framework.training.trainer import check_training
 
         if not cfg.train.dataset:
@@ -35,22 +34,19 @@ class MainTask(Task):
         from framework.data.dataset import Dataset
         from framework.inference.evaluation import evaluate
         from framework.inference.seat_scores import score_seats
-        from framework.tasks.evaluate import refined_scores
-        from framework.tasks.render import render_all
+        from framework.inference.test_time_fit import refined_scores
+        from framework.inference.render_outputs import render_all
         from framework.training.trainer import Trainer
 
         output_dir = Path(output_dir)
         stages = {name: output_dir / name for name in ("preprocess", "train", "evaluate", "render")}
         for path in stages.values():
             path.mkdir(parents=True, exist_ok=True)
-        metrics = {}
         if cfg.train.dataset:
-            dataset_dir = Path(cfg.train.dataset)
+            dataset_dir, metrics = Path(cfg.train.dataset), {}
         else:
-            dataset_dir = self._preprocess(cfg, stages["preprocess"], metrics)
+            dataset_dir, metrics = self.preprocess(cfg, stages["preprocess"])
         dataset = Dataset.load(dataset_dir)
-        with open_dict(cfg):
-            cfg.train.dataset = str(dataset_dir)
         trainer = Trainer(cfg, dataset, stages["train"], device_of(cfg))
         metrics.update(trainer.run())
         avatar, renderer = load_for_inference(trainer.ckpt_path, cfg)
@@ -66,33 +62,33 @@ class MainTask(Task):
         return metrics
 
     @staticmethod
-    def _preprocess(cfg, stage_dir: Path, metrics) -> Path:
-        """Run the preprocess task, or reuse its dataset from ``data.cache_dir``."""
+    def preprocess(cfg, stage_dir: Path) -> "tuple[Path, Dict[str, float]]":
+        """The dataset directory (``data.dataset_dir``, else the stage's ``dataset``, or the
+        ``data.cache_dir`` entry, reused when it exists) and the ``preprocess_*`` metrics."""
         preprocess = registry.build("task", {"name": "preprocess"})
+        metrics: Dict[str, float] = {}
 
         def build(dataset_dir: Path) -> None:
-            with open_dict(cfg):
-                cfg.data.dataset_dir = str(dataset_dir)
             metrics.update({f"preprocess_{k}": v for k, v in
-                            preprocess.run(cfg, stage_dir).items()})
+                            preprocess.write(cfg, dataset_dir, stage_dir).items()})
 
         cache_dir = cfg.data.get("cache_dir")
         if not cache_dir:
-            build(Path(cfg.data.dataset_dir or stage_dir / "dataset"))
-            return Path(cfg.data.dataset_dir)
+            dataset_dir = Path(cfg.data.dataset_dir or stage_dir / "dataset")
+            build(dataset_dir)
+            return dataset_dir, metrics
         from framework.data.cache import cached_dataset, dataset_key
 
         key = dataset_key(cfg.data, cfg.get("pose"), preprocess.cfg)
         dataset_dir, hit = cached_dataset(Path(cache_dir), key, build)
-        with open_dict(cfg):
-            cfg.data.dataset_dir = str(dataset_dir)
         metrics["preprocess_cache_hit"] = float(hit)
         if hit:
             print(f"preprocess: reusing {dataset_dir} (data.cache_dir)")
-        return dataset_dir
+        return dataset_dir, metrics
 
 
 def headline(metrics, output_dir: Path) -> str:
+    """The main job's closing summary: held-out, novel-view and seat scores, speed, outputs."""
     def fmt(key, unit=""):
         value = metrics.get(key)
         return "n/a" if value is None else f"{value:.2f}{unit}"

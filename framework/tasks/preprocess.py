@@ -44,6 +44,13 @@ class PreprocessTask(Task):
                               "/ hydra.run.dir")
 
     def run(self, cfg, output_dir) -> Dict[str, float]:
+        data = cfg.get("data")
+        dataset_dir = data and data.get("dataset_dir")
+        return self.write(cfg, Path(dataset_dir or Path(output_dir) / "dataset"), output_dir)
+
+    def write(self, cfg, out: Path, output_dir) -> Dict[str, float]:
+        """Preprocess ``cfg.data`` into ``out`` (the run's plots go to ``output_dir``): what
+        ``run`` does, for a caller that chose the dataset directory (the main job)."""
         from omegaconf import OmegaConf
 
         from framework.data.capture import capture_dataset
@@ -55,8 +62,7 @@ class PreprocessTask(Task):
         data = resolve_data_config(cfg.data)
         estimator = registry.build("pose", cfg.get("pose") or "threedmm", where="pose")
         started = time.perf_counter()
-        out = Path(data.dataset_dir) if data.dataset_dir else Path(output_dir) / "dataset"
-        metrics = capture_dataset(self.cfg, data, estimator, out, Path(output_dir),
+        metrics = capture_dataset(self.cfg, data, estimator, Path(out), Path(output_dir),
                                   OmegaConf.to_container(cfg, resolve=True))
         metrics["seconds"] = time.perf_counter() - started
         print(f"preprocess: wrote {out} ({metrics['frames']} frames, "

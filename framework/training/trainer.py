@@ -25,6 +25,7 @@ from framework.data.dataset import Dataset
 from framework.data.face_model import FaceModel
 from framework.core.errors import ConfigError, InputError, Interrupted, RoundtableError
 from framework.geometry.cameras import pixel_rays, rays_in_box
+from framework.rendering.compositing import COMPOSITORS
 from framework.rendering.graph import AvatarGraph, graph_bytes, planned_graph
 from framework.rendering.renderer import Renderer
 from framework.training.distortion import distortion_loss
@@ -156,6 +157,8 @@ class Trainer:
                 for p in group["params"]:
                     p.requires_grad_(True)
         self.background = torch.tensor(self.opts.background, dtype=torch.float32, device=device)
+        #: the compositor ``train.kernels`` names, chosen once here
+        self.compositor = COMPOSITORS[self.opts.kernels]
         train = dataset.tensors("train", device=device)
         self.codes = self.normalise(train["expressions"])
         self.batcher = RayBatcher(train, self.codes, self.aabb, self.background,
@@ -254,7 +257,7 @@ class Trainer:
         batch = self.batcher.sample(opts.batch_rays, self.refiner)
         try:
             out = graph.render_rays(batch.rays, batch.codes, training=True,
-                                    background=self.background, kernels=opts.kernels)
+                                    background=self.background, compositor=self.compositor)
         except InputError as err:
             if self.step == self.first_step:  # a real input or config problem
                 raise

@@ -15,6 +15,7 @@ from torch import nn
 from framework.core.contracts import AuxLosses, Deformer, check_tensor
 from framework.core.errors import ConfigError, InputError
 from framework.core.registry import ComponentConfig, build
+from framework.core.ranges import at_least, check_ranges, one_of
 
 #: A warp ``(x [N,3], code [N,C]) -> x_canonical [N,3]``.
 Warp = Callable[[torch.Tensor, Optional[torch.Tensor]], torch.Tensor]
@@ -61,22 +62,9 @@ class LearnedDeformerConfig(ComponentConfig):
     divergence_samples: int = 1024
 
     def __post_init__(self) -> None:
-        if self.width < 1:
-            raise ConfigError(f"deformer.width must be >= 1, got {self.width}")
-        if self.depth < 1:
-            raise ConfigError(f"deformer.depth must be >= 1, got {self.depth}")
-        if self.magnitude_weight < 0:
-            raise ConfigError(f"deformer.magnitude_weight must be >= 0, got "
-                              f"{self.magnitude_weight}")
-        if self.magnitude_norm not in ("l1", "l2"):
-            raise ConfigError(f"deformer.magnitude_norm must be 'l1' or 'l2', got "
-                              f"'{self.magnitude_norm}'")
-        if self.divergence_weight < 0:
-            raise ConfigError(f"deformer.divergence_weight must be >= 0, got "
-                              f"{self.divergence_weight}")
-        if self.divergence_samples < 1:
-            raise ConfigError(f"deformer.divergence_samples must be >= 1, got "
-                              f"{self.divergence_samples}")
+        check_ranges("deformer", self, width=at_least(1), depth=at_least(1),
+                     magnitude_weight=at_least(0), magnitude_norm=one_of(("l1", "l2")),
+                     divergence_weight=at_least(0), divergence_samples=at_least(1))
 
 
 class ConditionedMLP(nn.Module):

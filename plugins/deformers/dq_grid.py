@@ -15,10 +15,11 @@ from typing import Any, List, Optional, Sequence, Tuple
 
 import torch
 
-from framework.core.errors import ConfigError, InputError
+from framework.core.errors import InputError
 from framework.geometry.dual_quaternion import (dq_blend, dq_from_rotation_translation,
                                                 dq_transform_points, quat_rotate)
 from framework.core.registry import register
+from framework.core.ranges import above, at_least, box, check_ranges, one_of, optional, within
 from plugins.deformers.common import (ConditionedMLP, LearnedDeformer, LearnedDeformerConfig,
                                       as_points, unique_codes)
 
@@ -75,29 +76,12 @@ class DualQuaternionGridDeformer(LearnedDeformer):
 
         def __post_init__(self) -> None:
             super().__post_init__()
-            if self.resolution < 2:
-                raise ConfigError(f"deformer.resolution must be >= 2, got {self.resolution}")
-            if self.neighbourhood not in _REACH:
-                raise ConfigError(f"deformer.neighbourhood must be 2 or 3, got "
-                                  f"{self.neighbourhood}")
-            if not 1 <= self.k <= self.neighbourhood ** 3:
-                raise ConfigError(f"deformer.k must be in 1..{self.neighbourhood ** 3} (the "
-                                  f"candidate block of neighbourhood={self.neighbourhood}), "
-                                  f"got {self.k}")
-            if self.radius <= 0:
-                raise ConfigError(f"deformer.radius must be > 0, got {self.radius}")
-            if self.activation_margin < 0:
-                raise ConfigError(f"deformer.activation_margin must be >= 0, got "
-                                  f"{self.activation_margin}")
-            if self.rotation not in ("axis_angle", "quaternion"):
-                raise ConfigError(f"deformer.rotation must be 'axis_angle' or 'quaternion', "
-                                  f"got '{self.rotation}'")
-            if self.region is not None:
-                box = [float(v) for v in self.region]
-                if len(box) != 6 or not all(math.isfinite(v) for v in box) or \
-                        not all(box[i + 3] > box[i] for i in range(3)):
-                    raise ConfigError(f"deformer.region={self.region}: give a box [xmin, ymin, "
-                                      "zmin, xmax, ymax, zmax] of finite numbers, max > min")
+            check_ranges("deformer", self, resolution=at_least(2),
+                         neighbourhood=one_of(tuple(_REACH)),
+                         k=within(1, self.neighbourhood ** 3), radius=above(0),
+                         activation_margin=at_least(0),
+                         rotation=one_of(("axis_angle", "quaternion")),
+                         region=optional(box()))
 
     def __init__(self, cfg: Config, aabb: Any, code_dim: int):
         super().__init__(cfg, aabb, code_dim)

@@ -23,6 +23,7 @@ import torch
 from framework.core.contracts import Encoder
 from framework.core.errors import ConfigError
 from framework.core.registry import ComponentConfig, register
+from framework.core.ranges import Rule, above, at_least, check_ranges
 
 #: float32 has a 24-bit significand: integers (and phases, in radians) are exact below 2^24.
 _FLOAT32_EXACT_BELOW = 2.0 ** 24
@@ -63,16 +64,10 @@ class FourierEncoder(Encoder):
         anneal_steps: int = 0
 
         def __post_init__(self):
-            if self.num_frequencies < 0:
-                raise ConfigError(f"encoder.num_frequencies must be >= 0, "
-                                  f"got {self.num_frequencies}")
-            if not self.input_scale > 0:
-                raise ConfigError(f"encoder.input_scale must be > 0, got {self.input_scale}")
-            if self.anneal_steps < 0:
-                raise ConfigError(f"encoder.anneal_steps must be >= 0, got {self.anneal_steps}")
-            if self.num_frequencies == 0 and not self.include_input:
-                raise ConfigError("encoder: num_frequencies=0 with include_input=false "
-                                  "encodes nothing")
+            check_ranges("encoder", self, input_scale=above(0), anneal_steps=at_least(0),
+                         num_frequencies=Rule(lambda v: v > 0 or (v == 0 and self.include_input),
+                                              ">= 0, and > 0 with include_input=false (else "
+                                              "it encodes nothing)"))
 
     domain = (-1.0, 1.0)
 

@@ -38,7 +38,8 @@ from torch import nn
 from framework.core.contracts import Encoder
 from framework.core.errors import ConfigError
 from framework.core.registry import ComponentConfig, register
-from framework.kernels import check_backend
+from framework.core.ranges import Rule, at_least, check_ranges, one_of, within
+from framework.core.config import KERNELS
 
 PRIMES = (1, 2654435761, 805459861)
 _OUTSIDE = ("clamp", "zero")
@@ -85,19 +86,13 @@ class HashEncoder(Encoder):
         kernels: str = "warp"
 
         def __post_init__(self):
-            for key in ("num_levels", "features_per_level", "base_resolution", "chunk_size"):
-                if getattr(self, key) < 1:
-                    raise ConfigError(f"encoder.{key} must be >= 1, got {getattr(self, key)}")
-            if not 1 <= self.log2_table_size <= 30:
-                raise ConfigError(f"encoder.log2_table_size must be in [1, 30], "
-                                  f"got {self.log2_table_size}")
-            if self.max_resolution < self.base_resolution:
-                raise ConfigError(f"encoder.max_resolution ({self.max_resolution}) must be >= "
-                                  f"base_resolution ({self.base_resolution})")
-            if self.outside not in _OUTSIDE:
-                raise ConfigError(f"encoder.outside '{self.outside}' is not one of "
-                                  f"{', '.join(_OUTSIDE)}")
-            check_backend(self.kernels, "encoder.kernels")
+            base = self.base_resolution
+            check_ranges("encoder", self, num_levels=at_least(1),
+                         features_per_level=at_least(1), base_resolution=at_least(1),
+                         chunk_size=at_least(1), log2_table_size=within(1, 30),
+                         max_resolution=Rule(lambda v: v >= base,
+                                             f">= base_resolution ({base})"),
+                         outside=one_of(_OUTSIDE), kernels=one_of(KERNELS))
 
     domain = (0.0, 1.0)
 

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import torch
 
 from framework.core.contracts import Encoder
-from framework.core.errors import ConfigError
 from framework.core.registry import ComponentConfig, register
+from framework.core.ranges import Rule, at_least, check_ranges, one_of
 
 _BOUNDARIES = ("clamp", "wrap")
 
@@ -42,15 +42,9 @@ class OneBlobEncoder(Encoder):
         boundary: str = "clamp"
 
         def __post_init__(self):
-            if self.bins < 1:
-                raise ConfigError(f"encoder.bins must be >= 1, got {self.bins}")
-            if self.sigma < 0:
-                raise ConfigError(f"encoder.sigma must be >= 0, got {self.sigma}")
-            if not self.high > self.low:
-                raise ConfigError(f"encoder: high ({self.high}) must exceed low ({self.low})")
-            if self.boundary not in _BOUNDARIES:
-                raise ConfigError(f"encoder.boundary '{self.boundary}' is not one of "
-                                  f"{', '.join(_BOUNDARIES)}")
+            check_ranges("encoder", self, bins=at_least(1), sigma=at_least(0),
+                         high=Rule(lambda v: v > self.low, f"> low ({self.low})"),
+                         boundary=one_of(_BOUNDARIES))
 
     def __init__(self, cfg: Config, in_dim: int):
         super().__init__()

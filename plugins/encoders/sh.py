@@ -14,6 +14,7 @@ import torch
 from framework.core.contracts import Encoder
 from framework.core.errors import ConfigError
 from framework.core.registry import ComponentConfig, register
+from framework.core.ranges import check_ranges, within
 
 MAX_DEGREE = 4
 
@@ -47,9 +48,7 @@ class SphericalHarmonicsEncoder(Encoder):
         degree: int = 4
 
         def __post_init__(self):
-            if not 1 <= self.degree <= MAX_DEGREE:
-                raise ConfigError(f"encoder.degree must be in [1, {MAX_DEGREE}], "
-                                  f"got {self.degree}")
+            check_ranges("encoder", self, degree=within(1, MAX_DEGREE))
 
     def __init__(self, cfg: Config, in_dim: int):
         super().__init__()

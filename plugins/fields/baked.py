@@ -26,6 +26,7 @@ from torch import nn
 from framework.core.contracts import DeferredField, Encoder, SparseGrid, SplitField, check_tensor
 from framework.core.errors import ConfigError
 from framework.core.registry import ComponentConfig, register
+from framework.core.ranges import at_least, check_ranges, one_of
 from framework.geometry import grid
 from framework.geometry.aabb import check_aabb
 from plugins.fields.heads import ACTIVATIONS, ColorHead, ColorHeadConfig
@@ -60,15 +61,9 @@ class BakedField(DeferredField):
                 raise ConfigError(f"field.bake_version={self.bake_version}: this bake file has "
                                   f"another layout; this Roundtable reads version {BAKE_VERSION} "
                                   "(bake the checkpoint again with task=bake)")
-            for key in ("resolution", "color_hidden_dim"):
-                if getattr(self, key) < 1:
-                    raise ConfigError(f"field.{key} must be >= 1, got {getattr(self, key)}")
-            for key in ("feature_dim", "color_num_layers"):
-                if getattr(self, key) < 0:
-                    raise ConfigError(f"field.{key} must be >= 0, got {getattr(self, key)}")
-            if self.density_activation not in ACTIVATIONS:
-                raise ConfigError(f"field.density_activation '{self.density_activation}' is "
-                                  f"not one of {', '.join(ACTIVATIONS)}")
+            check_ranges("field", self, resolution=at_least(1), color_hidden_dim=at_least(1),
+                         feature_dim=at_least(0), color_num_layers=at_least(0),
+                         density_activation=one_of(ACTIVATIONS))
 
     def __init__(self, cfg: Config, aabb, code_dim: int = 0, pos_encoder: Optional[Encoder] = None):
         super().__init__()

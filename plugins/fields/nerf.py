@@ -24,6 +24,7 @@ import torch
 from framework.core.contracts import Encoder, SplitField, check_tensor
 from framework.core.errors import ConfigError, InputError
 from framework.core.registry import ComponentConfig, build, register
+from framework.core.ranges import at_least, check_ranges, one_of
 from framework.geometry.aabb import check_aabb, normalize
 from plugins.fields.heads import ACTIVATIONS, ColorHead, ColorHeadConfig, mlp
 
@@ -48,15 +49,9 @@ class NerfField(SplitField):
         code_encoder: Any = None
 
         def __post_init__(self):
-            for key in ("hidden_dim", "color_hidden_dim"):
-                if getattr(self, key) < 1:
-                    raise ConfigError(f"field.{key} must be >= 1, got {getattr(self, key)}")
-            for key in ("num_layers", "color_num_layers", "geo_feat_dim"):
-                if getattr(self, key) < 0:
-                    raise ConfigError(f"field.{key} must be >= 0, got {getattr(self, key)}")
-            if self.density_activation not in ACTIVATIONS:
-                raise ConfigError(f"field.density_activation '{self.density_activation}' is "
-                                  f"not one of {', '.join(ACTIVATIONS)}")
+            check_ranges("field", self, hidden_dim=at_least(1), color_hidden_dim=at_least(1),
+                         num_layers=at_least(0), color_num_layers=at_least(0),
+                         geo_feat_dim=at_least(0), density_activation=one_of(ACTIVATIONS))
 
     def __init__(self, cfg: Config, pos_encoder: Encoder, aabb, code_dim: int = 0):
         super().__init__()

@@ -18,6 +18,7 @@ import numpy as np
 from framework.core.contracts import FaceObservation, PoseEstimator
 from framework.data.face_model import FaceModel
 from framework.core.errors import ConfigError, InputError
+from framework.core.ranges import Rule, at_least, check_ranges, optional, within
 from framework.core.registry import ComponentConfig, register
 
 
@@ -35,14 +36,10 @@ class PoseConfig(ComponentConfig):
     expression_ridge: float = 0.1
 
     def __post_init__(self) -> None:
-        if not 1.0 <= self.fov_deg <= 170.0:
-            raise ConfigError(f"pose.fov_deg={self.fov_deg}: must be in [1, 170] degrees")
-        if self.intrinsics is not None and (len(self.intrinsics) != 4
-                                            or min(self.intrinsics[:2]) <= 0):
-            raise ConfigError(f"pose.intrinsics={self.intrinsics}: expected [fx, fy, cx, cy] "
-                              "with fx, fy > 0")
-        if self.expression_ridge < 0:
-            raise ConfigError(f"pose.expression_ridge={self.expression_ridge}: must be >= 0")
+        pinhole = Rule(lambda v: len(v) == 4 and min(v[:2]) > 0,
+                       "[fx, fy, cx, cy] with fx, fy > 0")
+        check_ranges("pose", self, fov_deg=within(1.0, 170.0), intrinsics=optional(pinhole),
+                     expression_ridge=at_least(0))
 
 
 def camera_matrix(cfg: PoseConfig, image_size) -> np.ndarray:

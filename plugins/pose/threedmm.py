@@ -25,6 +25,7 @@ import torch
 from framework.core.contracts import FaceObservation, PoseEstimator
 from framework.data.face_model import FaceModel
 from framework.core.errors import ConfigError, InputError
+from framework.core.ranges import above, at_least, check_ranges, within
 from framework.core.registry import register
 from plugins.pose.landmark import (PoseConfig, camera_matrix, check_landmarks, load_face_model,
                                    observation, solve_expression, solve_pnp)
@@ -66,19 +67,11 @@ class ThreeDMMPose(PoseEstimator):
 
         def __post_init__(self) -> None:
             super().__post_init__()
-            for name in ("huber_px", "expression_prior", "identity_prior", "smooth_pose",
-                         "smooth_expression"):
-                if getattr(self, name) < 0:
-                    raise ConfigError(f"pose.{name}={getattr(self, name)}: must be >= 0")
-            if self.huber_px == 0:
-                raise ConfigError("pose.huber_px=0: the Huber threshold must be > 0 pixels")
-            if self.max_components < 1:
-                raise ConfigError(f"pose.max_components={self.max_components}: must be >= 1")
-            if not 0 < self.explained_variance <= 1:
-                raise ConfigError(f"pose.explained_variance={self.explained_variance}: must be "
-                                  "in (0, 1]")
-            if self.iterations < 0:
-                raise ConfigError(f"pose.iterations={self.iterations}: must be >= 0")
+            check_ranges("pose", self, huber_px=above(0), expression_prior=at_least(0),
+                         identity_prior=at_least(0), smooth_pose=at_least(0),
+                         smooth_expression=at_least(0), max_components=at_least(1),
+                         explained_variance=within(0, 1, low_open=True),
+                         iterations=at_least(0))
 
     def __init__(self, cfg: Config, face_model: "FaceModel | str | None" = None):
         self.cfg = cfg

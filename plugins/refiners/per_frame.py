@@ -22,9 +22,9 @@ from typing import Any, Dict, List
 import torch
 from torch import nn
 
-from framework.core.config import require_in_range
 from framework.core.contracts import Refiner
 from framework.core.registry import ComponentConfig, register
+from framework.core.ranges import above, at_least, check_ranges
 
 
 def se3_exp(xi: torch.Tensor) -> torch.Tensor:
@@ -88,12 +88,10 @@ class PerFrameRefiner(Refiner):
         start_step: int = 100
 
         def __post_init__(self) -> None:
-            require_in_range("refiner", self, {
-                "pose_lr": self.pose_lr > 0, "expression_lr": self.expression_lr > 0,
-                "appearance_lr": self.appearance_lr > 0, "pose_prior": self.pose_prior >= 0,
-                "expression_prior": self.expression_prior >= 0,
-                "appearance_prior": self.appearance_prior >= 0,
-                "start_step": self.start_step >= 0})
+            check_ranges("refiner", self, pose_lr=above(0), expression_lr=above(0),
+                         appearance_lr=above(0), pose_prior=at_least(0),
+                         expression_prior=at_least(0), appearance_prior=at_least(0),
+                         start_step=at_least(0))
 
     def __init__(self, cfg: Config, frames: int, code_dim: int):
         super().__init__()

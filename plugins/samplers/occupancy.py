@@ -30,11 +30,11 @@ import torch
 
 from framework.core.contracts import (DensityFn, OccupancyGrid, Rays, Sampler, Samples,
                                       check_tensor)
-from framework.core.errors import ConfigError
 from framework.geometry import grid
 from framework.geometry.aabb import check_aabb, clip_rays
 from framework.core.io import atomic_path
 from framework.core.registry import ComponentConfig, register
+from framework.core.ranges import at_least, check_ranges, within
 from framework.rendering.compositing import TAU_MAX, first_sample_index, transmittance
 
 #: candidate steps handled per batch while marching (bounds the marching intermediates).
@@ -77,18 +77,11 @@ class OccupancySampler(Sampler, OccupancyGrid):
         chunk_size: int = 262144
 
         def __post_init__(self):
-            for key in ("resolution", "num_steps", "update_every", "chunk_size"):
-                if getattr(self, key) < 1:
-                    raise ConfigError(f"sampler.{key} must be >= 1, got {getattr(self, key)}")
-            if self.warmup_steps < 0:
-                raise ConfigError(f"sampler.warmup_steps must be >= 0, got {self.warmup_steps}")
-            if self.cone_angle < 0:
-                raise ConfigError(f"sampler.cone_angle must be >= 0, got {self.cone_angle}")
-            for key in ("decay", "update_fraction", "early_stop_eps"):
-                if not 0.0 <= getattr(self, key) <= 1.0:
-                    raise ConfigError(f"sampler.{key} must be in [0, 1], got {getattr(self, key)}")
-            if self.threshold < 0:
-                raise ConfigError(f"sampler.threshold must be >= 0, got {self.threshold}")
+            check_ranges("sampler", self, resolution=at_least(1), num_steps=at_least(1),
+                         update_every=at_least(1), chunk_size=at_least(1),
+                         warmup_steps=at_least(0), cone_angle=at_least(0),
+                         decay=within(0, 1), update_fraction=within(0, 1),
+                         early_stop_eps=within(0, 1), threshold=at_least(0))
 
     def __init__(self, cfg: Config, aabb):
         super().__init__()

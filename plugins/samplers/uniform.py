@@ -14,9 +14,9 @@ from typing import Optional
 import torch
 
 from framework.core.contracts import DensityFn, Rays, Sampler, Samples
-from framework.core.errors import ConfigError
 from framework.geometry.aabb import check_aabb, clip_rays
 from framework.core.registry import ComponentConfig, register
+from framework.core.ranges import at_least, check_ranges
 
 
 @register("sampler", "uniform")
@@ -30,8 +30,7 @@ class UniformSampler(Sampler):
         stratified: bool = True
 
         def __post_init__(self):
-            if self.num_samples < 1:
-                raise ConfigError(f"sampler.num_samples must be >= 1, got {self.num_samples}")
+            check_ranges("sampler", self, num_samples=at_least(1))
 
     def __init__(self, cfg: Config, aabb):
         super().__init__()
