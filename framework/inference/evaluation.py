@@ -160,3 +160,25 @@ def evaluate(avatar: Avatar, renderer: Renderer, dataset: Dataset, output_dir: P
                     "samples_per_ray": float(np.mean(spr)) if spr else float("nan"),
                     "peak_memory_mb": peak_memory_mb(device)})
     return metrics
+
+
+def headline(metrics: Mapping[str, float], output_dir: Path) -> str:
+    """The main job's closing summary: held-out, novel-view and seat scores, speed, outputs."""
+    def fmt(key, unit=""):
+        value = metrics.get(key)
+        return "n/a" if value is None else f"{value:.2f}{unit}"
+
+    return "\n".join([
+        f"Roundtable main job finished: {output_dir}",
+        f"  held-out frames:  PSNR {fmt('psnr_val', ' dB')}, SSIM {fmt('ssim_val')} "
+        f"(masked: {fmt('psnr_masked_val', ' dB')}, {fmt('ssim_masked_val')})",
+        f"  novel views:      PSNR {fmt('psnr_novel', ' dB')}, SSIM {fmt('ssim_novel')} "
+        f"(masked: {fmt('psnr_masked_novel', ' dB')}, {fmt('ssim_masked_novel')})",
+        f"  seats:            clip covers {fmt('coverage_yaw_deg', ' deg')} of yaw, "
+        f"{fmt('seats_extrapolated')} seats extrapolated, depth error at the seats "
+        f"<= {fmt('seat_depth_error_mm_max', ' mm')}",
+        f"  render:           {fmt('ms_per_frame', ' ms')}/frame, "
+        f"{fmt('samples_per_ray')} samples/ray",
+        f"  outputs:          {output_dir / 'evaluate'} (side-by-side PNGs), "
+        f"{output_dir / 'render'} (seats.png, turntable.mp4), train/checkpoint.pt",
+    ])

@@ -32,7 +32,7 @@ class MainTask(Task):
     def run(self, cfg, output_dir):
         from framework.inference.avatar import load_for_inference
         from framework.data.dataset import Dataset
-        from framework.inference.evaluation import evaluate
+        from framework.inference.evaluation import evaluate, headline
         from framework.inference.seat_scores import score_seats
         from framework.inference.test_time_fit import refined_scores
         from framework.inference.render_outputs import render_all
@@ -86,24 +86,3 @@ class MainTask(Task):
             print(f"preprocess: reusing {dataset_dir} (data.cache_dir)")
         return dataset_dir, metrics
 
-
-def headline(metrics, output_dir: Path) -> str:
-    """The main job's closing summary: held-out, novel-view and seat scores, speed, outputs."""
-    def fmt(key, unit=""):
-        value = metrics.get(key)
-        return "n/a" if value is None else f"{value:.2f}{unit}"
-
-    return "\n".join([
-        f"Roundtable main job finished: {output_dir}",
-        f"  held-out frames:  PSNR {fmt('psnr_val', ' dB')}, SSIM {fmt('ssim_val')} "
-        f"(masked: {fmt('psnr_masked_val', ' dB')}, {fmt('ssim_masked_val')})",
-        f"  novel views:      PSNR {fmt('psnr_novel', ' dB')}, SSIM {fmt('ssim_novel')} "
-        f"(masked: {fmt('psnr_masked_novel', ' dB')}, {fmt('ssim_masked_novel')})",
-        f"  seats:            clip covers {fmt('coverage_yaw_deg', ' deg')} of yaw, "
-        f"{fmt('seats_extrapolated')} seats extrapolated, depth error at the seats "
-        f"<= {fmt('seat_depth_error_mm_max', ' mm')}",
-        f"  render:           {fmt('ms_per_frame', ' ms')}/frame, "
-        f"{fmt('samples_per_ray')} samples/ray",
-        f"  outputs:          {output_dir / 'evaluate'} (side-by-side PNGs), "
-        f"{output_dir / 'render'} (seats.png, turntable.mp4), train/checkpoint.pt",
-    ])
