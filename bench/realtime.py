@@ -59,7 +59,7 @@ def configurations(args, plain, baked) -> Dict[str, Callable]:
                                  r.prepare(view.code), mask=mask)
         return render
 
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
 
     off, torch_ = {"cull": False, "warp_grid": False}, {"kernels": "torch"}
     out = {"baseline": renderer(plain, **off, **torch_)}
@@ -72,7 +72,7 @@ def configurations(args, plain, baked) -> Dict[str, Callable]:
                     "baked+cull+warp-grid": renderer(baked, **torch_)})
     # the warp grid's lattice: the occupancy grid's own (one vertex set per occupied cell)
     # against coarse ones (inference.warp_grid_res; the default is the plain row)
-    out["baked+cull+warp-grid@occupancy-res+warp-kernels"] = renderer(baked, warp_grid_res=0)
+    out["baked+cull+warp-grid@occupancy-res+warp-kernels"] = renderer(baked, warp_grid_res=None)
     for res in args.lattices:
         out[f"baked+cull+warp-grid@{res}+warp-kernels"] = renderer(baked, warp_grid_res=res)
     out["baked+cull+warp-grid+warp-kernels"] = renderer(baked)
@@ -219,10 +219,10 @@ def plot(rows: Dict[str, Dict], path: Path, title: str) -> None:
 
 
 def main() -> None:
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.data.dataset import Dataset
     from framework.core.io import atomic_path, write_json
-    from framework.tasks.bench import dataset_views
+    from framework.inference.frame_profile import dataset_views
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True)

@@ -242,7 +242,7 @@ def test_a_checkpoint_config_asking_for_a_huge_table_is_refused_unallocated(save
                                                                             monkeypatch):
     """Issue 21.2: a valid digest over a config asking for a 2^30-row hash table at resolution
     2048: its state is checked against the planned (meta) graph, before the graph is built."""
-    from framework.inference import avatar
+    from framework.rendering import avatar
 
     def huge(payload):
         cfg = payload["model_config"]
@@ -482,7 +482,7 @@ def test_a_folder_as_checkpoint_is_named_as_one(saved):
 def test_a_camera_path_gets_the_dataset_camera_checks(tmp_path):
     """Issue 21.13: a non-rigid camera 1e9 m away in render.camera_path rendered with rc 0."""
     from framework.geometry.cameras import intrinsics_from_fov, look_at
-    from framework.tasks.render import _camera_path
+    from framework.inference.render_outputs import camera_path_cameras
 
     K = intrinsics_from_fov(30.0, 16, 16).tolist()
     good = look_at(np.array([0.0, 0.0, -0.6]), np.zeros(3))
@@ -492,13 +492,13 @@ def test_a_camera_path_gets_the_dataset_camera_checks(tmp_path):
     sheared[0, 1] += 0.5
     path = tmp_path / "path.json"
     path.write_text(json.dumps([{"intrinsics": K, "camera_to_head": good.tolist()}]))
-    assert len(_camera_path(str(path))) == 1
+    assert len(camera_path_cameras(str(path))) == 1
     for camera, message in ((far, "translation"), (sheared, "is not a rigid transform")):
         path.write_text(json.dumps([{"intrinsics": K, "camera_to_head": good.tolist()},
                                     {"intrinsics": K, "camera_to_head": camera.tolist()}]))
         with pytest.raises(InputError, match=f"camera path {path}: \\[1\\].camera_to_head.*"
                                              f"{message}"):
-            _camera_path(str(path))
+            camera_path_cameras(str(path))
 
 
 def test_preprocess_into_an_existing_dataset_needs_overwrite(capsys, tmp_path, sphere):
@@ -608,7 +608,7 @@ def test_a_bad_sweep_job_does_not_stop_the_sweep(capsys, tmp_path, sphere):
 @pytest.fixture(scope="module")
 def export_of_saved(saved, tmp_path_factory):
     """An ONNX export of ``saved`` (a rigid model: radiance.onnx and density.onnx)."""
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.inference.onnx_export import export_onnx
 
     out = tmp_path_factory.mktemp("export") / "onnx"
@@ -626,7 +626,7 @@ def test_a_damaged_export_json_loads_or_fails_with_one_line(tmp_path, saved, exp
 
     from framework.core.config import InferenceConfig
     from framework.core.errors import RoundtableError
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.inference.onnx_export import use_backend
 
     root = Path(shutil.copytree(export_of_saved, Path(tempfile.mkdtemp(dir=tmp_path)) / "x"))
@@ -685,7 +685,7 @@ def test_a_damaged_camera_path_is_read_or_fails_with_one_line(tmp_path, sphere, 
 
     from framework.core.errors import RoundtableError
     from framework.data.dataset import check_camera
-    from framework.tasks.render import _camera_path
+    from framework.inference.render_outputs import camera_path_cameras
 
     cameras = [{"camera_to_head": c.tolist(), "intrinsics": k.tolist()}
                for c, k in zip(sphere.cameras()[:3], sphere.intrinsics()[:3])]
@@ -694,7 +694,7 @@ def test_a_damaged_camera_path_is_read_or_fails_with_one_line(tmp_path, sphere, 
     path = Path(tempfile.mkdtemp(dir=tmp_path)) / "path.json"
     path.write_text(json.dumps(cameras))
     try:
-        read = _camera_path(str(path))
+        read = camera_path_cameras(str(path))
     except RoundtableError as err:
         assert "\n" not in str(err)
         return

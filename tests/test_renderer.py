@@ -15,7 +15,7 @@ from tests.test_bake import _view, render, tiny  # noqa: F401  (the module-scope
 
 def test_projected_bounds_culling_gives_the_identical_image(tiny):
     """Rays outside the projected occupied box composite to the background anyway."""
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.rendering.culling import projected_bounds
 
     checkpoint, baked_path, _ = tiny
@@ -49,7 +49,7 @@ def test_projected_bounds_extremes():
 
 
 def test_dilated_mask_and_scaled_render(tiny):
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.rendering.culling import dilated_mask
 
     opacity = torch.zeros(9, 9)
@@ -74,7 +74,7 @@ def test_dilated_mask_and_scaled_render(tiny):
 
 def test_frame_warp_grid_matches_the_deformer(tiny):
     """Exact at the lattice vertices, close (well under a cell) inside the occupied cells."""
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.geometry.warp_lattice import WarpLattice
 
     avatar = load_avatar(tiny[0])
@@ -100,7 +100,7 @@ def test_frame_context_is_immutable_and_per_frame(tiny):
     gives that frame's image (no hidden per-frame state on the modules)."""
     import dataclasses
 
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
 
     avatar = load_avatar(tiny[0])
     renderer = avatar.renderer(InferenceConfig())
@@ -120,7 +120,7 @@ def test_frame_context_is_immutable_and_per_frame(tiny):
 def test_fused_kernels_render_the_torch_image(tiny, warp_grid):
     """kernels=warp (the fused marcher for the bake; the march in rounds for the trained field)
     gives the torch path's image: the same samples, weights and shading."""
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
 
     for path, fused in ((tiny[1], warp_grid), (tiny[0], False)):  # dq_grid: needs the grid
         avatar = load_avatar(path)
@@ -154,7 +154,7 @@ def test_inference_options_are_range_checked():
 def test_views_of_one_frame_rendered_together_equal_each_alone(tiny, which, scale):
     """``render_views`` marches all seats' rays in one pass (the fused path: one launch); each
     view equals its own ``render_view``, with a mask on one of them and a view of no rays."""
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.rendering.renderer import ViewRequest
 
     avatar = load_avatar(tiny[which])
@@ -176,3 +176,21 @@ def test_views_of_one_frame_rendered_together_equal_each_alone(tiny, which, scal
         for key in ("rgb", "opacity", "depth", "samples_per_ray"):
             torch.testing.assert_close(out[key], alone[key], atol=1e-5, rtol=1e-5)
     assert together[0]["opacity"].max() > 0.1 and together[2]["opacity"].max() == 0
+
+
+def test_the_renderer_names_its_path_and_why_faster_ones_were_skipped(tiny):
+    """kernels=torch: neither march runs, each skipped for that reason; a baked avatar with the
+    Warp kernels takes the fused marcher and skips nothing."""
+    from framework.core.config import InferenceConfig
+    from framework.rendering.avatar import load_avatar
+
+    trained = load_avatar(tiny[0]).renderer(InferenceConfig(kernels="torch"))
+    assert trained.path == "torch_chunks"
+    assert set(trained.skipped) == {"fused_march", "march_rounds"}
+    assert all("inference.kernels=torch" in why for why in trained.skipped.values())
+    assert "render path torch_chunks (not fused_march: " in trained.path_report()
+    baked = load_avatar(tiny[1]).renderer(InferenceConfig(kernels="warp"))
+    assert (baked.path, baked.skipped) == ("fused_march", {})
+    nerf = load_avatar(tiny[0]).renderer(InferenceConfig(kernels="warp"))
+    assert nerf.path == "march_rounds"
+    assert "not a baked, deferred field" in nerf.skipped["fused_march"]
