@@ -12,8 +12,14 @@ dataset's own size. Then the live frame through ``task=stream`` itself (the real
 frame's mask (``inference.mask_radius``), p50/p95, plus MediaPipe's detect time on the real
 clip (the synthetic clip's landmarks cost nothing to "detect").
 
+The baked rows also compare the warp grid's lattice (the occupancy grid's own resolution
+against ``inference.warp_grid_res``'s coarse ones, ``--lattices``) and, with ``--compare-baked
+NAME=PATH``, other bakes of the same avatar (e.g. the unsharpened one against a bake with
+``bake.weight_entropy``/``bake.prune_weight``), each through the fused marcher.
+
     python bench/realtime.py --checkpoint run/checkpoint.pt --baked bake/baked.pt \
-        [--onnx export/onnx] [--compile] [--size 224] [--frames 8]
+        [--compare-baked plain=other/baked.pt] [--fused-only] [--onnx export/onnx] \
+        [--compile] [--size 224] [--frames 8]
 
 Writes bench/results/realtime.json and realtime.png (ms per view, stacked by category).
 """
