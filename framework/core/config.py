@@ -351,18 +351,22 @@ class BakeConfig:
     lr: float = 1e-2
     mask_weight: float = 0.1
     #: sharpening in the distillation: the weights of the distortion loss and of the ray
-    #: weights' entropy (``train.distortion``, ``train.weight_entropy``; 0: off).
+    #: weights' entropy (``train.distortion``, ``train.weight_entropy``; 0: off). Entropy
+    #: 1e-2 by measurement (docs/performance.md "Sharp density"): the main job's bake went
+    #: from 17.6 to 7.9 samples per pixel with pruning, at +0.1 dB held out; distortion 1e-2
+    #: and entropy 1e-3 sharpened less.
     distortion: float = 0.0
-    weight_entropy: float = 0.0
+    weight_entropy: float = 1e-2
     #: after distillation, empty every occupancy cell whose samples weigh less than this in
     #: every pixel of ``prune_frames`` training frames rendered as inference renders
     #: (framework/training/bake.py ``seen_cells``; 0: keep all): haze and unseen floaters
     #: that rays would still step through.
-    prune_weight: float = 0.0
+    prune_weight: float = 0.01
     prune_frames: int = 32
     #: the baked avatar's early-termination transmittance (``sampler.early_stop_eps``; null:
-    #: the trained avatar's): a ray stops once this little light is left behind it.
-    early_stop_eps: Optional[float] = None
+    #: the trained avatar's, 1e-4): a ray stops once this little light is left behind it.
+    #: 1e-2 by measurement: 7.9 -> 5.3 samples per pixel for -0.1 dB.
+    early_stop_eps: Optional[float] = 1e-2
 
     def __post_init__(self) -> None:
         check_ranges("bake", self, frames_per_batch=at_least(0), resolution=within(2, 1024),
