@@ -94,6 +94,7 @@ def test_bad_config_and_shapes_fail_clearly():
 
 
 def test_bake_round_trip_loads_as_a_checkpoint(tiny):
+    from framework.core.config import BakeConfig
     from framework.rendering.avatar import load_avatar
     from plugins.fields.baked import BakedField
 
@@ -103,8 +104,13 @@ def test_bake_round_trip_loads_as_a_checkpoint(tiny):
     assert baked.graph.field.stored_vertices == report.vertices > 0
     assert report.cells <= 24 ** 3
     original = load_avatar(checkpoint)
-    # everything but the field is the trained avatar's
-    torch.testing.assert_close(baked.graph.sampler.occupied, original.graph.sampler.occupied)
+    # everything but the field is the trained avatar's, less the cells the pruning emptied,
+    # with the bake's own early termination (bake.prune_weight, bake.early_stop_eps defaults)
+    kept, before = baked.graph.sampler.occupied, original.graph.sampler.occupied
+    assert not (kept & ~before).any()
+    assert (report.occupied_before, report.occupied_after) == (int(before.sum()),
+                                                               int(kept.sum()))
+    assert baked.graph.sampler.early_stop_eps == BakeConfig().early_stop_eps
     torch.testing.assert_close(baked.expression_std, original.expression_std)
 
 
@@ -215,7 +221,7 @@ def test_visibility_pruning_drops_only_cells_no_training_pixel_weighs(tiny, tmp_
     assert (seen[~occupied] == 0).all() and (seen[occupied] > 0).any()
 
     output = tmp_path / "pruned.pt"
-    threshold = float(seen[occupied].quantile(0.2))
+    threshold = float(seen[occupied].quantile(0.1))
     report = bake_checkpoint(trained, output, BakeConfig(
         resolution=24, steps=0, prune_weight=threshold, prune_frames=3, early_stop_eps=0.02))
     pruned, full = load_avatar(output), load_avatar(output)
