@@ -226,7 +226,6 @@ def plot(rows: Dict[str, Dict], path: Path, title: str) -> None:
 
 def main() -> None:
     from framework.rendering.avatar import load_avatar
-    from framework.data.dataset import Dataset
     from framework.core.io import atomic_path, write_json
     from framework.inference.frame_profile import dataset_views
 
@@ -258,7 +257,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     plain, baked = load_avatar(args.checkpoint), load_avatar(args.baked)
-    dataset = Dataset.load(plain.dataset)
+    dataset = plain.training_dataset()
     views = dataset_views(dataset, plain.normalise, plain.background, args.size, "cpu")
     native = dataset_views(dataset, plain.normalise, plain.background, 0, "cpu")
     renders = configurations(args, plain, baked)
