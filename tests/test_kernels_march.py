@@ -40,12 +40,12 @@ class Twist(Deformer):
                             s * x[:, 0] + c * x[:, 2]], dim=1), {}
 
 
-def scene(density_scale=30.0):
+def scene(density_scale=30.0, occ_res=OCC_RES):
     """Occupancy sampler (a shell around a head-like ellipsoid) and a baked field whose raw
     density falls off from the ellipsoid's centre, with random features."""
-    sampler = registry.build("sampler", {"name": "occupancy", "resolution": OCC_RES,
+    sampler = registry.build("sampler", {"name": "occupancy", "resolution": occ_res,
                                          "num_steps": 96}, aabb=AABB)
-    centres = sampler.cell_points(torch.arange(OCC_RES ** 3))
+    centres = sampler.cell_points(torch.arange(occ_res ** 3))
     r = ellipsoid(centres)
     sampler.set_occupied((r < 1.25) & (r > 0.45))
     field = registry.build("field", {"name": "baked", "resolution": BAKED_RES, "feature_dim": F,
@@ -142,6 +142,24 @@ def test_a_coarse_lattice_stores_every_cell_an_occupied_cell_touches(lattice_res
     assert (rows > 0).all()
     stored = lattice_cells(sampler.occupied, OCC_RES, lattice_res)
     assert len(stored) < lattice_res ** 3 or lattice_res < 5  # a shell, not the whole box
+
+
+@pytest.mark.parametrize("with_warp", [False, True], ids=["rigid", "warp_grid"])
+def test_the_macro_level_skips_only_empty_space(with_warp):
+    """At 32^3 the DDA's macro cells (8^3 cells each) are partly empty: the kernel, jumping
+    over whole empty macro cells, keeps exactly the reference's samples (every step tested)."""
+    from framework.kernels.march import MACRO_FACTOR, macro_occupancy
+
+    sampler, field = scene(occ_res=32)
+    macro = macro_occupancy(sampler.occupied, 32, MACRO_FACTOR)
+    assert 0 < int(macro.sum()) < len(macro)  # some macro cells empty, some not
+    blocks = sampler.occupied.reshape(4, 8, 4, 8, 4, 8).permute(0, 2, 4, 1, 3, 5)
+    assert torch.equal(macro, blocks.reshape(64, -1).any(1))
+    warp = prepared_warp(sampler, 8) if with_warp else None
+    for o, d in (camera_rays(), face_rays()):
+        fast = march(o, d, sampler, field, warp=warp)
+        assert_same(fast, march(o, d, sampler, field, "torch", warp=warp))
+    assert (fast.samples > 0).any()
 
 
 def test_the_lattice_never_exceeds_the_grid():

@@ -35,10 +35,12 @@ Outputs per ray: ``features`` = ``sum w f`` (not normalised: ``_deferred`` shade
 # which name the kernel factory's local types.
 import dataclasses
 import functools
+import weakref
 from dataclasses import dataclass
 from typing import Callable, Optional, Tuple
 
 import torch
+import torch.nn.functional as F
 
 from framework.core.contracts import OccupancyGrid, Rays, SparseGrid
 from framework.core.errors import InputError
@@ -137,10 +139,12 @@ def _clip(o: wp.vec3, d: wp.vec3, near: float, far: float, lo: wp.vec3, hi: wp.v
 @wp.func
 def _next_sample(k: int, count: int, t0: float, t1: float, step: float, o: wp.vec3,
                  d: wp.vec3, occ: wp.array(dtype=wp.uint8), occ_lo: wp.vec3, occ_hi: wp.vec3,
-                 occ_res: int):
+                 occ_res: int, macro: wp.array(dtype=wp.uint8), factor: int):
     """From candidate step ``k`` on, the first step kept by rule 2: ``(k, t_start, t_end,
     t_mid, midpoint)``; ``k >= count`` when the ray has none left. An empty cell is left in
-    one step (DDA): to the first step whose midpoint can lie past the cell's exit."""
+    one step (DDA): to the first step whose midpoint can lie past the cell's exit -- past the
+    exit of its whole macro cell (``factor`` cells per side, ``macro`` their occupancy) when
+    that is empty too, so a ray crosses open space in a few jumps, not one per cell."""
     s0 = t0 / step
     s1 = t1 / step
     cell_size = (occ_hi - occ_lo) / float(occ_res)
@@ -160,11 +164,19 @@ def _next_sample(k: int, count: int, t0: float, t1: float, step: float, o: wp.ve
         cy = wp.clamp(int(wp.floor(u[1])), 0, occ_res - 1)
         cz = wp.clamp(int(wp.floor(u[2])), 0, occ_res - 1)
         if occ[(cx * occ_res + cy) * occ_res + cz] == wp.uint8(0):
+            macro_res = occ_res / factor
+            mx = cx / factor
+            my = cy / factor
+            mz = cz / factor
+            span = float(1.0)  # the empty box left: one cell, or its empty macro cell
             cell = wp.vec3(float(cx), float(cy), float(cz))
+            if macro[(mx * macro_res + my) * macro_res + mz] == wp.uint8(0):
+                span = float(factor)
+                cell = wp.vec3(float(mx), float(my), float(mz))
             t_exit = float(wp.inf)
             for a in range(3):  # the face the ray leaves through, per axis
                 if d[a] != 0.0:
-                    face = cell[a] + wp.where(d[a] > 0.0, 1.0, 0.0)
+                    face = (cell[a] + wp.where(d[a] > 0.0, 1.0, 0.0)) * span
                     t_exit = wp.min(t_exit, (occ_lo[a] + face * cell_size[a] - o[a]) / d[a])
             target = wp.min((t_exit - t0) / step, float(count)) - 0.5 - _DDA_MARGIN
             k = wp.max(k + 1, int(wp.ceil(target)))
@@ -211,7 +223,7 @@ def _baked_kernel(nf: int):
               near: wp.array(dtype=float), far: wp.array(dtype=float),
               box_lo: wp.vec3, box_hi: wp.vec3,
               occ: wp.array(dtype=wp.uint8), occ_lo: wp.vec3, occ_hi: wp.vec3, occ_res: int,
-              use_warp: int, warp_lo: wp.vec3, warp_hi: wp.vec3, warp_res: int,
+              macro: wp.array(dtype=wp.uint8), factor: int, use_warp: int, warp_lo: wp.vec3, warp_hi: wp.vec3, warp_res: int,
               warp_index: wp.array(dtype=wp.int32), warp_table: wp.array(dtype=wp.vec3),
               index: wp.array(dtype=wp.int32), density: wp.array(dtype=float),
               features: wp.array(dtype=vec), baked_lo: wp.vec3, baked_hi: wp.vec3,
@@ -236,7 +248,7 @@ def _baked_kernel(nf: int):
         k = int(0)
         while k < count:
             k, ts, te, mid, p = _next_sample(k, count, t0, t1, step, o, d, occ, occ_lo,
-                                             occ_hi, occ_res)
+                                             occ_hi, occ_res, macro, factor)
             if k < count:
                 x = p
                 if use_warp != 0:
@@ -289,7 +301,8 @@ def _rounds_emit(first: int, live: wp.array(dtype=int), origins: wp.array(dtype=
                  dirs: wp.array(dtype=wp.vec3), t0s: wp.array(dtype=float),
                  t1s: wp.array(dtype=float), counts: wp.array(dtype=int),
                  ks: wp.array(dtype=int), occ: wp.array(dtype=wp.uint8), occ_lo: wp.vec3,
-                 occ_hi: wp.vec3, occ_res: int, step: float, per_round: int,
+                 occ_hi: wp.vec3, occ_res: int, macro: wp.array(dtype=wp.uint8), factor: int,
+                 step: float, per_round: int,
                  positions: wp.array2d(dtype=wp.vec3), t_starts: wp.array2d(dtype=float),
                  t_ends: wp.array2d(dtype=float), emitted: wp.array(dtype=int)):
     """Live ray ``j``: its next ``per_round`` kept steps into row ``j`` of the round's slab."""
@@ -300,7 +313,7 @@ def _rounds_emit(first: int, live: wp.array(dtype=int), origins: wp.array(dtype=
     n = int(0)
     while n < per_round and k < count:
         k, ts, te, mid, p = _next_sample(k, count, t0s[r], t1s[r], step, origins[r], dirs[r],
-                                         occ, occ_lo, occ_hi, occ_res)
+                                         occ, occ_lo, occ_hi, occ_res, macro, factor)
         if k < count:
             positions[j, n] = p
             t_starts[j, n] = ts
@@ -404,6 +417,41 @@ def march_baked(rays: Rays, occupancy: OccupancyGrid, baked: SparseGrid,
                                                                     warp)
 
 
+#: occupancy cells per side of a macro cell (the DDA's second level), where it divides the grid
+MACRO_FACTOR = 8
+
+
+def macro_occupancy(occupied: torch.Tensor, res: int, factor: int) -> torch.Tensor:
+    """Occupancy ``[(res / factor)^3]`` of the macro cells (any occupied cell inside)."""
+    cells = occupied.reshape(1, 1, res, res, res).float()
+    return F.max_pool3d(cells, factor).reshape(-1) > 0
+
+
+#: the last macro grid per occupancy tensor: ``id -> (weakref, version, macro, factor)``
+_MACRO_CACHE: dict = {}
+
+
+def _macro_args(occupancy: OccupancyGrid) -> list:
+    """The kernels' macro level: ``MACRO_FACTOR`` where it divides the grid, else 1 (the
+    macro grid is the grid itself: one level). Kept while the occupancy tensor lives
+    unchanged (its in-place version counter), so a frame's views pool it once, not per view."""
+    occupied = occupancy.occupied
+    hit = _MACRO_CACHE.get(id(occupied))
+    if hit is not None and hit[0]() is occupied and hit[1] == occupied._version:
+        return [hit[2], hit[3]]
+    factor = MACRO_FACTOR if occupancy.res % MACRO_FACTOR == 0 else 1
+    macro = macro_occupancy(occupied.bool(), occupancy.res, factor).to(torch.uint8).contiguous()
+    for key in [k for k, v in _MACRO_CACHE.items() if v[0]() is None]:
+        del _MACRO_CACHE[key]
+    _MACRO_CACHE[id(occupied)] = (weakref.ref(occupied), occupied._version, macro, factor)
+    return [macro, factor]
+
+
+def _macro_warp_args(occupancy: OccupancyGrid) -> list:
+    macro, factor = _macro_args(occupancy)
+    return [array(macro), int(factor)]
+
+
 def _vec(t: torch.Tensor):
     """A kernel's ``wp.vec3`` argument from 3 numbers (a box corner)."""
     return wp.vec3(*t.float().tolist())
@@ -449,7 +497,8 @@ def _march_warp(rays: Rays, occupancy: OccupancyGrid, baked: SparseGrid,
            [arr(origins, f32, wp.vec3), arr(rays.directions, f32, wp.vec3),
             arr(rays.near, f32), arr(rays.far, f32),
             _vec(occ_box[:3]), _vec(occ_box[3:]), arr(occupancy.occupied, torch.uint8),
-            _vec(occ_aabb[:3]), _vec(occ_aabb[3:]), int(occupancy.res), *warp_args,
+            _vec(occ_aabb[:3]), _vec(occ_aabb[3:]), int(occupancy.res),
+            *_macro_warp_args(occupancy), *warp_args,
             arr(baked.index, i32), arr(baked.density, f32), arr(features, f32, vec),
             _vec(baked.aabb[:3]), _vec(baked.aabb[3:]), int(baked.res),
             float(occupancy.step_size), float(occupancy.early_stop_eps),
@@ -556,7 +605,7 @@ def march_rounds(rays: Rays, occupancy: OccupancyGrid, field_fn: FieldFn, num_va
                               array(counts), array(bad)], device)
     _raise_if_bad(bad, "march_rounds")
     occ = [array(occ_mask.to(torch.uint8).contiguous()), _vec(occ_aabb[:3]), _vec(occ_aabb[3:]),
-           int(occ_res), float(step)]
+           int(occ_res), *_macro_warp_args(occupancy), float(step)]
     k_round = int(samples_per_round)
     live = torch.nonzero(counts > 0).squeeze(1).to(torch.int32)
     while len(live):
