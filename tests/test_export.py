@@ -27,7 +27,7 @@ def test_bad_export_paths_fail_clearly(tmp_path):
                                                       "version": 99}))
     with pytest.raises(InputError, match="version 99"):
         read_manifest(tmp_path)
-    with pytest.raises(ConfigError, match="not one of torch, onnx"):
+    with pytest.raises(ConfigError, match="inference.backend=.tensorrt.: must be one of torch, onnx"):
         InferenceConfig(backend="tensorrt")
     with pytest.raises(ConfigError, match="backend=onnx needs inference.onnx_model"):
         use_backend(None, InferenceConfig(backend="onnx"))
