@@ -138,3 +138,16 @@ def test_retime_times_trained_jobs_side_by_side_and_keeps_their_own_timing(tmp_p
         rows["2_untrained"]  # no checkpoint: nothing to re-time
     assert "re-timed after the sweep, the 2 checkpoints" in \
         (tmp_path / "report" / "report.md").read_text()
+
+
+def test_the_report_callback_takes_the_report_task_options():
+    """The sweep configs' callback and task=report share one schema: same defaults, same
+    checks (Hydra hands lists over as ListConfig)."""
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    target = "framework.tasks.report.ReportCallback"
+    callback = instantiate(OmegaConf.create({"_target_": target, "quality": ["psnr_val"]}))
+    assert callback.opts == ReportOptions(name="report", quality=["psnr_val"])
+    with pytest.raises(Exception, match="task.retime_frames=0: must be >= 1"):
+        instantiate(OmegaConf.create({"_target_": target, "retime_frames": 0}))

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from hydra.experimental.callback import Callback
+from omegaconf import OmegaConf
 
 from framework.core.contracts import Task
 from framework.core.errors import ConfigError, RoundtableError
@@ -37,7 +38,9 @@ class ReportCallback(Callback):
     takes :class:`ReportOptions`' fields (``quality``, ``cost``, ``retime_rounds``, ...)."""
 
     def __init__(self, **options: Any):
-        self.opts = ReportOptions(name="report", **options)
+        plain = {k: OmegaConf.to_object(v) if OmegaConf.is_config(v) else v
+                 for k, v in options.items()}  # Hydra passes lists as ListConfig
+        self.opts = ReportOptions(name="report", **plain)
 
     def on_multirun_end(self, config, **kwargs: Any) -> None:
         sweep_dir = Path(config.hydra.sweep.dir)
