@@ -227,9 +227,10 @@ def test_stream_on_the_real_clip(tmp_path):
 
 
 def test_stream_and_bench_render_with_the_same_renderer_and_options(avatar_path, tmp_path,
-                                                                    monkeypatch):
+                                                                    monkeypatch, capsys):
     """What task=bench measures is what task=stream runs: both call the one Renderer's
-    render_view, with the options of the shared inference.* section, the live mask included."""
+    render_view, with the options of the shared inference.* section, the live mask included;
+    both say which render path ran and why the faster ones did not."""
     from framework.rendering.renderer import Renderer
 
     calls = []
@@ -245,8 +246,15 @@ def test_stream_and_bench_render_with_the_same_renderer_and_options(avatar_path,
                     "stream.size=16", "stream.views=[2]", "stream.realtime=false",
                     "stream.write_video=false", *options], tmp_path / "stream")
     streamed, calls[:] = list(calls), []
+    stream_out = capsys.readouterr().out
+    (tmp_path / "bench").mkdir()
     _stream(DATA + ["task=bench", f"bench.checkpoint={avatar_path}", "bench.frames=1",
                     "bench.overhead_rounds=0", *options], tmp_path / "bench")
+    path = calls[0][1]["path"]
+    report = json.loads((tmp_path / "bench" / "bench.json").read_text())
+    assert report["render_path"] == path and path not in report["skipped_paths"]
+    assert all(report["skipped_paths"].values())  # each skipped path says why
+    assert f"render path {path}" in stream_out and f"render path {path}" in capsys.readouterr().out
     assert streamed and calls
     assert {repr(c) for c in streamed} == {repr(c) for c in calls}
     used = streamed[0][0]
