@@ -205,8 +205,9 @@ def test_a_bake_killed_midway_keeps_the_previous_bake(tiny, tmp_path):
 
 def test_visibility_pruning_drops_only_cells_no_training_pixel_weighs(tiny, tmp_path):
     """``seen_cells`` is 0 outside the occupied cells and in [0, 1]; a bake with
-    ``prune_weight`` keeps only occupied cells, fewer of them, renders the training views
-    nearly as before, and carries its ``early_stop_eps`` into the baked avatar."""
+    ``prune_weight`` keeps only occupied cells, fewer of them, and fewer stored vertices,
+    renders the training views nearly as the unpruned bake, and carries its
+    ``early_stop_eps`` into the baked avatar."""
     from framework.core.config import BakeConfig, InferenceConfig
     from framework.rendering.avatar import load_avatar
     from framework.training.bake import bake_checkpoint, seen_cells
@@ -224,13 +225,17 @@ def test_visibility_pruning_drops_only_cells_no_training_pixel_weighs(tiny, tmp_
     threshold = float(seen[occupied].quantile(0.1))
     report = bake_checkpoint(trained, output, BakeConfig(
         resolution=24, steps=0, prune_weight=threshold, prune_frames=3, early_stop_eps=0.02))
-    pruned, full = load_avatar(output), load_avatar(output)
+    pruned = load_avatar(output)
     assert pruned.graph.sampler.occupancy_grid().early_stop_eps == 0.02  # the bake's own rule
     kept = pruned.graph.sampler.occupancy_grid().occupied
     before = load_avatar(trained).graph.sampler.occupancy_grid().occupied
     assert report.occupied_before == int(before.sum()) > report.occupied_after == int(kept.sum())
     assert not (kept & ~before).any()
-    full.graph.sampler.set_occupied(before)  # the same bake, unpruned
+    bake_checkpoint(trained, tmp_path / "full.pt",
+                    BakeConfig(resolution=24, steps=0, prune_weight=0, early_stop_eps=0.02))
+    full = load_avatar(tmp_path / "full.pt")  # the same bake, unpruned
+    # the tables compacted to the vertices the remaining cells reach
+    assert pruned.graph.field.stored_vertices < full.graph.field.stored_vertices
     views = dataset.tensors("train")
     h, w = dataset.image_size
     for i in (0, len(views["images"]) // 2):

@@ -228,19 +228,20 @@ def test_stream_on_the_real_clip(tmp_path):
 
 def test_stream_and_bench_render_with_the_same_renderer_and_options(avatar_path, tmp_path,
                                                                     monkeypatch, capsys):
-    """What task=bench measures is what task=stream runs: both call the one Renderer's
-    render_view, with the options of the shared inference.* section, the live mask included;
+    """What task=bench measures is what task=stream runs: both render through the one
+    Renderer's render_views (render_view is one view of it; the live loop marches all seats
+    at once), with the options of the shared inference.* section, the live mask included;
     both say which render path ran and why the faster ones did not."""
     from framework.rendering.renderer import Renderer
 
     calls = []
-    original = Renderer.render_view
+    original = Renderer.render_views
 
-    def spy(self, K, c2h, height, width, frame, mask=None):
+    def spy(self, views, frame):
         calls.append((self.options, self.active))
-        return original(self, K, c2h, height, width, frame, mask)
+        return original(self, views, frame)
 
-    monkeypatch.setattr(Renderer, "render_view", spy)
+    monkeypatch.setattr(Renderer, "render_views", spy)
     options = ["inference.scale=2", "inference.mask_radius=3", "inference.cull=false"]
     _stream(DATA + ["data.num_frames=2", "task=stream", f"stream.checkpoint={avatar_path}",
                     "stream.size=16", "stream.views=[2]", "stream.realtime=false",

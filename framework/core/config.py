@@ -360,7 +360,8 @@ class BakeConfig:
     #: after distillation, empty every occupancy cell whose samples weigh less than this in
     #: every pixel of ``prune_frames`` training frames rendered as inference renders
     #: (framework/training/bake.py ``seen_cells``; 0: keep all): haze and unseen floaters
-    #: that rays would still step through.
+    #: that rays would still step through. The baked vertices no remaining cell reaches are
+    #: then dropped from the tables.
     prune_weight: float = 0.01
     prune_frames: int = 32
     #: the baked avatar's early-termination transmittance (``sampler.early_stop_eps``; null:

@@ -194,6 +194,11 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path",
     if opts.prune_weight > 0:
         seen = seen_cells(graph, dataset, codes, opts.prune_frames)
         occupancy.set_occupied(occupancy.occupied & (seen >= opts.prune_weight))
+        # the baked vertices the remaining cells still reach (as the bake chose its cells)
+        reachable = bake_cells(graph, opts.resolution, farthest_codes(codes, occupancy_codes),
+                               opts.dilation)
+        graph.field.keep_vertices(grid.cell_vertices(torch.nonzero(reachable).squeeze(1),
+                                                     opts.resolution))
     model_config = {**saved["model_config"], "field": asdict(graph.field.cfg)}
     if opts.early_stop_eps is not None:  # the baked avatar's own marching rule, rebuilt on load
         model_config["sampler"] = {**model_config["sampler"], "early_stop_eps": opts.early_stop_eps}

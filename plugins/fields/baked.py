@@ -123,6 +123,16 @@ class BakedField(DeferredField):
                                                      density]).to(device))
         self.feature_table = nn.Parameter(torch.cat([empty_f, features]).to(device))
 
+    def keep_vertices(self, vertices: torch.Tensor) -> None:
+        """Keep the rows of only these flat vertex ids (those of them stored): after the
+        bake's pruning, the vertices no occupied cell can reach any more are dropped, so the
+        tables a marcher gathers from shrink to what it reads."""
+        rows = self.index[vertices.to(self.index.device)].long()
+        stored = rows > 0
+        with torch.no_grad():
+            self.set_tables(vertices[stored], self.density_table[rows[stored]],
+                            self.feature_table[rows[stored]])
+
     def after_optimizer_step(self) -> None:
         """Keep row 0 empty after an optimiser step (it stands for all unstored space)."""
         with torch.no_grad():
