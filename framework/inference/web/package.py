@@ -1,0 +1,333 @@
+"""A baked avatar as a web avatar package: what a browser needs to render it, and nothing else.
+
+Why: with the package loaded once per call, a receiver's page renders the sender from a code per
+frame (framework/inference/web/page/), so the server relays bytes instead of rendering views.
+
+A package is a folder: ``manifest.json`` (format, version, the numbers the page's marcher needs,
+and per file its dtype, shape, size and SHA-256) and one little-endian ``<name>.bin`` array per
+entry of :data:`ARRAYS` (plus ``face_<key>.bin`` for the face model). What it holds, and why so:
+
+* the occupancy grid (uint8 per cell) and the warp lattice's vertices: the march's rule 2 and
+  the per-frame warp grid (framework/kernels/march.py, framework/rendering/warp_grid.py);
+* the baked grid as the framework stores it: the sorted ids of the stored lattice vertices (the
+  page rebuilds ``index``: vertex ``i`` -> row ``i + 1``), raw density as float16 and the
+  features quantised to uint8 per channel (``lo + q * scale``); row 0 is the empty row;
+* the colour head's layers (float32), the code encoder's scale folded into the code columns;
+* the deformer (``dq_grid``) as what the page evaluates per frame: the node network's first
+  layer at the nodes (positions are fixed, so their encoding is precomputed), its code columns,
+  trunk and output layer, and per warp-lattice vertex the blend's node slots and weights (they
+  depend on positions only); the page runs the network on the code, blends, and gets the
+  frame's warp table -- the same table ``FrameWarp`` holds;
+* the face model's arrays (the seat geometry and the sender's pose fit).
+
+A package is untrusted on load (:func:`read_package`): the manifest is bounded JSON, only
+known file names are read (no path can leave the folder), every file must have the declared
+size and digest, and the whole must fit :data:`MAX_BYTES`. Signing is
+framework/inference/web/provenance.py's.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, Tuple
+
+import numpy as np
+import torch
+
+from framework.core.errors import ConfigError, InputError
+from framework.core.io import atomic_dir, write_json
+from framework.core.jsonread import read_bytes, read_json
+
+FORMAT = "roundtable-web-avatar"
+VERSION = 1
+MANIFEST = "manifest.json"
+#: the issue's budget per avatar (a page loads it once per call)
+MAX_BYTES = 20 * 2 ** 20
+#: the arrays of a package and their dtypes (``face_<key>`` entries are float32)
+ARRAYS = {"occupancy": "uint8", "baked_vertices": "uint32", "density": "float16",
+          "features": "uint8", "color_head": "float32", "warp_vertices": "uint32",
+          "deform_nodes": "float32", "deform_pos": "float32", "deform_code": "float32",
+          "deform_net": "float32", "warp_slots": "int32", "warp_weights": "float32"}
+_FACE = re.compile(r"^face_[a-z0-9_]{1,40}$")
+#: a manifest is numbers and names: far below this
+_MANIFEST_MAX = 2 ** 20
+
+
+@dataclass
+class WebPackage:
+    """A verified package: its manifest and its arrays (numpy, declared shapes)."""
+
+    manifest: Dict[str, Any]
+    arrays: Dict[str, np.ndarray]
+    folder: Path
+
+    def features(self) -> np.ndarray:
+        """The dequantised feature table ``[V + 1, F]`` (row 0 zero, as the framework's)."""
+        q = self.manifest["baked"]["feature_quant"]
+        out = np.asarray(q["lo"], np.float32) + self.arrays["features"] * \
+            np.asarray(q["scale"], np.float32)
+        out[0] = 0.0
+        return out
+
+
+# ------------------------------------------------------------------------------ export
+
+def _linear(layer: torch.nn.Linear) -> np.ndarray:
+    """A linear layer as ``W`` (row-major ``[out, in]``) then ``b``."""
+    return np.concatenate([layer.weight.detach().float().numpy().ravel(),
+                           layer.bias.detach().float().numpy().ravel()])
+
+
+def _identity_scale(encoder, where: str) -> float:
+    """The scale of an identity code encoder (folded into the weights); others are refused."""
+    if encoder is None:
+        return 1.0
+    if type(encoder).__name__ != "IdentityEncoder":
+        raise ConfigError(f"export.format=web: {where} is {type(encoder).__name__}; the page "
+                          "evaluates an identity code encoder only")
+    return float(encoder.scale)
+
+
+def _color_head(head, feature_dim: int) -> Tuple[Dict[str, Any], np.ndarray]:
+    """The colour head's layers (code scale folded in) and what the page needs to know."""
+    layers = [m for m in head.net if isinstance(m, torch.nn.Linear)]
+    direction = None
+    if head.dir_encoder is not None:
+        if type(head.dir_encoder).__name__ != "SphericalHarmonicsEncoder":
+            raise ConfigError(f"export.format=web: the colour head's direction encoder is "
+                              f"{type(head.dir_encoder).__name__}; the page evaluates 'sh'")
+        direction = {"encoder": "sh", "degree": int(head.dir_encoder.degree)}
+    code_dim = head.code_dim if head.uses_code else 0
+    first = layers[0].weight.detach().clone()
+    if code_dim:
+        first[:, -code_dim:] *= _identity_scale(head.code_encoder, "field.code_encoder")
+    blobs = [np.concatenate([first.float().numpy().ravel(),
+                             layers[0].bias.detach().float().numpy().ravel()])]
+    blobs += [_linear(layer) for layer in layers[1:]]
+    from plugins.fields.heads import COLOR_PAD
+
+    meta = {"layers": [[int(m.out_features), int(m.in_features)] for m in layers],
+            "feature_dim": feature_dim, "direction": direction, "code_dim": int(code_dim),
+            "color_pad": COLOR_PAD}
+    return meta, np.concatenate(blobs).astype(np.float32)
+
+
+def _deformer(graph, lattice) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
+    """``dq_grid`` as the page evaluates it (module docstring); rigid: nothing."""
+    deformer = graph.deformer
+    if deformer.rigid:
+        return None, {}
+    if type(deformer).__name__ != "DualQuaternionGridDeformer":
+        raise ConfigError(f"export.format=web: the deformer is {deformer.cfg.name}; the page "
+                          "evaluates dq_grid (or none, rigid)")
+    if lattice is None:
+        raise ConfigError("export.format=web: a deforming avatar needs an occupancy grid "
+                          "(its warp grid lives on it)")
+    mlp = deformer.mlp
+    g = deformer.node_positions()
+    with torch.no_grad():
+        pos = mlp.embed_pos(deformer.to_unit(g))
+        slots, weights = deformer.neighbours(lattice.points)
+    arrays = {"deform_nodes": g.float().numpy(), "deform_pos": pos.float().numpy(),
+              "warp_slots": slots.to(torch.int32).numpy(),
+              "warp_weights": weights.float().numpy()}
+    if mlp.code_in is not None:
+        scale = _identity_scale(mlp.code_encoder, "deformer.code_encoder")
+        arrays["deform_code"] = (mlp.code_in.weight.detach() * scale).float().numpy()
+    trunk = [m for m in mlp.trunk if isinstance(m, torch.nn.Linear)]
+    arrays["deform_net"] = np.concatenate([_linear(m) for m in trunk + [mlp.out]]) \
+        .astype(np.float32)
+    meta = {"kind": "dq_grid", "nodes": int(g.shape[0]), "width": int(mlp.out.in_features),
+            "trunk_layers": len(trunk), "out_dim": int(mlp.out.out_features),
+            "rotation": deformer.cfg.rotation, "scale": float(deformer.scale),
+            "k": int(slots.shape[1])}
+    return meta, arrays
+
+
+def build_package(avatar) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
+    """The manifest (without ``files``) and arrays of a baked avatar's web package."""
+    from framework.core.contracts import DeferredField
+    from framework.kernels.march import MAX_LOG_DENSITY
+    from framework.rendering.warp_grid import WarpLattice
+
+    graph = avatar.graph
+    field, occupancy = graph.field, graph.sampler.occupancy_grid()
+    sparse = field.sparse_grid() if isinstance(field, DeferredField) else None
+    if sparse is None:
+        raise ConfigError("export.format=web needs a baked avatar: run task=bake first, then "
+                          "export the baked checkpoint")
+    if sparse.activation != "trunc_exp" or occupancy is None or occupancy.cone_angle != 0:
+        raise ConfigError("export.format=web: the page marches a trunc_exp baked grid with an "
+                          "occupancy grid of fixed steps (sampler.cone_angle=0)")
+    box = occupancy.occupied_box()
+    if box is None:
+        raise InputError("export.format=web: the avatar's occupancy grid is empty")
+    vertices = torch.nonzero(sparse.index).squeeze(1)  # rows 1..V in vertex order
+    if not torch.equal(sparse.index[vertices].long(), torch.arange(1, len(vertices) + 1)):
+        raise InputError("export.format=web: the baked index is not in vertex order")
+    features = sparse.features.float().numpy()
+    lo, hi = features[1:].min(0), features[1:].max(0)
+    scale = np.maximum(hi - lo, 1e-12) / 255.0
+    quantised = np.clip(np.rint((features - lo) / scale), 0, 255).astype(np.uint8)
+    lattice = None if graph.deformer.rigid else WarpLattice.of(occupancy)
+    head_meta, head = _color_head(field.color_head, int(features.shape[1]))
+    deform_meta, deform = _deformer(graph, lattice)
+    arrays = {"occupancy": occupancy.occupied.to(torch.uint8).numpy(),
+              "baked_vertices": vertices.to(torch.int64).numpy().astype(np.uint32),
+              "density": sparse.density.float().numpy().astype(np.float16),
+              "features": quantised, "color_head": head, **deform}
+    if lattice is not None:
+        arrays["warp_vertices"] = torch.nonzero(lattice.index).squeeze(1).numpy() \
+            .astype(np.uint32)
+    for key, value in avatar.face_model.items():
+        name = f"face_{key.lower()}"
+        if not _FACE.match(name):
+            raise InputError(f"export.format=web: face-model array name {key!r} is not a plain "
+                             "name")
+        arrays[name] = np.asarray(value, np.float32)
+    manifest = {
+        "format": FORMAT, "version": VERSION,
+        "avatar": {"code_dim": int(graph.code_dim), "aabb": _floats(graph.aabb),
+                   "background": _floats(avatar.background),
+                   "expression_mean": _floats(avatar.expression_mean),
+                   "expression_std": _floats(avatar.expression_std), "step": avatar.step,
+                   "code_source": avatar.code_source},
+        "occupancy": {"res": int(occupancy.res), "aabb": _floats(occupancy.aabb),
+                      "box": _floats(box), "step": float(occupancy.step_size),
+                      "early_stop_eps": float(occupancy.early_stop_eps)},
+        "baked": {"res": int(sparse.res), "aabb": _floats(sparse.aabb),
+                  "rows": int(features.shape[0]), "max_log_density": MAX_LOG_DENSITY,
+                  "feature_quant": {"lo": _floats(lo), "scale": _floats(scale)}},
+        "color_head": head_meta, "deformer": deform_meta,
+    }
+    return manifest, arrays
+
+
+def _floats(value) -> list:
+    return [float(v) for v in np.asarray(torch.as_tensor(value).detach().cpu()).ravel()]
+
+
+def _entry(array: np.ndarray) -> Dict[str, Any]:
+    data = np.ascontiguousarray(array).astype(array.dtype.newbyteorder("<"), copy=False)
+    return {"dtype": str(array.dtype), "shape": list(array.shape), "bytes": data.nbytes,
+            "sha256": hashlib.sha256(data.tobytes()).hexdigest()}
+
+
+def write_package(manifest: Dict[str, Any], arrays: Dict[str, np.ndarray], out: Path) -> Path:
+    """Write a package folder atomically (refused over :data:`MAX_BYTES` before writing)."""
+    total = sum(a.nbytes for a in arrays.values())
+    if total > MAX_BYTES:
+        largest = sorted(arrays, key=lambda k: -arrays[k].nbytes)[:3]
+        raise InputError(f"export.format=web: the package would be {total / 2 ** 20:.1f} MiB, "
+                         f"over the {MAX_BYTES // 2 ** 20} MiB budget (largest: "
+                         + ", ".join(f"{k} {arrays[k].nbytes / 2 ** 20:.1f} MiB"
+                                     for k in largest) + "); bake at a lower resolution")
+    manifest = {**manifest, "files": {k: _entry(a) for k, a in sorted(arrays.items())}}
+    with atomic_dir(out) as tmp:
+        for name, array in arrays.items():
+            (tmp / f"{name}.bin").write_bytes(np.ascontiguousarray(array).astype(
+                array.dtype.newbyteorder("<"), copy=False).tobytes())
+        write_json(tmp / MANIFEST, manifest)
+    return out
+
+
+# ------------------------------------------------------------------------------ load
+
+def _allowed(name: str) -> str:
+    if name in ARRAYS:
+        return ARRAYS[name]
+    if _FACE.match(name):
+        return "float32"
+    raise InputError(f"web package: unknown file {name!r} in the manifest")
+
+
+def check_manifest(manifest: Any, where: str) -> Dict[str, Dict[str, Any]]:
+    """The manifest's format, version and file table, checked (one line naming the cause)."""
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise InputError(f"{where} is not a Roundtable web avatar package (format "
+                         f"{manifest.get('format') if isinstance(manifest, dict) else None!r})")
+    if manifest.get("version") != VERSION:
+        raise InputError(f"{where}: package version {manifest.get('version')!r}; this "
+                         f"Roundtable reads version {VERSION} (export it again)")
+    files = manifest.get("files")
+    if not isinstance(files, dict) or not files:
+        raise InputError(f"{where}: the manifest lists no files")
+    total = 0
+    for name, entry in files.items():
+        dtype = _allowed(name)
+        shape = entry.get("shape") if isinstance(entry, dict) else None
+        if entry.get("dtype") != dtype or not isinstance(shape, list) or \
+                not all(isinstance(s, int) and s >= 0 for s in shape):
+            raise InputError(f"{where}: {name} must be {dtype} with a shape of sizes")
+        nbytes = math.prod(shape) * np.dtype(dtype).itemsize
+        if entry.get("bytes") != nbytes or not re.fullmatch(r"[0-9a-f]{64}",
+                                                           str(entry.get("sha256"))):
+            raise InputError(f"{where}: {name}'s size or digest entry is malformed")
+        total += nbytes
+    if total > MAX_BYTES:
+        raise InputError(f"{where}: {total / 2 ** 20:.1f} MiB of arrays, over the "
+                         f"{MAX_BYTES // 2 ** 20} MiB budget")
+    return files
+
+
+def read_package(folder: "str | Path") -> WebPackage:
+    """A package folder, verified (module docstring), or one :class:`InputError`."""
+    folder = Path(folder)
+    where = f"web package {folder}"
+    manifest = read_json(folder / MANIFEST, "web package manifest", _MANIFEST_MAX)
+    files = check_manifest(manifest, where)
+    arrays = {}
+    for name, entry in files.items():
+        data = read_bytes(folder / f"{name}.bin", f"{where}: file", entry["bytes"])
+        if len(data) != entry["bytes"]:
+            raise InputError(f"{where}: {name}.bin has {len(data)} bytes, the manifest says "
+                             f"{entry['bytes']}")
+        if hashlib.sha256(data).hexdigest() != entry["sha256"]:
+            raise InputError(f"{where}: {name}.bin does not match its SHA-256 in the manifest "
+                             "(damaged or replaced)")
+        arrays[name] = np.frombuffer(data, np.dtype(entry["dtype"]).newbyteorder("<")) \
+            .reshape(entry["shape"])
+    _check_shapes(manifest, arrays, where)
+    return WebPackage(manifest, arrays, folder)
+
+
+def _check_shapes(manifest: Dict[str, Any], arrays: Dict[str, np.ndarray], where: str) -> None:
+    """The arrays agree with the numbers the page indexes them by (a row out of range would be
+    read as garbage, not an error, on a GPU)."""
+    try:
+        occ, baked = manifest["occupancy"]["res"], manifest["baked"]
+        rows, feature_dim = baked["rows"], manifest["color_head"]["feature_dim"]
+        needs = {"occupancy": [occ ** 3], "density": [rows], "features": [rows, feature_dim],
+                 "baked_vertices": [rows - 1]}
+        deformer = manifest["deformer"]
+        if deformer is not None:
+            w = arrays["warp_vertices"].shape[0] if "warp_vertices" in arrays else -1
+            needs.update({"warp_slots": [w, deformer["k"]], "warp_weights": [w, deformer["k"]],
+                          "deform_nodes": [deformer["nodes"], 3],
+                          "deform_pos": [deformer["nodes"], deformer["width"]]})
+    except (KeyError, TypeError) as err:
+        raise InputError(f"{where}: the manifest lacks {err}") from None
+    for name, shape in needs.items():
+        if name not in arrays or list(arrays[name].shape) != shape:
+            raise InputError(f"{where}: {name} must have shape {shape}, has "
+                             f"{list(arrays[name].shape) if name in arrays else 'no file'}")
+    top = {"baked_vertices": (baked["res"] + 1) ** 3, "warp_vertices": (occ + 1) ** 3}
+    for name, limit in top.items():
+        if name in arrays and arrays[name].size and int(arrays[name].max()) >= limit:
+            raise InputError(f"{where}: {name} holds a vertex id outside the lattice")
+    if deformer is not None and arrays["warp_slots"].size and (
+            arrays["warp_slots"].min() < 0 or arrays["warp_slots"].max() >= deformer["nodes"]):
+        raise InputError(f"{where}: warp_slots names a node outside the deformer's nodes")
+
+
+def export_web(avatar, out: "str | Path") -> Dict[str, float]:
+    """Write ``avatar``'s package to ``out``; its size and file count."""
+    manifest, arrays = build_package(avatar)
+    write_package(manifest, arrays, Path(out))
+    package = read_package(out)  # what a page will be handed, read back through the checks
+    return {"package_bytes": float(sum(a.nbytes for a in package.arrays.values())),
+            "package_files": float(len(package.arrays))}

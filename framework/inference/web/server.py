@@ -1,0 +1,79 @@
+"""The avatar page and its package over HTTP: mounted on ``task=serve``'s app, or alone.
+
+Why its own routes: the page (``page/avatar.html``, ``page/avatar.js``) and a package folder
+are static, but a package comes from a user, so only the files its verified manifest names
+(plus the manifest and its signature) are served: no request can name a path outside the
+folder, and a package that fails :func:`read_package` is refused at start, in one line.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import threading
+from pathlib import Path
+from typing import Iterator, Optional
+
+from aiohttp import web
+
+from framework.inference.web.package import MANIFEST, read_package
+
+PAGE_DIR = Path(__file__).with_name("page")
+#: the signature beside a signed package's manifest (framework/inference/web/provenance.py)
+SIGNATURE = "manifest.sig"
+
+
+def add_routes(app: web.Application, package: Optional["str | Path"],
+               page_config: Optional[dict] = None) -> None:
+    """``/avatar`` (the page), ``/avatar/avatar.js`` and ``/avatar/package/<file>``."""
+    files = {}
+    if package is not None:
+        folder = Path(package)
+        read_package(folder)  # refused here, in one line, not on a page
+        names = [MANIFEST, SIGNATURE] + [f"{n}.bin" for n in
+                                         json.loads((folder / MANIFEST).read_text())["files"]]
+        files = {n: folder / n for n in names if (folder / n).is_file()}
+    config = json.dumps({"package": "package/" if files else None, **(page_config or {})})
+
+    async def page(request):
+        html = (PAGE_DIR / "avatar.html").read_text().replace(
+            "{{config}}", config.replace("<", "\\u003c"))
+        return web.Response(text=html, content_type="text/html")
+
+    async def script(request):
+        return web.FileResponse(PAGE_DIR / "avatar.js",
+                                headers={"Content-Type": "text/javascript"})
+
+    async def package_file(request):
+        path = files.get(request.match_info["name"])
+        if path is None:
+            raise web.HTTPNotFound(reason="not a file of this avatar package")
+        return web.FileResponse(path, headers={"Cache-Control": "no-store"})
+
+    app.router.add_get("/avatar", page)
+    app.router.add_get("/avatar/avatar.js", script)
+    app.router.add_get("/avatar/package/{name}", package_file)
+
+
+@contextlib.contextmanager
+def serving(package: "str | Path", host: str = "127.0.0.1") -> Iterator[str]:
+    """The page and ``package`` served on a free port in a thread; yields the page's URL."""
+    import asyncio
+
+    loop = asyncio.new_event_loop()
+    app = web.Application()
+    add_routes(app, package)
+    runner = web.AppRunner(app, access_log=None)
+    loop.run_until_complete(runner.setup())
+    site = web.TCPSite(runner, host, 0)
+    loop.run_until_complete(site.start())
+    port = runner.addresses[0][1]
+    thread = threading.Thread(target=loop.run_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://{host}:{port}/avatar"
+    finally:
+        asyncio.run_coroutine_threadsafe(runner.cleanup(), loop).result(10)
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(10)
+        loop.close()
