@@ -333,7 +333,10 @@ class ExportConfig:
     """The export task's options (``export.*``): the trained field as ONNX (framework/inference/onnx_export.py)."""
 
     checkpoint: Optional[str] = None
-    #: directory to write; null: ``<run dir>/onnx``.
+    #: ``onnx`` (the radiance function) or ``web`` (a baked avatar's web package for the
+    #: browser path, framework/inference/web/package.py).
+    format: str = "onnx"
+    #: directory to write; null: ``<run dir>/onnx`` (``<run dir>/web`` for ``format=web``).
     output: Optional[str] = None
     #: random samples on which ONNX Runtime is checked against PyTorch.
     verify_samples: int = 65536
@@ -341,6 +344,8 @@ class ExportConfig:
     tolerance: float = 1e-3
 
     def __post_init__(self) -> None:
+        if self.format not in ("onnx", "web"):
+            raise ConfigError(f"export.format={self.format}: must be onnx or web")
         if self.verify_samples < 1:
             raise ConfigError(f"export.verify_samples={self.verify_samples}: must be >= 1")
         if not self.tolerance > 0:

@@ -1,4 +1,5 @@
-"""``task=export``: a checkpoint's radiance function as ONNX, verified against PyTorch.
+"""``task=export``: a checkpoint's radiance function as ONNX, verified against PyTorch; with
+``export.format=web`` a baked avatar's web package (framework/inference/web/package.py).
 
 Writes ``<export.output or run dir/onnx>/`` (radiance.onnx, density.onnx, frame.onnx for a
 deformer with per-frame work, export.json; see framework/inference/onnx_export.py). Render, evaluate and stream
@@ -23,7 +24,8 @@ class ExportTask(Task):
 
     @staticmethod
     def _output(cfg, output_dir) -> Path:
-        return Path(cfg.export.output) if cfg.export.output else Path(output_dir) / "onnx"
+        return Path(cfg.export.output) if cfg.export.output else \
+            Path(output_dir) / ("web" if cfg.export.format == "web" else "onnx")
 
     def run(self, cfg, output_dir):
         from omegaconf import OmegaConf
@@ -34,6 +36,12 @@ class ExportTask(Task):
         opts = OmegaConf.to_object(cfg.export)
         avatar = load_avatar(checkpoint_of(cfg, "export"), device_of(cfg))
         out = self._output(cfg, output_dir)
+        if opts.format == "web":  # a baked avatar for the browser path (docs/live.md)
+            from framework.inference.web.package import export_web
+
+            metrics = export_web(avatar, out)
+            print(f"export: {out} (web package, {metrics['package_bytes'] / 2 ** 20:.2f} MiB)")
+            return metrics
         metrics = export_onnx(avatar.graph, out, opts.verify_samples, seed=cfg.seed,
                               tolerance=opts.tolerance, source=str(opts.checkpoint))
         print(f"export: {out} (max |d sigma| {metrics['sigma_max_abs_diff']:.2e}, "

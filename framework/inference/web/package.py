@@ -7,17 +7,20 @@ A package is a folder: ``manifest.json`` (format, version, the numbers the page'
 and per file its dtype, shape, size and SHA-256) and one little-endian ``<name>.bin`` array per
 entry of :data:`ARRAYS` (plus ``face_<key>.bin`` for the face model). What it holds, and why so:
 
-* the occupancy grid (uint8 per cell) and the warp lattice's vertices: the march's rule 2 and
-  the per-frame warp grid (framework/kernels/march.py, framework/rendering/warp_grid.py);
-* the baked grid as the framework stores it: the sorted ids of the stored lattice vertices (the
-  page rebuilds ``index``: vertex ``i`` -> row ``i + 1``), raw density as float16 and the
-  features quantised to uint8 per channel (``lo + q * scale``); row 0 is the empty row;
+* the occupancy grid as one bit per cell (little-endian bit order, cell flat ids): the march's
+  rule 2, and the warp lattice, which is the occupied cells' vertices (framework/kernels/
+  march.py, framework/rendering/warp_grid.py);
+* the baked grid as the framework stores it, its index as one bit per baked cell: the stored
+  vertices are exactly the corners of the cells whose 8 corners are all stored (checked at
+  export), so the page rebuilds ``index`` (the ``i``-th stored vertex in flat order -> row
+  ``i + 1``); raw density as float16 and the features quantised to uint8 per channel
+  (``lo + q * scale``); row 0 is the empty row;
 * the colour head's layers (float32), the code encoder's scale folded into the code columns;
 * the deformer (``dq_grid``) as what the page evaluates per frame: the node network's first
   layer at the nodes (positions are fixed, so their encoding is precomputed), its code columns,
   trunk and output layer, and per warp-lattice vertex the blend's node slots and weights (they
-  depend on positions only); the page runs the network on the code, blends, and gets the
-  frame's warp table -- the same table ``FrameWarp`` holds;
+  depend on positions only; uint16 and float16); the page runs the network on the code,
+  blends, and gets the frame's warp table -- the same table ``FrameWarp`` holds;
 * the face model's arrays (the seat geometry and the sender's pose fit).
 
 A package is untrusted on load (:func:`read_package`): the manifest is bounded JSON, only
@@ -48,10 +51,10 @@ MANIFEST = "manifest.json"
 #: the issue's budget per avatar (a page loads it once per call)
 MAX_BYTES = 20 * 2 ** 20
 #: the arrays of a package and their dtypes (``face_<key>`` entries are float32)
-ARRAYS = {"occupancy": "uint8", "baked_vertices": "uint32", "density": "float16",
-          "features": "uint8", "color_head": "float32", "warp_vertices": "uint32",
-          "deform_nodes": "float32", "deform_pos": "float32", "deform_code": "float32",
-          "deform_net": "float32", "warp_slots": "int32", "warp_weights": "float32"}
+ARRAYS = {"occupancy": "uint8", "baked_cells": "uint8", "density": "float16",
+          "features": "uint8", "color_head": "float32", "deform_nodes": "float32",
+          "deform_pos": "float32", "deform_code": "float32", "deform_net": "float32",
+          "warp_slots": "uint16", "warp_weights": "float16"}
 _FACE = re.compile(r"^face_[a-z0-9_]{1,40}$")
 #: a manifest is numbers and names: far below this
 _MANIFEST_MAX = 2 ** 20
@@ -64,6 +67,18 @@ class WebPackage:
     manifest: Dict[str, Any]
     arrays: Dict[str, np.ndarray]
     folder: Path
+
+    def cells(self, name: str, res: int) -> torch.Tensor:
+        """Flat ids of the cells set in the bit mask ``name`` of a ``res^3`` grid."""
+        bits = np.unpackbits(self.arrays[name], bitorder="little")[:res ** 3]
+        return torch.from_numpy(np.flatnonzero(bits))
+
+    def baked_vertices(self) -> torch.Tensor:
+        """The stored lattice vertices, sorted: the ``i``-th has row ``i + 1``."""
+        from framework.geometry import grid
+
+        res = self.manifest["baked"]["res"]
+        return grid.cell_vertices(self.cells("baked_cells", res), res)
 
     def features(self) -> np.ndarray:
         """The dequantised feature table ``[V + 1, F]`` (row 0 zero, as the framework's)."""
@@ -129,12 +144,15 @@ def _deformer(graph, lattice) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
                           "(its warp grid lives on it)")
     mlp = deformer.mlp
     g = deformer.node_positions()
+    if len(g) > 2 ** 16:
+        raise ConfigError(f"export.format=web: {len(g)} deformer nodes; the package indexes "
+                          "at most 65536")
     with torch.no_grad():
         pos = mlp.embed_pos(deformer.to_unit(g))
         slots, weights = deformer.neighbours(lattice.points)
     arrays = {"deform_nodes": g.float().numpy(), "deform_pos": pos.float().numpy(),
-              "warp_slots": slots.to(torch.int32).numpy(),
-              "warp_weights": weights.float().numpy()}
+              "warp_slots": slots.numpy().astype(np.uint16),
+              "warp_weights": weights.float().numpy().astype(np.float16)}
     if mlp.code_in is not None:
         scale = _identity_scale(mlp.code_encoder, "deformer.code_encoder")
         arrays["deform_code"] = (mlp.code_in.weight.detach() * scale).float().numpy()
@@ -166,9 +184,7 @@ def build_package(avatar) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
     box = occupancy.occupied_box()
     if box is None:
         raise InputError("export.format=web: the avatar's occupancy grid is empty")
-    vertices = torch.nonzero(sparse.index).squeeze(1)  # rows 1..V in vertex order
-    if not torch.equal(sparse.index[vertices].long(), torch.arange(1, len(vertices) + 1)):
-        raise InputError("export.format=web: the baked index is not in vertex order")
+    cells = _baked_cells(sparse)
     features = sparse.features.float().numpy()
     lo, hi = features[1:].min(0), features[1:].max(0)
     scale = np.maximum(hi - lo, 1e-12) / 255.0
@@ -176,13 +192,9 @@ def build_package(avatar) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
     lattice = None if graph.deformer.rigid else WarpLattice.of(occupancy)
     head_meta, head = _color_head(field.color_head, int(features.shape[1]))
     deform_meta, deform = _deformer(graph, lattice)
-    arrays = {"occupancy": occupancy.occupied.to(torch.uint8).numpy(),
-              "baked_vertices": vertices.to(torch.int64).numpy().astype(np.uint32),
+    arrays = {"occupancy": _bits(occupancy.occupied), "baked_cells": _bits(cells),
               "density": sparse.density.float().numpy().astype(np.float16),
               "features": quantised, "color_head": head, **deform}
-    if lattice is not None:
-        arrays["warp_vertices"] = torch.nonzero(lattice.index).squeeze(1).numpy() \
-            .astype(np.uint32)
     for key, value in avatar.face_model.items():
         name = f"face_{key.lower()}"
         if not _FACE.match(name):
@@ -205,6 +217,26 @@ def build_package(avatar) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
         "color_head": head_meta, "deformer": deform_meta,
     }
     return manifest, arrays
+
+
+def _baked_cells(sparse) -> torch.Tensor:
+    """The baked cells as a mask ``[res^3]``: those whose 8 corners are all stored; refused
+    unless their corners are exactly the stored vertices, in row order (module docstring)."""
+    from framework.geometry import grid
+
+    res, stored = sparse.res, sparse.index > 0
+    cells = torch.arange(res ** 3)
+    corners = grid.flat_id(grid.unflat(cells, res)[:, None, :] + grid.CORNERS, res + 1)
+    mask = stored[corners].all(1)
+    vertices = grid.cell_vertices(torch.nonzero(mask).squeeze(1), res)
+    if not torch.equal(grid.vertex_rows(vertices, res), sparse.index.to(torch.int32)):
+        raise InputError("export.format=web: the baked grid's stored vertices are not the "
+                         "corners of whole cells in row order (not a task=bake grid)")
+    return mask
+
+
+def _bits(mask: torch.Tensor) -> np.ndarray:
+    return np.packbits(mask.numpy().astype(bool), bitorder="little")
 
 
 def _floats(value) -> list:
@@ -291,21 +323,25 @@ def read_package(folder: "str | Path") -> WebPackage:
                              "(damaged or replaced)")
         arrays[name] = np.frombuffer(data, np.dtype(entry["dtype"]).newbyteorder("<")) \
             .reshape(entry["shape"])
-    _check_shapes(manifest, arrays, where)
-    return WebPackage(manifest, arrays, folder)
+    package = WebPackage(manifest, arrays, folder)
+    _check_shapes(manifest, package, where)
+    return package
 
 
-def _check_shapes(manifest: Dict[str, Any], arrays: Dict[str, np.ndarray], where: str) -> None:
+def _check_shapes(manifest: Dict[str, Any], package: WebPackage, where: str) -> None:
     """The arrays agree with the numbers the page indexes them by (a row out of range would be
     read as garbage, not an error, on a GPU)."""
+    arrays = package.arrays
     try:
         occ, baked = manifest["occupancy"]["res"], manifest["baked"]
         rows, feature_dim = baked["rows"], manifest["color_head"]["feature_dim"]
-        needs = {"occupancy": [occ ** 3], "density": [rows], "features": [rows, feature_dim],
-                 "baked_vertices": [rows - 1]}
+        needs = {"occupancy": [-(-occ ** 3 // 8)], "baked_cells": [-(-baked["res"] ** 3 // 8)],
+                 "density": [rows], "features": [rows, feature_dim]}
         deformer = manifest["deformer"]
         if deformer is not None:
-            w = arrays["warp_vertices"].shape[0] if "warp_vertices" in arrays else -1
+            from framework.geometry import grid
+
+            w = len(grid.cell_vertices(package.cells("occupancy", occ), occ))
             needs.update({"warp_slots": [w, deformer["k"]], "warp_weights": [w, deformer["k"]],
                           "deform_nodes": [deformer["nodes"], 3],
                           "deform_pos": [deformer["nodes"], deformer["width"]]})
@@ -315,12 +351,11 @@ def _check_shapes(manifest: Dict[str, Any], arrays: Dict[str, np.ndarray], where
         if name not in arrays or list(arrays[name].shape) != shape:
             raise InputError(f"{where}: {name} must have shape {shape}, has "
                              f"{list(arrays[name].shape) if name in arrays else 'no file'}")
-    top = {"baked_vertices": (baked["res"] + 1) ** 3, "warp_vertices": (occ + 1) ** 3}
-    for name, limit in top.items():
-        if name in arrays and arrays[name].size and int(arrays[name].max()) >= limit:
-            raise InputError(f"{where}: {name} holds a vertex id outside the lattice")
-    if deformer is not None and arrays["warp_slots"].size and (
-            arrays["warp_slots"].min() < 0 or arrays["warp_slots"].max() >= deformer["nodes"]):
+    if len(package.baked_vertices()) != rows - 1:
+        raise InputError(f"{where}: baked_cells stores {len(package.baked_vertices())} "
+                         f"vertices, the tables have {rows - 1} rows")
+    if deformer is not None and arrays["warp_slots"].size and \
+            int(arrays["warp_slots"].max()) >= deformer["nodes"]:
         raise InputError(f"{where}: warp_slots names a node outside the deformer's nodes")
 
 

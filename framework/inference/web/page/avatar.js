@@ -15,8 +15,33 @@ function hex(buffer) {
   return Array.from(new Uint8Array(buffer), b => b.toString(16).padStart(2, "0")).join("");
 }
 
-const VIEWS = {uint8: Uint8Array, uint32: Uint32Array, int32: Int32Array, float16: Uint16Array,
+const VIEWS = {uint8: Uint8Array, uint16: Uint16Array, float16: Uint16Array,
                float32: Float32Array};
+
+function halfToFloat(h) {  // IEEE binary16 bits -> number
+  const e = (h >> 10) & 31, f = h & 1023, sign = h & 0x8000 ? -1 : 1;
+  if (e === 0) return sign * f * 2 ** -24;
+  if (e === 31) return f ? NaN : sign * Infinity;
+  return sign * (1 + f / 1024) * 2 ** (e - 15);
+}
+
+function cellBit(bits, c) { return (bits[c >> 3] >> (c & 7)) & 1; }
+
+// The sorted vertex ids of the cells set in a res^3 bit mask (grid.cell_vertices)
+export function cellVertices(bits, res) {
+  const n = res + 1, mark = new Uint8Array(n * n * n);
+  for (let c = 0; c < res * res * res; c++) {
+    if (!cellBit(bits, c)) continue;
+    const i = Math.floor(c / (res * res)), j = Math.floor(c / res) % res, k = c % res;
+    for (let o = 0; o < 8; o++)
+      mark[((i + (o >> 2)) * n + j + ((o >> 1) & 1)) * n + k + (o & 1)] = 1;
+  }
+  let count = 0;
+  for (let v = 0; v < mark.length; v++) count += mark[v];
+  const out = new Uint32Array(count);
+  for (let v = 0, r = 0; v < mark.length; v++) if (mark[v]) out[r++] = v;
+  return out;
+}
 
 // The package at base/: the manifest, then every file it lists, each checked against its
 // size and SHA-256; returns {manifest, manifestBytes, arrays} or throws a one-line reason.
@@ -45,6 +70,19 @@ export async function loadPackage(base, fetchBytes) {
     if (hex(await crypto.subtle.digest("SHA-256", bytes)) !== entry.sha256)
       throw new Error(`package file ${name}.bin does not match its SHA-256 (damaged or replaced)`);
     arrays[name] = new View(bytes.buffer, bytes.byteOffset, count);
+  }
+  arrays.baked_vertices = cellVertices(arrays.baked_cells, manifest.baked.res);
+  if (arrays.baked_vertices.length !== manifest.baked.rows - 1)
+    throw new Error(`baked_cells stores ${arrays.baked_vertices.length} vertices, the tables ` +
+                    `have ${manifest.baked.rows - 1} rows`);
+  const occ = new Uint8Array(manifest.occupancy.res ** 3);
+  for (let c = 0; c < occ.length; c++) occ[c] = cellBit(arrays.occupancy, c);
+  arrays.occupied = occ;
+  if (manifest.deformer !== null) {
+    arrays.warp_vertices = cellVertices(arrays.occupancy, manifest.occupancy.res);
+    arrays.warp_weights = Float32Array.from(arrays.warp_weights, halfToFloat);
+    for (const s of arrays.warp_slots)
+      if (s >= manifest.deformer.nodes) throw new Error("warp_slots names a node outside the deformer");
   }
   return {manifest, manifestBytes, arrays};
 }
@@ -316,7 +354,7 @@ export class WebAvatar {
     gl.useProgram(this.program);
     const occ = m.occupancy, baked = m.baked;
     this.units = 0;
-    this.texture3d("occ", gl.R8UI, gl.RED_INTEGER, gl.UNSIGNED_BYTE, occ.res, a.occupancy);
+    this.texture3d("occ", gl.R8UI, gl.RED_INTEGER, gl.UNSIGNED_BYTE, occ.res, a.occupied);
     this.texture3d("bakedIndex", gl.R32I, gl.RED_INTEGER, gl.INT, baked.res + 1,
                    this.index(a.baked_vertices, baked.res + 1));
     this.texture2d("density", gl.R16F, gl.RED, gl.HALF_FLOAT, 1, a.density);

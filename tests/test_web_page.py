@@ -1,0 +1,126 @@
+"""The receiver's page (framework/inference/web/page/) in headless Chromium: its WebGL2 render
+of a web package matches the framework's fused marcher on the same camera and code, for a
+rigid avatar and a deformed frame, and a damaged package is refused with its reason."""
+
+from __future__ import annotations
+
+import base64
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from tests.browser import browser, page_until
+from tests.web_avatar import web_baked  # noqa: F401  (the session fixture)
+
+SIZE = 40
+#: page vs framework: float16 density, uint8 features and the page's 8-bit canvas differ from
+#: the framework's float32 tables and image by far less than this (measured: ~60 dB)
+MIN_PSNR = 40.0
+
+
+def _variants(path):
+    """Two avatars from the tiny bake: ``rigid`` (the identity deformer) and ``deformed``
+    (the dq_grid deformer given output weights that move the head by about a cell), both made
+    denser (the tiny bake is barely trained) so the views hold opaque, early-terminating rays."""
+    from framework.inference.avatar import load_avatar
+    from plugins.deformers.none import NoDeformer
+
+    base = load_avatar(path)
+    with torch.no_grad():
+        base.graph.field.density_table[1:] += 4.0
+    rigid, deformed = base, copy.deepcopy(base)
+    rigid.graph.deformer = NoDeformer(NoDeformer.Config(name="none"))
+    out = deformed.graph.deformer.mlp.out
+    with torch.no_grad():
+        out.weight.copy_(torch.randn(out.weight.shape, generator=torch.Generator()
+                                     .manual_seed(0)) * 0.1)
+    return {"rigid": rigid, "deformed": deformed}
+
+
+def _camera(size):
+    from framework.geometry.cameras import round_table_seats
+
+    K, c2h = round_table_seats(6, image_size=(size, size))[2]
+    return torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(c2h, dtype=torch.float32)
+
+
+def _framework_view(avatar, code):
+    from framework.core.config import InferenceConfig
+
+    renderer = avatar.renderer(InferenceConfig(kernels="warp"))
+    assert renderer.active["fused_march"]
+    frame = renderer.prepare(code)
+    return renderer.render_view(*_camera(SIZE), SIZE, SIZE, frame), frame
+
+
+def _psnr(a, b):
+    return float(-10 * np.log10(np.mean((a - b) ** 2)))
+
+
+def _page_view(page, code):
+    K, c2h = _camera(SIZE)
+    data = page.evaluate("([c, k, s]) => window.roundtable.renderView(c, k, s, s)",
+                         [{"K": K.tolist(), "camToHead": c2h.tolist()}, code.tolist(), SIZE])
+    return np.frombuffer(base64.b64decode(data), np.uint8).reshape(SIZE, SIZE, 4)[..., :3] / 255.0
+
+
+@pytest.fixture(scope="module")
+def packages(web_baked, tmp_path_factory):  # noqa: F811
+    from framework.inference.web.package import export_web
+
+    root = tmp_path_factory.mktemp("pages")
+    avatars = _variants(web_baked)
+    for name, avatar in avatars.items():
+        export_web(avatar, root / name)
+    return root, avatars
+
+
+@pytest.mark.parametrize("variant", ["rigid", "deformed"])
+def test_page_render_matches_the_fused_marcher(packages, variant):
+    from framework.inference.web.server import serving
+
+    root, avatars = packages
+    avatar = avatars[variant]
+    code = torch.randn(avatar.graph.code_dim, generator=torch.Generator().manual_seed(1))
+    truth, frame = _framework_view(avatar, code)
+    rgb = truth["rgb"].clamp(0, 1).numpy()
+    assert truth["opacity"].max() > 0.9  # opaque rays: early termination is exercised
+    with serving(root / variant) as url, browser() as context:
+        page = context.new_page()
+        page.goto(url)
+        page_until(page, "() => window.roundtable.ready || window.roundtable.error", "the page")
+        assert page.evaluate("() => window.roundtable.error") is None
+        image = _page_view(page, code)
+        if variant == "deformed":
+            table = np.array(page.evaluate("() => window.roundtable.warpTable()"))
+            warp = frame.warp.table[1:].numpy()
+            np.testing.assert_allclose(table.reshape(-1, 4)[1:, :3], warp, atol=1e-4)  # f16 weights
+            moved = np.abs(warp - frame.warp.lattice.points.numpy()).max()
+            cell = float((avatar.graph.field.aabb[3:] - avatar.graph.field.aabb[:3]).max()) / \
+                avatar.graph.field.res
+            assert moved > cell  # the warp matters at the grid's scale
+    psnr = _psnr(image, rgb)
+    print(f"{variant}: page vs fused marcher {psnr:.1f} dB PSNR ({SIZE}x{SIZE})")
+    assert psnr >= MIN_PSNR
+    other = _framework_view(avatar, -code)[0]["rgb"].clamp(0, 1).numpy()
+    if variant == "deformed":  # another code is another image: the code reaches the page
+        assert _psnr(image, other) < psnr - 10
+
+
+def test_page_refuses_a_damaged_package_saying_why(packages, tmp_path):
+    import shutil
+
+    from framework.inference.web.server import serving
+
+    root, _ = packages
+    bad = shutil.copytree(root / "rigid", tmp_path / "bad")
+    with serving(bad) as url, browser() as context:
+        data = (bad / "density.bin").read_bytes()
+        (bad / "density.bin").write_bytes(bytes([data[0] ^ 1]) + data[1:])  # after the check
+        page = context.new_page()
+        page.goto(url)
+        error = page_until(page, "() => window.roundtable.error", "the refusal")
+        assert page.inner_text("#status") == "refused: " + error  # one line, on the page
+    assert "density.bin does not match its SHA-256" in error
