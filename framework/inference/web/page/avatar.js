@@ -1,6 +1,7 @@
 // The receiver's renderer: a web avatar package (framework/inference/web/package.py) ray-marched
 // in a WebGL2 fragment shader with framework/kernels/march.py's rule, one fragment per ray:
-// clip to the occupied box, fixed steps kept where the midpoint's occupancy cell is occupied,
+// clip to the occupied box, fixed steps kept where the midpoint's occupancy cell is occupied
+// (an empty cell skipped in one step, the kernel's DDA),
 // the frame's warp grid (trilinear over the occupied cells' vertices), the baked grid's
 // trilinear lookup (sigma = exp(min(raw, 15))), front-to-back compositing with early
 // termination, then deferred shading: the colour head once per ray on the composited features.
@@ -278,14 +279,29 @@ void main() {
   vec4 acc[FT];
   for (int i = 0; i < FT; i++) acc[i] = vec4(0.0);
   float opacity = 0.0, optical = 0.0, trans = 1.0; int n = 0;
-  for (int k = 0; k < count; k++) {
+  vec3 cellSize = (occHi - occLo) / float(occRes);
+  int k = 0;
+  for (; k < count; k++) {
     float sa = s0 + float(k);
     float ts = max(sa * stepSize, t0), te = min(min(sa + 1.0, s1) * stepSize, t1);
     float mid = 0.5 * (ts + te);
     vec3 p = o + d * mid;
     ivec3 oc = clamp(ivec3(floor((p - occLo) / (occHi - occLo) * float(occRes))), ivec3(0),
                      ivec3(occRes - 1));
-    if (texelFetch(occ, oc.zyx, 0).r == 0u || !(te > ts)) continue;
+    if (texelFetch(occ, oc.zyx, 0).r == 0u) {
+      // an empty cell is left in one step (march._next_sample's DDA): to the first step whose
+      // midpoint can lie past the cell's exit, less 1 % of a step for rounding
+      float tExit = 1e30;
+      for (int a = 0; a < 3; a++)
+        if (d[a] != 0.0) {
+          float face = float(oc[a]) + (d[a] > 0.0 ? 1.0 : 0.0);
+          tExit = min(tExit, (occLo[a] + face * cellSize[a] - o[a]) / d[a]);
+        }
+      float target = min((tExit - t0) / stepSize, float(count)) - 0.5 - 1e-2;
+      k = max(k + 1, int(ceil(target))) - 1;  // the loop's k++ follows
+      continue;
+    }
+    if (!(te > ts)) continue;
     vec3 x = p;
     ivec3 cell; vec3 f;
     if (useWarp != 0) {
