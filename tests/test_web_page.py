@@ -124,3 +124,47 @@ def test_page_refuses_a_damaged_package_saying_why(packages, tmp_path):
         error = page_until(page, "() => window.roundtable.error", "the refusal")
         assert page.inner_text("#status") == "refused: " + error  # one line, on the page
     assert "density.bin does not match its SHA-256" in error
+
+
+def test_page_shows_whose_avatar_and_refuses_another_key_or_a_forged_signature(packages,
+                                                                               tmp_path):
+    import json
+
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from framework.inference.web.package import build_package, write_package
+    from framework.inference.web.provenance import consent_record, public_hex
+    from framework.inference.web.server import serving
+
+    _, avatars = packages
+    manifest, arrays = build_package(avatars["rigid"])
+    alice, mallory = Ed25519PrivateKey.generate(), Ed25519PrivateKey.generate()
+    for name, key in (("alice", alice), ("mallory", mallory)):
+        write_package({**manifest, "consent": consent_record(key, "Alice", __file__)}, arrays,
+                      tmp_path / name, key.sign)
+    expect = {"expectedKey": public_hex(alice)}
+
+    def status(folder, after_start=None):
+        with serving(folder, page_config=expect) as url, browser() as context:
+            if after_start:
+                after_start(folder)
+            page = context.new_page()
+            page.goto(url)
+            page_until(page, "() => window.roundtable.ready || window.roundtable.error", "page")
+            return page.evaluate("() => window.roundtable.error"), page.inner_text("#status")
+
+    error, shown = status(tmp_path / "alice")
+    assert error is None and shown.startswith(f"Alice's avatar (key {public_hex(alice)[:16]}")
+
+    error, _ = status(tmp_path / "mallory")
+    assert error.startswith(f"the package is signed by key {public_hex(mallory)[:16]}..., not "
+                            "by the participant's key")
+
+    def rename(folder):  # after the server's own check: the page checks again
+        m = json.loads((folder / "manifest.json").read_text())
+        m["consent"]["who"] = "Bob"
+        (folder / "manifest.json").write_text(json.dumps(m))
+
+    error, shown = status(tmp_path / "alice", rename)
+    assert error == "the package's signature does not verify with the key of Bob (forged or " \
+                    "altered)" and shown == "refused: " + error

@@ -338,6 +338,11 @@ class ExportConfig:
     format: str = "onnx"
     #: directory to write; null: ``<run dir>/onnx`` (``<run dir>/web`` for ``format=web``).
     output: Optional[str] = None
+    #: ``format=web``: the owner's Ed25519 key (PEM; made there when absent) that signs the
+    #: package, with the consent record of ``owner`` and ``source_clip`` (its SHA-256).
+    signing_key: Optional[str] = None
+    owner: Optional[str] = None
+    source_clip: Optional[str] = None
     #: random samples on which ONNX Runtime is checked against PyTorch.
     verify_samples: int = 65536
     #: largest accepted difference (rgb absolute, sigma relative to max(1, |sigma|)).
@@ -346,6 +351,10 @@ class ExportConfig:
     def __post_init__(self) -> None:
         if self.format not in ("onnx", "web"):
             raise ConfigError(f"export.format={self.format}: must be onnx or web")
+        if self.signing_key and (self.format != "web" or not self.owner or not self.source_clip):
+            raise ConfigError("export.signing_key signs a web package: give export.format=web, "
+                              "export.owner=<name> and export.source_clip=<the clip it was "
+                              "trained from>")
         if self.verify_samples < 1:
             raise ConfigError(f"export.verify_samples={self.verify_samples}: must be >= 1")
         if not self.tolerance > 0:

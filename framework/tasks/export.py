@@ -38,9 +38,14 @@ class ExportTask(Task):
         out = self._output(cfg, output_dir)
         if opts.format == "web":  # a baked avatar for the browser path (docs/live.md)
             from framework.inference.web.package import export_web
+            from framework.inference.web.provenance import owner_signature
 
-            metrics = export_web(avatar, out)
-            print(f"export: {out} (web package, {metrics['package_bytes'] / 2 ** 20:.2f} MiB)")
+            consent, sign, made = owner_signature(opts.signing_key, opts.owner, opts.source_clip) \
+                if opts.signing_key else (None, None, False)
+            metrics = export_web(avatar, out, consent, sign)
+            print(f"export: {out} (web package, {metrics['package_bytes'] / 2 ** 20:.2f} MiB, "
+                  + (f"signed by {opts.owner}" + (f", new key {opts.signing_key}" if made else "")
+                     if consent else "unsigned") + ")")
             return metrics
         metrics = export_onnx(avatar.graph, out, opts.verify_samples, seed=cfg.seed,
                               tolerance=opts.tolerance, source=str(opts.checkpoint))

@@ -36,7 +36,7 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Tuple
+from typing import Any, Callable, Dict, Optional, Tuple
 
 import numpy as np
 import torch
@@ -48,6 +48,8 @@ from framework.core.jsonread import read_bytes, read_json
 FORMAT = "roundtable-web-avatar"
 VERSION = 1
 MANIFEST = "manifest.json"
+#: the owner's signature of the manifest's bytes (framework/inference/web/provenance.py)
+SIGNATURE = "manifest.sig"
 #: the issue's budget per avatar (a page loads it once per call)
 MAX_BYTES = 20 * 2 ** 20
 #: the arrays of a package and their dtypes (``face_<key>`` entries are float32)
@@ -249,8 +251,10 @@ def _entry(array: np.ndarray) -> Dict[str, Any]:
             "sha256": hashlib.sha256(data.tobytes()).hexdigest()}
 
 
-def write_package(manifest: Dict[str, Any], arrays: Dict[str, np.ndarray], out: Path) -> Path:
-    """Write a package folder atomically (refused over :data:`MAX_BYTES` before writing)."""
+def write_package(manifest: Dict[str, Any], arrays: Dict[str, np.ndarray], out: Path,
+                  sign: Optional[Callable[[bytes], bytes]] = None) -> Path:
+    """Write a package folder atomically (refused over :data:`MAX_BYTES` before writing);
+    ``sign(manifest bytes) -> signature`` adds ``manifest.sig`` (provenance.py)."""
     total = sum(a.nbytes for a in arrays.values())
     if total > MAX_BYTES:
         largest = sorted(arrays, key=lambda k: -arrays[k].nbytes)[:3]
@@ -264,6 +268,8 @@ def write_package(manifest: Dict[str, Any], arrays: Dict[str, np.ndarray], out: 
             (tmp / f"{name}.bin").write_bytes(np.ascontiguousarray(array).astype(
                 array.dtype.newbyteorder("<"), copy=False).tobytes())
         write_json(tmp / MANIFEST, manifest)
+        if sign is not None:
+            (tmp / SIGNATURE).write_bytes(sign((tmp / MANIFEST).read_bytes()))
     return out
 
 
@@ -359,10 +365,14 @@ def _check_shapes(manifest: Dict[str, Any], package: WebPackage, where: str) -> 
         raise InputError(f"{where}: warp_slots names a node outside the deformer's nodes")
 
 
-def export_web(avatar, out: "str | Path") -> Dict[str, float]:
-    """Write ``avatar``'s package to ``out``; its size and file count."""
+def export_web(avatar, out: "str | Path", consent: Optional[Dict[str, Any]] = None,
+               sign: Optional[Callable[[bytes], bytes]] = None) -> Dict[str, float]:
+    """Write ``avatar``'s package to ``out`` (with its consent record and signature, when
+    given); its size and file count."""
     manifest, arrays = build_package(avatar)
-    write_package(manifest, arrays, Path(out))
+    if consent is not None:
+        manifest["consent"] = consent
+    write_package(manifest, arrays, Path(out), sign)
     package = read_package(out)  # what a page will be handed, read back through the checks
     return {"package_bytes": float(sum(a.nbytes for a in package.arrays.values())),
             "package_files": float(len(package.arrays))}

@@ -3,7 +3,8 @@
 Why its own routes: the page (``page/avatar.html``, ``page/avatar.js``) and a package folder
 are static, but a package comes from a user, so only the files its verified manifest names
 (plus the manifest and its signature) are served: no request can name a path outside the
-folder, and a package that fails :func:`read_package` is refused at start, in one line.
+folder, and a package that fails :func:`read_package` (or, signed, :func:`verify_package`) is
+refused at start, in one line. The page checks it all again: it trusts no server either.
 """
 
 from __future__ import annotations
@@ -16,11 +17,10 @@ from typing import Iterator, Optional
 
 from aiohttp import web
 
-from framework.inference.web.package import MANIFEST, read_package
+from framework.inference.web.package import MANIFEST, SIGNATURE, read_package
+from framework.inference.web.provenance import verify_package
 
 PAGE_DIR = Path(__file__).with_name("page")
-#: the signature beside a signed package's manifest (framework/inference/web/provenance.py)
-SIGNATURE = "manifest.sig"
 
 
 def add_routes(app: web.Application, package: Optional["str | Path"],
@@ -29,7 +29,9 @@ def add_routes(app: web.Application, package: Optional["str | Path"],
     files = {}
     if package is not None:
         folder = Path(package)
-        read_package(folder)  # refused here, in one line, not on a page
+        package = read_package(folder)  # refused here, in one line, not on a page
+        if "consent" in package.manifest or (folder / SIGNATURE).exists():
+            verify_package(folder)
         names = [MANIFEST, SIGNATURE] + [f"{n}.bin" for n in
                                          json.loads((folder / MANIFEST).read_text())["files"]]
         files = {n: folder / n for n in names if (folder / n).is_file()}
@@ -56,13 +58,14 @@ def add_routes(app: web.Application, package: Optional["str | Path"],
 
 
 @contextlib.contextmanager
-def serving(package: "str | Path", host: str = "127.0.0.1") -> Iterator[str]:
+def serving(package: "str | Path", host: str = "127.0.0.1",
+            page_config: Optional[dict] = None) -> Iterator[str]:
     """The page and ``package`` served on a free port in a thread; yields the page's URL."""
     import asyncio
 
     loop = asyncio.new_event_loop()
     app = web.Application()
-    add_routes(app, package)
+    add_routes(app, package, page_config)
     runner = web.AppRunner(app, access_log=None)
     loop.run_until_complete(runner.setup())
     site = web.TCPSite(runner, host, 0)

@@ -72,6 +72,7 @@ export async function loadPackage(base, fetchBytes) {
       throw new Error(`package file ${name}.bin does not match its SHA-256 (damaged or replaced)`);
     arrays[name] = new View(bytes.buffer, bytes.byteOffset, count);
   }
+  manifest.signature = await verifySignature(manifest, manifestBytes, get);
   arrays.baked_vertices = cellVertices(arrays.baked_cells, manifest.baked.res);
   if (arrays.baked_vertices.length !== manifest.baked.rows - 1)
     throw new Error(`baked_cells stores ${arrays.baked_vertices.length} vertices, the tables ` +
@@ -86,6 +87,22 @@ export async function loadPackage(base, fetchBytes) {
       if (s >= manifest.deformer.nodes) throw new Error("warp_slots names a node outside the deformer");
   }
   return {manifest, manifestBytes, arrays};
+}
+
+// The owner's Ed25519 signature of the manifest's bytes (provenance.py): "verified", or
+// "unsigned" when the package has neither a consent record nor a signature; throws otherwise
+async function verifySignature(manifest, manifestBytes, get) {
+  const record = manifest.consent;
+  let signature = null;
+  try { signature = await get("manifest.sig"); } catch (err) { signature = null; }
+  if (!record && !signature) return "unsigned";
+  if (!record || !signature) throw new Error("the package's consent record or signature is missing");
+  const raw = Uint8Array.from(record.public_key.match(/../g) || [], h => parseInt(h, 16));
+  const key = await crypto.subtle.importKey("raw", raw, {name: "Ed25519"}, false, ["verify"]);
+  if (!await crypto.subtle.verify({name: "Ed25519"}, key, signature, manifestBytes))
+    throw new Error(`the package's signature does not verify with the key of ${record.who} ` +
+                    "(forged or altered)");
+  return "verified";
 }
 
 // ------------------------------------------------------------------ the deformer, per frame
