@@ -1,0 +1,95 @@
+"""A participant of the relayed table in Python: sends its code packets, receives everyone's.
+
+Why in Python: the sender side of the browser path is the live path without the render
+(detect -> pose -> code, framework/inference/live.py), and a table of 8 measured on one
+2-core machine cannot hold 8 browsers rendering in SwiftShader; receivers here check exactly
+what a page checks (the grant against the roster key, then tag, replay and order per packet).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from dataclasses import dataclass, field
+from typing import Dict, Optional
+
+from aiortc import RTCConfiguration, RTCPeerConnection, RTCSessionDescription
+
+from framework.core.errors import InputError
+from framework.core.jsonread import parse_json
+from framework.inference.web.packets import (CodePacket, CodeStream, check_grant, encode,
+                                             grant_message, new_call_key)
+from framework.inference.web.relay import MAX_HELLO, hello_message
+
+
+@dataclass
+class Participant:
+    """``name`` at ``call``, signing its call key's grant with ``owner_key`` (Ed25519)."""
+
+    name: str
+    owner_key: object
+    call: str
+    roster: Dict[str, str]
+    slot: Optional[int] = None
+    streams: Dict[int, CodeStream] = field(default_factory=dict)
+    names: Dict[int, str] = field(default_factory=dict)
+    refusals: list = field(default_factory=list)
+    bytes_sent: int = 0
+    packets_sent: int = 0
+
+    def __post_init__(self):
+        self.key = new_call_key()
+        self.grant = self.owner_key.sign(grant_message(self.call, self.name, self.key))
+        self.pc = RTCPeerConnection(RTCConfiguration(iceServers=[]))
+        self.channel = self.pc.createDataChannel("codes")
+        self.channel.on("message", self._message)
+
+    async def join(self, session, url: str) -> None:
+        """Offer, join, wait for the channel, say hello (``session``: an aiohttp client)."""
+        opened = asyncio.Event()
+        self.channel.on("open", opened.set)
+        await self.pc.setLocalDescription(await self.pc.createOffer())
+        async with session.post(f"{url}/join", json={"participant": self.name,
+                                                     "sdp": self.pc.localDescription.sdp}) as r:
+            if r.status != 200:
+                raise InputError(f"{self.name}: the relay refused to join: {await r.text()}")
+            answer = await r.json()
+        self.slot = answer["slot"]
+        await self.pc.setRemoteDescription(RTCSessionDescription(answer["sdp"], "answer"))
+        await asyncio.wait_for(opened.wait(), 30)
+        self.channel.send(hello_message(self.name, self.key, self.grant, self.slot))
+
+    def send(self, frame: int, time_ms: float, pose, code) -> int:
+        """One frame's packet; its size in bytes."""
+        data = encode(CodePacket(self.slot, frame, time_ms, tuple(pose), code), self.key,
+                      self.call)
+        self.channel.send(data)
+        self.bytes_sent += len(data)
+        self.packets_sent += 1
+        return len(data)
+
+    def _message(self, message) -> None:
+        if isinstance(message, str):
+            try:
+                hello = parse_json(message.encode(), "hello", MAX_HELLO)
+                name, key = hello["participant"], bytes.fromhex(hello["call_key"])
+                check_grant(self.roster[name], self.call, name, key,
+                            bytes.fromhex(hello["grant"]))
+            except (InputError, KeyError, TypeError, ValueError) as err:
+                self.refusals.append(f"hello refused: {err}")
+                return
+            self.streams[int(hello["slot"])] = CodeStream(key, self.call)
+            self.names[int(hello["slot"])] = name
+            return
+        stream = self.streams.get(message[2]) if len(message) > 2 else None
+        if stream is None:
+            self.refusals.append("a code packet from a participant without a verified hello")
+        elif stream.receive(message) in ("forged", "replayed"):
+            self.refusals.append(stream.refusals[-1])
+
+    def received(self) -> Dict[str, int]:
+        """Accepted packets per other participant's name."""
+        return {self.names[s]: st.counts["accepted"] for s, st in self.streams.items()}
+
+    async def close(self) -> None:
+        await self.pc.close()
