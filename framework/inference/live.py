@@ -149,8 +149,9 @@ class LiveStream:
         self._views: List[np.ndarray] = []
 
     # -- one frame
-    def _estimate(self, frame):
-        """(head_to_camera, normalised code, K) of the frame, or None (no face / failed fit)."""
+    def estimate(self, frame):
+        """(head_to_camera, normalised code, K) of the frame, or None (no face / failed fit):
+        the live path without the render, what a browser-path sender sends."""
         with PROFILER.section("detect"):
             found = self.detector(frame)
         with PROFILER.section("pose"):
@@ -222,7 +223,7 @@ class LiveStream:
         try:
             with PROFILER.frame():
                 if fresh:
-                    found = self._estimate(frame)
+                    found = self.estimate(frame)
                     status = "rendered" if found is not None else "no_face"
                     if found is not None:
                         self.head_to_camera, self.code, self._webcam_K = found
