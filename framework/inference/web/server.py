@@ -25,7 +25,7 @@ PAGE_DIR = Path(__file__).with_name("page")
 
 def add_routes(app: web.Application, package: Optional["str | Path"],
                page_config: Optional[dict] = None) -> None:
-    """``/avatar`` (the page), ``/avatar/avatar.js`` and ``/avatar/package/<file>``."""
+    """``/avatar`` (the page), its scripts and ``/avatar/package/<file>``."""
     files = {}
     if package is not None:
         folder = Path(package)
@@ -43,8 +43,10 @@ def add_routes(app: web.Application, package: Optional["str | Path"],
         return web.Response(text=html, content_type="text/html")
 
     async def script(request):
-        return web.FileResponse(PAGE_DIR / "avatar.js",
-                                headers={"Content-Type": "text/javascript"})
+        name = request.match_info["name"]
+        if name not in ("avatar.js", "codes.js"):
+            raise web.HTTPNotFound(reason="not a script of the avatar page")
+        return web.FileResponse(PAGE_DIR / name, headers={"Content-Type": "text/javascript"})
 
     async def package_file(request):
         path = files.get(request.match_info["name"])
@@ -53,18 +55,20 @@ def add_routes(app: web.Application, package: Optional["str | Path"],
         return web.FileResponse(path, headers={"Cache-Control": "no-store"})
 
     app.router.add_get("/avatar", page)
-    app.router.add_get("/avatar/avatar.js", script)
+    app.router.add_get("/avatar/{name:[a-z]+\\.js}", script)
     app.router.add_get("/avatar/package/{name}", package_file)
 
 
 @contextlib.contextmanager
 def serving(package: "str | Path", host: str = "127.0.0.1",
-            page_config: Optional[dict] = None) -> Iterator[str]:
-    """The page and ``package`` served on a free port in a thread; yields the page's URL."""
+            page_config: Optional[dict] = None, app: Optional[web.Application] = None,
+            loop=None) -> Iterator[str]:
+    """The page and ``package`` served on a free port in a thread (on ``app``, e.g. a
+    relay's, whose ``loop`` it runs on); yields the page's URL."""
     import asyncio
 
-    loop = asyncio.new_event_loop()
-    app = web.Application()
+    loop = loop or asyncio.new_event_loop()
+    app = app or web.Application()
     add_routes(app, package, page_config)
     runner = web.AppRunner(app, access_log=None)
     loop.run_until_complete(runner.setup())
@@ -76,7 +80,18 @@ def serving(package: "str | Path", host: str = "127.0.0.1",
     try:
         yield f"http://{host}:{port}/avatar"
     finally:
-        asyncio.run_coroutine_threadsafe(runner.cleanup(), loop).result(10)
+        asyncio.run_coroutine_threadsafe(_shut(runner), loop).result(10)
         loop.call_soon_threadsafe(loop.stop)
         thread.join(10)
         loop.close()
+
+
+async def _shut(runner) -> None:
+    """The site, then every task left on the loop (aiortc's ICE consent checks among them)."""
+    import asyncio
+
+    await runner.cleanup()
+    tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+    for task in tasks:
+        task.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)

@@ -19,7 +19,7 @@ function hex(buffer) {
 const VIEWS = {uint8: Uint8Array, uint16: Uint16Array, float16: Uint16Array,
                float32: Float32Array};
 
-function halfToFloat(h) {  // IEEE binary16 bits -> number
+export function halfToFloat(h) {  // IEEE binary16 bits -> number
   const e = (h >> 10) & 31, f = h & 1023, sign = h & 0x8000 ? -1 : 1;
   if (e === 0) return sign * f * 2 ** -24;
   if (e === 31) return f ? NaN : sign * Infinity;

@@ -1,0 +1,147 @@
+"""The code path end to end: a sender's code packets through the relay (aiortc) to the
+receiver's page (headless Chromium, WebRTC data channel), checked there and rendered: the
+page's view of the last code matches the framework's, a forgery is refused in the relay's log,
+and a stream whose key grant is not signed by the package's owner is refused on the page."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import copy
+
+import numpy as np
+import pytest
+import torch
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+from tests.browser import browser, page_until
+from tests.web_avatar import web_baked  # noqa: F401  (the session fixture)
+
+SIZE = 32
+
+
+@pytest.fixture(scope="module")
+def call(web_baked, tmp_path_factory):  # noqa: F811
+    from framework.inference.avatar import load_avatar
+    from framework.inference.web.package import export_web
+    from framework.inference.web.provenance import consent_record
+
+    avatar = load_avatar(web_baked)
+    with torch.no_grad():
+        avatar.graph.field.density_table[1:] += 4.0
+    alice = Ed25519PrivateKey.generate()
+    folder = tmp_path_factory.mktemp("call") / "alice"
+    export_web(avatar, folder, consent_record(alice, "alice", __file__), alice.sign)
+    return avatar, alice, folder
+
+
+def _camera():
+    from framework.geometry.cameras import round_table_seats
+
+    K, c2h = round_table_seats(6, image_size=(SIZE, SIZE))[1]
+    return torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(c2h, dtype=torch.float32)
+
+
+def _run(loop, coro):
+    return asyncio.run_coroutine_threadsafe(coro, loop).result(60)
+
+
+def _session(call, roster_key):
+    """(relay, log, page context manager pieces) for a call where the roster names
+    ``roster_key`` for alice."""
+    from framework.inference.web.provenance import public_hex
+    from framework.inference.web.relay import Relay
+
+    _, alice, folder = call
+    log = []
+    relay = Relay("call-1", {"alice": public_hex(roster_key),
+                             "bob": public_hex(Ed25519PrivateKey.generate())}, log=log.append)
+    K, c2h = _camera()
+    config = {"call": "call-1", "me": "bob", "sender": "alice",
+              "expectedKey": public_hex(alice),
+              "camera": {"K": K.tolist(), "camToHead": c2h.tolist(), "size": SIZE}}
+    return relay, log, config
+
+
+async def _sender(url, key, roster):
+    import aiohttp
+
+    from framework.inference.web.participant import Participant
+
+    sender = Participant("alice", key, "call-1", roster)
+    async with aiohttp.ClientSession() as session:
+        await sender.join(session, url)
+    return sender
+
+
+def test_codes_reach_the_page_and_render_as_the_framework_does(call):
+    from framework.core.config import InferenceConfig
+    from framework.inference.web.packets import CodePacket, encode
+    from framework.inference.web.server import serving
+
+    avatar, alice, folder = call
+    relay, log, config = _session(call, alice)
+    loop = asyncio.new_event_loop()
+    codes = torch.randn(5, avatar.graph.code_dim, generator=torch.Generator().manual_seed(3))
+    with serving(folder, page_config=config, app=relay.app(), loop=loop) as url, \
+            browser() as context:
+        page = context.new_page()
+        page.goto(url)
+        page_until(page, "() => window.roundtable.relay || window.roundtable.error", "joining")
+        sender = _run(loop, _sender(url.rsplit("/", 1)[0], alice, relay.roster))
+        sizes = [_run(loop, _send(sender, f, codes[f])) for f in range(5)]
+        page_until(page, "() => window.roundtable.renderedFrame === 4", "frame 4 rendered")
+        forged = bytearray(encode(CodePacket(sender.slot, 5, 0.0, (0,) * 6, codes[0].numpy()),
+                                  sender.key, "call-1"))
+        forged[50] ^= 1
+        _run(loop, _raw(sender, bytes(forged)))
+        _run(loop, _raw(sender, encode(CodePacket(sender.slot, 2, 0.0, (0,) * 6,
+                                                  codes[2].numpy()), sender.key, "call-1")))
+        _run(loop, asyncio.sleep(1.0))
+        counts = page.evaluate("() => window.roundtable.stream.counts")
+        data = page.evaluate("() => btoa(String.fromCharCode(...window.roundtable.avatar"
+                             ".pixels(%d, %d)))" % (SIZE, SIZE))
+        bytes_seen = page.evaluate("() => window.roundtable.stream.bytes")
+        _run(loop, sender.close())
+        _run(loop, relay.close())
+    assert sizes == [56 + 2 * avatar.graph.code_dim] * 5 and bytes_seen == sum(sizes)
+    assert counts == {"accepted": 5, "late": 0, "replayed": 0, "forged": 0}  # relay dropped them
+    assert any("alice: code packet refused: forged" in line for line in log)
+    assert any("alice: code packet refused: replayed (frame 2" in line for line in log)
+    code = torch.from_numpy(codes[4].numpy().astype(np.float16).astype(np.float32))  # as sent
+    renderer = avatar.renderer(InferenceConfig(kernels="warp"))
+    truth = renderer.render_view(*_camera(), SIZE, SIZE, renderer.prepare(code))["rgb"]
+    image = np.frombuffer(base64.b64decode(data), np.uint8).reshape(SIZE, SIZE, 4)[..., :3]
+    psnr = -10 * np.log10(np.mean((image / 255.0 - truth.clamp(0, 1).numpy()) ** 2))
+    assert psnr >= 40.0
+
+
+async def _send(sender, frame, code):
+    return sender.send(frame, frame * 33.3, np.zeros(6), code.numpy())
+
+
+async def _raw(sender, data):
+    sender.channel.send(data)
+
+
+def test_page_refuses_a_stream_not_granted_by_the_package_owner(call):
+    from framework.inference.web.server import serving
+
+    avatar, alice, folder = call
+    mallory = Ed25519PrivateKey.generate()
+    relay, log, config = _session(call, mallory)  # the server's roster names Mallory's key
+    loop = asyncio.new_event_loop()
+    with serving(folder, page_config=config, app=relay.app(), loop=loop) as url, \
+            browser() as context:
+        page = context.new_page()
+        page.goto(url)
+        page_until(page, "() => window.roundtable.relay || window.roundtable.error", "joining")
+        sender = _run(loop, _sender(url.rsplit("/", 1)[0], mallory, relay.roster))
+        _run(loop, _send(sender, 0, torch.zeros(avatar.graph.code_dim)))
+        error = page_until(page, "() => window.roundtable.error", "the refusal")
+        frames = page.evaluate("() => window.roundtable.frames")
+        _run(loop, sender.close())
+        _run(loop, relay.close())
+    assert error == "call key of alice refused: its grant is not signed by the key of their " \
+                    "avatar package"
+    assert frames == 0
