@@ -168,3 +168,15 @@ def test_page_shows_whose_avatar_and_refuses_another_key_or_a_forged_signature(p
     error, shown = status(tmp_path / "alice", rename)
     assert error == "the package's signature does not verify with the key of Bob (forged or " \
                     "altered)" and shown == "refused: " + error
+
+
+def test_serve_refuses_a_bad_web_package_before_loading_anything(tmp_path):
+    from framework.core import registry
+    from framework.core.errors import InputError
+    from tests.conftest import compose
+
+    (tmp_path / "pkg").mkdir()
+    (tmp_path / "pkg" / "manifest.json").write_text('{"format": "something else"}')
+    cfg = compose(["task=serve", f"serve.web_package={tmp_path / 'pkg'}"])  # no checkpoint
+    with pytest.raises(InputError, match="is not a Roundtable web avatar package"):
+        registry.build("task", cfg.task).run(cfg, tmp_path)

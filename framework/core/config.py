@@ -321,6 +321,9 @@ class ServeConfig:
     #: burn each frame's number into the bottom rows of every view, for glass-to-glass latency
     #: (the page reads it back when the frame is decoded; bench/serve_latency.py turns it on).
     marker: bool = False
+    #: a web avatar package (``task=export export.format=web``) served beside the video path
+    #: at ``/avatar``, where a WebGL2 browser renders it itself (docs/live.md); null: none.
+    web_package: Optional[str] = None
 
     def __post_init__(self) -> None:
         checks = {"port": 0 <= self.port <= 65535, "max_peers": self.max_peers >= 1,

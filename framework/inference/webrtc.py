@@ -254,6 +254,8 @@ class Table:
     token: Optional[str] = None
     loopback: bool = False
     on_peers: Callable[[int], None] = lambda n: None
+    #: more routes on the same app (the browser path's page, framework/inference/web/server.py)
+    routes: Callable[[web.Application], None] = lambda app: None
     peers: List[Peer] = field(default_factory=list)
     served: int = 0
     latest: Optional[Result] = None
@@ -314,6 +316,7 @@ class Table:
         app = web.Application(middlewares=[door], client_max_size=MAX_BODY)
         app.router.add_get("/", self._page)
         app.router.add_post("/offer", self._offer)
+        self.routes(app)
         return app
 
     async def _page(self, request):

@@ -43,6 +43,7 @@ class ServeTask(Task):
         from framework.inference.access import is_loopback, token_for
         from framework.kernels.warp_runtime import shutdown_pool
         from framework.inference.avatar import checkpoint_of, load_for_inference
+        from framework.inference.web.server import page_routes
         from framework.tasks.stream import live_runner, open_source, write_frame_log
 
         webrtc = import_live("framework.inference.webrtc", "task=serve")
@@ -53,6 +54,7 @@ class ServeTask(Task):
         if marker and marker["block"] < 4:
             raise ConfigError(f"serve.marker needs stream.size >= {4 * webrtc.MARKER_BLOCKS} "
                               f"(4 pixels per marker block), got {opts.size}")
+        routes = page_routes(door.web_package)  # the browser path's page, checked first
         checkpoint = checkpoint_of(cfg, "stream")
         avatar, renderer = load_for_inference(checkpoint, cfg)
         frames, detector, intrinsics, live_camera, fps = open_source(cfg, opts,
@@ -66,7 +68,8 @@ class ServeTask(Task):
         page = {"tracks": 1 if door.tiled else len(labels), "tiled": door.tiled,
                 "seats": labels, "size": size, "marker": marker}
         table = webrtc.Table(page["tracks"], door.tiled, page, door.max_peers,
-                             door.idle_timeout_s, token, loopback=is_loopback(door.host))
+                             door.idle_timeout_s, token, loopback=is_loopback(door.host),
+                             routes=routes)
 
         def announce(url: str) -> None:
             if token:

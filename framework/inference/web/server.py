@@ -13,7 +13,7 @@ import contextlib
 import json
 import threading
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Callable, Iterator, Optional
 
 from aiohttp import web
 
@@ -23,9 +23,10 @@ from framework.inference.web.provenance import verify_package
 PAGE_DIR = Path(__file__).with_name("page")
 
 
-def add_routes(app: web.Application, package: Optional["str | Path"],
-               page_config: Optional[dict] = None) -> None:
-    """``/avatar`` (the page), its scripts and ``/avatar/package/<file>``."""
+def page_routes(package: Optional["str | Path"], page_config: Optional[dict] = None
+                ) -> Callable[[web.Application], None]:
+    """What adds ``/avatar`` (the page), its scripts and ``/avatar/package/<file>`` to an app;
+    ``package`` is checked now (None: the page says it has none)."""
     files = {}
     if package is not None:
         folder = Path(package)
@@ -54,9 +55,12 @@ def add_routes(app: web.Application, package: Optional["str | Path"],
             raise web.HTTPNotFound(reason="not a file of this avatar package")
         return web.FileResponse(path, headers={"Cache-Control": "no-store"})
 
-    app.router.add_get("/avatar", page)
-    app.router.add_get("/avatar/{name:[a-z]+\\.js}", script)
-    app.router.add_get("/avatar/package/{name}", package_file)
+    def add(app: web.Application) -> None:
+        app.router.add_get("/avatar", page)
+        app.router.add_get("/avatar/{name:[a-z]+\\.js}", script)
+        app.router.add_get("/avatar/package/{name}", package_file)
+
+    return add
 
 
 @contextlib.contextmanager
@@ -69,7 +73,7 @@ def serving(package: "str | Path", host: str = "127.0.0.1",
 
     loop = loop or asyncio.new_event_loop()
     app = app or web.Application()
-    add_routes(app, package, page_config)
+    page_routes(package, page_config)(app)
     runner = web.AppRunner(app, access_log=None)
     loop.run_until_complete(runner.setup())
     site = web.TCPSite(runner, host, 0)

@@ -45,13 +45,14 @@ export function cellVertices(bits, res) {
 }
 
 // The package at base/: the manifest, then every file it lists, each checked against its
-// size and SHA-256; returns {manifest, manifestBytes, arrays} or throws a one-line reason.
-export async function loadPackage(base, fetchBytes) {
-  const get = fetchBytes || (async name => {
-    const r = await fetch(base + name);
+// size and SHA-256 (``query``: the page's, on every request); returns {manifest,
+// manifestBytes, arrays} or throws a one-line reason.
+export async function loadPackage(base, query) {
+  const get = async name => {
+    const r = await fetch(base + name + query);
     if (!r.ok) throw new Error(`package file ${name}: HTTP ${r.status}`);
     return new Uint8Array(await r.arrayBuffer());
-  });
+  };
   const manifestBytes = await get("manifest.json");
   const manifest = JSON.parse(new TextDecoder().decode(manifestBytes));
   if (manifest.format !== "roundtable-web-avatar")

@@ -3,8 +3,6 @@
 // package, then every packet's tag, drop replayed and late packets, hold the newest code.
 "use strict";
 
-import {halfToFloat} from "./avatar.js";
-
 const HEAD = 40;  // "R", version, slot, C (4), frame u32 (4), time f64 (8), pose 6 x f32 (24)
 const TAG = 16;
 
@@ -16,8 +14,8 @@ function canonicalGrant(call, participant, keyDigest) {  // packets.grant_messag
 
 // One sender as this page sees them: counts, refusals (one line each), the held packet
 export class CodeStream {
-  constructor(call) {
-    this.call = new TextEncoder().encode(call);
+  constructor(call, halfToFloat) {  // (avatar.js's float16 decoder)
+    this.call = new TextEncoder().encode(call); this.half = halfToFloat;
     this.counts = {accepted: 0, late: 0, replayed: 0, forged: 0};
     this.refusals = []; this.seen = []; this.last = null; this.bytes = 0; this.key = null;
   }
@@ -60,7 +58,7 @@ export class CodeStream {
       return this.refuse("replayed", `code packet refused: replayed (frame ${frame} was ` +
                                      "already received)");
     if (this.last && frame < this.last.frame) { this.counts.late++; return "late"; }
-    const code = Array.from({length: data[3]}, (_, i) => halfToFloat(view.getUint16(HEAD + 2 * i, true)));
+    const code = Array.from({length: data[3]}, (_, i) => this.half(view.getUint16(HEAD + 2 * i, true)));
     const pose = Array.from({length: 6}, (_, i) => view.getFloat32(16 + 4 * i, true));
     this.last = {frame, time: view.getFloat64(8, true), pose, code, slot: data[2]};
     this.seen = this.seen.concat([frame]).slice(-256);
@@ -70,7 +68,7 @@ export class CodeStream {
 }
 
 // Join the relay as `me`; onHello(hello) and onPacket(ArrayBuffer) hear the channel
-export async function joinRelay(me, onHello, onPacket) {
+export async function joinRelay(me, onHello, onPacket, query) {
   const pc = new RTCPeerConnection();
   const channel = pc.createDataChannel("codes");
   channel.binaryType = "arraybuffer";
@@ -81,7 +79,7 @@ export async function joinRelay(me, onHello, onPacket) {
     if (pc.iceGatheringState === "complete") return resolve();
     pc.onicegatheringstatechange = () => pc.iceGatheringState === "complete" && resolve();
   });
-  const reply = await fetch("join", {method: "POST", headers: {"Content-Type": "application/json"},
+  const reply = await fetch("join" + query, {method: "POST", headers: {"Content-Type": "application/json"},
                                      body: JSON.stringify({participant: me, sdp: pc.localDescription.sdp})});
   if (!reply.ok) throw new Error("the relay refused to join: " + (await reply.text()).trim());
   const answer = await reply.json();
