@@ -115,11 +115,12 @@ async def table(n, poses, codes, fps, seconds):
                 k = (f + 7 * i) % len(codes)
                 p.send(f, (time.monotonic() - start) * 1e3, poses[k], codes[k])
             await asyncio.sleep(max(0.0, start + (f + 1) / fps - time.monotonic()))
-        await asyncio.sleep(1.0)  # the last packets
+        await asyncio.sleep(3.0)  # the last packets (a loaded machine delays them)
         parent.send("stats")
         after = parent.recv()
         received = [p.received() for p in people]
         refusals = sum(len(p.refusals) for p in people)
+        late = sum(st.counts["late"] for p in people for st in p.streams.values())
         for p in people:
             await p.close()
     parent.send("stop")
@@ -133,7 +134,10 @@ async def table(n, poses, codes, fps, seconds):
             "bytes_per_frame_per_participant": (after["bytes_in"] - before["bytes_in"]) / (n * steps),
             "packets_out": after["packets_out"] - before["packets_out"],
             "relay_refused": after["refused"], "receiver_refusals": refusals,
-            "everyone_received_everyone": complete}
+            "everyone_received_everyone": complete,
+            "fewest_received_of_one_sender": min(min(r.values(), default=0) for r in received),
+            "late_dropped": late,
+            "not_received": sum(steps - v for r in received for v in r.values()) - late}
 
 
 def main():
