@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
-import copy
+import contextlib
 
 import numpy as np
 import pytest
@@ -46,49 +46,54 @@ def _run(loop, coro):
     return asyncio.run_coroutine_threadsafe(coro, loop).result(60)
 
 
-def _session(call, roster_key):
-    """(relay, log, page context manager pieces) for a call where the roster names
-    ``roster_key`` for alice."""
+@contextlib.contextmanager
+def _call(call, roster_key, sender_key):
+    """A relay whose roster names ``roster_key`` for alice, the page joined as bob (showing
+    alice's package), and alice's Python sender joined with ``sender_key``: yields
+    ``(page, loop, sender, log)``."""
+    import aiohttp
+
+    from framework.inference.web.participant import Participant
     from framework.inference.web.provenance import public_hex
     from framework.inference.web.relay import Relay
+    from framework.inference.web.server import serving
 
     _, alice, folder = call
-    log = []
-    relay = Relay("call-1", {"alice": public_hex(roster_key),
-                             "bob": public_hex(Ed25519PrivateKey.generate())}, log=log.append)
+    log = []  # the relay's
+    roster = {"alice": public_hex(roster_key), "bob": public_hex(Ed25519PrivateKey.generate())}
+    relay = Relay("call-1", roster, log=log.append)
     K, c2h = _camera()
     config = {"call": "call-1", "me": "bob", "sender": "alice",
               "expectedKey": public_hex(alice),
               "camera": {"K": K.tolist(), "camToHead": c2h.tolist(), "size": SIZE}}
-    return relay, log, config
 
+    async def join(url):
+        sender = Participant("alice", sender_key, "call-1", roster)
+        async with aiohttp.ClientSession() as session:
+            await sender.join(session, url)
+        return sender
 
-async def _sender(url, key, roster):
-    import aiohttp
-
-    from framework.inference.web.participant import Participant
-
-    sender = Participant("alice", key, "call-1", roster)
-    async with aiohttp.ClientSession() as session:
-        await sender.join(session, url)
-    return sender
-
-
-def test_codes_reach_the_page_and_render_as_the_framework_does(call):
-    from framework.core.config import InferenceConfig
-    from framework.inference.web.packets import CodePacket, encode
-    from framework.inference.web.server import serving
-
-    avatar, alice, folder = call
-    relay, log, config = _session(call, alice)
     loop = asyncio.new_event_loop()
-    codes = torch.randn(5, avatar.graph.code_dim, generator=torch.Generator().manual_seed(3))
     with serving(folder, page_config=config, app=relay.app(), loop=loop) as url, \
             browser() as context:
         page = context.new_page()
         page.goto(url)
         page_until(page, "() => window.roundtable.relay || window.roundtable.error", "joining")
-        sender = _run(loop, _sender(url.rsplit("/", 1)[0], alice, relay.roster))
+        sender = _run(loop, join(url.rsplit("/", 1)[0]))
+        try:
+            yield page, loop, sender, log
+        finally:
+            _run(loop, sender.close())
+            _run(loop, relay.close())
+
+
+def test_codes_reach_the_page_and_render_as_the_framework_does(call):
+    from framework.core.config import InferenceConfig
+    from framework.inference.web.packets import CodePacket, encode
+
+    avatar, alice, _ = call
+    codes = torch.randn(5, avatar.graph.code_dim, generator=torch.Generator().manual_seed(3))
+    with _call(call, alice, alice) as (page, loop, sender, log):
         sizes = [_run(loop, _send(sender, f, codes[f])) for f in range(5)]
         page_until(page, "() => window.roundtable.renderedFrame === 4", "frame 4 rendered")
         forged = bytearray(encode(CodePacket(sender.slot, 5, 0.0, (0,) * 6, codes[0].numpy()),
@@ -102,8 +107,6 @@ def test_codes_reach_the_page_and_render_as_the_framework_does(call):
         data = page.evaluate("() => btoa(String.fromCharCode(...window.roundtable.avatar"
                              ".pixels(%d, %d)))" % (SIZE, SIZE))
         bytes_seen = page.evaluate("() => window.roundtable.stream.bytes")
-        _run(loop, sender.close())
-        _run(loop, relay.close())
     assert sizes == [56 + 2 * avatar.graph.code_dim] * 5 and bytes_seen == sum(sizes)
     assert counts == {"accepted": 5, "late": 0, "replayed": 0, "forged": 0}  # relay dropped them
     assert any("alice: code packet refused: forged" in line for line in log)
@@ -125,23 +128,12 @@ async def _raw(sender, data):
 
 
 def test_page_refuses_a_stream_not_granted_by_the_package_owner(call):
-    from framework.inference.web.server import serving
-
-    avatar, alice, folder = call
+    avatar, _, _ = call
     mallory = Ed25519PrivateKey.generate()
-    relay, log, config = _session(call, mallory)  # the server's roster names Mallory's key
-    loop = asyncio.new_event_loop()
-    with serving(folder, page_config=config, app=relay.app(), loop=loop) as url, \
-            browser() as context:
-        page = context.new_page()
-        page.goto(url)
-        page_until(page, "() => window.roundtable.relay || window.roundtable.error", "joining")
-        sender = _run(loop, _sender(url.rsplit("/", 1)[0], mallory, relay.roster))
+    with _call(call, mallory, mallory) as (page, loop, sender, _):  # the roster names Mallory
         _run(loop, _send(sender, 0, torch.zeros(avatar.graph.code_dim)))
         error = page_until(page, "() => window.roundtable.error", "the refusal")
         frames = page.evaluate("() => window.roundtable.frames")
-        _run(loop, sender.close())
-        _run(loop, relay.close())
     assert error == "call key of alice refused: its grant is not signed by the key of their " \
                     "avatar package"
     assert frames == 0

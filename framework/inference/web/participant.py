@@ -9,7 +9,6 @@ what a page checks (the grant against the roster key, then tag, replay and order
 from __future__ import annotations
 
 import asyncio
-import json
 from dataclasses import dataclass, field
 from typing import Dict, Optional
 
