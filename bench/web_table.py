@@ -7,7 +7,9 @@ checkpoint was trained on) once, then every participant replays them at ``--fps`
 ``--seconds``, starting at a different frame. Participants are Python peers that check every
 packet as a page does (framework/inference/web/participant.py); the relay process's CPU time
 (user + system, ``time.process_time``) over the sending window is divided by the table frames
-sent (one packet from each participant per frame).
+sent (one packet from each participant per frame). Sender to receiver: each accepted packet's
+sender time (wall clock) to its arrival at a receiver, through the relay (its bundling tick
+included), all on this machine.
 
     python bench/web_table.py --checkpoint run/train/checkpoint.pt --participants 2,4,8
 
@@ -81,6 +83,7 @@ def relay_process(call, roster, conn):
                 break
             conn.send({"cpu_s": time.process_time(), "packets_in": relay.packets_in,
                        "bytes_in": relay.bytes_in, "packets_out": relay.packets_out,
+                       "messages_out": relay.messages_out,
                        "refused": relay.refused})
         await relay.close()
         await runner.cleanup()
@@ -113,7 +116,7 @@ async def table(n, poses, codes, fps, seconds):
         for f in range(steps):
             for i, p in enumerate(people):
                 k = (f + 7 * i) % len(codes)
-                p.send(f, (time.monotonic() - start) * 1e3, poses[k], codes[k])
+                p.send(f, time.time() * 1e3, poses[k], codes[k])
             await asyncio.sleep(max(0.0, start + (f + 1) / fps - time.monotonic()))
         await asyncio.sleep(3.0)  # the last packets (a loaded machine delays them)
         parent.send("stats")
@@ -121,6 +124,7 @@ async def table(n, poses, codes, fps, seconds):
         received = [p.received() for p in people]
         refusals = sum(len(p.refusals) for p in people)
         late = sum(st.counts["late"] for p in people for st in p.streams.values())
+        latency = np.concatenate([p.latency_ms for p in people])
         for p in people:
             await p.close()
     parent.send("stop")
@@ -133,6 +137,9 @@ async def table(n, poses, codes, fps, seconds):
             "relay_cpu_ms_per_packet_in": 1e3 * cpu / max(1, after["packets_in"] - before["packets_in"]),
             "bytes_per_frame_per_participant": (after["bytes_in"] - before["bytes_in"]) / (n * steps),
             "packets_out": after["packets_out"] - before["packets_out"],
+            "messages_out": after["messages_out"] - before["messages_out"],
+            "sender_to_receiver_ms_p50": float(np.percentile(latency, 50)),
+            "sender_to_receiver_ms_p95": float(np.percentile(latency, 95)),
             "relay_refused": after["refused"], "receiver_refusals": refusals,
             "everyone_received_everyone": complete,
             "fewest_received_of_one_sender": min(min(r.values(), default=0) for r in received),
@@ -156,11 +163,14 @@ def main():
     print(f"codes from {len(codes)} frames of {args.source or 'the synthetic clip'}, code size "
           f"{codes.shape[1]}; {args.fps:g} fps for {args.seconds:g} s; load {load[0]:.2f} "
           f"on {os.cpu_count()} CPUs")
-    print("participants | relay CPU ms/frame | ms/packet | bytes/frame/participant | all see all")
+    print("participants | relay CPU ms/frame | ms/packet | bytes/frame/participant | "
+          "sender->receiver ms p50/p95 | all see all")
     for r in rows:
         print(f"{r['participants']:>12} | {r['relay_cpu_ms_per_frame']:>18.3f} | "
               f"{r['relay_cpu_ms_per_packet_in']:>9.3f} | "
-              f"{r['bytes_per_frame_per_participant']:>23.1f} | {r['everyone_received_everyone']}")
+              f"{r['bytes_per_frame_per_participant']:>23.1f} | "
+              f"{r['sender_to_receiver_ms_p50']:>11.1f} / {r['sender_to_receiver_ms_p95']:<12.1f} | "
+              f"{r['everyone_received_everyone']}")
     out = REPO / "bench" / "results" / "web_table.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps({"rows": rows, "load": load, "cpus": os.cpu_count(),

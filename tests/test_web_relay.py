@@ -65,6 +65,22 @@ def test_every_participant_receives_every_other_and_the_relay_refuses_forgeries(
         assert received[name] == {other: 5 for other in names if other != name}
         assert set(held[name].values()) == {4}  # the newest frame held
     assert relay.packets_out == 3 * 2 * 5  # each packet to the 2 others, the forgeries to none
+    assert relay.messages_out < relay.packets_out  # bundled
     assert relay.refused == 2
     assert any("bob: code packet refused: forged" in line for line in log)
     assert any("bob: code packet refused: replayed (frame 0" in line for line in log)
+
+
+def test_bundles_round_trip_and_malformed_ones_are_refused():
+    import pytest
+
+    from framework.core.errors import InputError
+    from framework.inference.web.packets import bundle, unbundle
+
+    packets = [bytes([i]) * (40 + i) for i in range(1, 4)]
+    assert unbundle(bundle(packets)) == packets
+    data = bundle(packets)
+    for bad, reason in ((data[:-1], "runs past its end"), (data + b"x", "bytes after"),
+                        (b"R" + data[1:], "not a bundle")):
+        with pytest.raises(InputError, match=reason):
+            unbundle(bad)

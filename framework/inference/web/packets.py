@@ -14,6 +14,10 @@ the owner's Ed25519 signature (the key that signed their package, provenance.py)
 ``{call, participant, mac_key_sha256}``. A receiver that verified the package verifies the
 grant with the same public key, so a key made by anyone else, or for another call, is refused.
 
+The relay forwards a receiver's packets of a few milliseconds as one *bundle* (``b"B"``, a
+count, then each packet after its length byte): one data-channel message per receiver and tick
+instead of one per packet, which is what a relayed message costs (bench/web_table.py).
+
 A receiver (:class:`CodeStream`) keeps the newest frame: a packet whose tag does not verify is
 *forged*; one whose frame number it has already accepted is *replayed*; an older unseen one is
 *late* and dropped, the last code held -- the rule the video path follows for late frames.
@@ -33,7 +37,7 @@ import numpy as np
 
 from framework.core.errors import InputError
 
-MAGIC, VERSION = b"R", 1
+MAGIC, VERSION, BUNDLE = b"R", 1, b"B"
 _HEAD = struct.Struct("<1sBBBId6f")
 TAG_BYTES = 16
 #: the issue's budget per frame
@@ -84,6 +88,27 @@ def decode(data: bytes, key: bytes, call: str) -> CodePacket:
                          f"participant {participant}'s call key)")
     code = np.frombuffer(body, "<f2", count=c, offset=_HEAD.size).astype(np.float32)
     return CodePacket(participant, frame, time_ms, tuple(pose), code)
+
+
+def bundle(packets: List[bytes]) -> bytes:
+    """Packets (each at most :data:`MAX_PACKET` bytes, at most 255) as one message."""
+    return BUNDLE + bytes([len(packets)]) + b"".join(bytes([len(p)]) + p for p in packets)
+
+
+def unbundle(data: bytes) -> List[bytes]:
+    """The packets of a bundle, or an :class:`InputError` when it is malformed."""
+    if data[:1] != BUNDLE or len(data) < 2:
+        raise InputError("code bundle refused: not a bundle of code packets")
+    out, at = [], 2
+    for _ in range(data[1]):
+        size = data[at] if at < len(data) else 0
+        out.append(data[at + 1:at + 1 + size])
+        at += 1 + size
+        if size == 0 or at > len(data):
+            raise InputError("code bundle refused: a packet runs past its end")
+    if at != len(data):
+        raise InputError("code bundle refused: bytes after its last packet")
+    return out
 
 
 # ------------------------------------------------------------------ the key grant

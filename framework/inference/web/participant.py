@@ -9,6 +9,7 @@ what a page checks (the grant against the roster key, then tag, replay and order
 from __future__ import annotations
 
 import asyncio
+import time
 from dataclasses import dataclass, field
 from typing import Dict, Optional
 
@@ -17,7 +18,7 @@ from aiortc import RTCConfiguration, RTCPeerConnection, RTCSessionDescription
 from framework.core.errors import InputError
 from framework.core.jsonread import parse_json
 from framework.inference.web.packets import (CodePacket, CodeStream, check_grant, encode,
-                                             grant_message, new_call_key)
+                                             grant_message, new_call_key, unbundle)
 from framework.inference.web.relay import MAX_HELLO, hello_message
 
 
@@ -33,6 +34,8 @@ class Participant:
     streams: Dict[int, CodeStream] = field(default_factory=dict)
     names: Dict[int, str] = field(default_factory=dict)
     refusals: list = field(default_factory=list)
+    #: per accepted packet: its sender time (wall clock, ms) to now
+    latency_ms: list = field(default_factory=list)
     bytes_sent: int = 0
     packets_sent: int = 0
 
@@ -80,11 +83,21 @@ class Participant:
             self.streams[int(hello["slot"])] = CodeStream(key, self.call)
             self.names[int(hello["slot"])] = name
             return
-        stream = self.streams.get(message[2]) if len(message) > 2 else None
-        if stream is None:
-            self.refusals.append("a code packet from a participant without a verified hello")
-        elif stream.receive(message) in ("forged", "replayed"):
-            self.refusals.append(stream.refusals[-1])
+        try:
+            packets = unbundle(message)
+        except InputError as err:
+            self.refusals.append(str(err))
+            return
+        for packet in packets:
+            stream = self.streams.get(packet[2]) if len(packet) > 2 else None
+            if stream is None:
+                self.refusals.append("a code packet from a participant without a verified hello")
+            else:
+                status = stream.receive(packet)
+                if status in ("forged", "replayed"):
+                    self.refusals.append(stream.refusals[-1])
+                elif status == "accepted":  # sender and receiver share this machine's clock
+                    self.latency_ms.append(time.time() * 1e3 - stream.last.time_ms)
 
     def received(self) -> Dict[str, int]:
         """Accepted packets per other participant's name."""

@@ -9,8 +9,10 @@ offer carrying a data channel ``codes``) and gets a slot. On the channel it firs
 *hello* (JSON: its call key and the key grant, packets.py), then binary code packets. The relay
 checks the grant against the participant's key in the roster (the keys of their verified
 packages), then every packet -- size, slot, tag, replay -- with the same
-:class:`~framework.inference.web.packets.CodeStream` a receiver uses, and forwards accepted
-packets to every other participant (late ones too: each receiver applies its own order).
+:class:`~framework.inference.web.packets.CodeStream` a receiver uses, and queues accepted
+packets for every other participant (late ones too: each receiver applies its own order);
+every ``tick_ms`` each receiver's queue goes out as one bundle (packets.py), so the relay
+sends one message per receiver and tick, not one per packet and receiver.
 A refusal is one line in the log (``log``) and the packet goes nowhere. Receivers check again:
 the relay holds the call keys, so a receiver that does not trust it must not trust its MACs
 either (docs/live.md).
@@ -28,7 +30,7 @@ from aiortc import RTCConfiguration, RTCPeerConnection, RTCSessionDescription
 
 from framework.core.errors import InputError
 from framework.core.jsonread import parse_json
-from framework.inference.web.packets import MAX_PACKET, CodeStream, check_grant
+from framework.inference.web.packets import MAX_PACKET, CodeStream, bundle, check_grant
 
 #: an offer is a few kB; a hello a few hundred bytes
 MAX_BODY = 64 * 1024
@@ -52,17 +54,38 @@ class Relay:
     call: str
     roster: Dict[str, str]
     log: Callable[[str], None] = print
+    #: how long accepted packets wait to go out together (at most 255 per bundle)
+    tick_ms: float = 5.0
     members: List[Member] = field(default_factory=list)
     bytes_in: int = 0
     packets_in: int = 0
-    #: code packets forwarded (hellos not counted)
+    #: code packets forwarded (hellos not counted), and the bundles that carried them
     packets_out: int = 0
+    messages_out: int = 0
     refused: int = 0
+    _outbox: Dict[int, List[bytes]] = field(default_factory=dict)
+    _ticker: Optional[asyncio.Task] = None
 
     def app(self) -> web.Application:
         app = web.Application(client_max_size=MAX_BODY)
         app.router.add_post("/join", self._join)
+
+        async def start(_):
+            self._ticker = asyncio.create_task(self._flush_every_tick())
+
+        app.on_startup.append(start)
         return app
+
+    async def _flush_every_tick(self) -> None:
+        while True:
+            await asyncio.sleep(self.tick_ms / 1e3)
+            for member in self.members:
+                queue = self._outbox.pop(member.slot, None)
+                while queue and member.channel is not None and member.channel.readyState == "open":
+                    member.channel.send(bundle(queue[:255]))
+                    self.packets_out += len(queue[:255])
+                    self.messages_out += 1
+                    queue = queue[255:]
 
     async def _join(self, request) -> web.Response:
         try:
@@ -123,13 +146,18 @@ class Relay:
         self._forward(member, message)
 
     def _forward(self, sender: Member, message) -> None:
+        """A hello now; a packet into every other open member's queue for the next tick."""
         for other in self.members:
-            if other is not sender and other.channel is not None and \
-                    other.channel.readyState == "open":
+            if other is sender or other.channel is None or other.channel.readyState != "open":
+                continue
+            if isinstance(message, str):
                 other.channel.send(message)
-                self.packets_out += not isinstance(message, str)
+            else:
+                self._outbox.setdefault(other.slot, []).append(message)
 
     async def close(self) -> None:
+        if self._ticker is not None:
+            self._ticker.cancel()
         await asyncio.gather(*(m.pc.close() for m in self.members))
 
 

@@ -67,13 +67,31 @@ export class CodeStream {
   }
 }
 
-// Join the relay as `me`; onHello(hello) and onPacket(ArrayBuffer) hear the channel
-export async function joinRelay(me, onHello, onPacket, query) {
+// The packets of a relay's bundle (packets.bundle: "B", count, then length byte + packet each)
+export function unbundle(buffer) {
+  const data = new Uint8Array(buffer), out = [];
+  if (data[0] !== 66) throw new Error("code bundle refused: not a bundle of code packets");
+  let at = 2;
+  for (let i = 0; i < data[1]; i++) {
+    const size = data[at];
+    if (!size || at + 1 + size > data.length) throw new Error("code bundle refused: a packet runs past its end");
+    out.push(data.slice(at + 1, at + 1 + size).buffer);
+    at += 1 + size;
+  }
+  if (at !== data.length) throw new Error("code bundle refused: bytes after its last packet");
+  return out;
+}
+
+// Join the relay as `me`; onHello(hello), onPacket(ArrayBuffer) and onRefuse(reason) hear
+// the channel
+export async function joinRelay(me, onHello, onPacket, onRefuse, query) {
   const pc = new RTCPeerConnection();
   const channel = pc.createDataChannel("codes");
   channel.binaryType = "arraybuffer";
-  channel.onmessage = event => typeof event.data === "string" ?
-    onHello(JSON.parse(event.data)) : onPacket(event.data);
+  channel.onmessage = event => {
+    if (typeof event.data === "string") return onHello(JSON.parse(event.data));
+    try { unbundle(event.data).forEach(onPacket); } catch (err) { onRefuse(err.message); }
+  };
   await pc.setLocalDescription(await pc.createOffer());
   await new Promise(resolve => {  // no trickle ICE: the offer carries every candidate
     if (pc.iceGatheringState === "complete") return resolve();
