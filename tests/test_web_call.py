@@ -1,6 +1,7 @@
 """The code path end to end: a sender's code packets through the relay (aiortc) to the
 receiver's page (headless Chromium, WebRTC data channel), checked there and rendered: the
-page's view of the last code matches the framework's, a forgery is refused in the relay's log,
+page's view of the last code and pose matches the framework's (the live path's head motion),
+a forgery is refused in the relay's log,
 and a stream whose key grant is not signed by the package's owner is refused on the page."""
 
 from __future__ import annotations
@@ -112,15 +113,34 @@ def test_codes_reach_the_page_and_render_as_the_framework_does(call):
     assert any("alice: code packet refused: forged" in line for line in log)
     assert any("alice: code packet refused: replayed (frame 2" in line for line in log)
     code = torch.from_numpy(codes[4].numpy().astype(np.float16).astype(np.float32))  # as sent
+    import cv2
+
+    from framework.geometry.rigid import invert_rigid
+    from framework.inference.live import head_motion
+
+    head = np.eye(4)
+    head[:3, :3] = cv2.Rodrigues(_pose(4)[:3])[0]
+    head[:3, 3] = _pose(4)[3:]
+    K, c2h = _camera()
+    seat = invert_rigid(torch.as_tensor(head_motion(head, _pose(0)[3:]), dtype=torch.float32)) @ c2h
     renderer = avatar.renderer(InferenceConfig(kernels="warp"))
-    truth = renderer.render_view(*_camera(), SIZE, SIZE, renderer.prepare(code))["rgb"]
+    truth = renderer.render_view(K, seat, SIZE, SIZE, renderer.prepare(code))["rgb"]
+    still = renderer.render_view(K, c2h, SIZE, SIZE, renderer.prepare(code))["rgb"]
     image = np.frombuffer(base64.b64decode(data), np.uint8).reshape(SIZE, SIZE, 4)[..., :3]
-    psnr = -10 * np.log10(np.mean((image / 255.0 - truth.clamp(0, 1).numpy()) ** 2))
-    assert psnr >= 40.0
+    def psnr(a, b):
+        return -10 * np.log10(np.mean((a / 255.0 - b.clamp(0, 1).numpy()) ** 2))
+
+    assert psnr(image, truth) >= 40.0  # the last code, at the seat moved by the head's pose
+    assert psnr(image, still) < psnr(image, truth) - 10  # the pose matters
+
+
+def _pose(frame):
+    """The sender's head: turning about y and moving sideways, frame by frame."""
+    return np.array([0.0, 0.05 * frame, 0.0, 0.01 * frame, 0.0, 0.5])
 
 
 async def _send(sender, frame, code):
-    return sender.send(frame, frame * 33.3, np.zeros(6), code.numpy())
+    return sender.send(frame, frame * 33.3, _pose(frame), code.numpy())
 
 
 async def _raw(sender, data):
