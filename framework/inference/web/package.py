@@ -93,9 +93,10 @@ class WebPackage:
 
 # ------------------------------------------------------------------------------ export
 
-def _linear(layer: torch.nn.Linear) -> np.ndarray:
-    """A linear layer as ``W`` (row-major ``[out, in]``) then ``b``."""
-    return np.concatenate([layer.weight.detach().float().numpy().ravel(),
+def _linear(layer: torch.nn.Linear, weight: Optional[torch.Tensor] = None) -> np.ndarray:
+    """A linear layer as ``W`` (row-major ``[out, in]``; ``weight`` in its place) then ``b``."""
+    weight = layer.weight if weight is None else weight
+    return np.concatenate([weight.detach().float().numpy().ravel(),
                            layer.bias.detach().float().numpy().ravel()])
 
 
@@ -111,6 +112,8 @@ def _identity_scale(encoder, where: str) -> float:
 
 def _color_head(head, feature_dim: int) -> Tuple[Dict[str, Any], np.ndarray]:
     """The colour head's layers (code scale folded in) and what the page needs to know."""
+    from plugins.fields.heads import COLOR_PAD
+
     layers = [m for m in head.net if isinstance(m, torch.nn.Linear)]
     direction = None
     if head.dir_encoder is not None:
@@ -122,11 +125,7 @@ def _color_head(head, feature_dim: int) -> Tuple[Dict[str, Any], np.ndarray]:
     first = layers[0].weight.detach().clone()
     if code_dim:
         first[:, -code_dim:] *= _identity_scale(head.code_encoder, "field.code_encoder")
-    blobs = [np.concatenate([first.float().numpy().ravel(),
-                             layers[0].bias.detach().float().numpy().ravel()])]
-    blobs += [_linear(layer) for layer in layers[1:]]
-    from plugins.fields.heads import COLOR_PAD
-
+    blobs = [_linear(layers[0], first)] + [_linear(layer) for layer in layers[1:]]
     meta = {"layers": [[int(m.out_features), int(m.in_features)] for m in layers],
             "feature_dim": feature_dim, "direction": direction, "code_dim": int(code_dim),
             "color_pad": COLOR_PAD}

@@ -33,8 +33,7 @@ def page_routes(package: Optional["str | Path"], page_config: Optional[dict] = N
         package = read_package(folder)  # refused here, in one line, not on a page
         if "consent" in package.manifest or (folder / SIGNATURE).exists():
             verify_package(folder)
-        names = [MANIFEST, SIGNATURE] + [f"{n}.bin" for n in
-                                         json.loads((folder / MANIFEST).read_text())["files"]]
+        names = [MANIFEST, SIGNATURE] + [f"{n}.bin" for n in package.manifest["files"]]
         files = {n: folder / n for n in names if (folder / n).is_file()}
     config = json.dumps({"package": "package/" if files else None, **(page_config or {})})
 
