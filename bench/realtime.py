@@ -12,8 +12,14 @@ dataset's own size. Then the live frame through ``task=stream`` itself (the real
 frame's mask (``inference.mask_radius``), p50/p95, plus MediaPipe's detect time on the real
 clip (the synthetic clip's landmarks cost nothing to "detect").
 
+The baked rows also compare the warp grid's lattice (the occupancy grid's own resolution
+against ``inference.warp_grid_res``'s coarse ones, ``--lattices``) and, with ``--compare-baked
+NAME=PATH``, other bakes of the same avatar (e.g. the unsharpened one against a bake with
+``bake.weight_entropy``/``bake.prune_weight``), each through the fused marcher.
+
     python bench/realtime.py --checkpoint run/checkpoint.pt --baked bake/baked.pt \
-        [--onnx export/onnx] [--compile] [--size 224] [--frames 8]
+        [--compare-baked plain=other/baked.pt] [--fused-only] [--onnx export/onnx] \
+        [--compile] [--size 224] [--frames 8]
 
 Writes bench/results/realtime.json and realtime.png (ms per view, stacked by category).
 """
@@ -59,26 +65,34 @@ def configurations(args, plain, baked) -> Dict[str, Callable]:
                                  r.prepare(view.code), mask=mask)
         return render
 
+    from framework.rendering.avatar import load_avatar
+
     off, torch_ = {"cull": False, "warp_grid": False}, {"kernels": "torch"}
-    out = {"baseline": renderer(plain, **off, **torch_),
-           "cull": renderer(plain, warp_grid=False, **torch_),
-           "cull+warp-grid": renderer(plain, **torch_),
-           "cull+warp-grid+warp-kernels": renderer(plain),
-           "baked": renderer(baked, **off, **torch_),
-           "baked+cull": renderer(baked, warp_grid=False, **torch_),
-           "baked+cull+warp-grid": renderer(baked, **torch_),
-           "baked+cull+warp-grid+warp-kernels": renderer(baked),
-           "baked+cull+warp-grid+warp-kernels+half-res": renderer(baked, scale=2)}
+    out = {"baseline": renderer(plain, **off, **torch_)}
+    if not args.fused_only:
+        out.update({"cull": renderer(plain, warp_grid=False, **torch_),
+                    "cull+warp-grid": renderer(plain, **torch_),
+                    "cull+warp-grid+warp-kernels": renderer(plain),
+                    "baked": renderer(baked, **off, **torch_),
+                    "baked+cull": renderer(baked, warp_grid=False, **torch_),
+                    "baked+cull+warp-grid": renderer(baked, **torch_)})
+    # the warp grid's lattice: the occupancy grid's own (one vertex set per occupied cell)
+    # against coarse ones (inference.warp_grid_res; the default is the plain row)
+    out["baked+cull+warp-grid@occupancy-res+warp-kernels"] = renderer(baked, warp_grid_res=None)
+    for res in args.lattices:
+        out[f"baked+cull+warp-grid@{res}+warp-kernels"] = renderer(baked, warp_grid_res=res)
+    out["baked+cull+warp-grid+warp-kernels"] = renderer(baked)
+    out["baked+cull+warp-grid+warp-kernels+half-res"] = renderer(baked, scale=2)
+    for spec in args.compare_baked:  # other bakes of the same avatar (e.g. unsharpened)
+        name, _, path = spec.partition("=")
+        out[f"{name}: baked+cull+warp-grid+warp-kernels"] = renderer(load_avatar(path))
     if args.onnx:
-        from framework.inference.avatar import load_avatar
         from framework.inference.onnx_export import use_backend
 
         onnx = load_avatar(args.checkpoint)
         use_backend(onnx, InferenceConfig(backend="onnx", onnx_model=args.onnx))
         out["onnx+cull"] = renderer(onnx, **torch_)
     if args.compile:
-        from framework.inference.avatar import load_avatar
-
         compiled = load_avatar(args.baked)
         field = compiled.graph.field
         field.lookup = torch.compile(field.lookup, dynamic=True)
@@ -211,16 +225,23 @@ def plot(rows: Dict[str, Dict], path: Path, title: str) -> None:
 
 
 def main() -> None:
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.data.dataset import Dataset
     from framework.core.io import atomic_path, write_json
-    from framework.tasks.bench import dataset_views
+    from framework.inference.frame_profile import dataset_views
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True)
     parser.add_argument("--baked", required=True)
     parser.add_argument("--onnx", help="directory written by task=export")
     parser.add_argument("--compile", action="store_true", help="also torch.compile the lookups")
+    parser.add_argument("--compare-baked", nargs="*", default=[], metavar="NAME=PATH",
+                        help="other bakes of the same avatar, one fused row each")
+    parser.add_argument("--lattices", nargs="*", type=int, default=[16, 64],
+                        help="warp-grid lattice resolutions to compare with the default")
+    parser.add_argument("--fused-only", action="store_true",
+                        help="only the torch baseline and the fused rows (skip the slow "
+                             "torch accelerations)")
     parser.add_argument("--size", type=int, default=224)
     parser.add_argument("--frames", type=int, default=8)
     parser.add_argument("--live-frames", type=int, default=10)

@@ -40,7 +40,7 @@ def clip_codes(checkpoint: str, source, frames: int):
     from omegaconf import open_dict
 
     from framework.inference.avatar import load_for_inference
-    from framework.tasks.stream import live_runner, open_source
+    from framework.inference.live import live_runner, open_source
     from tests.conftest import compose
 
     cfg = compose(["task=stream", f"stream.checkpoint={checkpoint}", f"stream.max_frames={frames}"]

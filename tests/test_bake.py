@@ -15,13 +15,14 @@ from tests.conftest import run_killed
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """A tiny trained avatar and its bake (a few distillation steps)."""
+    from framework.core.config import BakeConfig
     from framework.training.bake import bake_checkpoint
     from tests.tiny_avatar import train_tiny_avatar
 
     root = tmp_path_factory.mktemp("bake")
     checkpoint = train_tiny_avatar(root)
-    report = bake_checkpoint(checkpoint, root / "baked.pt", resolution=24, steps=4,
-                             batch_rays=128)
+    report = bake_checkpoint(checkpoint, root / "baked.pt",
+                             BakeConfig(resolution=24, steps=4, batch_rays=128))
     return checkpoint, root / "baked.pt", report
 
 
@@ -93,7 +94,8 @@ def test_bad_config_and_shapes_fail_clearly():
 
 
 def test_bake_round_trip_loads_as_a_checkpoint(tiny):
-    from framework.inference.avatar import load_avatar
+    from framework.core.config import BakeConfig
+    from framework.rendering.avatar import load_avatar
     from plugins.fields.baked import BakedField
 
     checkpoint, baked_path, report = tiny
@@ -102,14 +104,19 @@ def test_bake_round_trip_loads_as_a_checkpoint(tiny):
     assert baked.graph.field.stored_vertices == report.vertices > 0
     assert report.cells <= 24 ** 3
     original = load_avatar(checkpoint)
-    # everything but the field is the trained avatar's
-    torch.testing.assert_close(baked.graph.sampler.occupied, original.graph.sampler.occupied)
+    # everything but the field is the trained avatar's, less the cells the pruning emptied,
+    # with the bake's own early termination (bake.prune_weight, bake.early_stop_eps defaults)
+    kept, before = baked.graph.sampler.occupied, original.graph.sampler.occupied
+    assert not (kept & ~before).any()
+    assert (report.occupied_before, report.occupied_after) == (int(before.sum()),
+                                                               int(kept.sum()))
+    assert baked.graph.sampler.early_stop_eps == BakeConfig().early_stop_eps
     torch.testing.assert_close(baked.expression_std, original.expression_std)
 
 
 def test_bad_bake_files_fail_clearly(tiny, tmp_path):
     from framework.core import checkpoint as ckpt
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
 
     _, baked_path, _ = tiny
     broken = tmp_path / "broken.pt"
@@ -129,7 +136,7 @@ def test_bad_bake_files_fail_clearly(tiny, tmp_path):
 def test_baked_render_is_close_to_the_original(tiny):
     """The bake (sampled from the field, barely fine-tuned) renders the trained avatar's image
     within a PSNR bound; samples per ray are the same occupancy grid's."""
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
 
     checkpoint, baked_path, _ = tiny
     a, b = load_avatar(checkpoint), load_avatar(baked_path)
@@ -142,7 +149,7 @@ def test_baked_render_is_close_to_the_original(tiny):
 
 def test_bake_needs_a_bakeable_field(tiny):
     """Only a SplitField with a code-free density bakes; the colour head is shared, not copied."""
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.training.bake import bake_graph
     from plugins.fields.baked import BakedField
 
@@ -162,7 +169,7 @@ def test_bake_needs_a_bakeable_field(tiny):
 
 
 def test_min_thickness_prunes_cells_the_field_leaves_empty(tiny):
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.training.bake import bake_graph
 
     avatar = load_avatar(tiny[0])
@@ -178,16 +185,58 @@ def test_a_bake_killed_midway_keeps_the_previous_bake(tiny, tmp_path):
     """SIGKILL while the checkpoint is half written: the previous bake still loads, unchanged,
     and the next bake succeeds and leaves no temporaries."""
     from framework.core import checkpoint as ckpt
+    from framework.core.config import BakeConfig
     from framework.training.bake import bake_checkpoint
 
     trained, baked, _ = tiny
     output = tmp_path / "baked.pt"
     shutil.copy(baked, output)
-    run_killed(f"from framework.training.bake import bake_checkpoint\n"
-               f"bake_checkpoint({str(trained)!r}, {str(output)!r}, resolution=8, steps=0)",
+    run_killed(f"from framework.core.config import BakeConfig\n"
+               f"from framework.training.bake import bake_checkpoint\n"
+               f"bake_checkpoint({str(trained)!r}, {str(output)!r}, "
+               f"BakeConfig(resolution=8, steps=0))",
                "torch:save", path_arg=1)
     assert [p.name for p in tmp_path.iterdir()] != ["baked.pt"]  # the half-written temporary
     assert output.read_bytes() == baked.read_bytes() and ckpt.load(output)
-    bake_checkpoint(trained, output, resolution=8, steps=0)
+    bake_checkpoint(trained, output, BakeConfig(resolution=8, steps=0))
     assert ckpt.load(output)["model_config"]["field"]["resolution"] == 8
     assert [p.name for p in tmp_path.iterdir()] == ["baked.pt"]
+
+
+def test_visibility_pruning_drops_only_cells_no_training_pixel_weighs(tiny, tmp_path):
+    """``seen_cells`` is 0 outside the occupied cells and in [0, 1]; a bake with
+    ``prune_weight`` keeps only occupied cells, fewer of them, renders the training views
+    nearly as before, and carries its ``early_stop_eps`` into the baked avatar."""
+    from framework.core.config import BakeConfig, InferenceConfig
+    from framework.rendering.avatar import load_avatar
+    from framework.training.bake import bake_checkpoint, seen_cells
+
+    trained, baked, _ = tiny
+    avatar = load_avatar(baked)
+    graph, dataset = avatar.graph, avatar.training_dataset()
+    codes = avatar.normalise(dataset.tensors("train")["expressions"])
+    occupied = graph.sampler.occupancy_grid().occupied.clone()
+    seen = seen_cells(graph, dataset, codes, frames=3)
+    assert seen.shape == occupied.shape and (seen >= 0).all() and (seen <= 1).all()
+    assert (seen[~occupied] == 0).all() and (seen[occupied] > 0).any()
+
+    output = tmp_path / "pruned.pt"
+    threshold = float(seen[occupied].quantile(0.1))
+    report = bake_checkpoint(trained, output, BakeConfig(
+        resolution=24, steps=0, prune_weight=threshold, prune_frames=3, early_stop_eps=0.02))
+    pruned, full = load_avatar(output), load_avatar(output)
+    assert pruned.graph.sampler.occupancy_grid().early_stop_eps == 0.02  # the bake's own rule
+    kept = pruned.graph.sampler.occupancy_grid().occupied
+    before = load_avatar(trained).graph.sampler.occupancy_grid().occupied
+    assert report.occupied_before == int(before.sum()) > report.occupied_after == int(kept.sum())
+    assert not (kept & ~before).any()
+    full.graph.sampler.set_occupied(before)  # the same bake, unpruned
+    views = dataset.tensors("train")
+    h, w = dataset.image_size
+    for i in (0, len(views["images"]) // 2):
+        images = []
+        for a in (full, pruned):
+            r = a.renderer(InferenceConfig())
+            images.append(r.render_view(views["intrinsics"][i], views["cameras"][i], h, w,
+                                        r.prepare(a.normalise(views["expressions"][i])))["rgb"])
+        assert (images[0] - images[1]).abs().mean() < 0.01

@@ -23,7 +23,7 @@ SIZE = 32
 
 @pytest.fixture(scope="module")
 def call(web_baked, tmp_path_factory):  # noqa: F811
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.inference.web.package import export_web
     from framework.inference.web.provenance import consent_record
 

@@ -15,7 +15,7 @@ from tests.web_avatar import web_baked  # noqa: F401  (the session fixture)
 
 @pytest.fixture(scope="module")
 def package(web_baked, tmp_path_factory):  # noqa: F811
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.inference.web.package import export_web
 
     out = tmp_path_factory.mktemp("package") / "web"
@@ -24,7 +24,7 @@ def package(web_baked, tmp_path_factory):  # noqa: F811
 
 
 def test_package_holds_the_baked_grid_within_its_quantisation(package):
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.inference.web.package import MAX_BYTES, read_package
 
     baked, folder, metrics = package

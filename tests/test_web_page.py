@@ -15,6 +15,8 @@ from tests.browser import browser, page_until
 from tests.web_avatar import web_baked  # noqa: F401  (the session fixture)
 
 SIZE = 40
+#: a warp lattice coarser than the tiny avatar's 16^3 occupancy grid (inference.warp_grid_res)
+WARP_RES = 8
 #: page vs framework: float16 density, uint8 features and the page's 8-bit canvas differ from
 #: the framework's float32 tables and image by far less than this (measured: ~60 dB)
 MIN_PSNR = 40.0
@@ -24,7 +26,7 @@ def _variants(path):
     """Two avatars from the tiny bake: ``rigid`` (the identity deformer) and ``deformed``
     (the dq_grid deformer given output weights that move the head by about a cell), both made
     denser (the tiny bake is barely trained) so the views hold opaque, early-terminating rays."""
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from plugins.deformers.none import NoDeformer
 
     base = load_avatar(path)
@@ -49,7 +51,7 @@ def _camera(size):
 def _framework_view(avatar, code):
     from framework.core.config import InferenceConfig
 
-    renderer = avatar.renderer(InferenceConfig(kernels="warp"))
+    renderer = avatar.renderer(InferenceConfig(kernels="warp", warp_grid_res=WARP_RES))
     assert renderer.active["fused_march"]
     frame = renderer.prepare(code)
     return renderer.render_view(*_camera(SIZE), SIZE, SIZE, frame), frame
@@ -73,7 +75,7 @@ def packages(web_baked, tmp_path_factory):  # noqa: F811
     root = tmp_path_factory.mktemp("pages")
     avatars = _variants(web_baked)
     for name, avatar in avatars.items():
-        export_web(avatar, root / name)
+        export_web(avatar, root / name, warp_grid_res=WARP_RES)
     return root, avatars
 
 

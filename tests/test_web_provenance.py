@@ -19,7 +19,7 @@ CLIP = __file__  # any file stands for the source clip: its digest is what is re
 
 @pytest.fixture(scope="module")
 def signed(web_baked, tmp_path_factory):  # noqa: F811
-    from framework.inference.avatar import load_avatar
+    from framework.rendering.avatar import load_avatar
     from framework.inference.web.package import build_package, write_package
     from framework.inference.web.provenance import consent_record, load_or_create_key
 

@@ -10,7 +10,7 @@ The options, each an acceleration a user trades for speed (measured in ``bench/r
 
 * ``cull``: rays only inside the occupied box's projection (exact: the same image);
 * ``warp_grid``: the deformer's warp sampled once per frame at the occupied cells' vertices
-  (framework/rendering/warp_grid.py; an approximation at the grid's cell size);
+  (framework/geometry/warp_lattice.py; an approximation at the grid's cell size);
 * ``scale > 1``: render ``H/scale x W/scale`` and upsample bilinearly;
 * ``mask``: a per-view pixel mask, e.g. the previous live frame's dilated opacity
   (``inference.mask_radius``, applied by the live loop);
@@ -24,12 +24,13 @@ The options, each an acceleration a user trades for speed (measured in ``bench/r
   path, ``inference.chunk`` rays at a time.
 
 each applies where the avatar supports it (a grid-less sampler has no warp grid and culls to the
-scene box; a rigid deformer needs no warp grid): :attr:`Renderer.active` says what runs.
+scene box; a rigid deformer needs no warp grid): :attr:`Renderer.active` says what runs, and
+:meth:`Renderer.path_report` which render path runs and what each faster one lacked.
 """
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -38,12 +39,24 @@ from framework.core.config import InferenceConfig
 from framework.core.contracts import DeferredField, Rays, SparseGrid, check_tensor
 from framework.core.profiling import PROFILER
 from framework.geometry.cameras import pixel_rays
+from framework.geometry.warp_lattice import WarpLattice
+from framework.rendering.compositing import COMPOSITORS
 from framework.rendering.culling import projected_bounds
 from framework.rendering.graph import AvatarGraph, FrameContext
-from framework.rendering.warp_grid import WarpLattice
 
 #: what a view render returns, each ``[H, W]`` but rgb ``[H, W, 3]``
 OUTPUTS = ("rgb", "opacity", "depth", "samples_per_ray")
+
+
+class ViewRequest(NamedTuple):
+    """One view to render: intrinsics ``K [3, 3]``, ``camera_to_head [4, 4]``, its size, and
+    an optional pixel mask ``[H, W]`` (only its pixels get rays)."""
+
+    K: torch.Tensor
+    camera_to_head: torch.Tensor
+    height: int
+    width: int
+    mask: Optional[torch.Tensor] = None
 
 
 class Renderer:
@@ -55,35 +68,65 @@ class Renderer:
                                            device=graph.aabb.device)
         occupancy = graph.sampler.occupancy_grid()
         wants_warp = options.warp_grid and not graph.deformer.rigid and graph.backend is None
-        self.warp_lattice = WarpLattice.of(occupancy) if wants_warp and occupancy is not None \
-            else None
+        self.warp_lattice = WarpLattice.of(occupancy, options.warp_grid_res) \
+            if wants_warp and occupancy is not None else None
         box = occupancy.occupied_box() if occupancy is not None else None
         self.cull_box = (graph.aabb if box is None else box) if options.cull else None
         self.occupancy = occupancy
-        self.fused = self._fused_grid(options)
-        self.rounds = self.fused is None and options.kernels == "warp" and \
-            occupancy is not None and occupancy.cone_angle == 0 and \
-            graph.field.shading == "per_sample"
+        self.compositor = COMPOSITORS[options.kernels]
+        self.path, self.skipped = self._choose_path(options)
+        #: the baked grid the fused marcher renders (``path == "fused_march"``)
+        self.fused: Optional[SparseGrid] = self.graph.field.sparse_grid() \
+            if self.path == "fused_march" else None
+        self.rounds = self.path == "march_rounds"
 
-    def _fused_grid(self, options: InferenceConfig) -> Optional[SparseGrid]:
-        """The baked grid the fused marcher renders, when everything it needs is there: a
-        deferred field exposing a trunc_exp sparse grid, torch modules (no ONNX backend), an
-        occupancy grid with fixed steps (the kernel's rule), and a deformation the kernel can
-        apply: none (rigid) or the frame's warp grid (the k-node blend is not in the kernel)."""
-        field, occupancy = self.graph.field, self.occupancy
-        if options.kernels != "warp" or self.graph.backend is not None or occupancy is None \
-                or occupancy.cone_angle != 0 or not isinstance(field, DeferredField) \
-                or not (self.graph.deformer.rigid or self.warp_lattice is not None):
-            return None
-        sparse = field.sparse_grid()
-        return sparse if sparse is not None and sparse.activation == "trunc_exp" else None
+    def _path_needs(self, options: InferenceConfig) -> Dict[str, List[Tuple[bool, str]]]:
+        """Each accelerated render path, fastest first, with what it needs: ``(holds, what is
+        missing)``; the graph's torch path (``torch_chunks``) needs nothing.
+        The fused marcher needs a deferred field exposing a trunc_exp sparse grid, torch modules
+        (no ONNX backend) and a deformation the kernel can apply: none (rigid) or the frame's
+        warp grid (the k-node blend is not in the kernel); both marches need Warp kernels and an
+        occupancy grid with fixed steps (the kernels' rule)."""
+        graph, field, occupancy = self.graph, self.graph.field, self.occupancy
+        deferred = isinstance(field, DeferredField)
+        sparse = field.sparse_grid() if deferred else None
+        march = [(options.kernels == "warp", f"inference.kernels={options.kernels}"),
+                 (occupancy is not None, "the sampler has no occupancy grid"),
+                 (occupancy is None or occupancy.cone_angle == 0,
+                  "the occupancy grid's cone_angle > 0 (the kernels march fixed steps)")]
+        return {
+            "fused_march": march + [
+                (graph.backend is None, f"inference.backend={options.backend}"),
+                (deferred, "the field shades per sample (not a baked, deferred field)"),
+                (not deferred or (sparse is not None and sparse.activation == "trunc_exp"),
+                 "the field exposes no trunc_exp sparse grid"),
+                (graph.deformer.rigid or self.warp_lattice is not None,
+                 "a non-rigid deformer without a warp grid (inference.warp_grid)")],
+            "march_rounds": march + [
+                (field.shading == "per_sample", "the field shades once per ray (deferred)")]}
+
+    def _choose_path(self, options: InferenceConfig) -> Tuple[str, Dict[str, str]]:
+        """The first path whose needs hold, and for each faster one what it lacked."""
+        skipped = {}
+        for path, needs in self._path_needs(options).items():
+            missing = [why for ok, why in needs if not ok]
+            if not missing:
+                return path, skipped
+            skipped[path] = "; ".join(missing)
+        return "torch_chunks", skipped
+
+    def path_report(self) -> str:
+        """One line: the render path taken and why each faster one was skipped."""
+        why = ", ".join(f"not {path}: {reason}" for path, reason in self.skipped.items())
+        return f"render path {self.path}" + (f" ({why})" if why else "")
 
     @property
     def active(self) -> Dict[str, object]:
         """The accelerations that run for this avatar (reported beside timings)."""
         return {"cull": self.cull_box is not None, "warp_grid": self.warp_lattice is not None,
                 "scale": self.options.scale, "backend": self.options.backend,
-                "fused_march": self.fused is not None, "march_rounds": self.rounds}
+                "path": self.path, "fused_march": self.fused is not None,
+                "march_rounds": self.rounds}
 
     def prepare(self, code: Optional[torch.Tensor]) -> FrameContext:
         """The frame context for one normalised code ``[C]`` (None for a code-free model)."""
@@ -96,59 +139,92 @@ class Renderer:
         """One view: rgb ``[H, W, 3]``, opacity, depth and samples per ray ``[H, W]``. With
         ``scale > 1`` ``samples_per_ray`` is per output pixel, so its mean stays the samples
         spent per pixel of the view."""
+        return self.render_views([ViewRequest(K, camera_to_head, height, width, mask)], frame)[0]
+
+    @torch.no_grad()
+    def render_views(self, views: Sequence[ViewRequest], frame: FrameContext
+                     ) -> List[Dict[str, torch.Tensor]]:
+        """Several views of one frame (a live frame's seats) in one pass: their rays are
+        marched together (the fused path: one kernel launch for all seats, one shading call),
+        so the per-launch and per-call overheads are paid once per frame, not per seat.
+        Each output as :meth:`render_view`'s."""
         scale = self.options.scale
         if scale == 1:
-            return self._render(K, camera_to_head, height, width, frame, mask)
-        h, w = max(1, height // scale), max(1, width // scale)
-        Ks = K.clone()
-        Ks[0] *= w / width
-        Ks[1] *= h / height
-        small_mask = None if mask is None else F.interpolate(
-            mask.float()[None, None], size=(h, w), mode="area")[0, 0] > 0
-        out = self._render(Ks, camera_to_head, h, w, frame, small_mask)
+            return self._render(views, frame)
+        small = [self._downscaled(v, scale) for v in views]
+        return [self._upsampled(out, v, s) for out, v, s in
+                zip(self._render(small, frame), views, small)]
+
+    @staticmethod
+    def _downscaled(view: ViewRequest, scale: int) -> ViewRequest:
+        h, w = max(1, view.height // scale), max(1, view.width // scale)
+        Ks = view.K.clone()
+        Ks[0] *= w / view.width
+        Ks[1] *= h / view.height
+        mask = None if view.mask is None else F.interpolate(
+            view.mask.float()[None, None], size=(h, w), mode="area")[0, 0] > 0
+        return ViewRequest(Ks, view.camera_to_head, h, w, mask)
+
+    @staticmethod
+    def _upsampled(out: Dict[str, torch.Tensor], view: ViewRequest, small: ViewRequest
+                   ) -> Dict[str, torch.Tensor]:
+        size = (view.height, view.width)
         up = {k: F.interpolate(v.permute(2, 0, 1)[None] if v.ndim == 3 else v[None, None],
-                               size=(height, width), mode="bilinear", align_corners=False)[0]
+                               size=size, mode="bilinear", align_corners=False)[0]
               for k, v in out.items()}
         up = {k: v.permute(1, 2, 0) if k == "rgb" else v[0] for k, v in up.items()}
-        up["samples_per_ray"] = up["samples_per_ray"] * (h * w / (height * width))
+        up["samples_per_ray"] = up["samples_per_ray"] * (
+            small.height * small.width / (view.height * view.width))
         return up
 
-    def _pixels(self, K, camera_to_head, height: int, width: int,
-                mask: Optional[torch.Tensor]) -> torch.Tensor:
+    def _pixels(self, view: ViewRequest) -> torch.Tensor:
         """Flat ids of the pixels that get rays (culling and the mask)."""
-        device = camera_to_head.device
+        height, width = view.height, view.width
+        device = view.camera_to_head.device
         select = torch.ones(height, width, dtype=torch.bool, device=device)
         if self.cull_box is not None:
-            bounds = projected_bounds(K, camera_to_head, self.cull_box, height, width)
+            bounds = projected_bounds(view.K, view.camera_to_head, self.cull_box, height, width)
             select.zero_()
             if bounds is not None:
                 x0, y0, x1, y1 = bounds
                 select[y0:y1, x0:x1] = True
-        if mask is not None:
-            check_tensor("mask", mask, (height, width), finite=False)
-            select &= mask.to(device=device, dtype=torch.bool)
+        if view.mask is not None:
+            check_tensor("mask", view.mask, (height, width), finite=False)
+            select &= view.mask.to(device=device, dtype=torch.bool)
         return torch.nonzero(select.reshape(-1)).squeeze(1)
 
-    def _render(self, K, camera_to_head, height: int, width: int, frame: FrameContext,
-                mask: Optional[torch.Tensor]) -> Dict[str, torch.Tensor]:
-        flat = self._pixels(K, camera_to_head, height, width, mask)
-        n = height * width
-        out = {"rgb": self.background.expand(n, 3).clone()}
-        out.update({k: out["rgb"].new_zeros(n) for k in OUTPUTS[1:]})
-        if len(flat):
-            pixels = torch.stack([flat % width, flat // width], dim=1)
-            rays = pixel_rays(K, camera_to_head, height, width, pixels=pixels,
-                              aabb=self.graph.aabb)
-            if self.fused is not None:
-                parts = [self._march(rays, frame)]
-            elif self.rounds:
-                parts = [self._march_rounds(rays, frame)]
-            else:
-                parts = self._chunks(rays, frame)
-            for k in OUTPUTS:
-                out[k][flat] = torch.cat([part[k] for part in parts])
-        return {k: v.reshape(height, width, 3) if k == "rgb" else v.reshape(height, width)
-                for k, v in out.items()}
+    def _render(self, views: Sequence[ViewRequest], frame: FrameContext
+                ) -> List[Dict[str, torch.Tensor]]:
+        flats, batches = [], []
+        for view in views:
+            flat = self._pixels(view)
+            pixels = torch.stack([flat % view.width, flat // view.width], dim=1)
+            flats.append(flat)
+            batches.append(pixel_rays(view.K, view.camera_to_head, view.height, view.width,
+                                      pixels=pixels, aabb=self.graph.aabb))
+        rays = Rays(*(torch.cat([getattr(b, k) for b in batches])
+                      for k in ("origins", "directions", "near", "far")))
+        if not len(rays):
+            traced = {}
+        elif self.fused is not None:
+            traced = self._march(rays, frame)
+        elif self.rounds:
+            traced = self._march_rounds(rays, frame)
+        else:
+            parts = self._chunks(rays, frame)
+            traced = {k: torch.cat([part[k] for part in parts]) for k in OUTPUTS}
+        outputs, start = [], 0
+        for view, flat in zip(views, flats):
+            n = view.height * view.width
+            out = {"rgb": self.background.expand(n, 3).clone()}
+            out.update({k: out["rgb"].new_zeros(n) for k in OUTPUTS[1:]})
+            if len(flat):
+                for k in OUTPUTS:
+                    out[k][flat] = traced[k][start:start + len(flat)]
+            start += len(flat)
+            outputs.append({k: v.reshape(view.height, view.width, 3) if k == "rgb"
+                            else v.reshape(view.height, view.width) for k, v in out.items()})
+        return outputs
 
     def _chunks(self, rays: Rays, frame: FrameContext) -> List[Dict[str, torch.Tensor]]:
         """The graph's torch path, ``inference.chunk`` rays at a time."""
@@ -158,7 +234,7 @@ class Renderer:
             batch = Rays(rays.origins[sl], rays.directions[sl], rays.near[sl], rays.far[sl])
             parts.append(self.graph.render_rays(batch, frame.codes(len(batch)), training=False,
                                                 background=self.background, frame=frame,
-                                                kernels=self.options.kernels))
+                                                compositor=self.compositor))
         return parts
 
     def _march(self, rays: Rays, frame: FrameContext) -> Dict[str, torch.Tensor]:
@@ -166,16 +242,8 @@ class Renderer:
         the frame's warp grid), then the field shades the composited features once per ray."""
         from framework.kernels.march import march_baked
 
-        sparse, occupancy, warp = self.fused, self.occupancy, frame.warp
         with PROFILER.section("render.raymarching"):
-            out = march_baked(rays.origins, rays.directions, rays.near, rays.far,
-                              occupancy.occupied, occupancy.aabb, occupancy.res, sparse.index,
-                              sparse.density, sparse.features, sparse.aabb, sparse.res,
-                              occupancy.step_size,
-                              None if warp is None else warp.table,
-                              None if warp is None else warp.lattice.index,
-                              occ_box=occupancy.occupied_box(),
-                              early_stop_eps=occupancy.early_stop_eps)
+            out = march_baked(rays, self.occupancy, self.fused, frame.warp)
         hit = torch.nonzero(out.samples > 0).squeeze(1)
         rgb = self.background.expand(len(rays), 3).clone()
         if len(hit):
@@ -193,7 +261,7 @@ class Renderer:
         each round's samples in one batch."""
         from framework.kernels.march import march_rounds
 
-        occupancy, graph = self.occupancy, self.graph
+        graph = self.graph
 
         def field_fn(x: torch.Tensor, ray_ids: torch.Tensor):
             sigma, rgb, _ = graph.radiance(x, rays.directions[ray_ids], frame.codes(len(x)),
@@ -201,11 +269,7 @@ class Renderer:
             return sigma, rgb
 
         with PROFILER.section("render.raymarching"):
-            out = march_rounds(rays.origins, rays.directions, rays.near, rays.far,
-                               occupancy.occupied, occupancy.aabb, occupancy.res,
-                               occupancy.step_size, field_fn, 3,
-                               occ_box=occupancy.occupied_box(),
-                               early_stop_eps=occupancy.early_stop_eps)
+            out = march_rounds(rays, self.occupancy, field_fn, 3)
         rgb = out.features + (1.0 - out.opacity)[:, None] * self.background
         return {"rgb": rgb, "opacity": out.opacity, "depth": out.depth,
                 "samples_per_ray": out.samples.to(rgb.dtype)}

@@ -42,7 +42,7 @@ class ExportTask(Task):
 
             consent, sign, made = owner_signature(opts.signing_key, opts.owner, opts.source_clip) \
                 if opts.signing_key else (None, None, False)
-            metrics = export_web(avatar, out, consent, sign)
+            metrics = export_web(avatar, out, consent, sign, cfg.inference.warp_grid_res)
             print(f"export: {out} (web package, {metrics['package_bytes'] / 2 ** 20:.2f} MiB, "
                   + (f"signed by {opts.owner}" + (f", new key {opts.signing_key}" if made else "")
                      if consent else "unsigned") + ")")

@@ -8,8 +8,9 @@ and per file its dtype, shape, size and SHA-256) and one little-endian ``<name>.
 entry of :data:`ARRAYS` (plus ``face_<key>.bin`` for the face model). What it holds, and why so:
 
 * the occupancy grid as one bit per cell (little-endian bit order, cell flat ids): the march's
-  rule 2, and the warp lattice, which is the occupied cells' vertices (framework/kernels/
-  march.py, framework/rendering/warp_grid.py);
+  rule 2 (framework/kernels/march.py); the warp lattice's cells (``inference.warp_grid_res``
+  per side over the occupancy grid's box, framework/geometry/warp_lattice.py) the same way:
+  the page takes their vertices, as ``WarpLattice`` does;
 * the baked grid as the framework stores it, its index as one bit per baked cell: the stored
   vertices are exactly the corners of the cells whose 8 corners are all stored (checked at
   export), so the page rebuilds ``index`` (the ``i``-th stored vertex in flat order -> row
@@ -54,7 +55,8 @@ SIGNATURE = "manifest.sig"
 MAX_BYTES = 20 * 2 ** 20
 #: the arrays of a package and their dtypes (``face_<key>`` entries are float32)
 ARRAYS = {"occupancy": "uint8", "baked_cells": "uint8", "density": "float16",
-          "features": "uint8", "color_head": "float32", "deform_nodes": "float32",
+          "features": "uint8", "color_head": "float32", "warp_cells": "uint8",
+          "deform_nodes": "float32",
           "deform_pos": "float32", "deform_code": "float32", "deform_net": "float32",
           "warp_slots": "uint16", "warp_weights": "float16"}
 _FACE = re.compile(r"^face_[a-z0-9_]{1,40}$")
@@ -110,10 +112,30 @@ def _identity_scale(encoder, where: str) -> float:
     return float(encoder.scale)
 
 
+def _color_pad(head) -> float:
+    """The pad of the head's widened sigmoid ``(1 + 2 pad) sigmoid(x) - pad``, read off the
+    head itself (its output at pre-activations 0 and far below 0); another activation is
+    refused."""
+    import copy
+
+    probe = copy.deepcopy(head)
+    last = [m for m in probe.net if isinstance(m, torch.nn.Linear)][-1]
+    inputs = (torch.zeros(1, head.cfg.feature_dim), torch.tensor([[0.0, 0.0, 1.0]]),
+              torch.zeros(1, head.code_dim) if head.uses_code else None)
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(-100.0)
+        pad = -float(probe(*inputs)[0, 0])
+        last.bias.zero_()
+        middle = float(probe(*inputs)[0, 0])
+    if not (0 <= pad < 0.5 and abs(middle - 0.5) < 1e-6):
+        raise ConfigError("export.format=web: the colour head's activation is not the widened "
+                          "sigmoid the page evaluates")
+    return pad
+
+
 def _color_head(head, feature_dim: int) -> Tuple[Dict[str, Any], np.ndarray]:
     """The colour head's layers (code scale folded in) and what the page needs to know."""
-    from plugins.fields.heads import COLOR_PAD
-
     layers = [m for m in head.net if isinstance(m, torch.nn.Linear)]
     direction = None
     if head.dir_encoder is not None:
@@ -128,7 +150,7 @@ def _color_head(head, feature_dim: int) -> Tuple[Dict[str, Any], np.ndarray]:
     blobs = [_linear(layers[0], first)] + [_linear(layer) for layer in layers[1:]]
     meta = {"layers": [[int(m.out_features), int(m.in_features)] for m in layers],
             "feature_dim": feature_dim, "direction": direction, "code_dim": int(code_dim),
-            "color_pad": COLOR_PAD}
+            "color_pad": _color_pad(head)}
     return meta, np.concatenate(blobs).astype(np.float32)
 
 
@@ -167,11 +189,15 @@ def _deformer(graph, lattice) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
     return meta, arrays
 
 
-def build_package(avatar) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
-    """The manifest (without ``files``) and arrays of a baked avatar's web package."""
+def build_package(avatar, warp_grid_res: Optional[int] = None
+                  ) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
+    """The manifest (without ``files``) and arrays of a baked avatar's web package; the warp
+    lattice has ``warp_grid_res`` cells per side (None: ``inference.warp_grid_res``'s default,
+    as the framework's renderer)."""
+    from framework.core.config import InferenceConfig
     from framework.core.contracts import DeferredField
+    from framework.geometry.warp_lattice import WarpLattice, lattice_cells
     from framework.kernels.march import MAX_LOG_DENSITY
-    from framework.rendering.warp_grid import WarpLattice
 
     graph = avatar.graph
     field, occupancy = graph.field, graph.sampler.occupancy_grid()
@@ -190,12 +216,17 @@ def build_package(avatar) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
     lo, hi = features[1:].min(0), features[1:].max(0)
     scale = np.maximum(hi - lo, 1e-12) / 255.0
     quantised = np.clip(np.rint((features - lo) / scale), 0, 255).astype(np.uint8)
-    lattice = None if graph.deformer.rigid else WarpLattice.of(occupancy)
+    res = InferenceConfig().warp_grid_res if warp_grid_res is None else warp_grid_res
+    lattice = None if graph.deformer.rigid else WarpLattice.of(occupancy, res)
     head_meta, head = _color_head(field.color_head, int(features.shape[1]))
     deform_meta, deform = _deformer(graph, lattice)
     arrays = {"occupancy": _bits(occupancy.occupied), "baked_cells": _bits(cells),
               "density": sparse.density.float().numpy().astype(np.float16),
               "features": quantised, "color_head": head, **deform}
+    if lattice is not None:
+        cells = torch.zeros(lattice.res ** 3, dtype=torch.bool)
+        cells[lattice_cells(occupancy.occupied, occupancy.res, lattice.res)] = True
+        arrays["warp_cells"] = _bits(cells)
     for key, value in avatar.face_model.items():
         name = f"face_{key.lower()}"
         if not _FACE.match(name):
@@ -216,6 +247,7 @@ def build_package(avatar) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
                   "rows": int(features.shape[0]), "max_log_density": MAX_LOG_DENSITY,
                   "feature_quant": {"lo": _floats(lo), "scale": _floats(scale)}},
         "color_head": head_meta, "deformer": deform_meta,
+        "warp": None if lattice is None else {"res": lattice.res, "aabb": _floats(lattice.aabb)},
     }
     return manifest, arrays
 
@@ -346,9 +378,10 @@ def _check_shapes(manifest: Dict[str, Any], package: WebPackage, where: str) -> 
         if deformer is not None:
             from framework.geometry import grid
 
-            w = len(grid.cell_vertices(package.cells("occupancy", occ), occ))
-            needs.update({"warp_slots": [w, deformer["k"]], "warp_weights": [w, deformer["k"]],
-                          "deform_nodes": [deformer["nodes"], 3],
+            wres = manifest["warp"]["res"]
+            w = len(grid.cell_vertices(package.cells("warp_cells", wres), wres))
+            needs.update({"warp_cells": [-(-wres ** 3 // 8)], "warp_slots": [w, deformer["k"]],
+                          "warp_weights": [w, deformer["k"]], "deform_nodes": [deformer["nodes"], 3],
                           "deform_pos": [deformer["nodes"], deformer["width"]]})
     except (KeyError, TypeError) as err:
         raise InputError(f"{where}: the manifest lacks {err}") from None
@@ -365,10 +398,11 @@ def _check_shapes(manifest: Dict[str, Any], package: WebPackage, where: str) -> 
 
 
 def export_web(avatar, out: "str | Path", consent: Optional[Dict[str, Any]] = None,
-               sign: Optional[Callable[[bytes], bytes]] = None) -> Dict[str, float]:
+               sign: Optional[Callable[[bytes], bytes]] = None,
+               warp_grid_res: Optional[int] = None) -> Dict[str, float]:
     """Write ``avatar``'s package to ``out`` (with its consent record and signature, when
-    given); its size and file count."""
-    manifest, arrays = build_package(avatar)
+    given; the warp lattice as :func:`build_package`'s); its size and file count."""
+    manifest, arrays = build_package(avatar, warp_grid_res)
     if consent is not None:
         manifest["consent"] = consent
     write_package(manifest, arrays, Path(out), sign)

@@ -2,7 +2,7 @@
 // in a WebGL2 fragment shader with framework/kernels/march.py's rule, one fragment per ray:
 // clip to the occupied box, fixed steps kept where the midpoint's occupancy cell is occupied
 // (an empty cell skipped in one step, the kernel's DDA),
-// the frame's warp grid (trilinear over the occupied cells' vertices), the baked grid's
+// the frame's warp grid (trilinear on the warp lattice's vertices), the baked grid's
 // trilinear lookup (sigma = exp(min(raw, 15))), front-to-back compositing with early
 // termination, then deferred shading: the colour head once per ray on the composited features.
 // The per-frame warp table is the deformer (dq_grid) evaluated here on the frame's code.
@@ -82,7 +82,7 @@ export async function loadPackage(base, query) {
   for (let c = 0; c < occ.length; c++) occ[c] = cellBit(arrays.occupancy, c);
   arrays.occupied = occ;
   if (manifest.deformer !== null) {
-    arrays.warp_vertices = cellVertices(arrays.occupancy, manifest.occupancy.res);
+    arrays.warp_vertices = cellVertices(arrays.warp_cells, manifest.warp.res);
     arrays.warp_weights = Float32Array.from(arrays.warp_weights, halfToFloat);
     for (const s of arrays.warp_slots)
       if (s >= manifest.deformer.nodes) throw new Error("warp_slots names a node outside the deformer");
@@ -173,11 +173,11 @@ function nodeTransforms(m, a, code) {
 export function warpTable(pkg, code) {
   const m = pkg.manifest, a = pkg.arrays, d = m.deformer, k = d.k;
   const dq = nodeTransforms(m, a, code);
-  const occ = m.occupancy, n = occ.res + 1, lo = occ.aabb.slice(0, 3), hi = occ.aabb.slice(3);
+  const lat = m.warp, n = lat.res + 1, lo = lat.aabb.slice(0, 3), hi = lat.aabb.slice(3);
   const verts = a.warp_vertices, table = new Float32Array((verts.length + 1) * 4);
   for (let v = 0; v < verts.length; v++) {
     const id = verts[v], ijk = [Math.floor(id / (n * n)), Math.floor(id / n) % n, id % n];
-    const x = [0, 1, 2].map(i => lo[i] + ijk[i] / occ.res * (hi[i] - lo[i]));
+    const x = [0, 1, 2].map(i => lo[i] + ijk[i] / lat.res * (hi[i] - lo[i]));
     let pivot = 0, total = 0;
     for (let j = 0; j < k; j++) {
       const w = a.warp_weights[v * k + j];
@@ -226,7 +226,8 @@ uniform highp usampler3D occ; uniform highp isampler3D bakedIndex; uniform highp
 uniform sampler2D density; uniform highp usampler2D features; uniform sampler2D warpTable;
 uniform sampler2D head;
 uniform int useWarp; uniform int occRes; uniform int bakedRes; uniform int bakedRows;
-uniform int warpRows; uniform vec3 occLo, occHi, boxLo, boxHi, bakedLo, bakedHi, sceneLo, sceneHi;
+uniform int warpRows, warpRes; uniform vec3 occLo, occHi, warpLo, warpHi, boxLo, boxHi, bakedLo, bakedHi;
+uniform vec3 sceneLo, sceneHi;
 uniform float stepSize, earlyStop, maxLogDensity, colorPad; uniform vec3 background;
 uniform mat3 Kinv; uniform mat4 camToHead; uniform int height;
 uniform vec4 fLo[FT]; uniform vec4 fScale[FT];
@@ -323,7 +324,7 @@ void main() {
     vec3 x = p;
     ivec3 cell; vec3 f;
     if (useWarp != 0) {
-      corners(p, occLo, occHi, occRes, cell, f);
+      corners(p, warpLo, warpHi, warpRes, cell, f);
       x = vec3(0.0);
       for (int c = 0; c < 8; c++) {
         int r = clamp(texelFetch(warpIndex, corner(cell, c), 0).r, 0, warpRows - 1);
@@ -398,8 +399,8 @@ export class WebAvatar {
     this.texture2d("head", gl.R32F, gl.RED, gl.FLOAT, 1, a.color_head);
     const useWarp = m.deformer !== null;
     if (useWarp) {
-      this.texture3d("warpIndex", gl.R32I, gl.RED_INTEGER, gl.INT, occ.res + 1,
-                     this.index(a.warp_vertices, occ.res + 1));
+      this.texture3d("warpIndex", gl.R32I, gl.RED_INTEGER, gl.INT, m.warp.res + 1,
+                     this.index(a.warp_vertices, m.warp.res + 1));
       this.warpTexture = this.texture2d("warpTable", gl.RGBA32F, gl.RGBA, gl.FLOAT, 4,
                                         new Float32Array((a.warp_vertices.length + 1) * 4));
     } else {
@@ -412,6 +413,9 @@ export class WebAvatar {
       useWarp: ["1i", useWarp ? 1 : 0], occRes: ["1i", occ.res], bakedRes: ["1i", baked.res],
       bakedRows: ["1i", baked.rows],
       warpRows: ["1i", useWarp ? a.warp_vertices.length + 1 : 1],
+      warpRes: ["1i", useWarp ? m.warp.res : 1],
+      warpLo: ["3fv", useWarp ? lo(m.warp.aabb) : [0, 0, 0]],
+      warpHi: ["3fv", useWarp ? hi(m.warp.aabb) : [1, 1, 1]],
       occLo: ["3fv", lo(occ.aabb)], occHi: ["3fv", hi(occ.aabb)], boxLo: ["3fv", lo(occ.box)],
       boxHi: ["3fv", hi(occ.box)], bakedLo: ["3fv", lo(baked.aabb)],
       bakedHi: ["3fv", hi(baked.aabb)], sceneLo: ["3fv", lo(m.avatar.aabb)],
