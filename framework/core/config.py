@@ -306,6 +306,9 @@ class ServeConfig:
     #: burn each frame's number into the bottom rows of every view, for glass-to-glass latency
     #: (the page reads it back when the frame is decoded; bench/serve_latency.py turns it on).
     marker: bool = False
+    #: a web avatar package (``task=export export.format=web``) served beside the video path
+    #: at ``/avatar``, where a WebGL2 browser renders it itself (docs/live.md); null: none.
+    web_package: Optional[str] = None
 
     def __post_init__(self) -> None:
         check_ranges("serve", self, port=within(0, 65535), max_peers=at_least(1),
@@ -317,8 +320,16 @@ class ExportConfig:
     """The export task's options (``export.*``): the trained field as ONNX (framework/inference/onnx_export.py)."""
 
     checkpoint: Optional[str] = None
-    #: directory to write; null: ``<run dir>/onnx``.
+    #: ``onnx`` (the radiance function) or ``web`` (a baked avatar's web package for the
+    #: browser path, framework/inference/web/package.py).
+    format: str = "onnx"
+    #: directory to write; null: ``<run dir>/onnx`` (``<run dir>/web`` for ``format=web``).
     output: Optional[str] = None
+    #: ``format=web``: the owner's Ed25519 key (PEM; made there when absent) that signs the
+    #: package, with the consent record of ``owner`` and ``source_clip`` (its SHA-256).
+    signing_key: Optional[str] = None
+    owner: Optional[str] = None
+    source_clip: Optional[str] = None
     #: random samples on which ONNX Runtime is checked against PyTorch.
     verify_samples: int = 65536
     #: largest accepted difference (rgb absolute, sigma relative to max(1, |sigma|)).
@@ -326,6 +337,12 @@ class ExportConfig:
 
     def __post_init__(self) -> None:
         check_ranges("export", self, verify_samples=at_least(1), tolerance=above(0))
+        if self.format not in ("onnx", "web"):
+            raise ConfigError(f"export.format={self.format}: must be onnx or web")
+        if self.signing_key and (self.format != "web" or not self.owner or not self.source_clip):
+            raise ConfigError("export.signing_key signs a web package: give export.format=web, "
+                              "export.owner=<name> and export.source_clip=<the clip it was "
+                              "trained from>")
 
 
 @dataclass
