@@ -197,8 +197,7 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path",
         # the baked vertices the remaining cells still reach (as the bake chose its cells)
         reachable = bake_cells(graph, opts.resolution, farthest_codes(codes, occupancy_codes),
                                opts.dilation)
-        graph.field.keep_vertices(grid.cell_vertices(torch.nonzero(reachable).squeeze(1),
-                                                     opts.resolution))
+        graph.field.keep_cells(torch.nonzero(reachable).squeeze(1))
     model_config = {**saved["model_config"], "field": asdict(graph.field.cfg)}
     if opts.early_stop_eps is not None:  # the baked avatar's own marching rule, rebuilt on load
         model_config["sampler"] = {**model_config["sampler"], "early_stop_eps": opts.early_stop_eps}

@@ -123,15 +123,19 @@ class BakedField(DeferredField):
                                                      density]).to(device))
         self.feature_table = nn.Parameter(torch.cat([empty_f, features]).to(device))
 
-    def keep_vertices(self, vertices: torch.Tensor) -> None:
-        """Keep the rows of only these flat vertex ids (those of them stored): after the
-        bake's pruning, the vertices no occupied cell can reach any more are dropped, so the
-        tables a marcher gathers from shrink to what it reads."""
-        rows = self.index[vertices.to(self.index.device)].long()
-        stored = rows > 0
+    def keep_cells(self, cells: torch.Tensor) -> None:
+        """Keep the rows of only these flat cell ids' vertices, of the cells whose 8 corners
+        are all stored: after the bake's pruning, the vertices no occupied cell can reach any
+        more are dropped, so the tables a marcher gathers from shrink to what it reads. The
+        stored vertices stay exactly the corners of a set of cells (what the web package's
+        cell mask encodes)."""
+        corners = grid.flat_id(grid.unflat(cells.to(self.index.device), self.res)[:, None, :]
+                               + grid.CORNERS.to(self.index.device), self.res + 1)
+        whole = (self.index[corners] > 0).all(1)
+        vertices = grid.cell_vertices(cells.to(self.index.device)[whole], self.res)
+        rows = self.index[vertices].long()
         with torch.no_grad():
-            self.set_tables(vertices[stored], self.density_table[rows[stored]],
-                            self.feature_table[rows[stored]])
+            self.set_tables(vertices, self.density_table[rows], self.feature_table[rows])
 
     def after_optimizer_step(self) -> None:
         """Keep row 0 empty after an optimiser step (it stands for all unstored space)."""
