@@ -23,8 +23,9 @@ The rule, per ray (``OccupancySampler.sample`` at inference, ``cone_angle = 0``,
 
 The kernel skips an empty occupancy cell in one step (a DDA: from a probe in an empty cell it
 jumps to the first step whose midpoint can lie beyond the cell's exit, less 1 % of a step for
-rounding), where the reference tests every step: both keep the same samples, except where a
-midpoint lies within float rounding of a cell face on a ray grazing that face.
+rounding), and an empty 8^3 block of cells (a macro cell, ``MACRO_FACTOR``) in one step when
+the probe's block is empty too; the reference tests every step: both keep the same samples,
+except where a midpoint lies within float rounding of a cell face on a ray grazing that face.
 
 Outputs per ray: ``features`` = ``sum w f`` (not normalised: ``_deferred`` shades
 ``features / opacity.clamp(min=1e-6)``), ``opacity``, ``depth`` (``sum w t_mid / max(opacity,
