@@ -148,10 +148,10 @@ def test_a_coarse_lattice_stores_every_cell_an_occupied_cell_touches(lattice_res
 def test_the_macro_level_skips_only_empty_space(with_warp):
     """At 32^3 the DDA's macro cells (8^3 cells each) are partly empty: the kernel, jumping
     over whole empty macro cells, keeps exactly the reference's samples (every step tested)."""
-    from framework.kernels.march import MACRO_FACTOR, macro_occupancy
+    from framework.kernels.march import MACRO_FACTOR
 
     sampler, field = scene(occ_res=32)
-    macro = macro_occupancy(sampler.occupied, 32, MACRO_FACTOR)
+    macro = sampler.occupied_blocks(MACRO_FACTOR)
     assert 0 < int(macro.sum()) < len(macro)  # some macro cells empty, some not
     blocks = sampler.occupied.reshape(4, 8, 4, 8, 4, 8).permute(0, 2, 4, 1, 3, 5)
     assert torch.equal(macro, blocks.reshape(64, -1).any(1))

@@ -121,6 +121,11 @@ class OccupancyGrid(ABC):
         """The tightest box ``[6]`` around the occupied cells; None when none is occupied."""
 
     @abstractmethod
+    def occupied_blocks(self, factor: int) -> torch.Tensor:
+        """Occupancy ``[(res / factor)^3]`` (bool) of the blocks of ``factor^3`` cells: a fused
+        marcher's second DDA level crosses an empty block in one jump."""
+
+    @abstractmethod
     def set_occupied(self, occupied: torch.Tensor) -> None:
         """Replace the grid by a known occupancy ``[res^3]`` (e.g. a visual hull)."""
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 from typing import Optional, Tuple
 
 import torch
+import torch.nn.functional as F
 
 #: the 8 corner offsets of a cell, in the order trilinear weights are returned.
 CORNERS = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
@@ -67,10 +68,21 @@ def cells_box(cells: torch.Tensor, aabb: torch.Tensor, res: int) -> Optional[tor
     return torch.cat([lo + ijk.amin(0) * size, lo + (ijk.amax(0) + 1) * size])
 
 
+def cell_corners(cells: torch.Tensor, res: int) -> torch.Tensor:
+    """Flat lattice ids ``[K, 8]`` of each given cell's corner vertices (corner ``4i + 2j + k``)."""
+    return flat_id(unflat(cells, res)[:, None, :] + CORNERS.to(cells.device), res + 1)
+
+
 def cell_vertices(cells: torch.Tensor, res: int) -> torch.Tensor:
     """Flat lattice ids (sorted, unique) of the 8 corner vertices of the given cells."""
-    corners = (unflat(cells, res)[:, None, :] + CORNERS.to(cells.device)).reshape(-1, 3)
-    return torch.unique(flat_id(corners, res + 1))
+    return torch.unique(cell_corners(cells, res))
+
+
+def blocks_occupied(occupied: torch.Tensor, res: int, factor: int) -> torch.Tensor:
+    """Occupancy ``[(res / factor)^3]`` of the blocks of ``factor^3`` cells of a ``res^3``
+    grid ``occupied`` (a block is occupied when any of its cells is)."""
+    cells = occupied.reshape(1, 1, res, res, res).float()
+    return F.max_pool3d(cells, factor).reshape(-1) > 0
 
 
 def vertex_points(vertices: torch.Tensor, aabb: torch.Tensor, res: int) -> torch.Tensor:

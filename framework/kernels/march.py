@@ -36,12 +36,10 @@ Outputs per ray: ``features`` = ``sum w f`` (not normalised: ``_deferred`` shade
 # which name the kernel factory's local types.
 import dataclasses
 import functools
-import weakref
 from dataclasses import dataclass
-from typing import Callable, Optional, Tuple
+from typing import Callable, Optional, Sequence, Tuple
 
 import torch
-import torch.nn.functional as F
 
 from framework.core.contracts import OccupancyGrid, Rays, SparseGrid
 from framework.core.errors import InputError
@@ -358,34 +356,41 @@ def _rounds_absorb(first: int, live: wp.array(dtype=int), emitted: wp.array(dtyp
     alive[j] = wp.where(t >= early_stop_eps and ks[r] < counts[r], 1, 0)
 
 
-def _check_inputs(rays: Rays, occupancy: OccupancyGrid, baked: SparseGrid,
-                  warp: Optional[FrameWarp]) -> None:
-    """Shapes of the rays and tables, and the rule the kernel implements (fixed steps, the
-    trunc_exp density), as one line naming the input."""
+def _check_march(where: str, rays: Rays, occupancy: OccupancyGrid,
+                 tables: Sequence[Tuple[str, torch.Tensor, Tuple[int, ...]]] = ()) -> None:
+    """The rays' and the occupancy grid's shapes, and ``tables``' ``(name, tensor, shape)``,
+    and the kernels' rule of fixed steps, as one line naming the input."""
     r = rays.origins.shape[0] if rays.origins.ndim == 2 else -1
-    features = baked.features
     shapes = [("rays.origins", rays.origins, (r, 3)), ("rays.directions", rays.directions, (r, 3)),
               ("rays.near", rays.near, (r,)), ("rays.far", rays.far, (r,)),
-              ("occupancy.occupied", occupancy.occupied, (occupancy.res ** 3,)),
-              ("baked.index", baked.index, ((baked.res + 1) ** 3,)),
+              ("occupancy.occupied", occupancy.occupied, (occupancy.res ** 3,)), *tables]
+    for name, t, shape in shapes:
+        if tuple(t.shape) != shape or min(shape) < 0:
+            raise InputError(f"{where} {name}: expected shape {list(shape)}, "
+                             f"got {list(t.shape)}")
+    if occupancy.cone_angle != 0:
+        raise InputError(f"{where}: the kernels march fixed steps (cone_angle 0), the "
+                         f"occupancy grid's cone_angle is {occupancy.cone_angle}")
+
+
+def _check_inputs(rays: Rays, occupancy: OccupancyGrid, baked: SparseGrid,
+                  warp: Optional[FrameWarp]) -> None:
+    """:func:`_check_march` with the baked tables and the warp grid, and the kernel's
+    trunc_exp density."""
+    features = baked.features
+    tables = [("baked.index", baked.index, ((baked.res + 1) ** 3,)),
               ("baked.density", baked.density, (features.shape[0],)),
               ("baked.features", features, (baked.density.shape[0], features.shape[-1]))]
     if warp is not None:
         lattice = warp.lattice
-        shapes += [("warp.lattice.index", lattice.index, ((lattice.res + 1) ** 3,)),
+        tables += [("warp.lattice.index", lattice.index, ((lattice.res + 1) ** 3,)),
                    ("warp.table", warp.table, (warp.table.shape[0], 3))]
-    for name, t, shape in shapes:
-        if tuple(t.shape) != shape or min(shape) < 0:
-            raise InputError(f"march_baked {name}: expected shape {list(shape)}, "
-                             f"got {list(t.shape)}")
+    _check_march("march_baked", rays, occupancy, tables)
     if baked.density.shape[0] == 0:
         raise InputError("march_baked: the baked tables need at least the empty row 0")
     if baked.activation != "trunc_exp":
         raise InputError(f"march_baked: the kernel's density is trunc_exp, the grid's is "
                          f"{baked.activation!r}")
-    if occupancy.cone_angle != 0:
-        raise InputError(f"march_baked: the kernel marches fixed steps (cone_angle 0), the "
-                         f"occupancy grid's cone_angle is {occupancy.cone_angle}")
 
 
 def _raise_if_bad(bad: torch.Tensor, where: str) -> None:
@@ -422,35 +427,13 @@ def march_baked(rays: Rays, occupancy: OccupancyGrid, baked: SparseGrid,
 MACRO_FACTOR = 8
 
 
-def macro_occupancy(occupied: torch.Tensor, res: int, factor: int) -> torch.Tensor:
-    """Occupancy ``[(res / factor)^3]`` of the macro cells (any occupied cell inside)."""
-    cells = occupied.reshape(1, 1, res, res, res).float()
-    return F.max_pool3d(cells, factor).reshape(-1) > 0
-
-
-#: the last macro grid per occupancy tensor: ``id -> (weakref, version, macro, factor)``
-_MACRO_CACHE: dict = {}
-
-
 def _macro_args(occupancy: OccupancyGrid) -> list:
-    """The kernels' macro level: ``MACRO_FACTOR`` where it divides the grid, else 1 (the
-    macro grid is the grid itself: one level). Kept while the occupancy tensor lives
-    unchanged (its in-place version counter), so a frame's views pool it once, not per view."""
-    occupied = occupancy.occupied
-    hit = _MACRO_CACHE.get(id(occupied))
-    if hit is not None and hit[0]() is occupied and hit[1] == occupied._version:
-        return [hit[2], hit[3]]
+    """The kernels' macro level: the grid's ``MACRO_FACTOR^3`` blocks where the factor divides
+    it, else 1 (the macro grid is the grid itself: one level); the grid keeps the blocks, so
+    a frame's views pool them once."""
     factor = MACRO_FACTOR if occupancy.res % MACRO_FACTOR == 0 else 1
-    macro = macro_occupancy(occupied.bool(), occupancy.res, factor).to(torch.uint8).contiguous()
-    for key in [k for k, v in _MACRO_CACHE.items() if v[0]() is None]:
-        del _MACRO_CACHE[key]
-    _MACRO_CACHE[id(occupied)] = (weakref.ref(occupied), occupied._version, macro, factor)
-    return [macro, factor]
-
-
-def _macro_warp_args(occupancy: OccupancyGrid) -> list:
-    macro, factor = _macro_args(occupancy)
-    return [array(macro), int(factor)]
+    macro = occupancy.occupied_blocks(factor).to(torch.uint8).contiguous()
+    return [array(macro), factor]
 
 
 def _vec(t: torch.Tensor):
@@ -499,7 +482,7 @@ def _march_warp(rays: Rays, occupancy: OccupancyGrid, baked: SparseGrid,
             arr(rays.near, f32), arr(rays.far, f32),
             _vec(occ_box[:3]), _vec(occ_box[3:]), arr(occupancy.occupied, torch.uint8),
             _vec(occ_aabb[:3]), _vec(occ_aabb[3:]), int(occupancy.res),
-            *_macro_warp_args(occupancy), *warp_args,
+            *_macro_args(occupancy), *warp_args,
             arr(baked.index, i32), arr(baked.density, f32), arr(features, f32, vec),
             _vec(baked.aabb[:3]), _vec(baked.aabb[3:]), int(baked.res),
             float(occupancy.step_size), float(occupancy.early_stop_eps),
@@ -575,16 +558,8 @@ def march_rounds(rays: Rays, occupancy: OccupancyGrid, field_fn: FieldFn, num_va
     origins, dirs, near, far = rays.origins, rays.directions, rays.near, rays.far
     occ_mask, occ_aabb, occ_res = occupancy.occupied, occupancy.aabb, occupancy.res
     step, early_stop_eps = occupancy.step_size, occupancy.early_stop_eps
-    r = origins.shape[0] if origins.ndim == 2 else -1
-    for name, t, shape in (("rays.origins", origins, (r, 3)), ("rays.directions", dirs, (r, 3)),
-                           ("rays.near", near, (r,)), ("rays.far", far, (r,)),
-                           ("occupancy.occupied", occ_mask, (occ_res ** 3,))):
-        if tuple(t.shape) != shape or r < 0:
-            raise InputError(f"march_rounds {name}: expected shape {list(shape)}, "
-                             f"got {list(t.shape)}")
-    if occupancy.cone_angle != 0:
-        raise InputError(f"march_rounds: the kernels march fixed steps (cone_angle 0), the "
-                         f"occupancy grid's cone_angle is {occupancy.cone_angle}")
+    _check_march("march_rounds", rays, occupancy)
+    r = origins.shape[0]
     if samples_per_round < 1:
         raise InputError(f"march_rounds samples_per_round must be >= 1, got {samples_per_round}")
     out = _empty(origins, num_values)
@@ -606,7 +581,7 @@ def march_rounds(rays: Rays, occupancy: OccupancyGrid, field_fn: FieldFn, num_va
                               array(counts), array(bad)], device)
     _raise_if_bad(bad, "march_rounds")
     occ = [array(occ_mask.to(torch.uint8).contiguous()), _vec(occ_aabb[:3]), _vec(occ_aabb[3:]),
-           int(occ_res), *_macro_warp_args(occupancy), float(step)]
+           int(occ_res), *_macro_args(occupancy), float(step)]
     k_round = int(samples_per_round)
     live = torch.nonzero(counts > 0).squeeze(1).to(torch.int32)
     while len(live):

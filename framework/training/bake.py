@@ -26,7 +26,7 @@ from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from framework.core import checkpoint, registry
-from framework.core.config import BakeConfig, TrainConfig
+from framework.core.config import BakeConfig, InferenceConfig, TrainConfig
 from framework.core.contracts import Rays, SplitField
 from framework.core.errors import ConfigError, InputError
 from framework.geometry import grid
@@ -113,7 +113,8 @@ def bake_graph(graph, codes: torch.Tensor, resolution: int, dilation: int = 1,
 
 
 @torch.no_grad()
-def seen_cells(graph, dataset, codes: torch.Tensor, frames: int = 0, warp_grid_res: int = 32,
+def seen_cells(graph, dataset, codes: torch.Tensor, frames: int = 0,
+               warp_grid_res: Optional[int] = InferenceConfig.warp_grid_res,
                chunk: int = 16384) -> torch.Tensor:
     """The largest weight ``[res^3]`` any training pixel gives a sample in each occupancy
     cell, rendered as inference renders (each frame's code and warp grid, early
@@ -172,8 +173,9 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path",
     graph = avatar.graph
     dataset = avatar.training_dataset()
     codes = avatar.normalise(dataset.tensors("train", device=device)["expressions"])
-    graph.field, cells = bake_graph(graph, farthest_codes(codes, occupancy_codes),
-                                    opts.resolution, opts.dilation, opts.min_thickness)
+    bank = farthest_codes(codes, occupancy_codes)
+    graph.field, cells = bake_graph(graph, bank, opts.resolution, opts.dilation,
+                                    opts.min_thickness)
     loss0 = loss1 = float("nan")
     if opts.steps:
         field = graph.field
@@ -195,8 +197,7 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path",
         seen = seen_cells(graph, dataset, codes, opts.prune_frames)
         occupancy.set_occupied(occupancy.occupied & (seen >= opts.prune_weight))
         # the baked vertices the remaining cells still reach (as the bake chose its cells)
-        reachable = bake_cells(graph, opts.resolution, farthest_codes(codes, occupancy_codes),
-                               opts.dilation)
+        reachable = bake_cells(graph, opts.resolution, bank, opts.dilation)
         graph.field.keep_cells(torch.nonzero(reachable).squeeze(1))
     model_config = {**saved["model_config"], "field": asdict(graph.field.cfg)}
     if opts.early_stop_eps is not None:  # the baked avatar's own marching rule, rebuilt on load

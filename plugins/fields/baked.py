@@ -129,10 +129,9 @@ class BakedField(DeferredField):
         more are dropped, so the tables a marcher gathers from shrink to what it reads. The
         stored vertices stay exactly the corners of a set of cells (what the web package's
         cell mask encodes)."""
-        corners = grid.flat_id(grid.unflat(cells.to(self.index.device), self.res)[:, None, :]
-                               + grid.CORNERS.to(self.index.device), self.res + 1)
-        whole = (self.index[corners] > 0).all(1)
-        vertices = grid.cell_vertices(cells.to(self.index.device)[whole], self.res)
+        cells = cells.to(self.index.device)
+        whole = (self.index[grid.cell_corners(cells, self.res)] > 0).all(1)
+        vertices = grid.cell_vertices(cells[whole], self.res)
         rows = self.index[vertices].long()
         with torch.no_grad():
             self.set_tables(vertices, self.density_table[rows], self.feature_table[rows])

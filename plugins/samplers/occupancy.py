@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 import torch
 
@@ -100,11 +100,14 @@ class OccupancySampler(Sampler, OccupancyGrid):
         self.register_buffer("occupied", torch.ones(cells, dtype=torch.bool))
         # not saved: ``occupied`` already obeys it; a training run sets it again (restrict)
         self.register_buffer("allowed", torch.ones(cells, dtype=torch.bool), persistent=False)
-        self._box: Optional[torch.Tensor] = None  # cache of occupied_box(), derived state
-        self.register_load_state_dict_post_hook(lambda module, keys: module._forget_box())
+        # caches of occupied_box() and occupied_blocks(factor): state derived from the grid
+        self._box: Optional[torch.Tensor] = None
+        self._blocks: Dict[int, torch.Tensor] = {}
+        self.register_load_state_dict_post_hook(lambda module, keys: module._forget_derived())
 
-    def _forget_box(self) -> None:
+    def _forget_derived(self) -> None:
         self._box = None
+        self._blocks = {}
 
     # --- the grid -------------------------------------------------------------------------
     @property
@@ -139,19 +142,24 @@ class OccupancySampler(Sampler, OccupancyGrid):
                                        self.res)
         return self._box
 
+    def occupied_blocks(self, factor: int) -> torch.Tensor:
+        if factor not in self._blocks or self._blocks[factor].device != self.occupied.device:
+            self._blocks[factor] = grid.blocks_occupied(self.occupied.bool(), self.res, factor)
+        return self._blocks[factor]
+
     def restrict(self, allowed: torch.Tensor) -> None:
         check_tensor("allowed cells", allowed, (self.res ** 3,), finite=False)
         self.allowed.copy_(allowed.to(self.allowed))
         self.occupied &= self.allowed
         self.thickness[~self.allowed] = 0.0
-        self._forget_box()
+        self._forget_derived()
 
     def set_occupied(self, occupied: torch.Tensor) -> None:
         """A known occupancy ``[res^3]`` (bool): thickness 1 where occupied, 0 elsewhere."""
         check_tensor("occupancy", occupied, (self.res ** 3,), finite=False)
         self.occupied.copy_(occupied.to(self.occupied))
         self.thickness.copy_(occupied.to(self.thickness))
-        self._forget_box()
+        self._forget_derived()
 
     @torch.no_grad()
     def _densities(self, density_fn: DensityFn, x: torch.Tensor) -> torch.Tensor:
@@ -197,7 +205,7 @@ class OccupancySampler(Sampler, OccupancyGrid):
         self.thickness[seen] = torch.maximum(self.thickness[seen] * self.cfg.decay, fresh[seen])
         threshold = min(self.cfg.threshold, float(self.thickness.mean()))
         self.occupied.copy_((self.thickness > threshold) & self.allowed)
-        self._forget_box()
+        self._forget_derived()
         self.last_update_step = step
 
     # --- marching -------------------------------------------------------------------------

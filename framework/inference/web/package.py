@@ -258,9 +258,7 @@ def _baked_cells(sparse) -> torch.Tensor:
     from framework.geometry import grid
 
     res, stored = sparse.res, sparse.index > 0
-    cells = torch.arange(res ** 3)
-    corners = grid.flat_id(grid.unflat(cells, res)[:, None, :] + grid.CORNERS, res + 1)
-    mask = stored[corners].all(1)
+    mask = stored[grid.cell_corners(torch.arange(res ** 3), res)].all(1)
     vertices = grid.cell_vertices(torch.nonzero(mask).squeeze(1), res)
     if not torch.equal(grid.vertex_rows(vertices, res), sparse.index.to(torch.int32)):
         raise InputError("export.format=web: the baked grid's stored vertices are not the "
