@@ -211,7 +211,7 @@ def view_rays(size: int) -> Rays:
 
 
 def march_cases(size: int, baked_res: int, features: int, repeats: int) -> List[Dict]:
-    from framework.kernels.march import march_baked, march_rounds
+    from framework.kernels.march import BAKED_MARCHERS, march_rounds
     from framework.geometry.warp_lattice import WarpLattice
 
     sampler, field = head_scene(baked_res, features)
@@ -233,8 +233,8 @@ def march_cases(size: int, baked_res: int, features: int, repeats: int) -> List[
         return [acc, out["opacity"], out["depth"] * out["opacity"], n]
 
     def fused(with_warp: bool, backend: str = "warp"):
-        r = march_baked(rays, sampler, field.sparse_grid(), warp if with_warp else None,
-                        backend=backend)
+        r = BAKED_MARCHERS[backend](rays, sampler, field.sparse_grid(),
+                                    warp if with_warp else None)
         return [r.features, r.opacity, r.depth * r.opacity, r.samples]
 
     def compare(a, b):  # features, opacity, depth x opacity (depth of a transparent ray is noise)

@@ -211,13 +211,14 @@ def test_visibility_pruning_drops_only_cells_no_training_pixel_weighs(tiny, tmp_
     from framework.core.config import BakeConfig, InferenceConfig
     from framework.rendering.avatar import load_avatar
     from framework.training.bake import bake_checkpoint, seen_cells
+    from framework.rendering.compositing import composite
 
     trained, baked, _ = tiny
     avatar = load_avatar(baked)
     graph, dataset = avatar.graph, avatar.training_dataset()
     codes = avatar.normalise(dataset.tensors("train")["expressions"])
     occupied = graph.sampler.occupancy_grid().occupied.clone()
-    seen = seen_cells(graph, dataset, codes, frames=3)
+    seen = seen_cells(graph, dataset, codes, composite, frames=3)
     assert seen.shape == occupied.shape and (seen >= 0).all() and (seen <= 1).all()
     assert (seen[~occupied] == 0).all() and (seen[occupied] > 0).any()
 

@@ -10,6 +10,7 @@ from framework.core import registry
 from framework.core.config import InferenceConfig
 from framework.core.errors import ConfigError, InputError
 from framework.inference.onnx_export import OnnxRadiance, read_manifest, use_backend
+from framework.rendering.compositing import composite
 from tests.conftest import compose
 from tests.tiny_avatar import MODEL, train_tiny_avatar
 
@@ -117,7 +118,8 @@ def test_onnx_render_path_gives_the_torch_image(exported):
         from framework.geometry.cameras import pixel_rays
 
         rays = pixel_rays(K, c2h, 2, 2, aabb=avatar.graph.aabb)
-        avatar.graph.render_rays(rays, code.expand(4, -1), True, avatar.background)
+        avatar.graph.render_rays(rays, code.expand(4, -1), True, avatar.background,
+                                 compositor=composite)
     use_backend(avatar, InferenceConfig())
     assert avatar.graph.backend is None
 

@@ -16,7 +16,7 @@ from framework.geometry import grid
 from framework.core.contracts import Deformer, Rays
 from framework.core.discovery import load_plugins
 from framework.core.errors import ConfigError, InputError
-from framework.kernels.march import march_baked, march_rounds
+from framework.kernels.march import BAKED_MARCHERS, march_rounds
 from framework.geometry.warp_lattice import FrameWarp, WarpLattice, lattice_cells
 
 load_plugins()
@@ -97,7 +97,7 @@ def unit(d):
 def march(origins, dirs, sampler, field, backend="warp", warp=None):
     n = len(origins)
     rays = Rays(origins, unit(dirs), torch.zeros(n), torch.full((n,), math.inf))
-    return march_baked(rays, sampler, field.sparse_grid(), warp, backend=backend)
+    return BAKED_MARCHERS[backend](rays, sampler, field.sparse_grid(), warp)
 
 
 def assert_close_depth(depth, opacity, ref_depth, ref_opacity, atol=1e-5):
@@ -302,8 +302,6 @@ def test_bad_input():
         sampler.cone_angle = 0.01
         march(o, d, sampler, field)
     sampler.cone_angle = 0.0
-    with pytest.raises(ConfigError, match="backend 'numba' is not one of torch, warp"):
-        march(o, d, sampler, field, "numba")
 
 
 # --- in rounds -------------------------------------------------------------------------------

@@ -385,9 +385,12 @@ class BakeConfig:
     #: the trained avatar's, 1e-4): a ray stops once this little light is left behind it.
     #: 1e-2 by measurement: 7.9 -> 5.3 samples per pixel for -0.1 dB.
     early_stop_eps: Optional[float] = 1e-2
+    #: the compositor of the distillation and of the visibility pass (``train.kernels``'s
+    #: choice: ``warp`` or the ``torch`` reference).
+    kernels: str = "warp"
 
     def __post_init__(self) -> None:
-        check_ranges("bake", self, frames_per_batch=at_least(0), resolution=within(2, 1024),
+        check_ranges("bake", self, kernels=one_of(KERNELS), frames_per_batch=at_least(0), resolution=within(2, 1024),
                      dilation=at_least(0), min_thickness=at_least(0), steps=at_least(0),
                      batch_rays=at_least(1), lr=above(0), mask_weight=at_least(0),
                      distortion=at_least(0), weight_entropy=at_least(0),

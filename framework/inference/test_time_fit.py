@@ -50,7 +50,8 @@ def fit_and_score(avatar, renderer, val: Dict[str, torch.Tensor], i: int, steps:
                               pixels=torch.stack([col, row], 1), aabb=graph.aabb)
             frame = zero[:rays_per_step]
             codes = fit.codes(frame, code.expand(rays_per_step, -1)) if graph.code_dim else None
-            out = graph.render_rays(rays, codes, training=True, background=bg)
+            out = graph.render_rays(rays, codes, training=True, background=bg,
+                                    compositor=renderer.compositor)
             rgb = fit.appearance(frame, out["rgb"], out["opacity"], bg)
             loss = torch.nn.functional.mse_loss(rgb, truth[row, col]) + fit.prior_loss()
             optimizer.zero_grad()

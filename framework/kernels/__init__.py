@@ -10,15 +10,8 @@ Each kernel has a torch implementation that stays the reference and the fallback
   sparse baked grid, early termination), with its plain-torch reference.
 
 The kernel modules import ``warp`` when they are imported; this package itself does not, so
-``kernels=torch`` never needs it.
+``kernels=torch`` never needs it. The choice is made once, as an object, where a graph's user is
+built: ``COMPOSITORS`` (framework/rendering/compositing.py) for the Trainer and the Renderer,
+``BAKED_MARCHERS`` (``march``) for a direct march, the hash encoder's own ``encoder.kernels``
+(saved with the avatar) when the encoder is built.
 """
-
-from framework.core.config import KERNELS as BACKENDS
-from framework.core.errors import ConfigError
-
-
-def check_backend(value: str, key: str = "kernels") -> str:
-    """``value`` if it names a backend, else a one-line ConfigError naming ``key``."""
-    if value not in BACKENDS:
-        raise ConfigError(f"{key} '{value}' is not one of {', '.join(BACKENDS)}")
-    return value

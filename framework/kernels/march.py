@@ -37,7 +37,7 @@ Outputs per ray: ``features`` = ``sum w f`` (not normalised: ``_deferred`` shade
 import dataclasses
 import functools
 from dataclasses import dataclass
-from typing import Callable, Optional, Sequence, Tuple
+from typing import Callable, Dict, Optional, Sequence, Tuple
 
 import torch
 
@@ -45,7 +45,6 @@ from framework.core.contracts import OccupancyGrid, Rays, SparseGrid
 from framework.core.errors import InputError
 from framework.geometry import grid
 from framework.geometry.warp_lattice import FrameWarp
-from framework.kernels import check_backend
 from framework.kernels.compositing import DEPTH_EPS, TAU_MAX, one_minus_exp
 from framework.kernels.warp_runtime import array, device_of, launch, warp
 
@@ -407,20 +406,18 @@ def _check_rays(origins, dirs, near, far, where: str) -> None:
 
 
 def march_baked(rays: Rays, occupancy: OccupancyGrid, baked: SparseGrid,
-                warp: Optional[FrameWarp] = None, *, backend: str = "warp") -> MarchResult:
-    """Render ``rays`` through a baked field (the module docstring's rule).
+                warp: Optional[FrameWarp] = None) -> MarchResult:
+    """Render ``rays`` through a baked field (the module docstring's rule) with the fused kernel.
 
     ``occupancy``: the sampler's grid in observed space (its cells, box, ``step_size`` and
     ``early_stop_eps`` are the marching rule); ``baked``: the deferred field's sparse grid in
     canonical space (``SparseGrid``, row 0 the empty row); ``warp``: the frame's warp grid
     (``framework/geometry/warp_lattice.py`` ``FrameWarp``, on a lattice of its own resolution
-    over the occupancy grid's box), None for a rigid avatar. ``backend``: ``warp`` (the fused
-    kernel) or ``torch`` (:func:`march_baked_torch`).
+    over the occupancy grid's box), None for a rigid avatar. :func:`march_baked_torch` is the
+    reference with the same arguments; ``BAKED_MARCHERS`` names both.
     """
-    check_backend(backend, "march_baked backend")
     _check_inputs(rays, occupancy, baked, warp)
-    return (_march_warp if backend == "warp" else march_baked_torch)(rays, occupancy, baked,
-                                                                    warp)
+    return _march_warp(rays, occupancy, baked, warp)
 
 
 #: occupancy cells per side of a macro cell (the DDA's second level), where it divides the grid
@@ -500,6 +497,7 @@ def march_baked_torch(rays: Rays, occupancy: OccupancyGrid, baked: SparseGrid,
     every step (no DDA): slow, the reference. Arguments as :func:`march_baked`."""
     from framework.geometry.aabb import ray_aabb
 
+    _check_inputs(rays, occupancy, baked, warp)
     origins, dirs, near, far = rays.origins, rays.directions, rays.near, rays.far
     _check_rays(origins, dirs, near, far, "march_baked")
     out = _empty(origins, baked.features.shape[1])
@@ -539,6 +537,12 @@ def march_baked_torch(rays: Rays, occupancy: OccupancyGrid, baked: SparseGrid,
         optical.index_add_(0, ids, tau.clamp(max=TAU_MAX))
     out.depth = depth_sum / out.opacity.clamp(min=DEPTH_EPS)
     return out
+
+
+#: the baked march each ``kernels`` value (``torch | warp``) names: the fused kernel, or the
+#: reference it is tested against
+BAKED_MARCHERS: Dict[str, Callable[..., MarchResult]] = {"warp": march_baked,
+                                                         "torch": march_baked_torch}
 
 
 @torch.no_grad()

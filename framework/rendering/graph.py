@@ -26,7 +26,7 @@ from framework.core.contracts import (SHADINGS, DeferredField, RadianceBackend, 
                                       SplitField, check_tensor)
 from framework.core.errors import ConfigError
 from framework.core.profiling import PROFILER
-from framework.rendering.compositing import Compositor, composite
+from framework.rendering.compositing import Compositor
 from framework.geometry.warp_lattice import FrameWarp, WarpLattice
 
 
@@ -159,8 +159,8 @@ class AvatarGraph(nn.Module):
 
     # -- rays to pixels
     def render_rays(self, rays: Rays, codes: Optional[torch.Tensor], training: bool,
-                    background: torch.Tensor, frame: Optional[FrameContext] = None,
-                    compositor: Compositor = composite) -> Dict[str, torch.Tensor]:
+                    background: torch.Tensor, frame: Optional[FrameContext] = None, *,
+                    compositor: Compositor) -> Dict[str, torch.Tensor]:
         """Composite ``rays`` with one code per ray ``codes [R, C]`` (or None).
 
         Returns rgb [R,3], opacity [R], depth [R], samples per ray [R], the per-sample
@@ -168,8 +168,8 @@ class AvatarGraph(nn.Module):
         regulariser terms ``aux_loss`` (0 when there are none). At inference ``frame`` (one frame, one
         code) supplies the per-frame work and lets the sampler drop samples behind opaque ones.
         ``compositor``: the one the caller chose when it was built (the ``Trainer`` from
-        ``train.kernels``, the ``Renderer`` from ``inference.kernels``); the torch reference
-        for a direct call.
+        ``train.kernels``, the ``Renderer`` from ``inference.kernels``; ``COMPOSITORS``): a
+        required argument, so no path falls back to a default the config did not choose.
         """
         if codes is not None:
             check_tensor("codes", codes, (len(rays), self.code_dim))

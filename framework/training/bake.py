@@ -33,6 +33,7 @@ from framework.geometry import grid
 from framework.geometry.cameras import pixel_rays
 from framework.geometry.warp_lattice import WarpLattice
 from framework.rendering.avatar import avatar_from
+from framework.rendering.compositing import COMPOSITORS, Compositor
 from framework.training.trainer import Trainer, farthest_codes
 
 
@@ -113,7 +114,7 @@ def bake_graph(graph, codes: torch.Tensor, resolution: int, dilation: int = 1,
 
 
 @torch.no_grad()
-def seen_cells(graph, dataset, codes: torch.Tensor, frames: int = 0,
+def seen_cells(graph, dataset, codes: torch.Tensor, compositor: Compositor, frames: int = 0,
                warp_grid_res: Optional[int] = InferenceConfig.warp_grid_res,
                chunk: int = 16384) -> torch.Tensor:
     """The largest weight ``[res^3]`` any training pixel gives a sample in each occupancy
@@ -143,7 +144,8 @@ def seen_cells(graph, dataset, codes: torch.Tensor, frames: int = 0,
             sl = slice(start, start + chunk)
             part = Rays(rays.origins[sl], rays.directions[sl], rays.near[sl], rays.far[sl])
             out = graph.render_rays(part, frame.codes(len(part)), training=False,
-                                    background=background, frame=frame)
+                                    background=background, frame=frame,
+                                    compositor=compositor)
             ids = out["sample_ray"]
             t = 0.5 * (out["sample_t_start"] + out["sample_t_end"])
             x = part.origins[ids] + part.directions[ids] * t[:, None]
@@ -186,7 +188,7 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path",
                             lr_final_ratio=1.0, mask_weight=opts.mask_weight,
                             frames_per_batch=opts.frames_per_batch,
                             distortion=opts.distortion, weight_entropy=opts.weight_entropy,
-                            background=avatar.background.tolist())
+                            background=avatar.background.tolist(), kernels=opts.kernels)
         cfg = OmegaConf.create({**saved["model_config"], "seed": seed})
         trainer = Trainer(cfg, dataset, Path(output).parent, device, opts=train, graph=graph,
                           param_groups=groups)
@@ -194,7 +196,7 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path",
     occupancy = graph.sampler.occupancy_grid()
     before = int(occupancy.occupied.sum())
     if opts.prune_weight > 0:
-        seen = seen_cells(graph, dataset, codes, opts.prune_frames)
+        seen = seen_cells(graph, dataset, codes, COMPOSITORS[opts.kernels], opts.prune_frames)
         occupancy.set_occupied(occupancy.occupied & (seen >= opts.prune_weight))
         # the baked vertices the remaining cells still reach (as the bake chose its cells)
         reachable = bake_cells(graph, opts.resolution, bank, opts.dilation)

@@ -119,6 +119,9 @@ class HashEncoder(Encoder):
         self.embeddings = nn.Parameter(
             torch.empty(sum(sizes), cfg.features_per_level).uniform_(-1e-4, 1e-4))
         self._kernel = torch.compile(self._encode, dynamic=True) if cfg.compile else self._encode
+        #: the implementation ``kernels`` names, chosen once here (tracing for ONNX or
+        #: torch.compile takes the PyTorch path whatever it is: Warp kernels do not trace)
+        self._encode_points = self._fused if cfg.kernels == "warp" else self._reference
 
     def level_indices(self, x: torch.Tensor):
         """Table rows ``[N, L, 8]`` of each point's 8 cell corners per level, and the point's
@@ -153,12 +156,20 @@ class HashEncoder(Encoder):
         xc = x.clamp(0.0, 1.0)
         if torch.compiler.is_exporting():  # one graph for any N (ONNX): its caller chunks
             out = self._encode(xc)
-        elif self.cfg.kernels == "warp" and not torch.compiler.is_compiling():
-            from framework.kernels.hash_encoding import hash_encode
-
-            out = hash_encode(xc, self.embeddings, self._res, self._offsets, self.num_dense,
-                              self.cfg.log2_table_size)
+        elif torch.compiler.is_compiling():
+            out = self._reference(xc)
         else:
-            out = torch.cat([self._kernel(c) for c in xc.split(self.cfg.chunk_size)]) \
-                if x.shape[0] else xc.new_zeros(0, self.out_dim)
+            out = self._encode_points(xc)
         return out * inside if self.cfg.outside == "zero" else out
+
+    def _fused(self, x: torch.Tensor) -> torch.Tensor:
+        """The Warp kernels (framework/kernels/hash_encoding.py), forward and backward."""
+        from framework.kernels.hash_encoding import hash_encode
+
+        return hash_encode(x, self.embeddings, self._res, self._offsets, self.num_dense,
+                           self.cfg.log2_table_size)
+
+    def _reference(self, x: torch.Tensor) -> torch.Tensor:
+        """The PyTorch path in ``chunk_size`` pieces (bounding its [N, L, 8, F] intermediates)."""
+        return torch.cat([self._kernel(c) for c in x.split(self.cfg.chunk_size)]) \
+            if x.shape[0] else x.new_zeros(0, self.out_dim)

@@ -7,6 +7,7 @@ from framework.core.config import InferenceConfig
 from framework.rendering.renderer import Renderer
 from framework.core.contracts import Rays
 from framework.geometry.cameras import intrinsics_from_fov, look_at
+from framework.rendering.compositing import composite
 from framework.rendering.graph import AvatarGraph
 from tests.conftest import compose
 
@@ -37,7 +38,8 @@ def test_all_empty_grid_renders_the_background_and_still_trains():
     assert out["samples_per_ray"].max() == 0
     rays = Rays(torch.zeros(4, 3) - torch.tensor([0.0, 0.0, 0.6]),
                 torch.tensor([[0.0, 0.0, 1.0]]).repeat(4, 1), torch.zeros(4), torch.ones(4))
-    train = g.render_rays(rays, torch.zeros(4, 2), training=True, background=BG)
+    train = g.render_rays(rays, torch.zeros(4, 2), training=True, background=BG,
+                          compositor=composite)
     loss = (train["rgb"] - 1.0).square().mean() + train["aux_loss"]
     assert torch.isfinite(loss)
     if loss.requires_grad:  # nothing sampled: nothing to learn, but no crash either
