@@ -165,7 +165,7 @@ def live_frames(args, frames: int) -> Dict[str, Dict[str, float]]:
     detect = mediapipe_detect_ms(args, frames)
     result: Dict[str, Dict[str, float]] = {}
     for mode, radius in (("cull+warp-grid", 0), ("cull+warp-grid+mask", args.mask_radius)):
-        overrides = ["task=stream", f"stream.checkpoint={args.baked}", "stream.size="
+        overrides = ["task=stream", f"avatar={args.baked}", "stream.size="
                      f"{args.size}", "stream.views=[2,4]", f"stream.max_frames={frames}",
                      "stream.realtime=false", "stream.write_video=false",
                      f"inference.mask_radius={radius}", *args.data]

@@ -50,7 +50,7 @@ def cpu_seconds(pid: int) -> float:
 
 def measure(args, tiled: bool, out: Path) -> dict:
     """One server + one page: the first ``args.frames`` frames decoded after the warm-up."""
-    overrides = [f"stream.checkpoint={args.checkpoint}", f"stream.size={args.size}",
+    overrides = [f"avatar={args.checkpoint}", f"stream.size={args.size}",
                  f"stream.views=[{args.views}]", "serve.marker=true", f"serve.tiled={tiled}"]
     overrides += [f"stream.source={args.source}"] if args.source else []
     served = ServeProcess(overrides + args.override, out)

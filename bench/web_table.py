@@ -43,7 +43,7 @@ def clip_codes(checkpoint: str, source, frames: int):
     from framework.inference.live import live_runner, open_source
     from tests.conftest import compose
 
-    cfg = compose(["task=stream", f"stream.checkpoint={checkpoint}", f"stream.max_frames={frames}"]
+    cfg = compose(["task=stream", f"avatar={checkpoint}", f"stream.max_frames={frames}"]
                   + ([f"stream.source={source}"] if source else ["data=synthetic"]))
     with open_dict(cfg):
         cfg.inference.kernels = "torch"

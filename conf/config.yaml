@@ -51,7 +51,6 @@ hydra:
     config:
       override_dirname:
         # paths would become nested directories in a job's name
-        exclude_keys: [task, sweep_dir, data.source, data.dataset_dir, data.cache_dir, train.dataset,
-                       train.checkpoint, evaluate.checkpoint, evaluate.dataset,
-                       render.checkpoint, stream.checkpoint, stream.source, export.checkpoint,
-                       bake.checkpoint, bench.checkpoint, bench.dataset, view.checkpoint]
+        exclude_keys: [task, sweep_dir, avatar, data.source, data.dataset_dir, data.cache_dir,
+                       train.dataset, train.checkpoint, evaluate.dataset, stream.source,
+                       bench.dataset]

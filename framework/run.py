@@ -84,8 +84,11 @@ def _composition_message(overrides: List[str]) -> str | None:
         if isinstance(cause, (ConfigKeyError, ConfigAttributeError)) and \
                 cause.parent_node is not None:
             schema = getattr(cause.object_type, "__qualname__", "config")
+            moved = " (the avatar every task loads is the one top-level key avatar=<file>)" \
+                if str(cause.full_key).endswith(".checkpoint") else ""
             return (f"unknown key '{cause.full_key}' in {schema}; valid keys: "
-                    f"{', '.join(str(k) for k in cause.parent_node.keys() if k != 'hydra')}")
+                    f"{', '.join(str(k) for k in cause.parent_node.keys() if k != 'hydra')}"
+                    + moved)
         if isinstance(cause, OmegaConfBaseException) and cause.full_key:
             return f"{cause.full_key}: {str(cause.msg).splitlines()[0]}"
         return str(err).split("\nConfig search path")[0].strip()

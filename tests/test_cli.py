@@ -33,6 +33,8 @@ def test_cfg_job_prints_the_resolved_config(tmp_path):
     ("trian.steps=3", "unknown key 'trian' in RoundtableConfig; valid keys: seed,"),
     ("encoder.scale=nan", "encoder.scale is nan; it must be a finite number"),
     ("seed=???", "missing required value(s): seed"),
+    ("render.checkpoint=a.pt", "unknown key 'render.checkpoint' in RenderConfig; valid keys: "),
+    ("render.checkpoint=a.pt", "the one top-level key avatar=<file>"),
 ])
 def test_config_errors_are_one_clear_line(tmp_path, override, message):
     out = run_cli("encoder=identity", override, cwd=tmp_path)

@@ -35,11 +35,11 @@ def test_bad_export_paths_fail_clearly(tmp_path):
 
 
 def test_export_config_is_checked(tmp_path):
-    with pytest.raises(ConfigError, match="needs export.checkpoint"):
+    with pytest.raises(ConfigError, match="needs avatar"):
         cfg = compose(["task=export"])
         registry.build("task", cfg.task).run(cfg, tmp_path)
     with pytest.raises(ConfigError, match="export.verify_samples"):
-        cfg = compose(["task=export", "export.checkpoint=x.pt", "export.verify_samples=0"])
+        cfg = compose(["task=export", "avatar=x.pt", "export.verify_samples=0"])
         registry.build("task", cfg.task).run(cfg, tmp_path)
 
 
@@ -49,7 +49,7 @@ def test_export_config_is_checked(tmp_path):
 def exported(tmp_path_factory):
     root = tmp_path_factory.mktemp("export")
     checkpoint = train_tiny_avatar(root)
-    cfg = compose(["task=export", f"export.checkpoint={checkpoint}", "export.verify_samples=4096",
+    cfg = compose(["task=export", f"avatar={checkpoint}", "export.verify_samples=4096",
                    f"export.output={root / 'onnx'}"])
     metrics = registry.build("task", cfg.task).run(cfg, root)
     return checkpoint, root / "onnx", metrics

@@ -150,7 +150,7 @@ def test_a_damaged_checkpoint_evaluates_or_fails_with_one_line(capsys, tmp_path,
     with open(path, "wb") as f:
         f.write(bytes(data))
     code, _, err = run_main(capsys, f"hydra.run.dir={work}/run", "task=evaluate",
-                            f"evaluate.checkpoint={path}", "evaluate.max_frames=1",
+                            f"avatar={path}", "evaluate.max_frames=1",
                             "evaluate.max_novel_views=1")
     _assert_success_or_one_error_line(code, err)
     if code == 0:
@@ -282,7 +282,7 @@ def test_a_checkpoint_naming_another_folder_is_refused_before_it_is_read(capsys,
     for name in (str(other), os.path.relpath(other, tmp_path), "/etc", "../../../../etc"):
         path = _resaved(saved, tmp_path / "checkpoint.pt", dataset=name)
         code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=evaluate",
-                                f"evaluate.checkpoint={path}", "evaluate.max_frames=1",
+                                f"avatar={path}", "evaluate.max_frames=1",
                                 "evaluate.max_novel_views=1")
         assert code == 2 and err.count("roundtable: error: ") == 1, err[-2000:]
         assert f"checkpoint {path} names" in err and "give the dataset" in err, err
@@ -349,7 +349,7 @@ def test_a_damaged_field_under_a_valid_digest_is_one_line(capsys, saved, tmp_pat
     changes, message = DAMAGED_FIELDS[case]
     path = _resaved(saved, tmp_path / "checkpoint.pt", **changes)
     code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=evaluate",
-                            f"evaluate.checkpoint={path}", "evaluate.max_frames=1")
+                            f"avatar={path}", "evaluate.max_frames=1")
     _assert_success_or_one_error_line(code, err)
     assert code == 2 and f"checkpoint {path}" in err and message in err, err[-2000:]
     assert "Error(s) in loading" not in err and "\n\t" not in err

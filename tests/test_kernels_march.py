@@ -15,7 +15,7 @@ from framework.rendering import compositing as render
 from framework.geometry import grid
 from framework.core.contracts import Deformer, Rays
 from framework.core.discovery import load_plugins
-from framework.core.errors import ConfigError, InputError
+from framework.core.errors import InputError
 from framework.kernels.march import BAKED_MARCHERS, march_rounds
 from framework.geometry.warp_lattice import FrameWarp, WarpLattice, lattice_cells
 

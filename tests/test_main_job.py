@@ -37,8 +37,8 @@ def test_main_job_writes_avatar_metrics_and_round_table_views(tmp_path):
 @pytest.mark.parametrize("args, message", [
     (["task=train", "train.dataset=/nonexistent/ds"], "/nonexistent/ds is not a dataset"),
     (["task=train"], "no dataset given"),
-    (["task=evaluate", "evaluate.checkpoint=/nonexistent/c.pt"], "checkpoint /nonexistent/c.pt does not exist"),
-    (["task=render"], "task=render needs render.checkpoint"),
+    (["task=evaluate", "avatar=/nonexistent/c.pt"], "checkpoint /nonexistent/c.pt does not exist"),
+    (["task=render"], "task=render needs avatar"),
 ])
 def test_bad_inputs_fail_with_one_clear_line(tmp_path, args, message):
     out = run_cli(*args, cwd=tmp_path)

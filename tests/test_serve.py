@@ -210,18 +210,18 @@ def test_serve_config_errors_are_one_line(tiny_avatar, tmp_path):
         cfg = compose(DATA + ["task=serve"] + overrides)
         return registry.build("task", cfg.task, where="task").run(cfg, tmp_path)
 
-    with pytest.raises(ConfigError, match="needs stream.checkpoint"):
+    with pytest.raises(ConfigError, match="needs avatar"):
         run([])
     with pytest.raises(ConfigError, match="serve.marker needs stream.size >= 56"):
-        run([f"stream.checkpoint={tiny_avatar}", "serve.marker=true", "stream.size=32"])
+        run([f"avatar={tiny_avatar}", "serve.marker=true", "stream.size=32"])
     with pytest.raises(ConfigError, match="serve.max_peers"):
-        run([f"stream.checkpoint={tiny_avatar}", "serve.max_peers=0"])
+        run([f"avatar={tiny_avatar}", "serve.max_peers=0"])
 
 
 # ------------------------------------------------------------------------- a real browser
 
 def test_serve_in_a_real_browser_then_ctrl_c(tiny_avatar, tmp_path, artefacts):
-    served = ServeProcess(DATA + [f"stream.checkpoint={tiny_avatar}", "stream.size=56",
+    served = ServeProcess(DATA + [f"avatar={tiny_avatar}", "stream.size=56",
                                   "stream.views=[2,3]", "serve.marker=true"], tmp_path / "run")
     try:
         url = served.url()

@@ -65,13 +65,13 @@ AS_ROOT = pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-on
                  "hydra.run.dir: .*readonly/run cannot be written", marks=AS_ROOT),
     ([*TRAIN, "train.checkpoint={file}/c.pt"], "train.checkpoint: .* is a file, not a folder"),
     (["task=preprocess", "data.dataset_dir={file}/ds"], "data.dataset_dir: .* is a file"),
-    (["task=bake", "bake.checkpoint={ckpt}", "bake.output={file}/b.pt"],
+    (["task=bake", "avatar={ckpt}", "bake.output={file}/b.pt"],
      "bake.output: .* is a file"),
-    (["task=export", "export.checkpoint={ckpt}", "export.output={file}/onnx"],
+    (["task=export", "avatar={ckpt}", "export.output={file}/onnx"],
      "export.output: .* is a file"),
     ([*TRAIN, "train.batch_rays=1000000000000"], r"train.batch_rays=1000000000000 needs at "
      r"least .* GiB of memory \(256 bytes per ray before its samples\); cpu has .* available"),
-    (["task=render", "render.checkpoint={ckpt}", "render.size=100000"],
+    (["task=render", "avatar={ckpt}", "render.size=100000"],
      r"render.size=100000 needs at least .* GiB of memory \(64 bytes per pixel"),
     ([*TRAIN, "train.checkpoint={occupied}/checkpoint.pt"], "occupied/checkpoint.pt already "
      "holds a checkpoint: continue it with train.resume=true, replace it with "
@@ -89,7 +89,7 @@ def test_bad_input_is_one_line_before_any_work(capsys, places, args, message):
 
 def test_evaluating_on_a_dataset_of_another_expression_size_is_one_line(capsys, places):
     code, _, err = run_main(capsys, f"hydra.run.dir={places['run']}", "task=evaluate",
-                            f"evaluate.checkpoint={places['ckpt']}",
+                            f"avatar={places['ckpt']}",
                             f"evaluate.dataset={places['other']}")
     assert code == 2 and len(err.strip().splitlines()) == 1, err
     assert re.search(r"checkpoint .* takes 3-value expression codes; dataset .*other has "

@@ -92,7 +92,7 @@ def test_stream_on_a_synthetic_clip_reports_latency(avatar_path, tmp_path):
     import cv2
 
     metrics = _stream(DATA + ["data.num_frames=4", "task=stream",
-                              f"stream.checkpoint={avatar_path}", "stream.size=16",
+                              f"avatar={avatar_path}", "stream.size=16",
                               "stream.views=[2,3]", "stream.realtime=false"], tmp_path)
     assert metrics["frames"] == metrics["rendered_frames"] == 4
     assert metrics["dropped_frames"] == metrics["no_face_frames"] == 0
@@ -181,19 +181,19 @@ def test_wrong_landmark_layout_fails_clearly(avatar_path, clip):
 def test_bad_inputs_fail_clearly(avatar_path, tmp_path):
     bad = tmp_path / "bad.mp4"
     bad.write_bytes(b"this is not a video" * 100)
-    base = DATA + ["task=stream", f"stream.checkpoint={avatar_path}"]
+    base = DATA + ["task=stream", f"avatar={avatar_path}"]
     with pytest.raises(InputError, match="cannot open video file"):
         _stream(base + [f"stream.source={bad}"], tmp_path)
     with pytest.raises(InputError, match="does not exist"):
         _stream(base + [f"stream.source={tmp_path / 'missing.mp4'}"], tmp_path)
-    with pytest.raises(ConfigError, match="needs stream.checkpoint"):
+    with pytest.raises(ConfigError, match="needs avatar"):
         _stream(DATA + ["task=stream"], tmp_path)
     with pytest.raises(ConfigError, match="seats are 1..5"):
         _stream(base + ["stream.views=[7]"], tmp_path)
     with pytest.raises(ConfigError, match="stream.size"):
         _stream(base + ["stream.size=2"], tmp_path)
     with pytest.raises(InputError, match="does not exist"):
-        _stream(DATA + ["task=stream", f"stream.checkpoint={tmp_path / 'none.pt'}"], tmp_path)
+        _stream(DATA + ["task=stream", f"avatar={tmp_path / 'none.pt'}"], tmp_path)
 
 
 @pytest.mark.slow
@@ -217,7 +217,7 @@ def test_stream_on_the_real_clip(tmp_path):
         cfg.train.dataset = str(tmp_path / "pre" / "dataset")
     trainer = Trainer(cfg, Dataset.load(cfg.train.dataset), tmp_path / "train", "cpu")
     trainer.run()
-    metrics = _stream(["task=stream", f"stream.checkpoint={trainer.ckpt_path}",
+    metrics = _stream(["task=stream", f"avatar={trainer.ckpt_path}",
                        f"stream.source={clip}", f"stream.landmark_model={landmarks}",
                        "stream.max_frames=6", "stream.size=16", "stream.views=[3]",
                        "stream.realtime=false", "stream.own_view=true"], tmp_path / "stream")
@@ -243,13 +243,13 @@ def test_stream_and_bench_render_with_the_same_renderer_and_options(avatar_path,
 
     monkeypatch.setattr(Renderer, "render_views", spy)
     options = ["inference.scale=2", "inference.mask_radius=3", "inference.cull=false"]
-    _stream(DATA + ["data.num_frames=2", "task=stream", f"stream.checkpoint={avatar_path}",
+    _stream(DATA + ["data.num_frames=2", "task=stream", f"avatar={avatar_path}",
                     "stream.size=16", "stream.views=[2]", "stream.realtime=false",
                     "stream.write_video=false", *options], tmp_path / "stream")
     streamed, calls[:] = list(calls), []
     stream_out = capsys.readouterr().out
     (tmp_path / "bench").mkdir()
-    _stream(DATA + ["task=bench", f"bench.checkpoint={avatar_path}", "bench.frames=1",
+    _stream(DATA + ["task=bench", f"avatar={avatar_path}", "bench.frames=1",
                     "bench.overhead_rounds=0", *options], tmp_path / "bench")
     path = calls[0][1]["path"]
     report = json.loads((tmp_path / "bench" / "bench.json").read_text())

@@ -97,11 +97,11 @@ def test_export_task_writes_a_package_and_refuses_an_unbaked_checkpoint(package,
     from tests.conftest import compose
 
     baked, _, _ = package
-    cfg = compose(["task=export", "export.format=web", f"export.checkpoint={baked}",
+    cfg = compose(["task=export", "export.format=web", f"avatar={baked}",
                    f"export.output={tmp_path / 'pkg'}"])
     metrics = registry.build("task", cfg.task).run(cfg, tmp_path)
     assert (tmp_path / "pkg" / "manifest.json").is_file() and metrics["package_files"] > 5
     trained = baked.parent / "train" / "checkpoint.pt"
-    cfg = compose(["task=export", "export.format=web", f"export.checkpoint={trained}"])
+    cfg = compose(["task=export", "export.format=web", f"avatar={trained}"])
     with pytest.raises(ConfigError, match="needs a baked avatar: run task=bake first"):
         registry.build("task", cfg.task).run(cfg, tmp_path)

@@ -1,5 +1,5 @@
 # What a scene needs (occupied volume, deformation, code spread) and a recommended preset:
-# python -m framework.run task=analyze task.dataset=<dataset dir> [task.checkpoint=<file>]
+# python -m framework.run task=analyze task.dataset=<dataset dir> [avatar=<file>]
 defaults:
   - /schema/task/analyze@_here_
   - _self_

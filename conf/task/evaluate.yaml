@@ -1,4 +1,4 @@
-# Evaluate a checkpoint: python -m framework.run task=evaluate evaluate.checkpoint=<file>
+# Evaluate a checkpoint: python -m framework.run task=evaluate avatar=<file>
 defaults:
   - /schema/task/evaluate@_here_
   - _self_

@@ -1,4 +1,4 @@
-# Novel views of a trained avatar: python -m framework.run task=render render.checkpoint=<file>
+# Novel views of a trained avatar: python -m framework.run task=render avatar=<file>
 defaults:
   - /schema/task/render@_here_
   - _self_

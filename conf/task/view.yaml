@@ -1,4 +1,4 @@
-# The interactive viewer: python -m framework.run task=view view.checkpoint=<file>
+# The interactive viewer: python -m framework.run task=view avatar=<file>
 defaults:
   - /schema/task/view@_here_
   - _self_

@@ -142,7 +142,6 @@ class InferenceConfig:
 class EvaluateConfig:
     """The evaluate task's options (``evaluate.*``)."""
 
-    checkpoint: Optional[str] = None
     #: dataset to evaluate on; null: the one the checkpoint was trained on.
     dataset: Optional[str] = None
     #: held-out frames / novel views to evaluate (0: all).
@@ -162,7 +161,6 @@ class EvaluateConfig:
 class RenderConfig:
     """The render task's options (``render.*``): round-table seats, turntable, camera paths."""
 
-    checkpoint: Optional[str] = None
     #: seats around the table, the subject's own included (views are rendered for the others).
     seats: int = 6
     table_radius: float = 0.6
@@ -186,8 +184,6 @@ class RenderConfig:
 class BenchConfig:
     """The bench task's options (``bench.*``): which graph renders which views, how often."""
 
-    #: a trained checkpoint; null: an untrained graph built from the config (timing only).
-    checkpoint: Optional[str] = None
     #: dataset whose held-out cameras and codes are rendered (for an untrained graph its masks
     #: also carve the occupancy grid); null: the checkpoint's dataset, or round-table seats.
     dataset: Optional[str] = None
@@ -217,7 +213,6 @@ class StreamConfig:
     The round table's geometry (seats, radius, height, fov) is read from ``render.*``.
     """
 
-    checkpoint: Optional[str] = None
     #: a video file, an image folder or a camera index ("0"); null: a synthetic clip from
     #: ``data`` (data=synthetic), whose landmarks come from the synthetic landmark source.
     source: Optional[str] = None
@@ -261,7 +256,6 @@ class ViewConfig:
     Seats (``render.seats``, ``table_radius``, ``seat_height``) come from ``render.*``.
     """
 
-    checkpoint: Optional[str] = None
     #: loopback unless told; the viewer has no access control of its own.
     host: str = "127.0.0.1"
     #: 0: any free port (the URL is printed either way).
@@ -287,7 +281,7 @@ class ViewConfig:
 class ServeConfig:
     """The serve task's options (``serve.*``): the door of the WebRTC round table (docs/live.md).
 
-    What is streamed (checkpoint, source, seats, view size, late-frame policy) is ``stream.*``.
+    What is streamed is ``avatar`` and ``stream.*`` (source, seats, view size, late-frame policy).
     """
 
     #: loopback unless told; any other address needs the printed token in the URL.
@@ -319,7 +313,6 @@ class ServeConfig:
 class ExportConfig:
     """The export task's options (``export.*``): the trained field as ONNX (framework/inference/onnx_export.py)."""
 
-    checkpoint: Optional[str] = None
     #: ``onnx`` (the radiance function) or ``web`` (a baked avatar's web package for the
     #: browser path, framework/inference/web/package.py).
     format: str = "onnx"
@@ -349,7 +342,6 @@ class ExportConfig:
 class BakeConfig:
     """The bake task's options (``bake.*``): a trained checkpoint -> a baked one."""
 
-    checkpoint: Optional[str] = None
     #: file to write; null: ``<run dir>/baked.pt``.
     output: Optional[str] = None
     #: bake cells along each side of the scene box.
@@ -425,6 +417,12 @@ class RoundtableConfig:
     bench: BenchConfig = default(default_factory=BenchConfig)
     #: ``task=report``: the multirun directory whose jobs are collected.
     sweep_dir: Optional[str] = None
+    #: the avatar file (a trained ``checkpoint.pt`` or a bake) of every task that loads one:
+    #: evaluate, render, bench, stream, serve, view, export, bake and analyze -- one key, so a
+    #: command moves from one task to the next by changing ``task=`` only. ``task=bench``
+    #: without it times an untrained graph built from the config; ``train.checkpoint`` is
+    #: where training writes (and resumes from), not this.
+    avatar: Optional[str] = None
 
 
 def register_schema() -> None:

@@ -48,8 +48,6 @@ class AnalysisOptions(ComponentConfig):
 
     #: dataset to analyse; null: ``train.dataset``.
     dataset: Optional[str] = None
-    #: optional trained checkpoint: its occupancy grid is reported too.
-    checkpoint: Optional[str] = None
     #: voxels per side of the space-carving grid.
     resolution: int = 64
     #: share of the views that may see a voxel outside the mask before it is carved.

@@ -1,5 +1,5 @@
 """Loading an avatar for an inference task: the configured device, radiance backend and
-renderer options (``inference.*``), and the ``<section>.checkpoint`` a task needs."""
+renderer options (``inference.*``), and the ``avatar=<file>`` a task needs."""
 
 from __future__ import annotations
 
@@ -11,12 +11,11 @@ from framework.rendering.avatar import Avatar, load_avatar
 from framework.rendering.renderer import Renderer
 
 
-def checkpoint_of(cfg, section: str) -> str:
-    """The ``<section>.checkpoint`` a task needs, or a one-line error saying how to give it."""
-    path = cfg[section].checkpoint
-    if not path:
-        raise ConfigError(f"task={cfg.task.name} needs {section}.checkpoint=<checkpoint.pt>")
-    return str(path)
+def avatar_path(cfg) -> str:
+    """The ``avatar=<file>`` a task needs, or a one-line error saying how to give it."""
+    if not cfg.avatar:
+        raise ConfigError(f"task={cfg.task.name} needs avatar=<checkpoint.pt or baked.pt>")
+    return str(cfg.avatar)
 
 
 def load_for_inference(path: "str | Path", cfg) -> "tuple[Avatar, Renderer]":

@@ -4,7 +4,7 @@ Renders ``bench.frames`` views with ``PROFILER`` on and reports, per category (`
 ``model.deformation``, ``model.canonical``, ``render.raymarching``, ``render.composite``,
 ``render.other``, and ``pose`` with ``bench.pose=true``), the milliseconds per frame (mean ± std
 over frames) and the share of the frame, plus samples per ray and rays per second. The graph is a
-checkpoint's (``bench.checkpoint``) or, without one, an untrained graph built from the config, so
+checkpoint's (``avatar``) or, without one, an untrained graph built from the config, so
 a sweep over components can time them without training: its occupancy grid is then carved from
 the dataset's masks (the head's visual hull, see ``framework/geometry/carving.py``), or left all occupied
 (the worst case) when there is no dataset.
@@ -69,10 +69,10 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
     """The graph and the views to render, from a checkpoint or from the config."""
     from framework.data.dataset import Dataset
 
-    if opts.checkpoint:
+    if cfg.avatar:
         from framework.inference.avatar import load_for_inference
 
-        avatar, renderer = load_for_inference(opts.checkpoint, cfg)
+        avatar, renderer = load_for_inference(cfg.avatar, cfg)
         graph, background, normalise = avatar.graph, avatar.background, avatar.normalise
         dataset = Dataset.load(opts.dataset) if opts.dataset else None
         if dataset is None:
@@ -80,7 +80,7 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
                 dataset = avatar.training_dataset()
             except RoundtableError as err:
                 print(f"bench: {err}; rendering round-table seats")
-        what = f"checkpoint {opts.checkpoint} (step {avatar.step})"
+        what = f"checkpoint {cfg.avatar} (step {avatar.step})"
     else:
         from framework.rendering.graph import AvatarGraph
 

@@ -1,6 +1,6 @@
 """``task=analyze``: what a scene needs, and a recommended preset that models only that.
 
-On ``task.dataset`` (else ``train.dataset``) and optionally ``task.checkpoint``: the occupied
+On ``task.dataset`` (else ``train.dataset``) and optionally ``avatar``: the occupied
 share of the scene box, the deformation the face model shows, the detail the images can
 supervise and the code dimensions that vary (``framework/data/scene_analysis.py``). Writes
 ``analysis.json`` and ``preset/recommended.yaml``, which runs with
@@ -35,10 +35,10 @@ class AnalyzeTask(Task):
             raise ConfigError("task=analyze needs task.dataset=<dataset dir> (or train.dataset)")
         dataset = Dataset.load(path)
         avatar = None
-        if opts.checkpoint:
+        if cfg.avatar:
             from framework.rendering.avatar import load_avatar
 
-            avatar = load_avatar(opts.checkpoint, "cpu")
+            avatar = load_avatar(cfg.avatar, "cpu")
         occupancy = occupancy_analysis(dataset, opts.resolution, opts.tolerance, avatar)
         motion = motion_analysis(dataset, opts.motion_mm, opts.code_mm, opts.max_node_resolution)
         detail = None

@@ -1,8 +1,7 @@
 """``task=bake``: a trained checkpoint -> a baked one (sparse grid + per-ray shading).
 
 The output is a checkpoint whose field is ``baked`` (``framework/training/bake.py``): give it to
-``render.checkpoint`` / ``evaluate.checkpoint`` / ``stream.checkpoint`` / ``bench.checkpoint``
-like any other.
+``avatar=`` of any other task like a trained one.
 """
 
 from __future__ import annotations
@@ -12,7 +11,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from framework.inference.avatar import checkpoint_of
+from framework.inference.avatar import avatar_path
 from framework.training.bake import bake_checkpoint
 from framework.core.config import BakeConfig, device_of
 from framework.core.contracts import Task
@@ -34,7 +33,7 @@ class BakeTask(Task):
     def run(self, cfg, output_dir):
         opts: BakeConfig = OmegaConf.to_object(cfg.bake)
         output = self._output(cfg, output_dir)
-        report = bake_checkpoint(checkpoint_of(cfg, "bake"), output, opts, seed=cfg.seed,
+        report = bake_checkpoint(avatar_path(cfg), output, opts, seed=cfg.seed,
                                  device=device_of(cfg))
         print(f"bake: {report.cells} cells, {report.vertices} stored vertices, occupancy "
               f"{report.occupied_before} -> {report.occupied_after} cells, distillation "

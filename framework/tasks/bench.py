@@ -1,6 +1,6 @@
 """``task=bench``: where a frame's time goes, by the categories of the thesis' Table 4.1.
 
-Renders ``bench.frames`` views of ``bench.checkpoint`` (or, without one, of an untrained graph
+Renders ``bench.frames`` views of ``avatar`` (or, without one, of an untrained graph
 built from the config) with the profiler on, and prints and writes (``bench.json``) the ms per
 category, samples per ray, rays per second, the timer overhead and the render path the
 renderer took; the method is ``framework/inference/frame_profile.py``'s.
@@ -29,7 +29,7 @@ class BenchTask(Task):
         opts: BenchConfig = OmegaConf.to_object(cfg.bench)
         setup = prepare(cfg, opts, device_of(cfg))
         result = bench(setup, opts)
-        label = describe_components(cfg) if not opts.checkpoint else Path(opts.checkpoint).name
+        label = describe_components(cfg) if not cfg.avatar else Path(cfg.avatar).name
         print(f"bench: {setup.description}")
         print(format_table({label: result}))
         renderer = setup.renderer

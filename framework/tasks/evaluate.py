@@ -41,16 +41,16 @@ from framework.core.registry import register
 
 @register("task", "evaluate")
 class EvaluateTask(Task):
-    """Evaluate ``evaluate.checkpoint`` on its dataset's held-out frames and novel views."""
+    """Evaluate ``avatar`` on its dataset's held-out frames and novel views."""
 
     def run(self, cfg, output_dir):
-        from framework.inference.avatar import checkpoint_of, load_for_inference
+        from framework.inference.avatar import avatar_path, load_for_inference
         from framework.data.dataset import Dataset
         from framework.inference.evaluation import evaluate
         from framework.inference.test_time_fit import refined_scores
 
         opts = cfg.evaluate
-        avatar, renderer = load_for_inference(checkpoint_of(cfg, "evaluate"), cfg)
+        avatar, renderer = load_for_inference(avatar_path(cfg), cfg)
         dataset = Dataset.load(opts.dataset) if opts.dataset else avatar.training_dataset()
         codes = avatar.expression_mean.numel()
         if dataset.expression_dim != codes:

@@ -30,11 +30,11 @@ class ExportTask(Task):
     def run(self, cfg, output_dir):
         from omegaconf import OmegaConf
 
-        from framework.inference.avatar import checkpoint_of, load_avatar
+        from framework.inference.avatar import avatar_path, load_avatar
         from framework.inference.onnx_export import export_onnx
 
         opts = OmegaConf.to_object(cfg.export)
-        avatar = load_avatar(checkpoint_of(cfg, "export"), device_of(cfg))
+        avatar = load_avatar(avatar_path(cfg), device_of(cfg))
         out = self._output(cfg, output_dir)
         if opts.format == "web":  # a baked avatar for the browser path (docs/live.md)
             from framework.inference.web.package import export_web
@@ -48,7 +48,7 @@ class ExportTask(Task):
                      if consent else "unsigned") + ")")
             return metrics
         metrics = export_onnx(avatar.graph, out, opts.verify_samples, seed=cfg.seed,
-                              tolerance=opts.tolerance, source=str(opts.checkpoint))
+                              tolerance=opts.tolerance, source=str(cfg.avatar))
         print(f"export: {out} (max |d sigma| {metrics['sigma_max_abs_diff']:.2e}, "
               f"max |d rgb| {metrics['rgb_max_abs_diff']:.2e} on {metrics['samples']} random "
               f"samples); use it with inference.backend=onnx inference.onnx_model={out}")

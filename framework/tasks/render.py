@@ -23,8 +23,8 @@ class RenderTask(Task):
         check_render_size(cfg)
 
     def run(self, cfg, output_dir):
-        from framework.inference.avatar import checkpoint_of, load_for_inference
+        from framework.inference.avatar import avatar_path, load_for_inference
         from framework.inference.render_outputs import render_all
 
-        avatar, renderer = load_for_inference(checkpoint_of(cfg, "render"), cfg)
+        avatar, renderer = load_for_inference(avatar_path(cfg), cfg)
         return render_all(avatar, renderer, cfg.render, Path(output_dir))

@@ -5,7 +5,7 @@ clip of ``data``) drives the real ``LiveStream`` frame by frame (detect -> pose 
 framework/inference/live.py); each seat's view goes to the page as video (``serve.tiled``: one
 track with the seats side by side, else one track per seat) and a data channel carries the
 per-stage ms that the page shows (framework/inference/webrtc.py). What is streamed is
-``stream.*`` (checkpoint, source, ``views``, ``size``, ``own_view``, ``head_motion``); the door
+``avatar`` and ``stream.*`` (source, ``views``, ``size``, ``own_view``, ``head_motion``); the door
 is ``serve.*`` (host, port, ``max_peers``, ``idle_timeout_s``). Serves until Ctrl-C; writes
 ``stream_frames.json`` like task=stream. Metric keys: task=stream's over the served frames, and
 ``peers_served``, ``peers_closed_at_stop``, ``threads_left`` (0 after a clean stop).
@@ -20,17 +20,8 @@ from typing import Dict
 
 from framework.core.contracts import Task
 from framework.core.errors import ConfigError
+from framework.core.extras import import_extra
 from framework.core.registry import register
-
-
-def import_live(module: str, task: str):
-    """Import a module that needs the ``live`` extra, or say in one line how to install it."""
-    import importlib
-
-    try:
-        return importlib.import_module(module)
-    except ImportError as err:
-        raise ConfigError(f"{task} needs {err.name}: pip install '.[live]'") from None
 
 
 @register("task", "serve")
@@ -42,11 +33,11 @@ class ServeTask(Task):
 
         from framework.inference.access import is_loopback, token_for
         from framework.kernels.warp_runtime import shutdown_pool
-        from framework.inference.avatar import checkpoint_of, load_for_inference
+        from framework.inference.avatar import avatar_path, load_for_inference
         from framework.inference.live import live_runner, open_source, write_frame_log
         from framework.inference.web.server import page_routes
 
-        webrtc = import_live("framework.inference.webrtc", "task=serve")
+        webrtc = import_extra("framework.inference.webrtc", "task=serve")
         before = set(threading.enumerate())
         opts, door = OmegaConf.to_object(cfg.stream), OmegaConf.to_object(cfg.serve)
         size = opts.size + opts.size % 2  # views are padded to even sides
@@ -55,7 +46,7 @@ class ServeTask(Task):
             raise ConfigError(f"serve.marker needs stream.size >= {4 * webrtc.MARKER_BLOCKS} "
                               f"(4 pixels per marker block), got {opts.size}")
         routes = page_routes(door.web_package)  # the browser path's page, checked first
-        checkpoint = checkpoint_of(cfg, "stream")
+        checkpoint = avatar_path(cfg)
         avatar, renderer = load_for_inference(checkpoint, cfg)
         frames, detector, intrinsics, live_camera, fps = open_source(cfg, opts,
                                                                      avatar.code_source)

@@ -23,11 +23,11 @@ class StreamTask(Task):
     def run(self, cfg, output_dir) -> Dict[str, float]:
         from omegaconf import OmegaConf
 
-        from framework.inference.avatar import checkpoint_of, load_for_inference
+        from framework.inference.avatar import avatar_path, load_for_inference
         from framework.inference.live import open_source
 
         opts = OmegaConf.to_object(cfg.stream)
-        checkpoint = checkpoint_of(cfg, "stream")
+        checkpoint = avatar_path(cfg)
         avatar, renderer = load_for_inference(checkpoint, cfg)
         frames, detector, intrinsics, live, fps = open_source(cfg, opts, avatar.code_source)
         return stream(avatar, renderer, cfg, opts, frames, detector, intrinsics, live, fps,

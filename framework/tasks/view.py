@@ -24,13 +24,13 @@ class ViewTask(Task):
         from omegaconf import OmegaConf
 
         from framework.inference.access import is_loopback
-        from framework.inference.avatar import checkpoint_of, load_for_inference
+        from framework.inference.avatar import avatar_path, load_for_inference
         from framework.inference.viewer import Viewer, clip_codes
-        from framework.tasks.serve import import_live
+        from framework.core.extras import import_extra
 
-        import_live("viser", "task=view")
+        import_extra("viser", "task=view")
         opts = OmegaConf.to_object(cfg.view)
-        avatar, renderer = load_for_inference(checkpoint_of(cfg, "view"), cfg)
+        avatar, renderer = load_for_inference(avatar_path(cfg), cfg)
         codes = clip_codes(avatar)
         if codes is None:
             print("view: the checkpoint's training dataset is not readable; no scrubber, "
