@@ -21,7 +21,7 @@ import json
 import shutil
 import uuid
 from pathlib import Path
-from typing import Any, Callable, Dict
+from typing import Any, Callable, Dict, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -78,3 +78,21 @@ def cached_dataset(cache_dir: Path, key: str, build: Callable[[Path], None]) -> 
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return entry, False
+
+
+def dataset_location(cfg: DictConfig, preprocess: Any, stage_dir: Path,
+                     build: Callable[[Path], None]) -> "tuple[Path, Optional[bool]]":
+    """Where the main job's dataset is, built by ``build(dir)`` unless the cache holds it:
+    ``data.dataset_dir`` (else ``<stage_dir>/dataset``) without ``data.cache_dir``, the cache
+    entry of ``cfg.data`` + ``cfg.pose`` + the preprocess options ``preprocess`` with it.
+    Returns ``(dir, hit)``; ``hit`` is None without a cache."""
+    cache_dir = cfg.data.get("cache_dir")
+    if not cache_dir:
+        dataset_dir = Path(cfg.data.dataset_dir or Path(stage_dir) / "dataset")
+        build(dataset_dir)
+        return dataset_dir, None
+    key = dataset_key(cfg.data, cfg.get("pose"), preprocess)
+    dataset_dir, hit = cached_dataset(Path(cache_dir), key, build)
+    if hit:
+        print(f"preprocess: reusing {dataset_dir} (data.cache_dir)")
+    return dataset_dir, hit

@@ -38,7 +38,7 @@ from aiortc import (MediaStreamTrack, RTCConfiguration, RTCPeerConnection,
                     RTCSessionDescription)
 from av import VideoFrame
 
-from framework.core.errors import InputError
+from framework.core.errors import ConfigError, InputError
 from framework.core.jsonread import parse_json
 from framework.inference.access import is_loopback, token_ok
 from framework.inference.live import STAGES, FrameRecord, pad_even
@@ -56,6 +56,16 @@ PAGE = Path(__file__).with_name("table.html")
 def marker_geometry(size: int) -> Dict[str, int]:
     """The marker of views ``size`` pixels high and (at least) wide: bits, block width, rows."""
     return {"bits": MARKER_BITS, "block": size // MARKER_BLOCKS, "rows": max(4, size // 16)}
+
+
+def marker_for(size: int) -> Dict[str, int]:
+    """``marker_geometry`` of ``size``-pixel views (padded to even sides), refused in one line
+    where a block would be under 4 pixels wide (the page could not read it back)."""
+    marker = marker_geometry(size + size % 2)
+    if marker["block"] < 4:
+        raise ConfigError(f"serve.marker needs stream.size >= {4 * MARKER_BLOCKS} "
+                          f"(4 pixels per marker block), got {size}")
+    return marker
 
 
 def stamp(view: np.ndarray, seq: int, marker: Dict[str, int]) -> np.ndarray:
@@ -426,6 +436,18 @@ def media_on(host: str):
         yield
     finally:
         aioice.ice.get_host_addresses = original
+
+
+def table_for(door, opts, seats: int, marker: Optional[Dict[str, int]], token: Optional[str],
+              routes: Callable[[web.Application], None]) -> Table:
+    """The table ``serve.*`` (``door``) opens for the views ``stream.*`` (``opts``) renders of
+    a ``seats``-seat table (``render.seats``): its tracks, the seat labels the page shows."""
+    views = list(opts.views) or list(range(1, seats))
+    labels = (["own"] if opts.own_view else []) + [str(s) for s in views]
+    page = {"tracks": 1 if door.tiled else len(labels), "tiled": door.tiled,
+            "seats": labels, "size": opts.size + opts.size % 2, "marker": marker}
+    return Table(page["tracks"], door.tiled, page, door.max_peers, door.idle_timeout_s, token,
+                 loopback=is_loopback(door.host), routes=routes)
 
 
 async def serve(pipeline: Pipeline, table: Table, host: str, port: int,

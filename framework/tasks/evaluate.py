@@ -44,10 +44,9 @@ class EvaluateTask(Task):
     """Evaluate ``avatar`` on its dataset's held-out frames and novel views."""
 
     def run(self, cfg, output_dir):
-        from framework.inference.avatar import avatar_path, load_for_inference
         from framework.data.dataset import Dataset
-        from framework.inference.evaluation import evaluate
-        from framework.inference.test_time_fit import refined_scores
+        from framework.inference.avatar import avatar_path, load_for_inference
+        from framework.inference.scorecard import scorecard
 
         opts = cfg.evaluate
         avatar, renderer = load_for_inference(avatar_path(cfg), cfg)
@@ -57,12 +56,8 @@ class EvaluateTask(Task):
             raise InputError(f"checkpoint {avatar.path} takes {codes}-value expression codes; "
                              f"dataset {dataset.root} has {dataset.expression_dim}-value ones "
                              "(another face model): evaluate it on its own kind of dataset")
-        from framework.inference.seat_scores import score_seats
-
-        metrics = evaluate(avatar, renderer, dataset, output_dir, opts.max_frames,
-                           opts.max_novel_views)
-        seat_metrics, warning = score_seats(avatar, renderer, dataset, cfg.render)
+        metrics, warning = scorecard(avatar, renderer, dataset, output_dir, cfg)
         if warning:
             print(f"evaluate: {warning}")
-        return {**metrics, **seat_metrics, **refined_scores(avatar, dataset, opts)}
+        return metrics
 

@@ -30,12 +30,11 @@ class MainTask(Task):
         check_render_size(cfg)
 
     def run(self, cfg, output_dir):
-        from framework.inference.avatar import load_for_inference
         from framework.data.dataset import Dataset
-        from framework.inference.evaluation import evaluate, headline
-        from framework.inference.seat_scores import score_seats
-        from framework.inference.test_time_fit import refined_scores
+        from framework.inference.avatar import load_for_inference
+        from framework.inference.evaluation import headline
         from framework.inference.render_outputs import render_all
+        from framework.inference.scorecard import scorecard
         from framework.training.trainer import Trainer
 
         output_dir = Path(output_dir)
@@ -50,11 +49,8 @@ class MainTask(Task):
         trainer = Trainer(cfg, dataset, stages["train"], device_of(cfg))
         metrics.update(trainer.run())
         avatar, renderer = load_for_inference(trainer.ckpt_path, cfg)
-        metrics.update(evaluate(avatar, renderer, dataset, stages["evaluate"],
-                                cfg.evaluate.max_frames, cfg.evaluate.max_novel_views))
-        seat_metrics, warning = score_seats(avatar, renderer, dataset, cfg.render)
-        metrics.update(seat_metrics)
-        metrics.update(refined_scores(avatar, dataset, cfg.evaluate))
+        scores, warning = scorecard(avatar, renderer, dataset, stages["evaluate"], cfg)
+        metrics.update(scores)
         metrics.update(render_all(avatar, renderer, cfg.render, stages["render"]))
         print(headline(metrics, output_dir))
         if warning:
@@ -63,8 +59,10 @@ class MainTask(Task):
 
     @staticmethod
     def preprocess(cfg, stage_dir: Path) -> "tuple[Path, Dict[str, float]]":
-        """The dataset directory (``data.dataset_dir``, else the stage's ``dataset``, or the
-        ``data.cache_dir`` entry, reused when it exists) and the ``preprocess_*`` metrics."""
+        """The dataset directory (framework/data/cache.py ``dataset_location``: built, or the
+        ``data.cache_dir`` entry reused) and the ``preprocess_*`` metrics."""
+        from framework.data.cache import dataset_location
+
         preprocess = registry.build("task", {"name": "preprocess"})
         metrics: Dict[str, float] = {}
 
@@ -72,17 +70,7 @@ class MainTask(Task):
             metrics.update({f"preprocess_{k}": v for k, v in
                             preprocess.write(cfg, dataset_dir, stage_dir).items()})
 
-        cache_dir = cfg.data.get("cache_dir")
-        if not cache_dir:
-            dataset_dir = Path(cfg.data.dataset_dir or stage_dir / "dataset")
-            build(dataset_dir)
-            return dataset_dir, metrics
-        from framework.data.cache import cached_dataset, dataset_key
-
-        key = dataset_key(cfg.data, cfg.get("pose"), preprocess.cfg)
-        dataset_dir, hit = cached_dataset(Path(cache_dir), key, build)
-        metrics["preprocess_cache_hit"] = float(hit)
-        if hit:
-            print(f"preprocess: reusing {dataset_dir} (data.cache_dir)")
+        dataset_dir, hit = dataset_location(cfg, preprocess.cfg, stage_dir, build)
+        if hit is not None:
+            metrics["preprocess_cache_hit"] = float(hit)
         return dataset_dir, metrics
-

@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Dict
 
 from framework.core.contracts import Task
-from framework.core.errors import ConfigError
 from framework.core.extras import import_extra
 from framework.core.registry import register
 
@@ -31,36 +30,25 @@ class ServeTask(Task):
     def run(self, cfg, output_dir) -> Dict[str, float]:
         from omegaconf import OmegaConf
 
-        from framework.inference.access import is_loopback, token_for
-        from framework.kernels.warp_runtime import shutdown_pool
+        from framework.inference.access import token_for
         from framework.inference.avatar import avatar_path, load_for_inference
         from framework.inference.live import live_runner, open_source, write_frame_log
         from framework.inference.web.server import page_routes
+        from framework.kernels.warp_runtime import shutdown_pool
 
         webrtc = import_extra("framework.inference.webrtc", "task=serve")
         before = set(threading.enumerate())
         opts, door = OmegaConf.to_object(cfg.stream), OmegaConf.to_object(cfg.serve)
-        size = opts.size + opts.size % 2  # views are padded to even sides
-        marker = webrtc.marker_geometry(size) if door.marker else None
-        if marker and marker["block"] < 4:
-            raise ConfigError(f"serve.marker needs stream.size >= {4 * webrtc.MARKER_BLOCKS} "
-                              f"(4 pixels per marker block), got {opts.size}")
+        marker = webrtc.marker_for(opts.size) if door.marker else None
         routes = page_routes(door.web_package)  # the browser path's page, checked first
-        checkpoint = avatar_path(cfg)
-        avatar, renderer = load_for_inference(checkpoint, cfg)
+        avatar, renderer = load_for_inference(avatar_path(cfg), cfg)
         frames, detector, intrinsics, live_camera, fps = open_source(cfg, opts,
                                                                      avatar.code_source)
         runner = live_runner(avatar, renderer, cfg, opts, detector, intrinsics, live_camera)
-        seats = list(opts.views) or list(range(1, cfg.render.seats))
-        labels = (["own"] if opts.own_view else []) + [str(s) for s in seats]
         pipeline = webrtc.Pipeline(runner, frames, live_camera, door.loop, fps, marker)
         pipeline.warm_up()
         token = token_for(door.host)
-        page = {"tracks": 1 if door.tiled else len(labels), "tiled": door.tiled,
-                "seats": labels, "size": size, "marker": marker}
-        table = webrtc.Table(page["tracks"], door.tiled, page, door.max_peers,
-                             door.idle_timeout_s, token, loopback=is_loopback(door.host),
-                             routes=routes)
+        table = webrtc.table_for(door, opts, cfg.render.seats, marker, token, routes)
 
         def announce(url: str) -> None:
             if token:

@@ -38,10 +38,11 @@ def stream(avatar, renderer, cfg, opts, frames, detector, intrinsics, live_camer
            output_dir):
     from framework.data.video_writer import write_mp4
     from framework.inference.live import live_runner, write_frame_log
+    from framework.inference.window import shown
 
     runner = live_runner(avatar, renderer, cfg, opts, detector, intrinsics, live_camera)
     print(f"stream: renderer {renderer.active}")
-    outputs = _shown(runner.run(frames), opts.window)
+    outputs = shown(runner.run(frames), opts.window)
     if opts.write_video:
         write_mp4(output_dir / "stream.mp4", outputs, fps)
     else:
@@ -53,31 +54,3 @@ def stream(avatar, renderer, cfg, opts, frames, detector, intrinsics, live_camer
     if opts.write_video:
         print(f"stream: {output_dir / 'stream.mp4'}")
     return stats.summary()
-
-
-def _shown(images, window: bool):
-    """Pass the output images through, showing them in a window when asked and possible."""
-    if not window:
-        yield from images
-        return
-    import os
-    import sys
-
-    import cv2
-
-    name = "roundtable stream"
-    try:
-        if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
-            raise cv2.error("no DISPLAY")
-        cv2.namedWindow(name)
-    except cv2.error as err:
-        print(f"stream: no window ({str(err).splitlines()[0]}); writing the video only")
-        yield from images
-        return
-    try:
-        for image in images:
-            cv2.imshow(name, image[..., ::-1])
-            cv2.waitKey(1)
-            yield image
-    finally:
-        cv2.destroyWindow(name)
