@@ -13,7 +13,9 @@ runs), so it may run beside other work.
     python bench/sharpening.py --bakes plain=bake0/baked.pt entropy=bake1/baked.pt \
         [--early-stop 1e-2] [--size 224] [--views 6]
 
-Writes bench/results/sharpening.json and sharpening.png (samples per pixel against PSNR).
+Writes bench/results/sharpening.json, sharpening.png (samples per pixel against PSNR) and
+sharpening_seats.png (each bake's view from the round table's other seats: look at them, a
+sharper density must not buy its samples with a face missing from a seat).
 """
 
 from __future__ import annotations
@@ -62,6 +64,39 @@ def measure(avatar, views, big_views) -> Dict[str, float]:
             "render_path": renderer.path}
 
 
+def seat_strip(avatar, size: int) -> torch.Tensor:
+    """The round table's other seats (``render.*`` defaults) side by side, ``[size, S*size, 3]``,
+    with the first training frame's code: what the other seats of a call would see."""
+    from framework.core.config import InferenceConfig, RenderConfig
+    from framework.geometry.cameras import round_table_seats
+    from framework.inference.render_outputs import codes_from_dataset
+    from framework.rendering.renderer import ViewRequest
+
+    opts = RenderConfig()
+    seats = round_table_seats(opts.seats, opts.table_radius, opts.seat_height, fov=opts.fov,
+                              image_size=(size, size))
+    renderer = avatar.renderer(InferenceConfig())
+    frame = renderer.prepare(avatar.normalise(codes_from_dataset(avatar, [0])[0]))
+    views = renderer.render_views([ViewRequest(torch.as_tensor(K, dtype=torch.float32),
+                                               torch.as_tensor(c2h, dtype=torch.float32),
+                                               size, size) for K, c2h in seats], frame)
+    return torch.cat([v["rgb"].clamp(0, 1) for v in views], dim=1)
+
+
+def write_seat_sheet(strips: Dict[str, torch.Tensor], path: Path) -> None:
+    """One labelled row of seat views per bake."""
+    import cv2
+
+    rows = []
+    for name, strip in strips.items():
+        image = np.ascontiguousarray((strip.numpy() * 255 + 0.5).astype(np.uint8))
+        label = np.full((18, image.shape[1], 3), 255, np.uint8)
+        cv2.putText(label, name, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+        rows += [label, image]
+    cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(rows), cv2.COLOR_RGB2BGR))
+
+
 def table(rows: Dict[str, Dict]) -> str:
     lines = ["| bake | early stop | occupied cells | samples/pixel | samples/hit ray | "
              "held-out PSNR (dB) | SSIM |", "|---|---|---|---|---|---|---|"]
@@ -102,10 +137,13 @@ def main() -> None:
                         help="also render each bake with these early_stop_eps")
     parser.add_argument("--size", type=int, default=224)
     parser.add_argument("--views", type=int, default=6, help="held-out views (0: all)")
+    parser.add_argument("--seat-size", type=int, default=112,
+                        help="pixels per seat view in <out>_seats.png (0: none)")
     parser.add_argument("--out", default=str(RESULTS / "sharpening"))
     args = parser.parse_args()
 
     rows: Dict[str, Dict] = {}
+    strips: Dict[str, torch.Tensor] = {}
     dataset_of: List[str] = []
     for spec in args.bakes:
         name, _, path = spec.partition("=")
@@ -117,6 +155,8 @@ def main() -> None:
         if args.views:
             views, big = views[:args.views], big[:args.views]
         rows[name] = {**measure(avatar, views, big), "bake": path}
+        if args.seat_size:
+            strips[name] = seat_strip(avatar, args.seat_size)
         occupancy = avatar.graph.sampler
         for eps in args.early_stop:
             own = occupancy.early_stop_eps
@@ -132,7 +172,11 @@ def main() -> None:
                                           "rows": rows})
     with atomic_path(out.with_suffix(".png")) as tmp:
         plot(rows, tmp, f"bakes of one avatar: samples per pixel vs held-out PSNR")
-    print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.png')}")
+    if strips:
+        with atomic_path(out.with_name(out.name + "_seats.png")) as tmp:
+            write_seat_sheet(strips, tmp)
+    print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.png')}"
+          + (f" and {out.name}_seats.png (the other seats of each bake)" if strips else ""))
 
 
 if __name__ == "__main__":
