@@ -39,6 +39,7 @@ def measure(avatar, views, big_views) -> Dict[str, float]:
     """Held-out PSNR/SSIM at the native size, samples per pixel at ``--size``."""
     from kornia.metrics import ssim
 
+    from framework.core import registry
     from framework.core.config import InferenceConfig
 
     renderer = avatar.renderer(InferenceConfig())
@@ -56,9 +57,11 @@ def measure(avatar, views, big_views) -> Dict[str, float]:
         hit = out["opacity"] > 0.5
         fg.append(out["samples_per_ray"][hit].mean().item() if hit.any() else 0.0)
     occupancy = avatar.graph.sampler.occupancy_grid()
+    baked = isinstance(avatar.graph.field, registry.get("field", "baked").cls)
     return {"occupied_cells": int(occupancy.occupied.sum()),
             "early_stop_eps": occupancy.early_stop_eps,
-            "stored_vertices": avatar.graph.field.stored_vertices,
+            # a trained (unbaked) avatar's row has no tables: its field is the network
+            "stored_vertices": avatar.graph.field.stored_vertices if baked else 0,
             "samples_per_pixel": float(np.mean(spp)), "samples_per_hit_ray": float(np.mean(fg)),
             "psnr_held_out": float(np.mean(psnrs)), "ssim_held_out": float(np.mean(ssims)),
             "render_path": renderer.path}
@@ -149,7 +152,7 @@ def main() -> None:
         name, _, path = spec.partition("=")
         avatar = load_avatar(path)
         dataset = avatar.training_dataset()
-        dataset_of.append(str(dataset.root))
+        dataset_of.append(str(Path(dataset.root).resolve()))
         views = dataset_views(dataset, avatar.normalise, avatar.background, 0, "cpu")
         big = dataset_views(dataset, avatar.normalise, avatar.background, args.size, "cpu")
         if args.views:
