@@ -64,9 +64,8 @@ def _call(call, roster_key, sender_key):
     roster = {"alice": public_hex(roster_key), "bob": public_hex(Ed25519PrivateKey.generate())}
     relay = Relay("call-1", roster, log=log.append)
     K, c2h = _camera()
-    config = {"call": "call-1", "me": "bob", "sender": "alice",
-              "expectedKey": public_hex(alice),
-              "camera": {"K": K.tolist(), "camToHead": c2h.tolist(), "size": SIZE}}
+    config = {"call": "call-1", "me": "bob", "roster": {"alice": public_hex(alice)},
+              "cameras": {"alice": {"K": K.tolist(), "camToHead": c2h.tolist(), "size": SIZE}}}
 
     async def join(url):
         sender = Participant("alice", sender_key, "call-1", roster)
@@ -96,7 +95,7 @@ def test_codes_reach_the_page_and_render_as_the_framework_does(call):
     codes = torch.randn(5, avatar.graph.code_dim, generator=torch.Generator().manual_seed(3))
     with _call(call, alice, alice) as (page, loop, sender, log):
         sizes = [_run(loop, _send(sender, f, codes[f])) for f in range(5)]
-        page_until(page, "() => window.roundtable.renderedFrame === 4", "frame 4 rendered")
+        page_until(page, "() => window.roundtable.seats[0].renderedFrame === 4", "frame 4 rendered")
         forged = bytearray(encode(CodePacket(sender.slot, 5, 0.0, (0,) * 6, codes[0].numpy()),
                                   sender.key, "call-1"))
         forged[50] ^= 1
@@ -104,10 +103,9 @@ def test_codes_reach_the_page_and_render_as_the_framework_does(call):
         _run(loop, _raw(sender, encode(CodePacket(sender.slot, 2, 0.0, (0,) * 6,
                                                   codes[2].numpy()), sender.key, "call-1")))
         _run(loop, asyncio.sleep(1.0))
-        counts = page.evaluate("() => window.roundtable.stream.counts")
-        data = page.evaluate("() => btoa(String.fromCharCode(...window.roundtable.avatar"
-                             ".pixels(%d, %d)))" % (SIZE, SIZE))
-        bytes_seen = page.evaluate("() => window.roundtable.stream.bytes")
+        counts = page.evaluate("() => window.roundtable.seats[0].stream.counts")
+        data = page.evaluate("() => window.roundtable.seats[0].shown()")
+        bytes_seen = page.evaluate("() => window.roundtable.seats[0].stream.bytes")
     assert sizes == [56 + 2 * avatar.graph.code_dim] * 5 and bytes_seen == sum(sizes)
     assert counts == {"accepted": 5, "late": 0, "replayed": 0, "forged": 0}  # relay dropped them
     assert any("alice: code packet refused: forged" in line for line in log)
@@ -153,7 +151,7 @@ def test_page_refuses_a_stream_not_granted_by_the_package_owner(call):
     with _call(call, mallory, mallory) as (page, loop, sender, _):  # the roster names Mallory
         _run(loop, _send(sender, 0, torch.zeros(avatar.graph.code_dim)))
         error = page_until(page, "() => window.roundtable.error", "the refusal")
-        frames = page.evaluate("() => window.roundtable.frames")
+        frames = page.evaluate("() => window.roundtable.seats[0].frames")
     assert error == "call key of alice refused: its grant is not signed by the key of their " \
                     "avatar package"
     assert frames == 0

@@ -63,7 +63,7 @@ def _psnr(a, b):
 
 def _page_view(page, code):
     K, c2h = _camera(SIZE)
-    data = page.evaluate("([c, k, s]) => window.roundtable.renderView(c, k, s, s)",
+    data = page.evaluate("([c, k, s]) => window.roundtable.seats[0].renderView(c, k, s, s)",
                          [{"K": K.tolist(), "camToHead": c2h.tolist()}, code.tolist(), SIZE])
     return np.frombuffer(base64.b64decode(data), np.uint8).reshape(SIZE, SIZE, 4)[..., :3] / 255.0
 
@@ -94,9 +94,11 @@ def test_page_render_matches_the_fused_marcher(packages, variant):
         page.goto(url)
         page_until(page, "() => window.roundtable.ready || window.roundtable.error", "the page")
         assert page.evaluate("() => window.roundtable.error") is None
+        assert page.evaluate("() => window.roundtable.seats.map(s => s.name)") == [variant]
         image = _page_view(page, code)
         if variant == "deformed":
-            table = np.array(page.evaluate("() => window.roundtable.warpTable()"))
+            table = np.array(page.evaluate("() => Array.from(window.roundtable.seats[0]"
+                                           ".avatar.lastWarp)"))
             warp = frame.warp.table[1:].numpy()
             np.testing.assert_allclose(table.reshape(-1, 4)[1:, :3], warp, atol=1e-4)  # f16 weights
             moved = np.abs(warp - frame.warp.lattice.points.numpy()).max()
@@ -124,7 +126,7 @@ def test_page_refuses_a_damaged_package_saying_why(packages, tmp_path):
         page = context.new_page()
         page.goto(url)
         error = page_until(page, "() => window.roundtable.error", "the refusal")
-        assert page.inner_text("#status") == "refused: " + error  # one line, on the page
+        assert page.inner_text("#seat-0 figcaption") == "bad: refused: " + error  # one line
     assert "density.bin does not match its SHA-256" in error
 
 
@@ -143,8 +145,8 @@ def test_page_shows_whose_avatar_and_refuses_another_key_or_a_forged_signature(p
     alice, mallory = Ed25519PrivateKey.generate(), Ed25519PrivateKey.generate()
     for name, key in (("alice", alice), ("mallory", mallory)):
         write_package({**manifest, "consent": consent_record(key, "Alice", __file__)}, arrays,
-                      tmp_path / name, key.sign)
-    expect = {"expectedKey": public_hex(alice)}
+                      tmp_path / name / "alice", key.sign)  # both seat "alice"
+    expect = {"roster": {"alice": public_hex(alice)}}  # the call's key for alice
 
     def status(folder, after_start=None):
         with serving(folder, page_config=expect) as url, browser() as context:
@@ -153,12 +155,14 @@ def test_page_shows_whose_avatar_and_refuses_another_key_or_a_forged_signature(p
             page = context.new_page()
             page.goto(url)
             page_until(page, "() => window.roundtable.ready || window.roundtable.error", "page")
-            return page.evaluate("() => window.roundtable.error"), page.inner_text("#status")
+            return (page.evaluate("() => window.roundtable.error"),
+                    page.inner_text("#seat-0 figcaption"))
 
-    error, shown = status(tmp_path / "alice")
-    assert error is None and shown.startswith(f"Alice's avatar (key {public_hex(alice)[:16]}")
+    error, shown = status(tmp_path / "alice" / "alice")
+    assert error is None and shown.startswith(f"alice: Alice's avatar (key "
+                                              f"{public_hex(alice)[:16]}")
 
-    error, _ = status(tmp_path / "mallory")
+    error, _ = status(tmp_path / "mallory" / "alice")
     assert error.startswith(f"the package is signed by key {public_hex(mallory)[:16]}..., not "
                             "by the participant's key")
 
@@ -167,9 +171,9 @@ def test_page_shows_whose_avatar_and_refuses_another_key_or_a_forged_signature(p
         m["consent"]["who"] = "Bob"
         (folder / "manifest.json").write_text(json.dumps(m))
 
-    error, shown = status(tmp_path / "alice", rename)
+    error, shown = status(tmp_path / "alice" / "alice", rename)
     assert error == "the package's signature does not verify with the key of Bob (forged or " \
-                    "altered)" and shown == "refused: " + error
+                    "altered)" and shown == "alice: refused: " + error
 
 
 def test_serve_refuses_a_bad_web_package_before_loading_anything(tmp_path):

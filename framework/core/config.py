@@ -16,8 +16,8 @@ from typing import Any, List, Optional
 from omegaconf import DictConfig
 
 from framework.core.errors import ConfigError
-from framework.core.ranges import (above, at_least, box, check_ranges, each, length, one_of,
-                                   optional, within)
+from framework.core.ranges import (Rule, above, at_least, box, check_ranges, each, length,
+                                   one_of, optional, within)
 
 
 @dataclass
@@ -300,13 +300,20 @@ class ServeConfig:
     #: burn each frame's number into the bottom rows of every view, for glass-to-glass latency
     #: (the page reads it back when the frame is decoded; bench/serve_latency.py turns it on).
     marker: bool = False
-    #: a web avatar package (``task=export export.format=web``) served beside the video path
-    #: at ``/avatar``, where a WebGL2 browser renders it itself (docs/live.md); null: none.
+    #: a web avatar package (``task=export export.format=web``), or a folder of them (one per
+    #: participant, named by its folder, at most 8), served beside the video path at
+    #: ``/avatar``, where a WebGL2 browser renders each itself (docs/live.md); null: none.
     web_package: Optional[str] = None
+    #: host the code path's relay on the same app (``POST /join``): the signed packages of
+    #: ``web_package`` are the call's roster, and their owners' code packets are relayed.
+    relay: bool = False
 
     def __post_init__(self) -> None:
         check_ranges("serve", self, port=within(0, 65535), max_peers=at_least(1),
-                     idle_timeout_s=above(0))
+                     idle_timeout_s=above(0),
+                     relay=Rule(lambda v: not v or self.web_package is not None,
+                                "false without serve.web_package (the roster is its packages' "
+                                "keys)"))
 
 
 @dataclass

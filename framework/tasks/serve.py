@@ -6,7 +6,8 @@ framework/inference/live.py); each seat's view goes to the page as video (``serv
 track with the seats side by side, else one track per seat) and a data channel carries the
 per-stage ms that the page shows (framework/inference/webrtc.py). What is streamed is
 ``avatar`` and ``stream.*`` (source, ``views``, ``size``, ``own_view``, ``head_motion``); the door
-is ``serve.*`` (host, port, ``max_peers``, ``idle_timeout_s``). Serves until Ctrl-C; writes
+is ``serve.*`` (host, port, ``max_peers``, ``idle_timeout_s``); ``serve.web_package`` and
+``serve.relay`` add the code path on the same app (framework/inference/web/server.py). Serves until Ctrl-C; writes
 ``stream_frames.json`` like task=stream. Metric keys: task=stream's over the served frames, and
 ``peers_served``, ``peers_closed_at_stop``, ``threads_left`` (0 after a clean stop).
 """
@@ -33,14 +34,15 @@ class ServeTask(Task):
         from framework.inference.access import token_for
         from framework.inference.avatar import avatar_path, load_for_inference
         from framework.inference.live import live_runner, open_source, write_frame_log
-        from framework.inference.web.server import page_routes
+        from framework.inference.web.server import call_routes
         from framework.kernels.warp_runtime import shutdown_pool
 
         webrtc = import_extra("framework.inference.webrtc", "task=serve")
         before = set(threading.enumerate())
         opts, door = OmegaConf.to_object(cfg.stream), OmegaConf.to_object(cfg.serve)
         marker = webrtc.marker_for(opts.size) if door.marker else None
-        routes = page_routes(door.web_package)  # the browser path's page, checked first
+        # the browser path's page, packages (checked first) and, with serve.relay, its relay
+        routes = call_routes(door.web_package, door.relay, opts.size, cfg.render.seats)
         avatar, renderer = load_for_inference(avatar_path(cfg), cfg)
         frames, detector, intrinsics, live_camera, fps = open_source(cfg, opts,
                                                                      avatar.code_source)

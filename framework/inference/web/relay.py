@@ -67,14 +67,26 @@ class Relay:
     _ticker: Optional[asyncio.Task] = None
 
     def app(self) -> web.Application:
+        """The relay alone on an app of its own."""
         app = web.Application(client_max_size=MAX_BODY)
+        self.routes(app)
+        return app
+
+    def routes(self, app: web.Application) -> None:
+        """``POST /join`` on ``app`` (its own, or task=serve's beside the video path), the
+        tick started with the app and every member closed when it shuts down."""
         app.router.add_post("/join", self._join)
 
         async def start(_):
+            self.log(f"relay: call {self.call}, roster {', '.join(self.roster) or '(empty)'}"
+                     f" (POST /join)")
             self._ticker = asyncio.create_task(self._flush_every_tick())
 
+        async def stop(_):
+            await self.close()
+
         app.on_startup.append(start)
-        return app
+        app.on_shutdown.append(stop)
 
     async def _flush_every_tick(self) -> None:
         while True:

@@ -1,45 +1,107 @@
-"""The avatar page and its package over HTTP: mounted on ``task=serve``'s app, or alone.
+"""The avatar page and the table's packages over HTTP: mounted on ``task=serve``'s app, or alone.
 
-Why its own routes: the page (``page/avatar.html``, ``page/avatar.js``) and a package folder
-are static, but a package comes from a user, so only the files its verified manifest names
-(plus the manifest and its signature) are served: no request can name a path outside the
-folder, and a package that fails :func:`read_package` (or, signed, :func:`verify_package`) is
-refused at start, in one line. The page checks it all again: it trusts no server either.
+Why its own routes: the page (``page/avatar.html``, ``page/avatar.js``, ``page/codes.js``) is
+static, but packages come from users, so only the files a verified manifest names (plus the
+manifest and its signature) are served, each under its participant's name: no request can name
+a path outside a package folder, and a package that fails :func:`read_package` (or, signed,
+:func:`verify_package`) is refused at start, in one line. The page checks it all again: it
+trusts no server either.
+
+A *table* is what ``serve.web_package`` names: one package folder (one participant, named by
+the folder) or a folder of package folders (one participant each, named by its folder, at
+most :data:`MAX_PARTICIPANTS`). The signed packages' keys are the call's roster: the relay
+admits those names and checks their key grants with those keys (relay.py).
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import re
+import secrets
 import threading
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator, Optional
+from typing import Callable, Dict, Iterator, List, Optional, Sequence
 
 from aiohttp import web
 
+from framework.core.errors import InputError
 from framework.inference.web.package import MANIFEST, SIGNATURE, read_package
 from framework.inference.web.provenance import verify_package
 
 PAGE_DIR = Path(__file__).with_name("page")
+#: the page draws one canvas per remote participant (avatar.html says why)
+MAX_PARTICIPANTS = 8
+_NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 
 
-def page_routes(package: Optional["str | Path"], page_config: Optional[dict] = None
+@dataclass(frozen=True)
+class Guest:
+    """One participant's verified package: its servable files and its owner's key (hex; None
+    for an unsigned package, which is shown but cannot join a call)."""
+
+    name: str
+    files: Dict[str, Path]
+    key: Optional[str]
+
+
+def _guest(folder: Path) -> Guest:
+    if not _NAME.fullmatch(folder.name):
+        raise InputError(f"web package {folder}: a participant's folder name is letters, "
+                         "digits, '_', '.' or '-' (it names them in URLs and the roster)")
+    package = read_package(folder)  # refused here, in one line, not on a page
+    key = None
+    if "consent" in package.manifest or (folder / SIGNATURE).exists():
+        key = verify_package(folder)[1]["public_key"]
+    names = [MANIFEST, SIGNATURE] + [f"{n}.bin" for n in package.manifest["files"]]
+    return Guest(folder.name, {n: folder / n for n in names if (folder / n).is_file()}, key)
+
+
+def read_table(folder: "str | Path") -> List[Guest]:
+    """The participants of a table folder (module docstring), each package verified."""
+    folder = Path(folder)
+    if (folder / MANIFEST).exists() or not folder.is_dir():
+        return [_guest(folder)]
+    seats = sorted(p for p in folder.iterdir() if (p / MANIFEST).is_file())
+    if not seats:
+        raise InputError(f"web package {folder}: no {MANIFEST}, and no participant folders "
+                         f"holding one")
+    if len(seats) > MAX_PARTICIPANTS:
+        raise InputError(f"web package {folder}: {len(seats)} participants; a table seats "
+                         f"{MAX_PARTICIPANTS} at most")
+    return [_guest(p) for p in seats]
+
+
+def roster_of(guests: Sequence[Guest]) -> Dict[str, str]:
+    """Participant name -> the key that signed their package (signed packages only)."""
+    return {g.name: g.key for g in guests if g.key is not None}
+
+
+def seat_cameras(names: Sequence[str], seats: int, size: int) -> Dict[str, dict]:
+    """Each participant's view from the viewer's seat (seat 0): the ``k``-th at seat ``k + 1``
+    of a table of ``max(seats, k + 2)`` seats, as ``stream.views`` numbers them."""
+    from framework.geometry.cameras import round_table_seats
+
+    table = round_table_seats(max(seats, len(names) + 1), image_size=(size, size))
+    return {name: {"K": table[k + 1][0].tolist(), "camToHead": table[k + 1][1].tolist(),
+                   "size": size} for k, name in enumerate(names)}
+
+
+def page_routes(guests: Sequence[Guest], page_config: Optional[dict] = None
                 ) -> Callable[[web.Application], None]:
-    """What adds ``/avatar`` (the page), its scripts and ``/avatar/package/<file>`` to an app;
-    ``package`` is checked now (None: the page says it has none)."""
-    files = {}
-    if package is not None:
-        folder = Path(package)
-        package = read_package(folder)  # refused here, in one line, not on a page
-        if "consent" in package.manifest or (folder / SIGNATURE).exists():
-            verify_package(folder)
-        names = [MANIFEST, SIGNATURE] + [f"{n}.bin" for n in package.manifest["files"]]
-        files = {n: folder / n for n in names if (folder / n).is_file()}
-    config = json.dumps({"package": "package/" if files else None, **(page_config or {})})
+    """What adds ``/avatar`` (the page), its scripts and ``/avatar/package/<name>/<file>`` to
+    an app. The page is told the participants and (unless ``page_config`` names one) the
+    roster; ``?me=<name>`` in the page's URL is who it joins a call as."""
+    files = {g.name: g.files for g in guests}
+    config = {"participants": [{"name": g.name, "package": f"package/{g.name}/"}
+                               for g in guests],
+              "roster": roster_of(guests), **(page_config or {})}
 
     async def page(request):
+        shown = json.dumps({**config, "me": request.query.get("me", config.get("me"))})
         html = (PAGE_DIR / "avatar.html").read_text().replace(
-            "{{config}}", config.replace("<", "\\u003c"))
+            "{{config}}", shown.replace("<", "\\u003c"))
         return web.Response(text=html, content_type="text/html")
 
     async def script(request):
@@ -49,30 +111,53 @@ def page_routes(package: Optional["str | Path"], page_config: Optional[dict] = N
         return web.FileResponse(PAGE_DIR / name, headers={"Content-Type": "text/javascript"})
 
     async def package_file(request):
-        path = files.get(request.match_info["name"])
+        path = files.get(request.match_info["who"], {}).get(request.match_info["name"])
         if path is None:
-            raise web.HTTPNotFound(reason="not a file of this avatar package")
+            raise web.HTTPNotFound(reason="not a file of this table's avatar packages")
         return web.FileResponse(path, headers={"Cache-Control": "no-store"})
 
     def add(app: web.Application) -> None:
         app.router.add_get("/avatar", page)
         app.router.add_get("/avatar/{name:[a-z]+\\.js}", script)
-        app.router.add_get("/avatar/package/{name}", package_file)
+        app.router.add_get("/avatar/package/{who}/{name}", package_file)
 
     return add
+
+
+def call_routes(table: Optional[str], relay: bool, size: int, seats: int,
+                log: Callable[[str], None] = print) -> Callable[[web.Application], None]:
+    """``task=serve``'s browser path (``serve.web_package``, ``serve.relay``): the page with
+    every participant of ``table`` at its seat, and with ``relay`` the call's relay on the
+    same app (``POST /join``; a fresh call id per start, so no grant outlives its call)."""
+    from framework.inference.web.relay import Relay
+
+    guests = read_table(table) if table is not None else []
+    config = {"cameras": seat_cameras([g.name for g in guests], seats, size)}
+    adds = []
+    if relay:
+        call = Relay(f"call-{secrets.token_hex(6)}", roster_of(guests), log)
+        config["call"] = call.call
+        adds.append(call.routes)
+    adds.append(page_routes(guests, config))
+
+    def add_all(app: web.Application) -> None:
+        for add in adds:
+            add(app)
+
+    return add_all
 
 
 @contextlib.contextmanager
 def serving(package: "str | Path", host: str = "127.0.0.1",
             page_config: Optional[dict] = None, app: Optional[web.Application] = None,
             loop=None) -> Iterator[str]:
-    """The page and ``package`` served on a free port in a thread (on ``app``, e.g. a
-    relay's, whose ``loop`` it runs on); yields the page's URL."""
+    """The page and the table ``package`` served on a free port in a thread (on ``app``,
+    e.g. a relay's, whose ``loop`` it runs on); yields the page's URL."""
     import asyncio
 
     loop = loop or asyncio.new_event_loop()
     app = app or web.Application()
-    page_routes(package, page_config)(app)
+    page_routes(read_table(package), page_config)(app)
     runner = web.AppRunner(app, access_log=None)
     loop.run_until_complete(runner.setup())
     site = web.TCPSite(runner, host, 0)
