@@ -5,14 +5,13 @@ rigid avatar and a deformed frame, and a damaged package is refused with its rea
 from __future__ import annotations
 
 import base64
-import copy
 
 import numpy as np
 import pytest
 import torch
 
 from tests.browser import browser, page_until
-from tests.web_avatar import web_baked  # noqa: F401  (the session fixture)
+from tests.web_avatar import avatar_variants, web_baked  # noqa: F401  (the fixture)
 
 SIZE = 40
 #: a warp lattice coarser than the tiny avatar's 16^3 occupancy grid (inference.warp_grid_res)
@@ -20,25 +19,6 @@ WARP_RES = 8
 #: page vs framework: float16 density, uint8 features and the page's 8-bit canvas differ from
 #: the framework's float32 tables and image by far less than this (measured: ~60 dB)
 MIN_PSNR = 40.0
-
-
-def _variants(path):
-    """Two avatars from the tiny bake: ``rigid`` (the identity deformer) and ``deformed``
-    (the dq_grid deformer given output weights that move the head by about a cell), both made
-    denser (the tiny bake is barely trained) so the views hold opaque, early-terminating rays."""
-    from framework.rendering.avatar import load_avatar
-    from plugins.deformers.none import NoDeformer
-
-    base = load_avatar(path)
-    with torch.no_grad():
-        base.graph.field.density_table[1:] += 4.0
-    rigid, deformed = base, copy.deepcopy(base)
-    rigid.graph.deformer = NoDeformer(NoDeformer.Config(name="none"))
-    out = deformed.graph.deformer.mlp.out
-    with torch.no_grad():
-        out.weight.copy_(torch.randn(out.weight.shape, generator=torch.Generator()
-                                     .manual_seed(0)) * 0.1)
-    return {"rigid": rigid, "deformed": deformed}
 
 
 def _camera(size):
@@ -73,7 +53,7 @@ def packages(web_baked, tmp_path_factory):  # noqa: F811
     from framework.inference.web.package import export_web
 
     root = tmp_path_factory.mktemp("pages")
-    avatars = _variants(web_baked)
+    avatars = avatar_variants(web_baked)
     for name, avatar in avatars.items():
         export_web(avatar, root / name, warp_grid_res=WARP_RES)
     return root, avatars

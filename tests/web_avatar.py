@@ -1,8 +1,10 @@
 """The tiny baked avatar of the browser-path tests (tests/test_web_*.py), made once a session:
 the tiny trained avatar (tests/tiny_avatar.py) baked on a 24^3 grid with a few distillation
-steps, about 25 s on 2 CPU cores."""
+steps, about 25 s on 2 CPU cores; and the two avatars the page tests render from it."""
 
 from __future__ import annotations
+
+import copy
 
 import pytest
 
@@ -18,3 +20,24 @@ def web_baked(tmp_path_factory):
     bake_checkpoint(train_tiny_avatar(root), root / "baked.pt",
                     BakeConfig(resolution=24, steps=4, batch_rays=128))
     return root / "baked.pt"
+
+
+def avatar_variants(path):
+    """Two avatars from the tiny bake: ``rigid`` (the identity deformer) and ``deformed``
+    (the dq_grid deformer given output weights that move the head by about a cell), both made
+    denser (the tiny bake is barely trained) so the views hold opaque, early-terminating rays."""
+    import torch
+
+    from framework.rendering.avatar import load_avatar
+    from plugins.deformers.none import NoDeformer
+
+    base = load_avatar(path)
+    with torch.no_grad():
+        base.graph.field.density_table[1:] += 4.0
+    rigid, deformed = base, copy.deepcopy(base)
+    rigid.graph.deformer = NoDeformer(NoDeformer.Config(name="none"))
+    out = deformed.graph.deformer.mlp.out
+    with torch.no_grad():
+        out.weight.copy_(torch.randn(out.weight.shape, generator=torch.Generator()
+                                     .manual_seed(0)) * 0.1)
+    return {"rigid": rigid, "deformed": deformed}
