@@ -22,6 +22,7 @@ from framework.inference.webrtc import (MARKER_BITS, Arrival, Mailbox, Pipeline,
 from tests.browser import DECODED, ServeProcess, browser, page_until  # noqa: E402
 from tests.conftest import compose  # noqa: E402
 from tests.tiny_avatar import DATA  # noqa: E402
+from tests.web_avatar import web_baked  # noqa: E402,F401  (the session fixture)
 
 
 # ------------------------------------------------------------------------- pure pieces
@@ -216,6 +217,9 @@ def test_serve_config_errors_are_one_line(tiny_avatar, tmp_path):
         run([f"avatar={tiny_avatar}", "serve.marker=true", "stream.size=32"])
     with pytest.raises(ConfigError, match="serve.max_peers"):
         run([f"avatar={tiny_avatar}", "serve.max_peers=0"])
+    with pytest.raises(ConfigError, match="serve.relay=True: must be false without "
+                                          "serve.web_package"):
+        run([f"avatar={tiny_avatar}", "serve.relay=true"])
 
 
 # ------------------------------------------------------------------------- a real browser
@@ -257,6 +261,78 @@ def test_serve_in_a_real_browser_then_ctrl_c(tiny_avatar, tmp_path, artefacts):
     assert metrics["rendered_frames"] >= 15 and metrics["no_face_frames"] == 0  # 30 / 2 seats
     log = json.loads((tmp_path / "run" / "stream_frames.json").read_text())
     assert {f["status"] for f in log} <= {"rendered", "dropped"}
+
+
+def test_serve_hosts_the_relay_two_python_participants_call_through_it(tiny_avatar, web_baked,
+                                                                      tmp_path):
+    """task=serve with serve.relay=true is a whole call: the page, the table's packages and
+    the relay on the video path's app; two participants (the packages' owners) join it,
+    receive every packet of the other, the relay refuses a forgery, and Ctrl-C stops it all."""
+    import aiohttp
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from framework.inference.web.package import export_web
+    from framework.inference.web.packets import CodePacket, encode
+    from framework.inference.web.participant import Participant
+    from framework.inference.web.provenance import consent_record, public_hex
+    from framework.rendering.avatar import load_avatar
+
+    keys = {n: Ed25519PrivateKey.generate() for n in ("alice", "bob")}
+    baked = load_avatar(web_baked)
+    for name, key in keys.items():
+        export_web(baked, tmp_path / "table" / name, consent_record(key, name, __file__),
+                   key.sign)
+    roster = {n: public_hex(k) for n, k in keys.items()}
+    served = ServeProcess(DATA + [f"avatar={tiny_avatar}", "stream.size=32",
+                                  f"serve.web_package={tmp_path / 'table'}", "serve.relay=true"],
+                          tmp_path / "run")
+
+    async def call(url, call_id):
+        people = [Participant(n, keys[n], call_id, roster) for n in keys]
+        async with aiohttp.ClientSession() as session:
+            async with session.get(f"{url}/avatar?me=bob") as r:
+                page = await r.text()
+            for p in people:
+                await p.join(session, url)
+            for _ in range(100):  # each other's hellos
+                if all(p.streams for p in people):
+                    break
+                await asyncio.sleep(0.1)
+            for frame in range(5):
+                for p in people:
+                    p.send(frame, frame * 33.3, np.zeros(6), np.full(baked.graph.code_dim,
+                                                                     0.1 * frame))
+                await asyncio.sleep(0.03)
+            alice = people[0]
+            forged = bytearray(encode(CodePacket(alice.slot, 5, 0.0, (0,) * 6,
+                                                 np.zeros(baked.graph.code_dim)), alice.key,
+                                      call_id))
+            forged[-1] ^= 1
+            alice.channel.send(bytes(forged))
+            await asyncio.sleep(1.0)
+            received = {p.name: p.received() for p in people}
+            refusals = [r for p in people for r in p.refusals]
+            for p in people:
+                await p.close()
+        return page, received, refusals
+
+    try:
+        url = served.url().rstrip("/")
+        announced = [re.search(r"relay: call (\S+), roster (.*) \(POST /join\)", line)
+                     for line in served.lines]
+        found = [m for m in announced if m]
+        assert found and found[0].group(2) == "alice, bob", "\n".join(served.lines[-20:])
+        call_id = found[0].group(1)
+        page, received, refusals = asyncio.run(call(url, call_id))
+        assert served.interrupt() == 0
+    finally:
+        served.close()
+    assert json.dumps(call_id) in page and '"me": "bob"' in page  # the page is in the call
+    assert '"package": "package/alice/"' in page and '"package": "package/bob/"' in page
+    assert received == {"alice": {"bob": 5}, "bob": {"alice": 5}} and refusals == []
+    assert any("relay: alice: code packet refused: forged" in line for line in served.lines)
+    assert any(re.search(r"closed 0 peer\(s\), 0 thread\(s\) left", line)
+               for line in served.lines), "\n".join(served.lines[-20:])
 
 
 def test_hostile_offer_bodies_are_client_errors():
