@@ -10,9 +10,20 @@ encode + transport + decode. With one track per seat a frame counts as decoded w
 seat's track has it. Both layouts run one after the other in the same call, so they meet the
 same machine; the tests' browser machinery (tests/browser.py) starts the server and Chromium.
 
+``--web-package`` (the checkpoint's bake exported with ``task=export export.format=web``) adds
+the *code path* row: the package re-signed by two fresh owners, ``sender`` and ``viewer``, is
+the table of ``task=serve serve.relay=true``; a Python sender runs the live path without the
+render (``LiveStream.estimate``, bench/web_table.py) on the clip, paced at its frame rate (a
+frame already a frame late is dropped at the source), and sends each code through the relay;
+the page, joined as ``viewer``, verifies and draws it (WebGL2; ``window.roundtable.glass``).
+Glass to glass there: the source frame's timestamp -> the page's draw of that code finished
+(``gl.finish``); "server" is the sender's source -> code sent, the rest relay + verify + draw.
+Headless Chromium draws in SwiftShader on the CPU: the floor of the code path, not its goal.
+
     python bench/serve_latency.py --checkpoint run/train/checkpoint.pt        # 224², seats 2,3
     python bench/serve_latency.py --checkpoint ckpt.pt --frames 200 --views 1,2,3,4,5
     python bench/serve_latency.py --checkpoint ckpt.pt --source ../shared/data/single_face.mp4
+    python bench/serve_latency.py --checkpoint ckpt.pt --web-package <export run>/web --size 64
 
 ``--source`` omitted streams the synthetic clip (the checkpoint must then be trained on the
 synthetic head, as ``python -m framework.run`` does). Prints a table; writes
@@ -40,6 +51,8 @@ from tests.browser import ServeProcess, chromium, page_until  # noqa: E402
 
 #: matched frames skipped at the start (the connection and the jitter buffer settling)
 WARM_UP = 10
+#: the code path's first draws skipped (the shader's first use)
+CODE_WARM_UP = 2
 
 
 def cpu_seconds(pid: int) -> float:
@@ -87,10 +100,126 @@ def measure(args, tiled: bool, out: Path) -> dict:
     g2g = np.array([f[1] for f in frames])
     server = np.array([f[2] for f in frames])
     return {"layout": "tiled" if tiled else "per seat", "tracks": tracks,
+            "server_what": "source to views (server)",
             "frames": len(frames), "seqs": seqs, "glass_ms": g2g.tolist(),
             "server_ms": server.tolist(),
             "published_fps": (seq1 - seq0) / (t1 - t0), "dropped_at_source": dropped,
             "server_cpu_ms_per_frame": 1000 * (cpu1 - cpu0) / max(1, seq1 - seq0),
+            "wall_s": t1 - t0}
+
+
+def code_table(package: Path, clip: str, root: Path) -> dict:
+    """``package`` re-signed by two fresh owners, ``sender`` and ``viewer``, as a table folder
+    at ``root`` (``clip``: the file the consent record names); their private keys."""
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from framework.inference.web.package import read_package, write_package
+    from framework.inference.web.provenance import consent_record
+
+    read = read_package(package)
+    manifest = {k: v for k, v in read.manifest.items() if k not in ("consent", "files")}
+    keys = {name: Ed25519PrivateKey.generate() for name in ("sender", "viewer")}
+    for name, key in keys.items():
+        write_package({**manifest, "consent": consent_record(key, name, clip)},
+                      dict(read.arrays), root / name, key.sign)
+    return keys
+
+
+def feed(sender, loop, clip, estimate, fps: float, stop, sent: dict) -> None:
+    """The clip's codes to ``sender`` (on ``loop``) at their timestamps, replayed until
+    ``stop``; ``sent[frame]``: source -> sent ms; ``sent["dropped"]``: frames a frame late."""
+    t0, offset, seq = time.monotonic(), 0.0, 0
+    while not stop.is_set():
+        first = last = None
+        for frame in clip:
+            first = frame.time_s if first is None else first
+            last, due = frame.time_s, t0 + offset + frame.time_s - first
+            if stop.wait(max(0.0, due - time.monotonic())):
+                return
+            if time.monotonic() - due > 1.0 / fps:
+                sent["dropped"] = sent.get("dropped", 0) + 1
+                continue
+            epoch_ms = 1e3 * (time.time() - (time.monotonic() - due))
+            found = estimate(frame)
+            if found is not None:
+                loop.call_soon_threadsafe(sender.send, seq, epoch_ms, *found)
+                sent[seq] = 1e3 * time.time() - epoch_ms
+                seq += 1
+        offset += (last - first if first is not None else 0.0) + 1.0 / fps
+
+
+def measure_codes(args, out: Path) -> dict:
+    """The code path (module docstring): the first ``args.code_frames`` draws after the
+    warm-up."""
+    import asyncio
+    import re
+    import threading
+
+    import aiohttp
+
+    from bench.web_table import clip_estimator
+    from framework.inference.web.participant import Participant
+    from framework.inference.web.provenance import public_hex
+
+    keys = code_table(Path(args.web_package), args.checkpoint, out / "table")
+    roster = {name: public_hex(key) for name, key in keys.items()}
+    overrides = [f"avatar={args.checkpoint}", f"stream.size={args.size}",
+                 f"serve.web_package={out / 'table'}", "serve.relay=true"]
+    overrides += [f"stream.source={args.source}"] if args.source else []
+    served = ServeProcess(overrides + args.override, out / "run")
+    clip, estimate, fps = clip_estimator(args.checkpoint, args.source, 1_000_000)
+    loop, stop, sent = asyncio.new_event_loop(), threading.Event(), {}
+    threading.Thread(target=loop.run_forever, daemon=True).start()
+    need = CODE_WARM_UP + args.code_frames
+
+    def run(coro):
+        return asyncio.run_coroutine_threadsafe(coro, loop).result(120)
+
+    async def join(url, call):
+        sender = Participant("sender", keys["sender"], call, roster)
+        async with aiohttp.ClientSession() as session:
+            await sender.join(session, url)
+        return sender
+
+    try:
+        url = served.url(timeout=600).rstrip("/")
+        call = next(m.group(1) for m in map(re.compile(r"^relay: call (\S+),").search,
+                                            served.lines) if m)
+        print(f"code path: {url}/avatar, measuring {args.code_frames} draws ...",
+              file=sys.stderr, flush=True)
+        with chromium(viewport=(1280, 720)) as context:
+            page = context.new_page()
+            page.goto(f"{url}/avatar?me=viewer")
+            page_until(page, "() => window.roundtable.relay || window.roundtable.error",
+                       "the page joining the relay")
+            if page.evaluate("() => window.roundtable.error"):
+                raise SystemExit(f"code path: {page.evaluate('() => window.roundtable.error')}")
+            sender = run(join(url, call))
+            page_until(page, "() => window.roundtable.seats[0].stream", "the sender's grant")
+            feeder = threading.Thread(target=feed, args=(sender, loop, clip, estimate, fps,
+                                                         stop, sent))
+            cpu0, t0 = cpu_seconds(served.proc.pid), time.monotonic()
+            feeder.start()
+            page_until(page, f"() => window.roundtable.glass.length >= {need}",
+                       f"{need} codes drawn", timeout=args.timeout)
+            cpu1, t1 = cpu_seconds(served.proc.pid), time.monotonic()
+            glass = page.evaluate("() => window.roundtable.glass")
+            stop.set()
+            feeder.join()
+            run(sender.close())
+        served.interrupt()
+    finally:
+        stop.set()
+        served.close()
+        loop.call_soon_threadsafe(loop.stop)
+    frames = [g for g in glass if g["frame"] in sent][CODE_WARM_UP:need]
+    count = sum(1 for k in sent if k != "dropped")
+    return {"layout": "code path", "tracks": 1, "server_what": "source to code sent (sender)",
+            "frames": len(frames), "seqs": [g["frame"] for g in frames],
+            "glass_ms": [g["ms"] for g in frames],
+            "server_ms": [sent[g["frame"]] for g in frames],
+            "published_fps": count / (t1 - t0), "dropped_at_source": sent.get("dropped", 0),
+            "codes_sent": count, "server_cpu_ms_per_frame": 1000 * (cpu1 - cpu0) / max(1, count),
             "wall_s": t1 - t0}
 
 
@@ -116,7 +245,7 @@ def plot(runs, path: Path, title: str) -> None:
                 label=f"{run['layout']}: glass to glass")
         server = np.sort(run["server_ms"])
         ax.plot(server, np.arange(1, len(server) + 1) / len(server), "--",
-                label=f"{run['layout']}: source to views (server)")
+                label=f"{run['layout']}: {run['server_what']}")
     ax.set_xlabel("ms")
     ax.set_ylabel("share of frames")
     ax.set_title(title, fontsize=9)
@@ -135,14 +264,19 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=100, help="frames measured per layout")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per layout")
     parser.add_argument("--layouts", default="tiled,per-seat")
+    parser.add_argument("--web-package", help="the checkpoint's web package: adds the code path")
+    parser.add_argument("--code-frames", type=int, default=20,
+                        help="code-path draws measured (SwiftShader draws a 224² view in s)")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     parser.add_argument("override", nargs="*", help="more task=serve overrides (key=value)")
     args = parser.parse_args()
     load, started = os.getloadavg(), time.strftime("%Y-%m-%d %H:%M", time.gmtime())
     runs = []
     with tempfile.TemporaryDirectory(prefix="serve-latency-") as tmp:
-        for layout in args.layouts.split(","):
+        for layout in [name for name in args.layouts.split(",") if name]:  # "": codes only
             runs.append(measure(args, layout == "tiled", Path(tmp) / layout))
+        if args.web_package:
+            runs.append(measure_codes(args, Path(tmp) / "codes"))
     head = (f"{'layout':<10}{'frames':>7}{'g2g p50':>9}{'g2g p95':>9}{'server p50':>11}"
             f"{'rest p50':>9}{'rest p95':>9}{'fps':>6}{'cpu ms/f':>9}")
     print(head)
@@ -154,12 +288,17 @@ def main() -> None:
               f"{run['published_fps']:6.1f}{run['server_cpu_ms_per_frame']:9.1f}")
     print("g2g: source frame -> decoded in Chromium; server: source -> views rendered; rest: "
           "encode + transport + decode; cpu: the server process per published frame")
+    if args.web_package:
+        print("code path: g2g: source frame -> its code drawn on the page (WebGL2); server: "
+              "source -> code sent (the sender's detect + pose); rest: relay + verify + draw, "
+              "waiting for the previous draw included; cpu: the server (relay) per code sent")
     meta = {"date_utc": started,
             "machine": f"{platform.machine()}, {os.cpu_count()} cores, "
                        f"Python {platform.python_version()}",
             "load_average_at_start": load, "load_average_at_end": os.getloadavg(),
             "checkpoint": str(args.checkpoint), "source": args.source or "synthetic clip",
-            "size": args.size, "views": args.views, "overrides": args.override}
+            "size": args.size, "views": args.views, "overrides": args.override,
+            "web_package": args.web_package}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "serve_latency.json").write_text(json.dumps({"meta": meta, "runs": runs},
                                                             indent=1, default=float))

@@ -34,8 +34,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
-def clip_codes(checkpoint: str, source, frames: int):
-    """``(poses [F, 6], codes [F, C])`` of the clip from the live path's estimate."""
+def clip_estimator(checkpoint: str, source, frames: int):
+    """The clip's frames (re-iterable), the live path's estimate of one frame (``(pose [6]:
+    axis-angle and translation of the head in the camera, code [C])``, or None: no face) and
+    the clip's frame rate."""
     import cv2
     from omegaconf import open_dict
 
@@ -48,20 +50,28 @@ def clip_codes(checkpoint: str, source, frames: int):
     with open_dict(cfg):
         cfg.inference.kernels = "torch"
     avatar, renderer = load_for_inference(checkpoint, cfg)
-    clip, detector, intrinsics, live, _ = open_source(cfg, cfg.stream, avatar.code_source)
+    clip, detector, intrinsics, live, fps = open_source(cfg, cfg.stream, avatar.code_source)
     runner = live_runner(avatar, renderer, cfg, cfg.stream, detector, intrinsics, live)
-    poses, codes = [], []
-    for frame in clip:
+
+    def estimate(frame):
         found = runner.estimate(frame)
         if found is None:
-            continue
+            return None
         head_to_camera, code, _ = found
         rotation = cv2.Rodrigues(np.asarray(head_to_camera[:3, :3], np.float64))[0].ravel()
-        poses.append(np.concatenate([rotation, head_to_camera[:3, 3]]))
-        codes.append(code.numpy())
-    if not codes:
+        return np.concatenate([rotation, head_to_camera[:3, 3]]), code.numpy()
+
+    return clip, estimate, fps
+
+
+def clip_codes(checkpoint: str, source, frames: int):
+    """``(poses [F, 6], codes [F, C])`` of the clip from the live path's estimate."""
+    clip, estimate, _ = clip_estimator(checkpoint, source, frames)
+    found = [e for e in map(estimate, clip) if e is not None]
+    if not found:
         raise SystemExit(f"no face found in {source or 'the synthetic clip'}")
-    return np.array(poses, np.float32), np.array(codes, np.float32)
+    return (np.array([pose for pose, _ in found], np.float32),
+            np.array([code for _, code in found], np.float32))
 
 
 def relay_process(call, roster, conn):

@@ -128,6 +128,8 @@ def test_the_page_renders_every_participant_and_a_forgery_changes_no_seat(table)
             _run(loop, asyncio.sleep(0.5))
             after = page.evaluate("() => window.roundtable.seats.map(s => [s.name, s.shown()])")
             state = page.evaluate(seats_state)
+            glass = page.evaluate("() => window.roundtable.glass.map(g => [g.participant, "
+                                  "g.frame])")
         finally:
             for p in people.values():
                 _run(loop, p.close())
@@ -149,6 +151,9 @@ def test_the_page_renders_every_participant_and_a_forgery_changes_no_seat(table)
     assert counts == {"alice": {**clean, "forged": 1}, "bob": {**clean, "forged": 1},
                       "carol": clean}
     assert [(n, f) for n, f, _ in state] == [(n, 2) for n in SEATED]  # frame 2 still shown
+    for name in SEATED:  # each draw is logged for glass to glass: newer frames only, 2 last
+        drawn = [f for n, f in glass if n == name]
+        assert drawn == sorted(set(drawn)) and drawn[-1] == 2
 
 
 def _sent(code):

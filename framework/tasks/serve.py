@@ -7,8 +7,9 @@ track with the seats side by side, else one track per seat) and a data channel c
 per-stage ms that the page shows (framework/inference/webrtc.py). What is streamed is
 ``avatar`` and ``stream.*`` (source, ``views``, ``size``, ``own_view``, ``head_motion``); the door
 is ``serve.*`` (host, port, ``max_peers``, ``idle_timeout_s``); ``serve.web_package`` and
-``serve.relay`` add the code path on the same app (framework/inference/web/server.py). Serves until Ctrl-C; writes
-``stream_frames.json`` like task=stream. Metric keys: task=stream's over the served frames, and
+``serve.relay`` add the code path on the same app (framework/inference/web/server.py). Serves
+until Ctrl-C; writes ``stream_frames.json`` like task=stream. Metric keys: task=stream's over
+the served frames, and
 ``peers_served``, ``peers_closed_at_stop``, ``threads_left`` (0 after a clean stop).
 """
 
