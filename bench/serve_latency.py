@@ -40,7 +40,9 @@ import platform
 import sys
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Dict
 
 import numpy as np
 
@@ -125,9 +127,17 @@ def code_table(package: Path, clip: str, root: Path) -> dict:
     return keys
 
 
-def feed(sender, loop, clip, estimate, fps: float, stop, sent: dict) -> None:
+@dataclass
+class Fed:
+    """What the sender did: per frame number its source -> sent ms; frames dropped late."""
+
+    sent: Dict[int, float] = field(default_factory=dict)
+    dropped: int = 0
+
+
+def feed(sender, loop, clip, estimate, fps: float, stop, fed: Fed) -> None:
     """The clip's codes to ``sender`` (on ``loop``) at their timestamps, replayed until
-    ``stop``; ``sent[frame]``: source -> sent ms; ``sent["dropped"]``: frames a frame late."""
+    ``stop``; a frame already a frame late is dropped."""
     t0, offset, seq = time.monotonic(), 0.0, 0
     while not stop.is_set():
         first = last = None
@@ -137,13 +147,13 @@ def feed(sender, loop, clip, estimate, fps: float, stop, sent: dict) -> None:
             if stop.wait(max(0.0, due - time.monotonic())):
                 return
             if time.monotonic() - due > 1.0 / fps:
-                sent["dropped"] = sent.get("dropped", 0) + 1
+                fed.dropped += 1
                 continue
             epoch_ms = 1e3 * (time.time() - (time.monotonic() - due))
             found = estimate(frame)
             if found is not None:
                 loop.call_soon_threadsafe(sender.send, seq, epoch_ms, *found)
-                sent[seq] = 1e3 * time.time() - epoch_ms
+                fed.sent[seq] = 1e3 * time.time() - epoch_ms
                 seq += 1
         offset += (last - first if first is not None else 0.0) + 1.0 / fps
 
@@ -168,7 +178,7 @@ def measure_codes(args, out: Path) -> dict:
     overrides += [f"stream.source={args.source}"] if args.source else []
     served = ServeProcess(overrides + args.override, out / "run")
     clip, estimate, fps = clip_estimator(args.checkpoint, args.source, 1_000_000)
-    loop, stop, sent = asyncio.new_event_loop(), threading.Event(), {}
+    loop, stop, fed = asyncio.new_event_loop(), threading.Event(), Fed()
     threading.Thread(target=loop.run_forever, daemon=True).start()
     need = CODE_WARM_UP + args.code_frames
 
@@ -197,7 +207,7 @@ def measure_codes(args, out: Path) -> dict:
             sender = run(join(url, call))
             page_until(page, "() => window.roundtable.seats[0].stream", "the sender's grant")
             feeder = threading.Thread(target=feed, args=(sender, loop, clip, estimate, fps,
-                                                         stop, sent))
+                                                         stop, fed))
             cpu0, t0 = cpu_seconds(served.proc.pid), time.monotonic()
             feeder.start()
             page_until(page, f"() => window.roundtable.glass.length >= {need}",
@@ -212,13 +222,13 @@ def measure_codes(args, out: Path) -> dict:
         stop.set()
         served.close()
         loop.call_soon_threadsafe(loop.stop)
-    frames = [g for g in glass if g["frame"] in sent][CODE_WARM_UP:need]
-    count = sum(1 for k in sent if k != "dropped")
+    frames = [g for g in glass if g["frame"] in fed.sent][CODE_WARM_UP:need]
+    count = len(fed.sent)
     return {"layout": "code path", "tracks": 1, "server_what": "source to code sent (sender)",
             "frames": len(frames), "seqs": [g["frame"] for g in frames],
             "glass_ms": [g["ms"] for g in frames],
-            "server_ms": [sent[g["frame"]] for g in frames],
-            "published_fps": count / (t1 - t0), "dropped_at_source": sent.get("dropped", 0),
+            "server_ms": [fed.sent[g["frame"]] for g in frames],
+            "published_fps": count / (t1 - t0), "dropped_at_source": fed.dropped,
             "codes_sent": count, "server_cpu_ms_per_frame": 1000 * (cpu1 - cpu0) / max(1, count),
             "wall_s": t1 - t0}
 

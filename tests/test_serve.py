@@ -263,8 +263,8 @@ def test_serve_in_a_real_browser_then_ctrl_c(tiny_avatar, tmp_path, artefacts):
     assert {f["status"] for f in log} <= {"rendered", "dropped"}
 
 
-def test_serve_hosts_the_relay_two_python_participants_call_through_it(tiny_avatar, web_baked,
-                                                                      tmp_path):
+def test_serve_hosts_the_relay_two_python_participants_call_through_it(  # noqa: F811
+        tiny_avatar, web_baked, tmp_path):
     """task=serve with serve.relay=true is a whole call: the page, the table's packages and
     the relay on the video path's app; two participants (the packages' owners) join it,
     receive every packet of the other, the relay refuses a forgery, and Ctrl-C stops it all."""

@@ -29,6 +29,7 @@ from aiohttp import web
 from framework.core.errors import InputError
 from framework.inference.web.package import MANIFEST, SIGNATURE, read_package
 from framework.inference.web.provenance import verify_package
+from framework.inference.web.relay import Relay
 
 PAGE_DIR = Path(__file__).with_name("page")
 #: the page draws one canvas per remote participant (avatar.html says why)
@@ -129,8 +130,6 @@ def call_routes(table: Optional[str], relay: bool, size: int, seats: int,
     """``task=serve``'s browser path (``serve.web_package``, ``serve.relay``): the page with
     every participant of ``table`` at its seat, and with ``relay`` the call's relay on the
     same app (``POST /join``; a fresh call id per start, so no grant outlives its call)."""
-    from framework.inference.web.relay import Relay
-
     guests = read_table(table) if table is not None else []
     config = {"cameras": seat_cameras([g.name for g in guests], seats, size)}
     adds = []
