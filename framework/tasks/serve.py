@@ -9,8 +9,8 @@ per-stage ms that the page shows (framework/inference/webrtc.py). What is stream
 is ``serve.*`` (host, port, ``max_peers``, ``idle_timeout_s``); ``serve.web_package`` and
 ``serve.relay`` add the code path on the same app (framework/inference/web/server.py). Serves
 until Ctrl-C; writes ``stream_frames.json`` like task=stream. Metric keys: task=stream's over
-the served frames, and
-``peers_served``, ``peers_closed_at_stop``, ``threads_left`` (0 after a clean stop).
+the served frames, and ``peers_served``, ``peers_closed_at_stop``, ``threads_left`` (0 after a
+clean stop).
 """
 
 from __future__ import annotations
