@@ -5,14 +5,13 @@ rigid avatar and a deformed frame, and a damaged package is refused with its rea
 from __future__ import annotations
 
 import base64
-import copy
 
 import numpy as np
 import pytest
 import torch
 
 from tests.browser import browser, page_until
-from tests.web_avatar import web_baked  # noqa: F401  (the session fixture)
+from tests.web_avatar import avatar_variants, web_baked  # noqa: F401  (the fixture)
 
 SIZE = 40
 #: a warp lattice coarser than the tiny avatar's 16^3 occupancy grid (inference.warp_grid_res)
@@ -20,25 +19,6 @@ WARP_RES = 8
 #: page vs framework: float16 density, uint8 features and the page's 8-bit canvas differ from
 #: the framework's float32 tables and image by far less than this (measured: ~60 dB)
 MIN_PSNR = 40.0
-
-
-def _variants(path):
-    """Two avatars from the tiny bake: ``rigid`` (the identity deformer) and ``deformed``
-    (the dq_grid deformer given output weights that move the head by about a cell), both made
-    denser (the tiny bake is barely trained) so the views hold opaque, early-terminating rays."""
-    from framework.rendering.avatar import load_avatar
-    from plugins.deformers.none import NoDeformer
-
-    base = load_avatar(path)
-    with torch.no_grad():
-        base.graph.field.density_table[1:] += 4.0
-    rigid, deformed = base, copy.deepcopy(base)
-    rigid.graph.deformer = NoDeformer(NoDeformer.Config(name="none"))
-    out = deformed.graph.deformer.mlp.out
-    with torch.no_grad():
-        out.weight.copy_(torch.randn(out.weight.shape, generator=torch.Generator()
-                                     .manual_seed(0)) * 0.1)
-    return {"rigid": rigid, "deformed": deformed}
 
 
 def _camera(size):
@@ -63,7 +43,7 @@ def _psnr(a, b):
 
 def _page_view(page, code):
     K, c2h = _camera(SIZE)
-    data = page.evaluate("([c, k, s]) => window.roundtable.renderView(c, k, s, s)",
+    data = page.evaluate("([c, k, s]) => window.roundtable.seats[0].renderView(c, k, s, s)",
                          [{"K": K.tolist(), "camToHead": c2h.tolist()}, code.tolist(), SIZE])
     return np.frombuffer(base64.b64decode(data), np.uint8).reshape(SIZE, SIZE, 4)[..., :3] / 255.0
 
@@ -73,7 +53,7 @@ def packages(web_baked, tmp_path_factory):  # noqa: F811
     from framework.inference.web.package import export_web
 
     root = tmp_path_factory.mktemp("pages")
-    avatars = _variants(web_baked)
+    avatars = avatar_variants(web_baked)
     for name, avatar in avatars.items():
         export_web(avatar, root / name, warp_grid_res=WARP_RES)
     return root, avatars
@@ -94,9 +74,11 @@ def test_page_render_matches_the_fused_marcher(packages, variant):
         page.goto(url)
         page_until(page, "() => window.roundtable.ready || window.roundtable.error", "the page")
         assert page.evaluate("() => window.roundtable.error") is None
+        assert page.evaluate("() => window.roundtable.seats.map(s => s.name)") == [variant]
         image = _page_view(page, code)
         if variant == "deformed":
-            table = np.array(page.evaluate("() => window.roundtable.warpTable()"))
+            table = np.array(page.evaluate("() => Array.from(window.roundtable.seats[0]"
+                                           ".avatar.lastWarp)"))
             warp = frame.warp.table[1:].numpy()
             np.testing.assert_allclose(table.reshape(-1, 4)[1:, :3], warp, atol=1e-4)  # f16 weights
             moved = np.abs(warp - frame.warp.lattice.points.numpy()).max()
@@ -124,7 +106,7 @@ def test_page_refuses_a_damaged_package_saying_why(packages, tmp_path):
         page = context.new_page()
         page.goto(url)
         error = page_until(page, "() => window.roundtable.error", "the refusal")
-        assert page.inner_text("#status") == "refused: " + error  # one line, on the page
+        assert page.inner_text("#seat-0 figcaption") == "bad: refused: " + error  # one line
     assert "density.bin does not match its SHA-256" in error
 
 
@@ -143,8 +125,8 @@ def test_page_shows_whose_avatar_and_refuses_another_key_or_a_forged_signature(p
     alice, mallory = Ed25519PrivateKey.generate(), Ed25519PrivateKey.generate()
     for name, key in (("alice", alice), ("mallory", mallory)):
         write_package({**manifest, "consent": consent_record(key, "Alice", __file__)}, arrays,
-                      tmp_path / name, key.sign)
-    expect = {"expectedKey": public_hex(alice)}
+                      tmp_path / name / "alice", key.sign)  # both seat "alice"
+    expect = {"roster": {"alice": public_hex(alice)}}  # the call's key for alice
 
     def status(folder, after_start=None):
         with serving(folder, page_config=expect) as url, browser() as context:
@@ -153,12 +135,14 @@ def test_page_shows_whose_avatar_and_refuses_another_key_or_a_forged_signature(p
             page = context.new_page()
             page.goto(url)
             page_until(page, "() => window.roundtable.ready || window.roundtable.error", "page")
-            return page.evaluate("() => window.roundtable.error"), page.inner_text("#status")
+            return (page.evaluate("() => window.roundtable.error"),
+                    page.inner_text("#seat-0 figcaption"))
 
-    error, shown = status(tmp_path / "alice")
-    assert error is None and shown.startswith(f"Alice's avatar (key {public_hex(alice)[:16]}")
+    error, shown = status(tmp_path / "alice" / "alice")
+    assert error is None and shown.startswith(f"alice: Alice's avatar (key "
+                                              f"{public_hex(alice)[:16]}")
 
-    error, _ = status(tmp_path / "mallory")
+    error, _ = status(tmp_path / "mallory" / "alice")
     assert error.startswith(f"the package is signed by key {public_hex(mallory)[:16]}..., not "
                             "by the participant's key")
 
@@ -167,9 +151,9 @@ def test_page_shows_whose_avatar_and_refuses_another_key_or_a_forged_signature(p
         m["consent"]["who"] = "Bob"
         (folder / "manifest.json").write_text(json.dumps(m))
 
-    error, shown = status(tmp_path / "alice", rename)
+    error, shown = status(tmp_path / "alice" / "alice", rename)
     assert error == "the package's signature does not verify with the key of Bob (forged or " \
-                    "altered)" and shown == "refused: " + error
+                    "altered)" and shown == "alice: refused: " + error
 
 
 def test_serve_refuses_a_bad_web_package_before_loading_anything(tmp_path):
