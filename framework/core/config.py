@@ -56,6 +56,12 @@ class TrainConfig:
     #: the same 3 minutes (the density gathers at the face, so rays hold fewer samples).
     face_prior: float = 1e-3
     face_prior_tolerance: float = 0.005
+    #: the same prior from the round table's other seats: each frame's camera turned about the
+    #: head's vertical axis by these yaws (degrees; [] off) sees the frame's face model, and
+    #: ``face_prior_seat_rays`` of those rays per step keep their weights at it (geometry only:
+    #: framework/training/face_prior.py SeatDepthRays).
+    face_prior_seats: List[float] = default(default_factory=list)
+    face_prior_seat_rays: int = 512
     #: the occupancy grid never occupies a cell outside the train masks' visual hull
     #: (framework/geometry/carving.py, carved once at the start): no density, so no floater and
     #: no sample, where some training view saw background.
@@ -90,6 +96,7 @@ class TrainConfig:
                      face_prior=at_least(0), mirror=within(0, 1), distortion=at_least(0),
                      weight_entropy=at_least(0),
                      face_prior_tolerance=within(0, 0.1, low_open=True),
+                     face_prior_seats=each(within(-90, 90)), face_prior_seat_rays=at_least(1),
                      val_every=at_least(1), checkpoint_every=at_least(1),
                      log_every=at_least(1), chunk=at_least(1), kernels=one_of(KERNELS),
                      background=length(3))

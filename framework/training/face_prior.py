@@ -11,6 +11,12 @@ that surface is ray-cast once (Embree via trimesh); then, for rays that hit it, 
 puts the ray's weight mass within ``tol`` of the surface's depth ``D`` (DS-NeRF's depth
 supervision, robust to the model's few-mm error). Rays off the face (hair, ears, neck) and
 clips whose landmark layout has no mesh get no prior.
+
+The same surface is a prior where the webcam never looked (``train.face_prior_seats``): each
+training frame's camera turned about the head's vertical axis to the seats' angles sees the
+frame's face model too, so rays from there that hit it get the same loss -- geometry only, no
+colour (nothing was photographed from there). A wall of density that renders the webcam's view
+lies in front of the face as a seat sees it, and this loss removes it.
 """
 
 from __future__ import annotations
@@ -24,9 +30,20 @@ import torch
 MESH_LAYOUT = "mediapipe-478"
 
 
-def face_depth_maps(dataset, split: str = "train") -> Optional[np.ndarray]:
+def turned_cameras(cameras: np.ndarray, yaw_deg: float) -> np.ndarray:
+    """``cameras [F, 4, 4]`` (camera to head) turned by ``yaw_deg`` about the head frame's
+    vertical axis (y) through its origin, as a seat of the round table sees the head."""
+    a = np.radians(yaw_deg)
+    turn = np.eye(4)
+    turn[0, 0], turn[0, 2], turn[2, 0], turn[2, 2] = np.cos(a), np.sin(a), -np.sin(a), np.cos(a)
+    return turn @ cameras
+
+
+def face_depth_maps(dataset, split: str = "train", cameras: Optional[np.ndarray] = None
+                    ) -> Optional[np.ndarray]:
     """``[F, H, W]`` distance along each pixel's ray to the frame's fitted face surface (NaN
-    where the ray misses it); None when the dataset's face model has no mesh."""
+    where the ray misses it), seen from the frames' own cameras or from ``cameras [F, 4, 4]``;
+    None when the dataset's face model has no mesh."""
     from framework.data.face_model import FaceModel
     from framework.data.landmarks.mediapipe import packaged_face_triangles
     from framework.data.raycast import _intersector
@@ -38,7 +55,8 @@ def face_depth_maps(dataset, split: str = "train") -> Optional[np.ndarray]:
     if model.layout != MESH_LAYOUT:
         return None
     triangles = packaged_face_triangles()
-    cameras, intrinsics = dataset.cameras(split), dataset.intrinsics(split)
+    intrinsics = dataset.intrinsics(split)
+    cameras = dataset.cameras(split) if cameras is None else cameras
     codes = dataset.expressions(split)
     H, W = dataset.image_size
     maps = np.full((len(cameras), H, W), np.nan, np.float32)
@@ -66,3 +84,50 @@ def face_depth_loss(weights: torch.Tensor, t_mid: torch.Tensor, ray_indices: tor
         return weights.new_zeros(())
     excess = ((t_mid[valid] - depth[valid]).abs() - tolerance).clamp(min=0) / tolerance
     return (weights[valid] * excess ** 2).sum() / n
+
+
+class SeatDepthRays:
+    """Rays from the training frames' cameras turned to ``yaws`` (degrees) that hit the frame's
+    face model, with the depth of the hit: the face-surface prior at the other seats.
+
+    ``sample(n, frames)`` draws ``n`` of them from the given train frames (a batch's: few
+    distinct codes per step, as the ``RayBatcher`` keeps them); ``None`` where those frames'
+    turned views miss the face model entirely.
+    """
+
+    def __init__(self, dataset, yaws, codes: torch.Tensor, aabb: torch.Tensor, seed: int):
+        cameras, intrinsics = dataset.cameras("train"), dataset.intrinsics("train")
+        turned = np.stack([turned_cameras(cameras, yaw) for yaw in yaws], 1)  # [F, V, 4, 4]
+        maps = np.stack([face_depth_maps(dataset, "train", turned[:, v])
+                         for v in range(len(yaws))], 1)  # [F, V, H, W]
+        F_, V, H, W = maps.shape
+        self.height, self.width, self.views = H, W, V
+        flat = torch.from_numpy(np.isfinite(maps).reshape(F_, -1))
+        self.hits = torch.nonzero(flat)[:, 1]  # (view, pixel) ids, grouped by frame
+        self.count = flat.sum(dim=1)
+        self.offset = torch.cumsum(self.count, 0) - self.count
+        device = aabb.device
+        self.depth = torch.from_numpy(maps.reshape(F_, -1)).to(device)
+        self.cameras = torch.as_tensor(turned, dtype=torch.float32, device=device)
+        self.intrinsics = torch.as_tensor(intrinsics, dtype=torch.float32, device=device)
+        self.codes, self.aabb = codes, aabb
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def sample(self, n: int, frames: torch.Tensor):
+        """``(rays, codes [n, C], depth [n])`` from ``frames`` (train ids), or None."""
+        from framework.geometry.cameras import pixel_rays
+
+        frames = frames.cpu()[self.count[frames.cpu()] > 0]
+        if len(frames) == 0:
+            return None
+        g = self.generator
+        frame = frames[torch.randint(len(frames), (n,), generator=g)]
+        pick = self.offset[frame] + (torch.rand(n, generator=g) * self.count[frame]).long() \
+            .clamp(max=self.count[frame] - 1)
+        hit = self.hits[pick]
+        view, pixel = hit // (self.height * self.width), hit % (self.height * self.width)
+        rays = pixel_rays(self.intrinsics[frame], self.cameras[frame, view], self.height,
+                          self.width, pixels=torch.stack([pixel % self.width,
+                                                          pixel // self.width], 1),
+                          aabb=self.aabb)
+        return rays, self.codes[frame], self.depth[frame, hit]

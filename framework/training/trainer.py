@@ -30,7 +30,8 @@ from framework.rendering.graph import AvatarGraph, graph_bytes, planned_graph
 from framework.rendering.renderer import Renderer
 from framework.training.distortion import distortion_loss
 from framework.training.ray_entropy import weight_entropy_loss
-from framework.training.face_prior import MESH_LAYOUT, face_depth_loss, face_depth_maps
+from framework.training.face_prior import (MESH_LAYOUT, SeatDepthRays, face_depth_loss,
+                                           face_depth_maps)
 from framework.core.images import psnr, write_png
 from framework.core.io import require_space, require_writable
 from framework.core.memory import require_memory
@@ -181,6 +182,10 @@ class Trainer:
                       f"({MESH_LAYOUT}); this dataset's has none, so the prior is off")
             else:
                 self.face_depth = torch.from_numpy(maps).to(device)
+        #: the face prior's rays from the other seats (train.face_prior_seats)
+        self.seat_depth = None if self.face_depth is None or not self.opts.face_prior_seats \
+            else SeatDepthRays(dataset, self.opts.face_prior_seats, self.codes, self.aabb,
+                               cfg.seed)
         occupancy = self.graph.sampler.occupancy_grid()
         if self.opts.carve and not self.distilling and occupancy is not None:
             from framework.geometry.carving import carve
@@ -247,6 +252,19 @@ class Trainer:
         self.step = self.saved_step = saved["step"]
 
     # -- the loop
+    def seat_prior_loss(self, frames: torch.Tensor) -> torch.Tensor:
+        """The face-surface prior on ``train.face_prior_seat_rays`` rays from the other seats
+        of ``frames`` (the batch's); 0 where their turned views miss the face model."""
+        drawn = self.seat_depth.sample(self.opts.face_prior_seat_rays, frames)
+        if drawn is None:
+            return self.background.new_zeros(())
+        rays, codes, depth = drawn
+        out = self.graph.render_rays(rays, codes, training=True, background=self.background,
+                                     compositor=self.compositor)
+        return face_depth_loss(out["weights"], 0.5 * (out["sample_t_start"] +
+                                                      out["sample_t_end"]),
+                               out["sample_ray"], depth, self.opts.face_prior_tolerance)
+
     def train_step(self) -> Dict[str, float]:
         graph, opts = self.graph, self.opts
         if not self.distilling:
@@ -275,6 +293,8 @@ class Trainer:
             loss = loss + opts.face_prior * face_depth_loss(
                 out["weights"], 0.5 * (out["sample_t_start"] + out["sample_t_end"]),
                 out["sample_ray"], target, opts.face_prior_tolerance)
+        if self.seat_depth is not None:
+            loss = loss + opts.face_prior * self.seat_prior_loss(batch.frame.unique())
         if opts.distortion > 0:
             loss = loss + opts.distortion * distortion_loss(
                 out["weights"], out["sample_t_start"], out["sample_t_end"], out["sample_ray"],
