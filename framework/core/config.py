@@ -59,8 +59,10 @@ class TrainConfig:
     #: the same prior from the round table's other seats: each frame's camera turned about the
     #: head's vertical axis by these yaws (degrees; [] off) sees the frame's face model, and
     #: ``face_prior_seat_rays`` of those rays per step keep their weights at it (geometry only:
-    #: framework/training/face_prior.py SeatDepthRays).
-    face_prior_seats: List[float] = default(default_factory=list)
+    #: framework/training/face_prior.py SeatDepthRays). The default table's seats, on by
+    #: measurement (carphone.mp4, 800 steps): held-out 21.85 -> 22.52 dB, SSIM 0.759 -> 0.788,
+    #: and the +-60 deg seats show a profile instead of a wall (README "Avatar quality").
+    face_prior_seats: List[float] = default(default_factory=lambda: [-60.0, -30.0, 30.0, 60.0])
     face_prior_seat_rays: int = 512
     #: the occupancy grid never occupies a cell outside the train masks' visual hull
     #: (framework/geometry/carving.py, carved once at the start): no density, so no floater and
