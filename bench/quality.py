@@ -41,6 +41,8 @@ ROWS = {
     "synthetic_video": ("synthetic.mp4", [], None),
     "carphone": ("carphone.mp4", [], None),
     "carphone_no_prior": ("carphone.mp4", ["train.face_prior=0"], None),
+    "carphone_no_seat_prior": ("carphone.mp4", ["train.face_prior_seats=[]"], None),
+    "carphone_mirror_02": ("carphone.mp4", ["train.mirror=0.2"], None),
     "carphone_no_prior_full": ("carphone.mp4", ["train.face_prior=0", "refiner=full"], None),
     "carphone_full": ("carphone.mp4", ["refiner=full"], None),
     "carphone_mirror": ("carphone.mp4", ["train.mirror=0.5"], None),
@@ -48,6 +50,9 @@ ROWS = {
     "carphone_128": ("carphone.mp4", ["data.image_size=128"], None),
     "single_face": ("single_face.mp4", [], None),
     "single_face_no_prior": ("single_face.mp4", ["train.face_prior=0"], None),
+    "single_face_no_seat_prior": ("single_face.mp4", ["train.face_prior_seats=[]"], None),
+    "synthetic_narrow": ("synthetic", ["data.yaw_range=10"], None),
+    "synthetic_narrow_mirror": ("synthetic", ["data.yaw_range=10", "train.mirror=0.5"], None),
     "single_face_full": ("single_face.mp4", ["refiner=full"], None),
 }
 KEYS = ["train_steps", "train_psnr", "psnr_val", "ssim_val", "psnr_masked_val",

@@ -60,8 +60,10 @@ class TrainConfig:
     #: head's vertical axis by these yaws (degrees; [] off) sees the frame's face model, and
     #: ``face_prior_seat_rays`` of those rays per step keep their weights at it (geometry only:
     #: framework/training/face_prior.py SeatDepthRays). The default table's seats, on by
-    #: measurement (carphone.mp4, 800 steps): held-out 21.85 -> 22.52 dB, SSIM 0.759 -> 0.788,
-    #: and the +-60 deg seats show a profile instead of a wall (README "Avatar quality").
+    #: measurement (README "The other seats of a real clip"): the +-60 deg seats of both real
+    #: clips show a profile instead of a wall; carphone.mp4 at 800 steps held-out 21.85 ->
+    #: 22.52 dB; single_face.mp4's main job 29.38 -> 29.39 dB. It costs steps: in the main
+    #: job's 3 minutes carphone.mp4 trains 636 steps instead of 842 (held-out 22.92 -> 21.61).
     face_prior_seats: List[float] = default(default_factory=lambda: [-60.0, -30.0, 30.0, 60.0])
     face_prior_seat_rays: int = 512
     #: the occupancy grid never occupies a cell outside the train masks' visual hull
