@@ -62,8 +62,9 @@ class TrainConfig:
     #: framework/training/face_prior.py SeatDepthRays). The default table's seats, on by
     #: measurement (README "The other seats of a real clip"): the +-60 deg seats of both real
     #: clips show a profile instead of a wall; carphone.mp4 at 800 steps held-out 21.85 ->
-    #: 22.52 dB; single_face.mp4's main job 29.38 -> 29.39 dB. It costs steps: in the main
-    #: job's 3 minutes carphone.mp4 trains 636 steps instead of 842 (held-out 22.92 -> 21.61).
+    #: 22.52 dB; in the main job's 3 minutes, over seeds 0-2, carphone.mp4 held-out 21.93 +- 1.00
+    #: -> 22.10 +- 0.46 dB though it trains 626 steps instead of 844; single_face.mp4 29.38 ->
+    #: 29.39 dB.
     face_prior_seats: List[float] = default(default_factory=lambda: [-60.0, -30.0, 30.0, 60.0])
     face_prior_seat_rays: int = 512
     #: the occupancy grid never occupies a cell outside the train masks' visual hull
