@@ -98,11 +98,9 @@ def score_seats(avatar, renderer, dataset, render_opts) -> Tuple[Dict[str, float
     """Coverage, seat yaws and the seats' depth error for ``task=evaluate`` and the main job:
     ``(metrics, coverage warning or '')``. The seats are the table ``render.*`` draws."""
     from framework.data.face_model import FaceModel
-    from framework.geometry.cameras import round_table_seats
+    from framework.inference.live import seat_cameras
 
-    seats = round_table_seats(render_opts.seats, render_opts.table_radius,
-                              render_opts.seat_height, fov=render_opts.fov,
-                              image_size=(render_opts.size, render_opts.size))
+    seats = seat_cameras(render_opts, [], render_opts.size)
     covered = coverage(dataset.cameras("train"))
     metrics = dict(covered)
     yaws, _ = camera_angles(np.stack([c2h for _, c2h in seats]))

@@ -33,9 +33,11 @@ MESH_LAYOUT = "mediapipe-478"
 def turned_cameras(cameras: np.ndarray, yaw_deg: float) -> np.ndarray:
     """``cameras [F, 4, 4]`` (camera to head) turned by ``yaw_deg`` about the head frame's
     vertical axis (y) through its origin, as a seat of the round table sees the head."""
-    a = np.radians(yaw_deg)
-    turn = np.eye(4)
-    turn[0, 0], turn[0, 2], turn[2, 0], turn[2, 2] = np.cos(a), np.sin(a), -np.sin(a), np.cos(a)
+    from scipy.spatial.transform import Rotation
+
+    from framework.geometry.rigid import make_rigid
+
+    turn = make_rigid(Rotation.from_euler("y", yaw_deg, degrees=True).as_matrix(), np.zeros(3))
     return turn @ cameras
 
 
