@@ -44,6 +44,14 @@ class TrainConfig:
     lr: float = 1e-2
     #: learning rate at the last step relative to ``lr`` (exponential decay).
     lr_final_ratio: float = 0.1
+    #: the step at which the decay reaches ``lr_final_ratio`` and stops (0: ``steps``): a
+    #: time-budgeted run's schedule need not depend on how many steps the budget allows.
+    lr_decay_steps: int = 0
+    #: a splat field (``field=gaussians``) trains on whole frames: this many per step.
+    images_per_step: int = 1
+    #: a splat field's loss is ``(1 - w) L1 + w (1 - SSIM)`` (3DGS's 0.2); rays have no
+    #: neighbourhood for SSIM, so a ray field's loss stays the MSE.
+    ssim_weight: float = 0.2
     #: weight of the opacity-vs-mask loss (background rays learn to be empty).
     mask_weight: float = 0.1
     #: composite colour behind the avatar (targets are composited onto it through the mask).
@@ -97,6 +105,8 @@ class TrainConfig:
         check_ranges("train", self, steps=at_least(1), batch_rays=at_least(1), lr=above(0),
                      max_seconds=at_least(0), foreground_fraction=within(0, 1),
                      frames_per_batch=at_least(0), lr_final_ratio=within(0, 1, low_open=True),
+                     lr_decay_steps=at_least(0), images_per_step=at_least(1),
+                     ssim_weight=within(0, 1),
                      mask_weight=at_least(0), occupancy_codes=at_least(1),
                      face_prior=at_least(0), mirror=within(0, 1), distortion=at_least(0),
                      weight_entropy=at_least(0),

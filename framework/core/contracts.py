@@ -206,8 +206,9 @@ class Sampler(nn.Module, ABC):
         return None
 
 
-#: how a field turns samples into colour (``Field.shading``)
-SHADINGS = ("per_sample", "deferred")
+#: how a field turns samples into colour (``Field.shading``); ``splat``: no samples at all,
+#: the field's Gaussians are rasterised (:class:`SplatField`)
+SHADINGS = ("per_sample", "deferred", "splat")
 
 
 class Field(nn.Module, ABC):
@@ -222,6 +223,10 @@ class Field(nn.Module, ABC):
 
     shading: ClassVar[str] = "per_sample"
     density_depends_on_code: bool = False
+    #: whether the graph builds the position encoder and the sampler slots for this field (a
+    #: splat field has no per-sample queries, so it needs neither: the graph skips them)
+    uses_encoder: ClassVar[bool] = True
+    uses_sampler: ClassVar[bool] = True
 
     @abstractmethod
     def forward(self, x: torch.Tensor, dirs: torch.Tensor, code: Optional[torch.Tensor] = None
@@ -435,6 +440,89 @@ class Task(ABC):
     @abstractmethod
     def run(self, cfg, output_dir) -> Dict[str, float]:
         ...
+
+
+@dataclass
+class Splats:
+    """One frame's Gaussians in the head frame: ``means [N, 3]``, ``rotations [N, 3, 3]``,
+    ``scales [N, 3]`` (standard deviations, metres), ``opacities [N]`` in (0, 1) and colour as
+    spherical-harmonic coefficients ``sh [N, K, 3]`` (K = 1 or 4: degree 0 or 1)."""
+
+    means: torch.Tensor
+    rotations: torch.Tensor
+    scales: torch.Tensor
+    opacities: torch.Tensor
+    sh: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.means.shape[0]
+
+    def covariances(self) -> torch.Tensor:
+        """``[N, 3, 3]``: ``R diag(s^2) R^T``."""
+        rs = self.rotations * self.scales[:, None, :]
+        return rs @ rs.transpose(1, 2)
+
+
+@dataclass
+class SplatEvidence:
+    """What a splat field is initialised from (framework/training/splat_init.py): points
+    inside the masks' visual hull ``[P, 3]`` and ``color_at(points [Q, 3]) -> [Q, 3]`` (the
+    photographed colour there); the clip's face mesh when it has one, as a function of the
+    normalised code: vertices ``mesh_base [V, 3] + code . mesh_basis [C, V, 3]`` and
+    ``triangles [T, 3]`` (None without a mesh)."""
+
+    points: torch.Tensor
+    color_at: Callable[[torch.Tensor], torch.Tensor]
+    cell_size: float
+    mesh_base: Optional[torch.Tensor] = None
+    mesh_basis: Optional[torch.Tensor] = None
+    triangles: Optional[torch.Tensor] = None
+
+
+class SplatField(Field):
+    """A field of 3-D Gaussians, rasterised rather than sampled (``shading = "splat"``): the
+    graph asks it for one frame's :class:`Splats` (``splats(code, deform)``; ``deform`` moves
+    the points the field does not bind itself, None when rigid) and the renderer splats them
+    (framework/rendering/splatting.py). Training initialises it from the data
+    (``initialise``), gives it per-parameter learning rates (``param_groups``), adds its
+    ``regularisers()`` and, after each step, lets it grow and prune (``densify``, told the
+    step's screen-space gradients through ``observe``)."""
+
+    shading: ClassVar[str] = "splat"
+    uses_encoder: ClassVar[bool] = False
+    uses_sampler: ClassVar[bool] = False
+
+    def forward(self, x, dirs, code=None):
+        raise NotImplementedError("a splat field is rasterised, not sampled per point")
+
+    def density(self, x, code=None):
+        raise NotImplementedError("a splat field is rasterised, not sampled per point")
+
+    @abstractmethod
+    def initialise(self, evidence: SplatEvidence) -> None:
+        ...
+
+    @abstractmethod
+    def splats(self, code: Optional[torch.Tensor],
+               deform: Optional[Callable[[torch.Tensor], torch.Tensor]]) -> Splats:
+        ...
+
+    @abstractmethod
+    def param_groups(self) -> List[Dict[str, Any]]:
+        ...
+
+    def regularisers(self) -> Dict[str, torch.Tensor]:
+        """Already-weighted loss terms on the field's own parameters."""
+        return {}
+
+    def observe(self, means2d_grad: torch.Tensor, visible: torch.Tensor, size: int) -> None:
+        """One view's gradient of the loss at each splat's pixel centre ``[N, 2]`` (a view of
+        ``size`` pixels on its longer side), for densification; ``visible [N]`` bool."""
+
+    def densify(self, step: int, optimizer: torch.optim.Optimizer) -> bool:
+        """Clone, split and prune after the optimiser step of ``step``; True when the splat
+        count changed (the optimiser's state was resized to match)."""
+        return False
 
 
 #: the base class every registered component of a kind must subclass (checked by register())

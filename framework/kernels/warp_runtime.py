@@ -122,16 +122,18 @@ def run_parallel(calls: Sequence[Callable[[], None]]) -> None:
         future.result()
 
 
-def ranges(n: int, device: str, grain: int = MIN_SPLIT) -> List[range]:
+def ranges(n: int, device: str, grain: int = MIN_SPLIT, align: int = 1) -> List[range]:
     """How a launch of ``n`` threads is cut: one range on CUDA, else up to
-    ``RANGES_PER_WORKER`` per CPU worker of at least ``grain`` threads each."""
+    ``RANGES_PER_WORKER`` per CPU worker of at least ``grain`` threads each, every cut at a
+    multiple of ``align`` (a kernel whose groups of ``align`` threads write shared elements)."""
     workers = _workers() if device == "cpu" else 1
     parts = 1 if workers == 1 else max(1, min(workers * RANGES_PER_WORKER, n // grain))
-    bounds = [n * i // parts for i in range(parts + 1)]
+    bounds = [min(n, (n * i // parts + align - 1) // align * align) for i in range(parts + 1)]
     return [range(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
 
-def launch(kernel, n: int, inputs: Sequence, device: str, grain: int = MIN_SPLIT) -> None:
+def launch(kernel, n: int, inputs: Sequence, device: str, grain: int = MIN_SPLIT,
+           align: int = 1) -> None:
     """Run ``kernel(first, *inputs)`` over ``n`` threads, split over the CPU cores in ranges of
     at least ``grain`` threads (the kernel must write disjoint elements per thread), or as one
     launch on torch's CUDA stream."""
@@ -144,4 +146,5 @@ def launch(kernel, n: int, inputs: Sequence, device: str, grain: int = MIN_SPLIT
         return
     ensure_loaded(kernel, device)
     run_parallel([lambda r=r: wp.launch(kernel, dim=len(r), inputs=[r.start, *inputs],
-                                        device=device) for r in ranges(n, device, grain)])
+                                        device=device)
+                  for r in ranges(n, device, grain, align)])

@@ -15,15 +15,15 @@ deformer(x, code) -> canonical x -> field (encoder + MLP heads) -> compositor ->
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Any, Dict, Optional
+from typing import Any, Dict, List, Optional
 
 import torch
 from torch import nn
 from torch.overrides import TorchFunctionMode
 
 from framework.core import registry
-from framework.core.contracts import (SHADINGS, DeferredField, RadianceBackend, Rays,
-                                      SplitField, check_tensor)
+from framework.core.contracts import (SHADINGS, DeferredField, OccupancyGrid, RadianceBackend,
+                                      Rays, SplatField, Splats, SplitField, check_tensor)
 from framework.core.errors import ConfigError
 from framework.core.profiling import PROFILER
 from framework.rendering.compositing import Compositor
@@ -38,13 +38,15 @@ class FrameContext:
 
     ``code [C]`` (None when the model has no code), the deformer's ``frame_state`` (None when
     it has none or is rigid), the frame's sampled warp grid (None unless asked for), and the
-    radiance backend's per-frame state (None without a backend).
+    radiance backend's per-frame state (None without a backend); a splat field's Gaussians
+    for the frame, placed and deformed once (None for other fields).
     """
 
     code: Optional[torch.Tensor]
     deformer_state: Optional[torch.Tensor] = None
     warp: Optional[FrameWarp] = None
     backend_state: Any = None
+    splats: Optional[Splats] = None
 
     def codes(self, n: int) -> Optional[torch.Tensor]:
         """The frame's code for ``n`` rays or samples ``[n, C]`` (a view, no copy)."""
@@ -58,14 +60,21 @@ class AvatarGraph(nn.Module):
         super().__init__()
         self.code_dim = code_dim
         self.register_buffer("aabb", torch.as_tensor(aabb, dtype=torch.float32).reshape(6))
-        pos_encoder = registry.build("encoder", cfg.encoder, where="encoder", in_dim=3)
+        # a field declares whether it samples points (uses_encoder / uses_sampler): the slots it
+        # does not use are not built (their config stays in the checkpoint's model config)
+        field_cls = registry.resolve_config("field", cfg.field, where="field")
+        field_cls = registry.get("field", field_cls.name).cls
+        pos_encoder = registry.build("encoder", cfg.encoder, where="encoder", in_dim=3) \
+            if field_cls.uses_encoder else None
         self.deformer = registry.build("deformer", cfg.deformer, where="deformer",
                                        aabb=self.aabb, code_dim=code_dim)
         self.field = registry.build("field", cfg.field, where="field", pos_encoder=pos_encoder,
                                     aabb=self.aabb, code_dim=code_dim)
-        self.sampler = registry.build("sampler", cfg.sampler, where="sampler", aabb=self.aabb)
+        self.sampler = registry.build("sampler", cfg.sampler, where="sampler", aabb=self.aabb) \
+            if field_cls.uses_sampler else None
         self._check_capabilities()
-        PROFILER.time_module(pos_encoder, "model.encoding")
+        if pos_encoder is not None:
+            PROFILER.time_module(pos_encoder, "model.encoding")
         PROFILER.time_module(self.field, "model.field")
         PROFILER.time_module(self.deformer, "model.deformation")
         self.backend: Optional[RadianceBackend] = None
@@ -79,6 +88,41 @@ class AvatarGraph(nn.Module):
         if field.shading == "deferred" and not isinstance(field, DeferredField):
             raise ConfigError(f"field '{type(field).__name__}' declares deferred shading but is "
                               "not a DeferredField (lookup + shade)")
+        if (field.shading == "splat") != isinstance(field, SplatField):
+            raise ConfigError(f"field '{type(field).__name__}': splat shading and the "
+                              "SplatField contract (splats + initialise) go together")
+
+    @property
+    def splatted(self) -> bool:
+        """Whether the field is rasterised (a :class:`SplatField`) instead of sampled."""
+        return isinstance(self.field, SplatField)
+
+    def occupancy_grid(self) -> Optional[OccupancyGrid]:
+        """The sampler's occupancy grid; None without one (or without a sampler)."""
+        return None if self.sampler is None else self.sampler.occupancy_grid()
+
+    def param_groups(self, lr: float) -> List[Dict[str, Any]]:
+        """The optimiser's groups: a splat field's own per-parameter rates, everything else
+        at ``lr``."""
+        if not self.splatted:
+            return [{"params": list(self.parameters())}]
+        own = {id(p) for p in self.field.parameters()}
+        rest = [p for p in self.parameters() if id(p) not in own]
+        return self.field.param_groups() + ([{"params": rest, "lr": lr}] if rest else [])
+
+    def splats(self, code: Optional[torch.Tensor], frame: Optional[FrameContext] = None):
+        """A splat field's Gaussians for one normalised code ``[C]`` (None without codes), the
+        free ones moved by the deformer; and the deformer's regulariser terms (training)."""
+        aux: Dict[str, torch.Tensor] = {}
+        if self.deformer.rigid:
+            return self.field.splats(code, None), aux
+
+        def deform(x: torch.Tensor) -> torch.Tensor:
+            codes = None if code is None else code.reshape(1, -1).expand(len(x), -1)
+            moved, terms = self.canonical(x, codes, frame)
+            aux.update(terms)
+            return moved
+        return self.field.splats(code, deform), aux
 
     def use_radiance_backend(self, backend: Optional[RadianceBackend]) -> None:
         """Evaluate ``radiance``/``density`` (and per-frame preparation) with ``backend``, e.g.
@@ -130,7 +174,7 @@ class AvatarGraph(nn.Module):
     def after_occupancy_update(self, step: int) -> None:
         """Let the deformer follow the occupancy grid (``Deformer.on_grid_update``) when it
         changed at this step. Called every training step; cheap unless the grid just changed."""
-        occupancy = self.sampler.occupancy_grid()
+        occupancy = self.occupancy_grid()
         if occupancy is not None and occupancy.last_update_step == step:
             self.deformer.on_grid_update(occupancy)
 
@@ -146,6 +190,11 @@ class AvatarGraph(nn.Module):
             raise ConfigError(f"this avatar needs an expression code [{self.code_dim}]")
         if self.backend is not None:
             return FrameContext(code, backend_state=self.backend.frame_state(code))
+        if self.splatted:
+            base = FrameContext(code, deformer_state=None if self.deformer.rigid or code is None
+                                else self.deformer.frame_state(code))
+            with PROFILER.section("model.deformation"):
+                return replace(base, splats=self.splats(code, base)[0])
         if self.deformer.rigid or code is None:
             return FrameContext(code)
         state = self.deformer.frame_state(code)

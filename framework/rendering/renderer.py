@@ -23,6 +23,11 @@ The options, each an acceleration a user trades for speed (measured in ``bench/r
   one torch batch, a kernel composites and retires opaque rays; otherwise the graph's torch
   path, ``inference.chunk`` rays at a time.
 
+* a splat field (``field=gaussians``) has one path, ``rasterise``: its Gaussians placed once
+  per frame, then per view projected, binned into tiles and blended front to back
+  (framework/rendering/splatting.py; the Warp kernels, or with ``kernels=torch`` their torch
+  reference); cull, warp grid and chunking do not apply to it.
+
 each applies where the avatar supports it (a grid-less sampler has no warp grid and culls to the
 scene box; a rigid deformer needs no warp grid): :attr:`Renderer.active` says what runs, and
 :meth:`Renderer.path_report` which render path runs and what each faster one lacked.
@@ -37,12 +42,15 @@ import torch.nn.functional as F
 
 from framework.core.config import InferenceConfig
 from framework.core.contracts import DeferredField, Rays, SparseGrid, check_tensor
+from framework.core.errors import ConfigError
 from framework.core.profiling import PROFILER
 from framework.geometry.cameras import pixel_rays
 from framework.geometry.warp_lattice import WarpLattice
 from framework.rendering.compositing import COMPOSITORS
 from framework.rendering.culling import projected_bounds
+from framework.kernels.splatting_reference import blender
 from framework.rendering.graph import AvatarGraph, FrameContext
+from framework.rendering.splatting import rasterise
 
 #: what a view render returns, each ``[H, W]`` but rgb ``[H, W, 3]``
 OUTPUTS = ("rgb", "opacity", "depth", "samples_per_ray")
@@ -66,7 +74,7 @@ class Renderer:
         self.graph, self.options = graph, options
         self.background = torch.as_tensor(background, dtype=torch.float32,
                                            device=graph.aabb.device)
-        occupancy = graph.sampler.occupancy_grid()
+        occupancy = graph.occupancy_grid()
         wants_warp = options.warp_grid and not graph.deformer.rigid and graph.backend is None
         self.warp_lattice = WarpLattice.of(occupancy, options.warp_grid_res) \
             if wants_warp and occupancy is not None else None
@@ -79,6 +87,8 @@ class Renderer:
         self.fused: Optional[SparseGrid] = self.graph.field.sparse_grid() \
             if self.path == "fused_march" else None
         self.rounds = self.path == "march_rounds"
+        #: a splat field's blend, by ``inference.kernels`` (``path == "rasterise"``)
+        self.blend = blender(options.kernels) if self.path == "rasterise" else None
 
     def _path_needs(self, options: InferenceConfig) -> Dict[str, List[Tuple[bool, str]]]:
         """Each accelerated render path, fastest first, with what it needs: ``(holds, what is
@@ -88,6 +98,9 @@ class Renderer:
         warp grid (the k-node blend is not in the kernel); both marches need Warp kernels and an
         occupancy grid with fixed steps (the kernels' rule)."""
         graph, field, occupancy = self.graph, self.graph.field, self.occupancy
+        if graph.splatted:  # the only path of a splat field (kernels or reference blend)
+            return {"rasterise": [(graph.backend is None, f"inference.backend={options.backend}"
+                                   " (a splat field renders through its own rasteriser)")]}
         deferred = isinstance(field, DeferredField)
         sparse = field.sparse_grid() if deferred else None
         march = [(options.kernels == "warp", f"inference.kernels={options.kernels}"),
@@ -113,6 +126,8 @@ class Renderer:
             if not missing:
                 return path, skipped
             skipped[path] = "; ".join(missing)
+        if self.graph.splatted:
+            raise ConfigError(f"a splat field cannot render: {skipped['rasterise']}")
         return "torch_chunks", skipped
 
     def path_report(self) -> str:
@@ -193,8 +208,31 @@ class Renderer:
             select &= view.mask.to(device=device, dtype=torch.bool)
         return torch.nonzero(select.reshape(-1)).squeeze(1)
 
+    def _rasterise(self, views: Sequence[ViewRequest], frame: FrameContext
+                   ) -> List[Dict[str, torch.Tensor]]:
+        """A splat field's views of one frame: its Gaussians were placed once (``prepare``);
+        each view projects, bins and blends them. A view's mask keeps its pixels, the rest
+        show the background, as the ray paths' masks do."""
+        outputs = []
+        max_splats = len(frame.splats)
+        for view in views:
+            with PROFILER.section("render.rasterise"):
+                out = rasterise(frame.splats, view.K, view.camera_to_head, view.height,
+                                view.width, self.background, self.blend, max_splats)
+            out = {k: out[k] for k in OUTPUTS}
+            if view.mask is not None:
+                check_tensor("mask", view.mask, (view.height, view.width), finite=False)
+                keep = view.mask.to(device=out["rgb"].device, dtype=torch.bool)
+                out = {k: torch.where(keep[..., None] if k == "rgb" else keep, v,
+                                      self.background if k == "rgb" else torch.zeros_like(v))
+                       for k, v in out.items()}
+            outputs.append(out)
+        return outputs
+
     def _render(self, views: Sequence[ViewRequest], frame: FrameContext
                 ) -> List[Dict[str, torch.Tensor]]:
+        if self.blend is not None:
+            return self._rasterise(views, frame)
         flats, batches = [], []
         for view in views:
             flat = self._pixels(view)

@@ -126,6 +126,25 @@ class RayBatcher:
         return Batch(rays, refiner.codes(frame, self.codes[frame]), target, mask, frame, row, col)
 
 
+class ImageBatcher:
+    """Draws whole train frames for a splat field (a rasteriser renders images, not rays):
+    each epoch visits every frame once in a random order, as 3DGS does."""
+
+    def __init__(self, n_frames: int, seed: int):
+        self.n_frames = n_frames
+        self.generator = torch.Generator().manual_seed(seed)
+        self.queue: List[int] = []
+
+    def sample(self, n: int) -> torch.Tensor:
+        """The next ``n`` frames (train-split indices)."""
+        picked = []
+        while len(picked) < n:
+            if not self.queue:
+                self.queue = torch.randperm(self.n_frames, generator=self.generator).tolist()
+            picked.append(self.queue.pop())
+        return torch.tensor(picked)
+
+
 class Trainer:
     """Trains an :class:`AvatarGraph` on a dataset; writes checkpoints and previews.
 
@@ -163,9 +182,22 @@ class Trainer:
         self.compositor = COMPOSITORS[self.opts.kernels]
         train = dataset.tensors("train", device=device)
         self.codes = self.normalise(train["expressions"])
-        self.batcher = RayBatcher(train, self.codes, self.aabb, self.background,
-                                  self.opts.foreground_fraction, self.opts.frames_per_batch,
-                                  cfg.seed, 0.0 if self.distilling else self.opts.mirror)
+        #: a splat field trains on whole frames (its rasteriser and blend are chosen here)
+        self.splatting = self.graph.splatted
+        if self.splatting:
+            from framework.kernels.splatting_reference import blender
+            from framework.training.splat_init import splat_evidence
+
+            self.train_frames = train
+            self.blend = blender(self.opts.kernels)
+            self.batcher = ImageBatcher(len(self.codes), cfg.seed)
+            if not self.distilling:
+                self.graph.field.initialise(splat_evidence(dataset, self.code_mean,
+                                                           self.code_std))
+        else:
+            self.batcher = RayBatcher(train, self.codes, self.aabb, self.background,
+                                      self.opts.foreground_fraction, self.opts.frames_per_batch,
+                                      cfg.seed, 0.0 if self.distilling else self.opts.mirror)
         self.code_bank = farthest_codes(self.codes, self.opts.occupancy_codes)
         #: per-frame corrections (``refiner=``); a distillation refines nothing
         self.refiner_config = {"name": "none"} if self.distilling or cfg.get("refiner") is None \
@@ -182,20 +214,26 @@ class Trainer:
                       f"({MESH_LAYOUT}); this dataset's has none, so the prior is off")
             else:
                 self.face_depth = torch.from_numpy(maps).to(device)
-        #: the face prior's rays from the other seats (train.face_prior_seats)
+        #: the face prior's rays from the other seats (train.face_prior_seats); a splat
+        #: field's bound splats sit on the face model already, and it renders whole views,
+        #: not rays: the prior from the seats is a ray field's
         self.seat_depth = None if self.face_depth is None or not self.opts.face_prior_seats \
-            else SeatDepthRays(dataset, self.opts.face_prior_seats, self.codes, self.aabb,
-                               cfg.seed)
-        occupancy = self.graph.sampler.occupancy_grid()
+            or self.splatting else SeatDepthRays(dataset, self.opts.face_prior_seats,
+                                                 self.codes, self.aabb, cfg.seed)
+        occupancy = self.graph.occupancy_grid()
         if self.opts.carve and not self.distilling and occupancy is not None:
             from framework.geometry.carving import carve
 
             occupancy.restrict(carve(dataset, occupancy.res).reshape(-1).to(device))
-        groups = param_groups or [{"params": list(self.graph.parameters())}]
+        groups = param_groups or self.graph.param_groups(self.opts.lr)
         self.optimizer = torch.optim.Adam(groups + self.refiner.param_groups(self.opts.lr),
                                           lr=self.opts.lr, betas=(0.9, 0.99), eps=1e-15)
-        gamma = self.opts.lr_final_ratio ** (1.0 / self.opts.steps)
-        self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma)
+        # exponential decay to lr_final_ratio at lr_decay_steps (default: the last step), then
+        # constant: a time budget may run more steps than the schedule's horizon
+        horizon = self.opts.lr_decay_steps or self.opts.steps
+        ratio = self.opts.lr_final_ratio
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda step: ratio ** (min(step, horizon) / horizon))
         self.step = 0
         self.first_step = 0  # of this run (after a resume): its inputs are not yet known good
         self.saved_step: Optional[int] = None  # of the checkpoint on disk, once known
@@ -268,11 +306,39 @@ class Trainer:
     def train_step(self) -> Dict[str, float]:
         graph, opts = self.graph, self.opts
         if not self.distilling:
-            graph.sampler.update(self.step, graph.max_density(self.code_bank))
-            graph.after_occupancy_update(self.step)
+            if graph.sampler is not None:
+                graph.sampler.update(self.step, graph.max_density(self.code_bank))
+                graph.after_occupancy_update(self.step)
             for module in graph.modules():
                 if isinstance(module, Encoder):
                     module.set_step(self.step)
+        loss, stats, views = self.splat_loss() if self.splatting else self.ray_loss()
+        if not torch.isfinite(loss):
+            self.diverged(f"the loss became {loss.item()}")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        for group in self.optimizer.param_groups:  # a refiner's groups wait for the field
+            if self.step < group.get("start_step", 0):
+                for p in group["params"]:
+                    p.grad = None
+        for means2d, visible, size in views:  # a splat field's densification statistics
+            graph.field.observe(means2d.grad, visible, size)
+        self.optimizer.step()
+        graph.field.after_optimizer_step()
+        if self.splatting and not self.distilling:
+            graph.field.densify(self.step, self.optimizer)
+        # a finite loss can still take a step to inf weights (a huge lr): stop before they are
+        # checkpointed over the last good ones or rendered into NaN pixels
+        if not torch.stack([p.detach().abs().amax() for p in graph.parameters()
+                            if p.numel()]).isfinite().all():
+            self.diverged("the weights became NaN/inf after the optimiser step")
+        self.scheduler.step()
+        self.step += 1
+        return {"loss": loss.item(), **stats}
+
+    def ray_loss(self):
+        """The ray field's loss on one batch of rays: ``(loss, stats, [])``."""
+        graph, opts = self.graph, self.opts
         batch = self.batcher.sample(opts.batch_rays, self.refiner)
         try:
             out = graph.render_rays(batch.rays, batch.codes, training=True,
@@ -302,25 +368,59 @@ class Trainer:
         if opts.weight_entropy > 0:
             loss = loss + opts.weight_entropy * weight_entropy_loss(
                 out["weights"], out["sample_ray"], len(batch.target))
-        if not torch.isfinite(loss):
-            self.diverged(f"the loss became {loss.item()}")
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        for group in self.optimizer.param_groups:  # a refiner's groups wait for the field
-            if self.step < group.get("start_step", 0):
-                for p in group["params"]:
-                    p.grad = None
-        self.optimizer.step()
-        graph.field.after_optimizer_step()
-        # a finite loss can still take a step to inf weights (a huge lr): stop before they are
-        # checkpointed over the last good ones or rendered into NaN pixels
-        if not torch.stack([p.detach().abs().amax() for p in graph.parameters()]).isfinite().all():
-            self.diverged("the weights became NaN/inf after the optimiser step")
-        self.scheduler.step()
-        self.step += 1
-        return {"loss": loss.item(), "photometric": photometric.item(),
-                "psnr": psnr(photometric.item()),
-                "samples_per_ray": out["samples_per_ray"].mean().item()}
+        return loss, {"photometric": photometric.item(), "psnr": psnr(photometric.item()),
+                      "samples_per_ray": out["samples_per_ray"].mean().item()}, []
+
+    def splat_loss(self):
+        """A splat field's loss on ``train.images_per_step`` whole frames (3DGS's ``(1 -
+        ssim_weight) L1 + ssim_weight (1 - SSIM)`` on the masked target, the mask loss on the
+        opacity, the face-surface prior on the rendered depth, the field's regularisers):
+        ``(loss, stats, views)``, ``views`` what densification reads after the backward."""
+        from kornia.metrics import ssim
+
+        from framework.rendering.splatting import rasterise
+
+        graph, opts, data = self.graph, self.opts, self.train_frames
+        frames = self.batcher.sample(opts.images_per_step).to(self.codes.device)
+        cameras = self.refiner.cameras(frames, data["cameras"][frames])
+        codes = self.refiner.codes(frames, self.codes[frames])
+        height, width = data["masks"].shape[1:]
+        loss = self.refiner.prior_loss().to(self.background)
+        views, mse, blended = [], 0.0, 0.0
+        for i, frame in enumerate(frames):
+            splats, aux = graph.splats(codes[i] if codes.shape[1] else None)
+            try:
+                out = rasterise(splats, data["intrinsics"][frame], cameras[i], height, width,
+                                self.background, self.blend, len(splats))
+            except InputError as err:
+                if self.step == self.first_step:
+                    raise
+                self.diverged(f"the splats became invalid ({err})")
+            out["means2d"].retain_grad()
+            views.append((out["means2d"], out["visible"], max(height, width)))
+            rgb = self.refiner.appearance(
+                frame.expand(height * width), out["rgb"].reshape(-1, 3),
+                out["opacity"].reshape(-1), self.background).reshape(height, width, 3)
+            mask = data["masks"][frame]
+            target = data["images"][frame] * mask[..., None] + \
+                self.background * (1 - mask[..., None])
+            similarity = ssim(rgb.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None],
+                              11).mean()
+            loss = loss + (1 - opts.ssim_weight) * (rgb - target).abs().mean() + \
+                opts.ssim_weight * (1 - similarity) + \
+                opts.mask_weight * F.mse_loss(out["opacity"], mask) + sum(aux.values(), 0.0)
+            if self.face_depth is not None:
+                depth = self.face_depth[frame]
+                on_face = torch.isfinite(depth) & (mask > 0.5)
+                if on_face.any():
+                    miss = (out["depth"][on_face] - depth[on_face]).abs()
+                    loss = loss + opts.face_prior * (F.relu(miss - opts.face_prior_tolerance) /
+                                                     opts.face_prior_tolerance).pow(2).mean()
+            mse += F.mse_loss(rgb.detach(), target).item() / len(frames)
+            blended += out["samples_per_ray"].mean().item() / len(frames)
+        loss = loss + sum(graph.field.regularisers().values(), 0.0)
+        return loss, {"photometric": mse, "psnr": psnr(mse), "samples_per_ray": blended,
+                      "splats": float(len(splats))}, views
 
     def diverged(self, what: str) -> None:
         raise TrainingDiverged(

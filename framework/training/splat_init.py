@@ -1,0 +1,82 @@
+"""What a splat field starts from (:class:`~framework.core.contracts.SplatEvidence`): the
+masks' visual hull, the photographed colour at a point, and the clip's face mesh.
+
+The hull (framework/geometry/carving.py) is where free Gaussians may start: nothing outside
+it was ever seen in front of the background. A point's colour is the mean over a few train
+frames that see it inside their mask (the first guess a splat's SH starts from; training
+refines it). The mesh is MediaPipe's canonical triangles with the face model's vertices for a
+normalised code, ``base + code . basis`` -- the same surface the face-surface prior ray-casts
+(framework/training/face_prior.py); a face model on another layout has no mesh.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from framework.core.contracts import SplatEvidence
+from framework.geometry import grid
+from framework.geometry.carving import carve
+
+#: the hull's cells per side
+HULL_RESOLUTION = 64
+#: train frames a point's colour is averaged over (spread over the clip)
+COLOR_FRAMES = 8
+
+
+def splat_evidence(dataset, code_mean: torch.Tensor, code_std: torch.Tensor) -> SplatEvidence:
+    """The evidence of ``dataset``'s train split; codes are normalised by ``code_mean`` and
+    ``code_std`` (the checkpoint's expression normalisation)."""
+    from framework.data.face_model import FaceModel
+    from framework.data.landmarks.mediapipe import packaged_face_triangles
+    from framework.training.face_prior import MESH_LAYOUT
+
+    box = torch.as_tensor(dataset.scene_aabb, dtype=torch.float64)
+    hull = carve(dataset, HULL_RESOLUTION).reshape(-1)
+    points = grid.cell_points(torch.nonzero(hull).squeeze(1), box, HULL_RESOLUTION).float()
+    cell = float((box[3:] - box[:3]).max()) / HULL_RESOLUTION
+    evidence = SplatEvidence(points=points, color_at=_photographed(dataset), cell_size=cell)
+    if dataset.face_model_path is None:
+        return evidence
+    model = FaceModel.load(dataset.face_model_path)
+    if model.layout != MESH_LAYOUT:
+        return evidence
+    triangles = np.asarray(packaged_face_triangles(), np.int64)
+    n_vertices = int(triangles.max()) + 1
+    mean, std = code_mean.double().numpy(), code_std.double().numpy()
+    base = model.shape(mean)[:n_vertices]
+    basis = model.expression_basis[:, :n_vertices] * std[:, None, None]
+    evidence.mesh_base = torch.from_numpy(base).float()
+    evidence.mesh_basis = torch.from_numpy(basis).float()
+    evidence.triangles = torch.from_numpy(triangles)
+    return evidence
+
+
+def _photographed(dataset):
+    """``color_at(points [Q, 3]) -> [Q, 3]``: the mean colour of the train frames that see
+    each point inside their mask (mid grey where none does)."""
+    n = len(dataset.ids("train"))
+    chosen = np.unique(np.linspace(0, n - 1, min(COLOR_FRAMES, n)).round().astype(int))
+    images = torch.from_numpy(dataset.images("train")[chosen]).float()
+    masks = torch.from_numpy(dataset.masks("train")[chosen]).float()
+    cameras = torch.from_numpy(dataset.cameras("train")[chosen]).float()
+    intrinsics = torch.from_numpy(dataset.intrinsics("train")[chosen]).float()
+    H, W = masks.shape[1:]
+
+    def color_at(points: torch.Tensor) -> torch.Tensor:
+        points = points.float().cpu()
+        total = torch.zeros(len(points), 3)
+        weight = torch.zeros(len(points))
+        for image, mask, c2h, K in zip(images, masks, cameras, intrinsics):
+            p = (points - c2h[:3, 3]) @ c2h[:3, :3]
+            z = p[:, 2].clamp(min=1e-6)
+            u = (K[0, 0] * p[:, 0] / z + K[0, 2]).floor().long()
+            v = (K[1, 1] * p[:, 1] / z + K[1, 2]).floor().long()
+            inside = (p[:, 2] > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+            u, v = u.clamp(0, W - 1), v.clamp(0, H - 1)
+            w = inside.float() * mask[v, u]
+            total += w[:, None] * image[v, u]
+            weight += w
+        grey = torch.full_like(total, 0.5)
+        return torch.where(weight[:, None] > 0, total / weight.clamp(min=1e-6)[:, None], grey)
+    return color_at
