@@ -56,7 +56,7 @@ def measure(avatar, views, big_views) -> Dict[str, float]:
         spp.append(out["samples_per_ray"].mean().item())
         hit = out["opacity"] > 0.5
         fg.append(out["samples_per_ray"][hit].mean().item() if hit.any() else 0.0)
-    occupancy = avatar.graph.sampler.occupancy_grid()
+    occupancy = avatar.graph.occupancy_grid()
     baked = isinstance(avatar.graph.field, registry.get("field", "baked").cls)
     return {"occupied_cells": int(occupancy.occupied.sum()),
             "early_stop_eps": occupancy.early_stop_eps,

@@ -3,7 +3,10 @@
 data:
   image_size: 64
 train:
-  steps: 2000
+  # the 3-minute budget ends training; steps only caps it (a splat field makes ~20 steps a
+  # second), and the learning rate's decay is set by lr_decay_steps, not by the cap
+  steps: 20000
+  lr_decay_steps: 2000
   max_seconds: 180
   batch_rays: 1024
   val_every: 250

@@ -107,7 +107,7 @@ def occupancy_analysis(dataset, resolution: int, tolerance: float,
 
     hull = carve(dataset, resolution, tolerance=tolerance)
     out = {"occupied_fraction_hull": float(hull.double().mean()), "carving_resolution": resolution}
-    occupancy = avatar.graph.sampler.occupancy_grid() if avatar is not None else None
+    occupancy = avatar.graph.occupancy_grid() if avatar is not None else None
     if occupancy is not None:
         out["occupied_fraction_checkpoint"] = float(occupancy.occupied.float().mean())
     return out

@@ -115,7 +115,7 @@ def carve_occupancy(graph, dataset) -> None:
     from the dataset's masks, and put a node-lattice deformer's nodes there, as training would."""
     from framework.geometry.carving import carve
 
-    occupancy = graph.sampler.occupancy_grid()
+    occupancy = graph.occupancy_grid()
     if occupancy is None:
         return
     occupied = carve(dataset, occupancy.res).reshape(-1)

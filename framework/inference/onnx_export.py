@@ -191,6 +191,10 @@ def export_onnx(graph, out_dir: "str | Path", verify_samples: int = 65536, seed:
     one random code; the max abs differences are returned and stored in the manifest. A diff
     above ``tolerance`` (rgb absolute; sigma relative to ``max(1, |sigma|)``) is an error.
     """
+    if graph.splatted:
+        raise ConfigError("task=export: a Gaussian head (a splat field) has no per-point "
+                          "radiance function to export to ONNX: it renders by rasterising its "
+                          "splats, in Python only so far")
     if verify_samples < 1:
         raise ConfigError(f"export.verify_samples={verify_samples}: must be >= 1")
     if not tolerance > 0:

@@ -3,13 +3,15 @@ conventions, the projection and the binning) forward and backward as Warp kernel
 torch autograd Function; ``blend_reference`` there is its plain-torch twin and the tests'
 reference.
 
-Forward: one thread per pixel, tile-major, front to back over its tile's depth-ordered list,
-with the reference's skip and stop rules. Backward: the 3DGS reverse recurrence -- from each
-pixel's last blended splat back to its first, ``T_i = T_{i+1} / (1 - alpha_i)`` and the
-suffix sums of colour and depth behind ``i`` -- gives each (pixel, splat) pair's gradient;
-they are summed per (tile, splat) entry (on CPU a tile's pixels run in one range: ranges are
-cut at tile boundaries, so no two ranges write one entry) and per splat by ``index_add_`` in
-torch, deterministically. A clamped ``alpha`` (0.99) passes no gradient, as in 3DGS.
+One thread per band of ``BAND`` rows, splat-major inside it: the band's splats in depth
+order, each visiting the pixels of its rect in the band; a pixel keeps its transmittance, a
+stop flag and its last blended splat. Forward obeys the reference's skip and stop rules.
+Backward walks the band's splats back to front with the 3DGS reverse recurrence per pixel --
+``T_i = T_{i+1} / (1 - alpha_i)`` and the suffix sums of colour and depth behind ``i`` -- and
+sums each splat's gradient over its pixels into its (band, splat) entry: each entry is written
+by one thread once, so no atomics are needed on CPU or CUDA, and ``index_add_`` in torch sums
+the entries per splat deterministically. A clamped ``alpha`` (0.99) passes no gradient, as in
+3DGS.
 """
 
 from __future__ import annotations
@@ -26,141 +28,142 @@ from framework.kernels.warp_runtime import array, device_of, launch, warp
 wp = warp()
 wp.set_module_options({"enable_backward": False})  # the backward is written by hand below
 
-TILE = wp.constant(ref.TILE)
-TILE_PIXELS = wp.constant(ref.TILE_PIXELS)
+BAND = wp.constant(ref.BAND)
 ALPHA_MIN = wp.constant(ref.ALPHA_MIN)
 ALPHA_MAX = wp.constant(ref.ALPHA_MAX)
 T_MIN = wp.constant(ref.T_MIN)
 
 
-@wp.func
-def _pixel_of(t: int, tiles_x: int):
-    """Thread ``t`` (tile-major) -> its pixel (column, row)."""
-    tile = t // TILE_PIXELS
-    local = t - tile * TILE_PIXELS
-    tx = tile - (tile // tiles_x) * tiles_x
-    ty = tile // tiles_x
-    return wp.vec2i(tx * TILE + local % TILE, ty * TILE + local // TILE)
-
-
 @wp.kernel
-def _blend_forward(first: int, tile_start: wp.array(dtype=wp.int32),
-                   splat: wp.array(dtype=wp.int32), tiles_x: int, width: int, height: int,
+def _blend_forward(first: int, band_start: wp.array(dtype=wp.int32),
+                   splat: wp.array(dtype=wp.int32), rects: wp.array(dtype=wp.vec4i),
+                   width: int, height: int,
                    means2d: wp.array(dtype=wp.vec2), conics: wp.array(dtype=wp.vec3),
                    opacities: wp.array(dtype=float), colors: wp.array(dtype=wp.vec3),
                    depths: wp.array(dtype=float), background: wp.vec3,
                    out_rgb: wp.array(dtype=wp.vec3), out_T: wp.array(dtype=float),
                    out_depth: wp.array(dtype=float), out_last: wp.array(dtype=wp.int32),
-                   out_count: wp.array(dtype=wp.int32)):
-    t = wp.tid() + first
-    px = _pixel_of(t, tiles_x)
-    if px[0] >= width or px[1] >= height:
-        return
-    p = px[1] * width + px[0]
-    fx = float(px[0]) + 0.5
-    fy = float(px[1]) + 0.5
-    tile = t // TILE_PIXELS
-    start = int(tile_start[tile])
-    end = int(tile_start[tile + 1])
-    T = float(1.0)
-    rgb = wp.vec3(0.0, 0.0, 0.0)
-    depth = float(0.0)
-    last = start
-    count = int(0)
-    for k in range(start, end):
+                   out_count: wp.array(dtype=wp.int32), stopped: wp.array(dtype=wp.int32)):
+    """Band ``b``'s pixels (outputs zeroed, ``out_T`` 1, by the caller)."""
+    b = wp.tid() + first
+    y_lo = b * BAND
+    y_hi = wp.min(y_lo + BAND, height)
+    for k in range(int(band_start[b]), int(band_start[b + 1])):
         g = int(splat[k])
+        r = rects[g]
         m = means2d[g]
         q = conics[g]
-        dx = fx - m[0]
-        dy = fy - m[1]
-        power = 0.5 * (q[0] * dx * dx + q[2] * dy * dy) + q[1] * dx * dy
-        if power < 0.0:
-            continue
-        alpha = wp.min(ALPHA_MAX, opacities[g] * wp.exp(-power))
-        if alpha < ALPHA_MIN:
-            continue
-        next_T = T * (1.0 - alpha)
-        if next_T < T_MIN:
-            break
-        w = alpha * T
-        rgb = rgb + w * colors[g]
-        depth = depth + w * depths[g]
-        T = next_T
-        last = k + 1
-        count = count + 1
-    out_rgb[p] = rgb + T * background
-    out_T[p] = T
-    out_depth[p] = depth
-    out_last[p] = wp.int32(last)
-    out_count[p] = wp.int32(count)
+        o = opacities[g]
+        c = colors[g]
+        z = depths[g]
+        for y in range(wp.max(r[2], y_lo), wp.min(r[3], y_hi)):
+            dy = float(y) + 0.5 - m[1]
+            for x in range(r[0], r[1]):
+                p = y * width + x
+                if stopped[p] != 0:
+                    continue
+                dx = float(x) + 0.5 - m[0]
+                power = 0.5 * (q[0] * dx * dx + q[2] * dy * dy) + q[1] * dx * dy
+                if power < 0.0:
+                    continue
+                alpha = wp.min(ALPHA_MAX, o * wp.exp(-power))
+                if alpha < ALPHA_MIN:
+                    continue
+                T = out_T[p]
+                next_T = T * (1.0 - alpha)
+                if next_T < T_MIN:
+                    stopped[p] = 1
+                    continue
+                w = alpha * T
+                out_rgb[p] = out_rgb[p] + w * c
+                out_depth[p] = out_depth[p] + w * z
+                out_T[p] = next_T
+                out_last[p] = wp.int32(k + 1)
+                out_count[p] = out_count[p] + 1
+    for y in range(y_lo, y_hi):
+        for x in range(width):
+            p = y * width + x
+            out_rgb[p] = out_rgb[p] + out_T[p] * background
 
 
 @wp.kernel
-def _blend_backward(first: int, tile_start: wp.array(dtype=wp.int32),
-                    splat: wp.array(dtype=wp.int32), tiles_x: int, width: int, height: int,
+def _blend_backward(first: int, band_start: wp.array(dtype=wp.int32),
+                    splat: wp.array(dtype=wp.int32), rects: wp.array(dtype=wp.vec4i),
+                    width: int, height: int,
                     means2d: wp.array(dtype=wp.vec2), conics: wp.array(dtype=wp.vec3),
                     opacities: wp.array(dtype=float), colors: wp.array(dtype=wp.vec3),
                     depths: wp.array(dtype=float), background: wp.vec3,
                     out_T: wp.array(dtype=float), out_last: wp.array(dtype=wp.int32),
                     grad_rgb: wp.array(dtype=wp.vec3), grad_T: wp.array(dtype=float),
                     grad_depth: wp.array(dtype=float),
+                    T_now: wp.array(dtype=float), behind_rgb: wp.array(dtype=wp.vec3),
+                    behind_depth: wp.array(dtype=float),
                     g_means2d: wp.array(dtype=wp.vec2), g_conics: wp.array(dtype=wp.vec3),
                     g_opacities: wp.array(dtype=float), g_colors: wp.array(dtype=wp.vec3),
                     g_depths: wp.array(dtype=float)):
-    """Per (tile, splat) entry gradients; every pixel of a tile adds into its tile's entries
-    (atomics on CUDA; on CPU one tile's pixels run in one range, serially)."""
-    t = wp.tid() + first
-    px = _pixel_of(t, tiles_x)
-    if px[0] >= width or px[1] >= height:
-        return
-    p = px[1] * width + px[0]
-    fx = float(px[0]) + 0.5
-    fy = float(px[1]) + 0.5
-    tile = t // TILE_PIXELS
-    start = int(tile_start[tile])
-    T_final = out_T[p]
-    T = T_final
-    gc = grad_rgb[p]
-    gd = grad_depth[p]
-    gT = grad_T[p]
-    behind_rgb = T_final * background  # colour of everything behind splat k (and the bg)
-    behind_depth = float(0.0)
-    k = int(out_last[p]) - 1
-    while k >= start:
+    """Band ``b``'s (band, splat) entries; ``T_now`` starts as ``out_T``, ``behind_rgb`` as
+    ``out_T * background``, ``behind_depth`` at 0 (the caller's copies)."""
+    b = wp.tid() + first
+    y_lo = b * BAND
+    y_hi = wp.min(y_lo + BAND, height)
+    k = int(band_start[b + 1]) - 1
+    while k >= int(band_start[b]):
         g = int(splat[k])
+        r = rects[g]
         m = means2d[g]
         q = conics[g]
-        dx = fx - m[0]
-        dy = fy - m[1]
-        power = 0.5 * (q[0] * dx * dx + q[2] * dy * dy) + q[1] * dx * dy
-        if power >= 0.0:
-            G = wp.exp(-power)
-            raw = opacities[g] * G
-            alpha = wp.min(ALPHA_MAX, raw)
-            if alpha >= ALPHA_MIN:
-                T = T / (1.0 - alpha)
+        o = opacities[g]
+        c = colors[g]
+        z = depths[g]
+        acc_m = wp.vec2(0.0, 0.0)
+        acc_q = wp.vec3(0.0, 0.0, 0.0)
+        acc_o = float(0.0)
+        acc_c = wp.vec3(0.0, 0.0, 0.0)
+        acc_z = float(0.0)
+        for y in range(wp.max(r[2], y_lo), wp.min(r[3], y_hi)):
+            dy = float(y) + 0.5 - m[1]
+            for x in range(r[0], r[1]):
+                p = y * width + x
+                if k >= int(out_last[p]):  # after the pixel's last blended splat
+                    continue
+                dx = float(x) + 0.5 - m[0]
+                power = 0.5 * (q[0] * dx * dx + q[2] * dy * dy) + q[1] * dx * dy
+                if power < 0.0:
+                    continue
+                G = wp.exp(-power)
+                raw = o * G
+                alpha = wp.min(ALPHA_MAX, raw)
+                if alpha < ALPHA_MIN:
+                    continue
+                T = T_now[p] / (1.0 - alpha)
+                T_now[p] = T
                 w = alpha * T
-                c = colors[g]
-                wp.atomic_add(g_colors, k, w * gc)
-                wp.atomic_add(g_depths, k, w * gd)
-                d_alpha = T * (wp.dot(c, gc) + depths[g] * gd) - \
-                    (wp.dot(behind_rgb, gc) + behind_depth * gd + gT * T_final) / (1.0 - alpha)
-                behind_rgb = behind_rgb + w * c
-                behind_depth = behind_depth + w * depths[g]
+                gc = grad_rgb[p]
+                gd = grad_depth[p]
+                acc_c = acc_c + w * gc
+                acc_z = acc_z + w * gd
+                d_alpha = T * (wp.dot(c, gc) + z * gd) - (
+                    wp.dot(behind_rgb[p], gc) + behind_depth[p] * gd + grad_T[p] * out_T[p]
+                ) / (1.0 - alpha)
+                behind_rgb[p] = behind_rgb[p] + w * c
+                behind_depth[p] = behind_depth[p] + w * z
                 if raw < ALPHA_MAX:
-                    wp.atomic_add(g_opacities, k, d_alpha * G)
+                    acc_o = acc_o + d_alpha * G
                     d_power = -d_alpha * alpha
-                    wp.atomic_add(g_conics, k, wp.vec3(0.5 * dx * dx, dx * dy, 0.5 * dy * dy)
-                                  * d_power)
-                    wp.atomic_add(g_means2d, k, wp.vec2(-(q[0] * dx + q[1] * dy),
-                                                        -(q[1] * dx + q[2] * dy)) * d_power)
+                    acc_q = acc_q + wp.vec3(0.5 * dx * dx, dx * dy, 0.5 * dy * dy) * d_power
+                    acc_m = acc_m - wp.vec2(q[0] * dx + q[1] * dy, q[1] * dx + q[2] * dy) * \
+                        d_power
+        g_means2d[k] = acc_m
+        g_conics[k] = acc_q
+        g_opacities[k] = acc_o
+        g_colors[k] = acc_c
+        g_depths[k] = acc_z
         k = k - 1
 
 
-def _tile_launch(kernel, bins: Bins, inputs, device: str) -> None:
-    """One thread per pixel slot of every tile; on CPU the ranges are whole tiles."""
-    n_tiles = bins.tiles_x * bins.tiles_y
-    launch(kernel, n_tiles * TILE_PIXELS, inputs, device, align=TILE_PIXELS)
+def _band_launch(kernel, bins: Bins, inputs, device: str) -> None:
+    """One thread per band (bands differ in cost: the pool balances small ranges)."""
+    launch(kernel, bins.bands, inputs, device, grain=1)
 
 
 def _f32(x: torch.Tensor) -> torch.Tensor:
@@ -169,22 +172,24 @@ def _f32(x: torch.Tensor) -> torch.Tensor:
 
 class _FusedBlend(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means2d, conics, opacities, colors, depths, background, bins: Bins):
+    def forward(ctx, means2d, conics, opacities, colors, depths, background, bins: Bins,
+                rects):
         device = device_of(means2d)
         P = bins.height * bins.width
         f = means2d.new_zeros
-        out_rgb, out_T, out_depth = f(P, 3), f(P), f(P)
-        out_last = torch.zeros(P, dtype=torch.int32, device=means2d.device)
-        out_count = torch.zeros(P, dtype=torch.int32, device=means2d.device)
+        out_rgb, out_T, out_depth = f(P, 3), means2d.new_ones(P), f(P)
+        out_last, out_count, stopped = (torch.zeros(P, dtype=torch.int32,
+                                                    device=means2d.device) for _ in range(3))
         ins = [_f32(means2d), _f32(conics), _f32(opacities), _f32(colors), _f32(depths)]
         bg = wp.vec3(*[float(v) for v in background.detach().cpu().reshape(3)])
-        common = [array(bins.tile_start), array(bins.splat), bins.tiles_x, bins.width,
-                  bins.height, array(ins[0], wp.vec2), array(ins[1], wp.vec3), array(ins[2]),
-                  array(ins[3], wp.vec3), array(ins[4]), bg]
-        _tile_launch(_blend_forward, bins, common + [
+        common = [array(bins.band_start), array(bins.splat), array(rects, wp.vec4i),
+                  bins.width, bins.height, array(ins[0], wp.vec2), array(ins[1], wp.vec3),
+                  array(ins[2]), array(ins[3], wp.vec3), array(ins[4]), bg]
+        _band_launch(_blend_forward, bins, common + [
             array(out_rgb, wp.vec3), array(out_T), array(out_depth), array(out_last),
-            array(out_count)], device)
-        ctx.bins, ctx.common, ctx.device = bins, common, device
+            array(out_count), array(stopped)], device)
+        ctx.bins, ctx.common, ctx.device, ctx.background = bins, common, device, ins[0].new_tensor(
+            [float(v) for v in background.detach().cpu().reshape(3)])
         ctx.save_for_backward(*ins, out_T, out_last)
         ctx.mark_non_differentiable(out_count)
         return out_rgb, out_T, out_depth, out_count
@@ -200,16 +205,20 @@ class _FusedBlend(torch.autograd.Function):
         grads = [torch.zeros_like(out_T) if g is None else _f32(g) for g in (g_T, g_depth)]
         g_rgb = torch.zeros_like(colors[:1]).expand(len(out_T), 3).contiguous() \
             if g_rgb is None else _f32(g_rgb)
-        _tile_launch(_blend_backward, bins, ctx.common + [
+        T_now = out_T.clone()
+        behind_rgb = (out_T[:, None] * ctx.background).contiguous()
+        behind_depth = torch.zeros_like(out_T)
+        _band_launch(_blend_backward, bins, ctx.common + [
             array(out_T), array(out_last), array(g_rgb, wp.vec3), array(grads[0]),
-            array(grads[1]), array(e_means, wp.vec2), array(e_conics, wp.vec3), array(e_opac),
+            array(grads[1]), array(T_now), array(behind_rgb, wp.vec3), array(behind_depth),
+            array(e_means, wp.vec2), array(e_conics, wp.vec3), array(e_opac),
             array(e_colors, wp.vec3), array(e_depths)], ctx.device)
         ids = bins.splat.long()
 
         def gather(entry, like):
             return torch.zeros_like(like).index_add_(0, ids, entry)
         return (gather(e_means, means2d), gather(e_conics, conics), gather(e_opac, opacities),
-                gather(e_colors, colors), gather(e_depths, depths), None, None)
+                gather(e_colors, colors), gather(e_depths, depths), None, None, None)
 
 
 def blend_fused(projected: Projected, opacities: torch.Tensor, colors: torch.Tensor,
@@ -218,7 +227,8 @@ def blend_fused(projected: Projected, opacities: torch.Tensor, colors: torch.Ten
     pixels in row-major order (P = H W); differentiable in the projected splats' means, conics
     and depths, their opacities and colours."""
     rgb, T, depth, count = _FusedBlend.apply(projected.means2d, projected.conics, opacities,
-                                             colors, projected.depths, background, bins)
+                                             colors, projected.depths, background, bins,
+                                             projected.rect.contiguous())
     return {"rgb": rgb, "T": T, "depth_sum": depth, "count": count}
 
 

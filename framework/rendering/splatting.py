@@ -18,7 +18,7 @@ import torch
 
 from framework.core.contracts import Splats
 from framework.core.errors import InputError
-from framework.kernels.splatting_reference import bin_tiles, project
+from framework.kernels.splatting_reference import bin_bands, project
 
 #: the degree-1 spherical-harmonic constant
 SH_C1 = 0.4886025119029199
@@ -52,7 +52,7 @@ def rasterise(splats: Splats, K: torch.Tensor, camera_to_head: torch.Tensor, hei
     K = K.to(splats.means)
     camera_to_head = camera_to_head.to(splats.means)
     projected = project(splats.means, splats.covariances(), K, camera_to_head, height, width)
-    bins = bin_tiles(projected, height, width)
+    bins = bin_bands(projected, height, width)
     directions = torch.nn.functional.normalize(splats.means - camera_to_head[:3, 3], dim=-1)
     colors = sh_colors(splats.sh, directions)
     out = blend(projected, splats.opacities, colors, background.to(splats.means), bins)
@@ -68,4 +68,4 @@ def rasterise(splats: Splats, K: torch.Tensor, camera_to_head: torch.Tensor, hei
             "opacity": opacity.reshape(height, width),
             "depth": depth.reshape(height, width),
             "samples_per_ray": out["count"].to(opacity.dtype).reshape(height, width),
-            "means2d": projected.means2d, "visible": projected.radii > 0}
+            "means2d": projected.means2d, "visible": projected.visible}

@@ -53,7 +53,7 @@ def bake_cells(graph, resolution: int, codes: torch.Tensor, dilation: int,
                points_per_cell: int = 4, seed: int = 0) -> torch.Tensor:
     """Occupied bake cells ``[res^3]`` (bool) in canonical space: the occupancy grid's cells,
     warped by the deformer under ``codes [K, C]``, dilated by ``dilation`` cells."""
-    occupancy = graph.sampler.occupancy_grid()
+    occupancy = graph.occupancy_grid()
     if occupancy is None:
         raise ConfigError("task=bake needs an occupancy sampler (its grid says where the head is)")
     index = torch.nonzero(occupancy.occupied).squeeze(1)
@@ -88,7 +88,7 @@ def _thick_cells(graph, cells: torch.Tensor, occupied: torch.Tensor, resolution:
     sigma = torch.cat([sigma.new_zeros(1), sigma])
     corner_rows, _ = grid.trilinear_corners(grid.cell_points(cells, graph.aabb, resolution),
                                             graph.aabb, resolution, rows)
-    dense = sigma[corner_rows].amax(1) * graph.sampler.occupancy_grid().step_size >= min_thickness
+    dense = sigma[corner_rows].amax(1) * graph.occupancy_grid().step_size >= min_thickness
     keep = torch.zeros_like(occupied)
     keep[cells[dense]] = True
     grown = F.max_pool3d(keep.reshape(1, 1, *(resolution,) * 3).float(), 3, stride=1,
@@ -127,7 +127,7 @@ def seen_cells(graph, dataset, codes: torch.Tensor, compositor: Compositor, fram
     training pixel is haze or an unseen floater; rays still have to step through it (the
     samples per pixel the fused marcher pays), and from the other seats it is speckle.
     """
-    occupancy = graph.sampler.occupancy_grid()
+    occupancy = graph.occupancy_grid()
     lattice = None if graph.deformer.rigid else WarpLattice.of(occupancy, warp_grid_res)
     data = dataset.tensors("train", device=occupancy.aabb.device)
     height, width = dataset.image_size
@@ -173,6 +173,9 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path",
     saved = checkpoint.load(checkpoint_path)
     avatar = avatar_from(saved, checkpoint_path, device)
     graph = avatar.graph
+    if graph.splatted:
+        raise ConfigError(f"task=bake: {checkpoint_path} is a Gaussian head (a splat field): it "
+                          "is already explicit and renders by rasterising, with nothing to bake")
     dataset = avatar.training_dataset()
     codes = avatar.normalise(dataset.tensors("train", device=device)["expressions"])
     bank = farthest_codes(codes, occupancy_codes)
@@ -193,7 +196,7 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path",
         trainer = Trainer(cfg, dataset, Path(output).parent, device, opts=train, graph=graph,
                           param_groups=groups)
         loss0, loss1 = distil(trainer, opts.steps)
-    occupancy = graph.sampler.occupancy_grid()
+    occupancy = graph.occupancy_grid()
     before = int(occupancy.occupied.sum())
     if opts.prune_weight > 0:
         seen = seen_cells(graph, dataset, codes, COMPOSITORS[opts.kernels], opts.prune_frames)

@@ -252,7 +252,9 @@ class Trainer:
                 "aabb": self.aabb.cpu(), "code_dim": self.dataset.expression_dim,
                 "expression_mean": self.code_mean, "expression_std": self.code_std,
                 "background": self.background.cpu(), "code_source": self.dataset.code_source,
-                **self.dataset.reference(self.ckpt_path), "face_model": self.face_model}
+                **self.dataset.reference(self.ckpt_path), "face_model": self.face_model,
+                **({"image_queue": torch.tensor(self.batcher.queue, dtype=torch.long)}
+                   if self.splatting else {})}
 
     def save(self) -> None:
         checkpoint.save(self.ckpt_path, self.state())
@@ -278,6 +280,13 @@ class Trainer:
                                          f"{list(value.shape)} for a weight of "
                                          f"{list(p.shape)}")
         checkpoint.load_state(path, self.scheduler, saved.get("scheduler"), "scheduler")
+        if self.splatting:  # the frames left in this epoch's order
+            queue = saved.get("image_queue")
+            if not isinstance(queue, torch.Tensor) or queue.ndim != 1 or (len(queue) and (
+                    int(queue.min()) < 0 or int(queue.max()) >= self.batcher.n_frames)):
+                raise InputError(f"checkpoint {path}: image_queue is missing or not a list of "
+                                 f"train frames (0..{self.batcher.n_frames - 1})")
+            self.batcher.queue = queue.tolist()
         for key, restore in (("rng_torch", torch.set_rng_state),
                              ("rng_batch", self.batcher.generator.set_state)):
             if key not in saved:

@@ -131,9 +131,9 @@ class GaussianField(SplatField):
         self.register_buffer("mesh_base", torch.zeros(0, 3))
         self.register_buffer("mesh_basis", torch.zeros(code_dim, 0, 3))
         self.register_buffer("triangles", torch.zeros(0, 3, dtype=torch.long))
-        # densification statistics (not checkpointed: a resume restarts the window)
-        self.register_buffer("grad_sum", torch.zeros(0), persistent=False)
-        self.register_buffer("grad_count", torch.zeros(0), persistent=False)
+        # densification statistics since the last densification (checkpointed: exact resume)
+        self.register_buffer("grad_sum", torch.zeros(0))
+        self.register_buffer("grad_count", torch.zeros(0))
 
     # -- state: every tensor takes the shape of the state it loads (the count is learned)
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
@@ -142,9 +142,6 @@ class GaussianField(SplatField):
             if tensor is not None and key in state_dict and \
                     state_dict[key].ndim == tensor.ndim:
                 tensor.data = tensor.data.new_empty(state_dict[key].shape)
-        n = self.means.shape[0]
-        self.grad_sum = self.grad_sum.new_zeros(n)
-        self.grad_count = self.grad_count.new_zeros(n)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def __len__(self) -> int:
@@ -197,7 +194,9 @@ class GaussianField(SplatField):
 
     def _set(self, **values: torch.Tensor) -> None:
         for name, value in values.items():
-            getattr(self, name).data = value.contiguous()
+            param = getattr(self, name)
+            param.data = value.contiguous()
+            param.grad = None  # of the old rows
         n = self.means.shape[0]
         self.grad_sum = self.means.new_zeros(n)
         self.grad_count = self.means.new_zeros(n)

@@ -200,7 +200,10 @@ def build_package(avatar, warp_grid_res: Optional[int] = None
     from framework.kernels.march import MAX_LOG_DENSITY
 
     graph = avatar.graph
-    field, occupancy = graph.field, graph.sampler.occupancy_grid()
+    if graph.splatted:
+        raise ConfigError("task=export export.format=web: a Gaussian head (a splat field) has "
+                          "no web package yet; the page renders baked avatars (task=bake)")
+    field, occupancy = graph.field, graph.occupancy_grid()
     sparse = field.sparse_grid() if isinstance(field, DeferredField) else None
     if sparse is None:
         raise ConfigError("export.format=web needs a baked avatar: run task=bake first, then "
