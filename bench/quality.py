@@ -9,7 +9,14 @@ Rows with ``perturb`` train on the dataset with every *train* camera perturbed b
 rotation and translation of the given size (held-out cameras stay exact, so scoring is fair),
 and report the cameras' error against the truth before and after refinement.
 
+``--fields nerf,gaussians`` runs every row once per field (``field=<name>``), interleaved
+row by row, so the two representations meet the same moments of the machine; ``--seeds 0,1,2``
+repeats each. Each row also says where its error is: PSNR inside the face, on the hair (the
+rest of the mask), on the mask's border and on the background (``psnr_face_val`` ...; the
+error image beside the regions is ``<row>/evaluate/error_regions.png``).
+
     python bench/quality.py --rows synthetic,synthetic_pose --preset fast
+    python bench/quality.py --rows synthetic,carphone,single_face --fields nerf,gaussians
     python bench/quality.py --list
 """
 
@@ -56,7 +63,8 @@ ROWS = {
     "single_face_full": ("single_face.mp4", ["refiner=full"], None),
 }
 KEYS = ["train_steps", "train_psnr", "psnr_val", "ssim_val", "psnr_masked_val",
-        "psnr_novel", "coverage_yaw_deg", "seat_depth_error_mm_max", "train_color_saturation",
+        "psnr_face_val", "psnr_hair_val", "psnr_border_val", "psnr_background_val",
+        "psnr_novel", "ssim_novel", "ms_per_frame", "coverage_yaw_deg", "seat_depth_error_mm_max", "train_color_saturation",
         "psnr_right_val", "psnr_ttf_val", "camera_error_deg_before", "camera_error_deg_after",
         "camera_error_mm_before", "camera_error_mm_after", "minutes"]
 
@@ -118,11 +126,14 @@ def camera_errors(checkpoint: Path, dataset: Path):
             before["translation_error_mm_mean"], after["translation_error_mm_mean"])
 
 
-def run_row(name: str, preset: str, out: Path, extra) -> dict:
+def run_row(name: str, preset: str, out: Path, extra, field: str = "", seed: int = 0) -> dict:
     from tests.conftest import run_cli
 
     clip, overrides, perturb = ROWS[name]
-    run_dir = out / name
+    overrides = overrides + ([f"field={field}"] if field else []) + \
+        ([f"seed={seed}"] if seed else [])
+    label = name + (f"@{field}" if field else "") + (f"#{seed}" if seed else "")
+    run_dir = out / label
     if run_dir.exists():
         shutil.rmtree(run_dir)
     if clip == "synthetic":
@@ -155,7 +166,8 @@ def run_row(name: str, preset: str, out: Path, extra) -> dict:
         (metrics["camera_error_deg_before"], metrics["camera_error_deg_after"],
          metrics["camera_error_mm_before"], metrics["camera_error_mm_after"]) = \
             camera_errors(run_dir / "train" / "checkpoint.pt", noisy)
-    return {"row": name, "clip": clip, "overrides": overrides + extra, "perturb": perturb,
+    return {"row": label, "clip": clip, "field": field or "nerf", "seed": seed,
+            "overrides": overrides + extra, "perturb": perturb,
             **{k: metrics.get(k) for k in KEYS}}
 
 
@@ -164,6 +176,9 @@ def main() -> None:
     parser.add_argument("--rows", default="synthetic,carphone,single_face")
     parser.add_argument("--preset", default="balanced")
     parser.add_argument("--out", type=Path, default=REPO / "bench/results/quality")
+    parser.add_argument("--fields", default="",
+                        help="comma-separated fields; each row runs once per field")
+    parser.add_argument("--seeds", default="0", help="comma-separated seeds per row")
     parser.add_argument("--list", action="store_true", help="list the rows and exit")
     parser.add_argument("overrides", nargs="*", help="extra overrides for every row")
     args = parser.parse_args()
@@ -178,9 +193,11 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     from tqdm import tqdm
 
+    runs = [(name, field, int(seed)) for name in names for seed in args.seeds.split(",")
+            for field in (args.fields.split(",") if args.fields else [""])]
     rows = []
-    for name in tqdm(names, desc="quality", unit="row"):
-        rows.append(run_row(name, args.preset, args.out, args.overrides))
+    for name, field, seed in tqdm(runs, desc="quality", unit="row"):
+        rows.append(run_row(name, args.preset, args.out, args.overrides, field, seed))
         (args.out / "quality.json").write_text(json.dumps(rows, indent=2))
     print(table(rows))
     sheet(rows, args.out, args.out / "quality.png")
@@ -191,9 +208,9 @@ def table(rows) -> str:
         return "" if v is None else f"{v:.2f}" if isinstance(v, float) else str(v)
 
     keys = [k for k in KEYS if any(r.get(k) is not None for r in rows)]
-    lines = ["| row | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
-    lines += ["| " + r["row"] + " | " + " | ".join(cell(r.get(k)) for k in keys) + " |"
-              for r in rows]
+    lines = ["| row | field | " + " | ".join(keys) + " |", "|---" * (len(keys) + 2) + "|"]
+    lines += ["| " + r["row"] + " | " + r.get("field", "nerf") + " | " +
+              " | ".join(cell(r.get(k)) for k in keys) + " |" for r in rows]
     return "\n".join(lines)
 
 
@@ -208,7 +225,7 @@ def sheet(rows, out: Path, path: Path) -> None:
                              gridspec_kw={"width_ratios": [1, 2]})
     for (a, b), row in zip(axes, rows):
         run = out / row["row"]
-        for ax, image in ((a, run / "evaluate" / "eval_val.png"),
+        for ax, image in ((a, run / "evaluate" / "error_regions.png"),
                           (b, run / "render" / "seats.png")):
             if image.exists():
                 ax.imshow(plt.imread(image))

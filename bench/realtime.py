@@ -92,6 +92,8 @@ def configurations(args, plain, baked) -> Dict[str, Callable]:
         onnx = load_avatar(args.checkpoint)
         use_backend(onnx, InferenceConfig(backend="onnx", onnx_model=args.onnx))
         out["onnx+cull"] = renderer(onnx, **torch_)
+    if args.gaussians:  # another representation of the same head: field=gaussians
+        out["gaussians (rasterise)"] = renderer(load_avatar(args.gaussians))
     if args.compile:
         compiled = load_avatar(args.baked)
         field = compiled.graph.field
@@ -152,10 +154,13 @@ def mediapipe_detect_ms(args, frames: int) -> List[float]:
     return times
 
 
-def live_frames(args, frames: int) -> Dict[str, Dict[str, float]]:
-    """The live frame through ``task=stream`` on the baked avatar's synthetic clip (two seat
-    views at ``--size``, every frame processed), without and with the previous frame's mask;
-    MediaPipe's detect time on the real clip is added per frame (``frame_ms_*``)."""
+def live_frames(args, frames: int, avatar: str,
+                modes=(("cull+warp-grid", 0), ("cull+warp-grid+mask", None))
+                ) -> Dict[str, Dict[str, float]]:
+    """The live frame through ``task=stream`` on ``avatar``'s synthetic clip (two seat views
+    at ``--size``, every frame processed), without and with the previous frame's mask (None:
+    ``--mask-radius``); MediaPipe's detect time on the real clip is added per frame
+    (``frame_ms_*``)."""
     from hydra import compose, initialize_config_module
 
     from framework.core import registry
@@ -164,8 +169,9 @@ def live_frames(args, frames: int) -> Dict[str, Dict[str, float]]:
     load_plugins()
     detect = mediapipe_detect_ms(args, frames)
     result: Dict[str, Dict[str, float]] = {}
-    for mode, radius in (("cull+warp-grid", 0), ("cull+warp-grid+mask", args.mask_radius)):
-        overrides = ["task=stream", f"avatar={args.baked}", "stream.size="
+    for mode, radius in modes:
+        radius = args.mask_radius if radius is None else radius
+        overrides = ["task=stream", f"avatar={avatar}", "stream.size="
                      f"{args.size}", "stream.views=[2,4]", f"stream.max_frames={frames}",
                      "stream.realtime=false", "stream.write_video=false",
                      f"inference.mask_radius={radius}", *args.data]
@@ -188,12 +194,12 @@ def live_frames(args, frames: int) -> Dict[str, Dict[str, float]]:
 
 def table(rows: Dict[str, Dict]) -> str:
     cats = list(CATEGORIES)
-    head = ("| configuration | ms/view median | p95 | samples/pixel | PSNR vs baseline (dB) | "
-            "held-out PSNR (dB) | " + " | ".join(cats) + " |")
-    lines = [head, "|" + "---|" * (6 + len(cats))]
+    head = ("| configuration | field | ms/view median | p95 | samples (splats) per pixel | "
+            "PSNR vs baseline (dB) | held-out PSNR (dB) | " + " | ".join(cats) + " |")
+    lines = [head, "|" + "---|" * (7 + len(cats))]
     for name, r in rows.items():
         prof = r["profile"]
-        lines.append(f"| {name} | {r['ms_median']:.1f} | {r['ms_p95']:.1f} | "
+        lines.append(f"| {name} | {r['field']} | {r['ms_median']:.1f} | {r['ms_p95']:.1f} | "
                      f"{r['samples_per_pixel']:.2f} | {r['psnr_vs_baseline']:.2f} | "
                      f"{r['psnr_held_out']:.2f} | " +
                      " | ".join(f"{prof.get(c, 0.0):.1f}" for c in cats) + " |")
@@ -234,6 +240,8 @@ def main() -> None:
     parser.add_argument("--baked", required=True)
     parser.add_argument("--onnx", help="directory written by task=export")
     parser.add_argument("--compile", action="store_true", help="also torch.compile the lookups")
+    parser.add_argument("--gaussians", help="a field=gaussians checkpoint trained on the same "
+                                            "dataset: its rasterised views and live frame")
     parser.add_argument("--compare-baked", nargs="*", default=[], metavar="NAME=PATH",
                         help="other bakes of the same avatar, one fused row each")
     parser.add_argument("--lattices", nargs="*", type=int, default=[16, 64],
@@ -264,14 +272,21 @@ def main() -> None:
     timed = time_views(renders, views, args.frames)
     truth = quality_vs_truth(renders, native)
     base = timed["baseline"]["images"]
+    field_of = {name: "gaussians" if name.startswith("gaussians") else
+                "baked" if "baked" in name else "nerf" for name in timed}
     rows = {}
     for name, r in timed.items():
-        rows[name] = {"ms_median": statistics.median(r["ms"]), "ms_p95": _p95(r["ms"]),
+        rows[name] = {"field": field_of[name],
+                      "ms_median": statistics.median(r["ms"]), "ms_p95": _p95(r["ms"]),
                       "samples_per_pixel": float(np.mean(r["spp"])),
                       "psnr_vs_baseline": float(np.mean([_psnr(a, b) for a, b in
                                                          zip(r["images"], base)])),
                       "psnr_held_out": truth[name], "profile": r["profile"]}
-    live = live_frames(args, args.live_frames)
+    live = live_frames(args, args.live_frames, args.baked)
+    if args.gaussians:
+        live.update({f"gaussians: {mode}": row for mode, row in live_frames(
+            args, args.live_frames, args.gaussians, (("rasterise", 0),)).items()
+            if isinstance(row, dict)})
     load = os.getloadavg()
     info = {"machine": f"{os.cpu_count()} CPU cores, torch {torch.__version__}, "
                        f"{args.threads} threads", "date": time.strftime("%Y-%m-%d %H:%M UTC",
@@ -283,7 +298,8 @@ def main() -> None:
     print(f"{info['machine']}; load average {load[0]:.1f}; {len(views)} held-out views at "
           f"{args.size}^2 (held-out PSNR at {dataset.image_size[0]}^2)")
     print(table(rows))
-    print("\nlive frame through task=stream (baked; detect + pose + two seat views):")
+    print("\nlive frame through task=stream (baked, and the Gaussian head where given; detect "
+          "+ pose + two seat views):")
     for mode, r in live.items():
         if not isinstance(r, dict):
             continue

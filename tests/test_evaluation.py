@@ -55,3 +55,23 @@ def test_an_empty_mask_has_no_masked_score():
     m = image_metrics(_grey(0.4), _grey(), torch.zeros(H, W))
     assert math.isnan(m["psnr_masked"]) and math.isnan(m["ssim_masked"])
     assert m["psnr"] == pytest.approx(20.0, abs=1e-4)
+
+
+def test_region_map_splits_face_hair_border_and_background():
+    import numpy as np
+
+    from framework.inference.evaluation import region_map, region_metrics
+
+    mask = torch.zeros(20, 20)
+    mask[4:16, 4:16] = 1
+    landmarks = np.array([[8.0, 8.0], [12.0, 8.0], [12.0, 12.0], [8.0, 12.0]])
+    labels = region_map(mask, landmarks)
+    assert labels[10, 10] == 1 and labels[6, 13] == 2  # inside the hull / the rest of the mask
+    assert labels[4, 10] == 3 and labels[15, 10] == 3 and labels[2, 10] == 3  # the edge band
+    assert labels[0, 0] == 4
+    truth = torch.zeros(20, 20, 3)
+    render = truth.clone()
+    render[labels == 2] = 0.1  # an error on the hair alone
+    scores = region_metrics(render, truth, labels)
+    assert scores["psnr_hair"] == pytest.approx(20.0, abs=1e-4)
+    assert scores["psnr_face"] > 100 and scores["psnr_background"] > 100

@@ -31,7 +31,7 @@ def evidence(mesh=True, shift=(0.0, 0.0, 0.0)):
     basis = torch.zeros(2, 4, 3)
     basis[0] = torch.tensor(shift)
     points = torch.rand(100, 3) * 0.1 - 0.05
-    return SplatEvidence(points=points, color_at=lambda p: torch.full((len(p), 3), 0.25),
+    return SplatEvidence(points=points, surface=points.norm(dim=1) > 0.04, color_at=lambda p: torch.full((len(p), 3), 0.25),
                          cell_size=0.01, mesh_base=base if mesh else None,
                          mesh_basis=basis if mesh else None,
                          triangles=torch.tensor([[0, 1, 2], [0, 2, 3]]) if mesh else None)

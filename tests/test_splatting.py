@@ -31,7 +31,7 @@ def scene(n, seed=0, spread=0.15, size=0.02, dtype=torch.float32):
 def blend(kind, means, cov, opacity, colors, height=H, width=W, K=K, cam=EYE, bg=BG):
     projected = ref.project(means, cov, K.to(means), cam.to(means), height, width)
     bins = ref.bin_bands(projected, height, width)
-    return ref.blender(kind)(projected, opacity, colors, bg.to(means), bins)
+    return ref.splatter(kind).blend(projected, opacity, colors, bg.to(means), bins)
 
 
 def loss_of(out):
@@ -53,6 +53,39 @@ def test_fused_blend_matches_reference_values_and_gradients(n, seed):
     assert torch.equal(fused["count"], torch_out["count"])
     for a, b in zip(g_fused, g_torch):
         torch.testing.assert_close(a, b, atol=1e-4 * max(1.0, float(b.abs().max())), rtol=1e-3)
+
+
+@pytest.mark.parametrize("scale", [1e-6, 0.02, 1e3])
+def test_fused_projection_matches_the_reference(scale):
+    from kornia.geometry.conversions import quaternion_to_rotation_matrix
+
+    g = torch.Generator().manual_seed(9)
+    n = 500
+    means = torch.randn(n, 3, generator=g) * 0.3 + torch.tensor([0.0, 0.0, 0.5])
+    means[:20, 2] = torch.linspace(-0.5, 0.02, 20)  # behind, on and just before the camera
+    rotations = quaternion_to_rotation_matrix(torch.nn.functional.normalize(
+        torch.randn(n, 4, generator=g), dim=1))
+    scales = torch.rand(n, 3, generator=g) * scale + 1e-7
+    cam = torch.eye(4)
+    cam[:3, 3] = torch.tensor([0.01, -0.02, 0.0])
+    with torch.no_grad():
+        fused = ref.splatter("warp").project(means, rotations, scales, K, cam, H, W)
+        torch_ = ref.project_splats(means, rotations, scales, K, cam, H, W)
+    assert torch.equal(fused.visible, torch_.visible)
+    seen = torch_.visible
+    assert int(seen.sum()) > 0
+    torch.testing.assert_close(fused.means2d[seen], torch_.means2d[seen], atol=1e-3, rtol=1e-5)
+    torch.testing.assert_close(fused.conics[seen], torch_.conics[seen], atol=1e-6, rtol=1e-3)
+    torch.testing.assert_close(fused.depths, torch_.depths, atol=1e-6, rtol=1e-6)
+    assert (fused.rect[seen] - torch_.rect[seen]).abs().max() <= 1  # a pixel at a .5 edge
+
+
+def test_the_fused_projection_defers_to_autograd_when_a_gradient_is_needed():
+    means = torch.tensor([[0.0, 0.0, 1.0]], requires_grad=True)
+    out = ref.splatter("warp").project(means, torch.eye(3)[None], torch.full((1, 3), 0.01),
+                                       K, EYE, H, W)
+    out.means2d.sum().backward()
+    assert means.grad is not None and means.grad.abs().sum() > 0
 
 
 def test_reference_gradients_match_finite_differences():
@@ -160,11 +193,11 @@ def test_rasterise_refuses_more_splats_than_the_cap_and_reports_ray_depth():
     splats = Splats(means, torch.eye(3).expand(30, 3, 3), torch.full((30, 3), 0.01), opacity,
                     ((colors - 0.5) / 0.28209479177387814)[:, None, :])
     with pytest.raises(InputError, match="exceed the limit"):
-        rasterise(splats, K, EYE, H, W, BG, ref.blender("warp"), max_splats=29)
+        rasterise(splats, K, EYE, H, W, BG, ref.splatter("warp"), max_splats=29)
     # one splat straight ahead at distance 1 along a slanted pixel ray: depth is the distance
     one = Splats(torch.tensor([[0.3, 0.0, 1.0]]), torch.eye(3)[None], torch.full((1, 3), 0.05),
                  torch.tensor([0.9]), torch.zeros(1, 1, 3))
-    out = rasterise(one, K, EYE, H, W, BG, ref.blender("warp"), max_splats=1)
+    out = rasterise(one, K, EYE, H, W, BG, ref.splatter("warp"), max_splats=1)
     row, col = 12, int(20 + 40 * 0.3)  # the projected centre's pixel
     ray = torch.tensor([(col + 0.5 - 20) / 40, (row + 0.5 - 12) / 40, 1.0])
     assert out["depth"][row, col].item() == pytest.approx(float(ray.norm()), rel=1e-5)

@@ -457,21 +457,17 @@ class Splats:
     def __len__(self) -> int:
         return self.means.shape[0]
 
-    def covariances(self) -> torch.Tensor:
-        """``[N, 3, 3]``: ``R diag(s^2) R^T``."""
-        rs = self.rotations * self.scales[:, None, :]
-        return rs @ rs.transpose(1, 2)
-
 
 @dataclass
 class SplatEvidence:
     """What a splat field is initialised from (framework/training/splat_init.py): points
-    inside the masks' visual hull ``[P, 3]`` and ``color_at(points [Q, 3]) -> [Q, 3]`` (the
-    photographed colour there); the clip's face mesh when it has one, as a function of the
-    normalised code: vertices ``mesh_base [V, 3] + code . mesh_basis [C, V, 3]`` and
-    ``triangles [T, 3]`` (None without a mesh)."""
+    inside the masks' visual hull ``[P, 3]`` (``surface [P]``: those on its surface) and
+    ``color_at(points [Q, 3]) -> [Q, 3]`` (the photographed colour there); the clip's face
+    mesh when it has one, as a function of the normalised code: vertices ``mesh_base [V, 3] +
+    code . mesh_basis [C, V, 3]`` and ``triangles [T, 3]`` (None without a mesh)."""
 
     points: torch.Tensor
+    surface: torch.Tensor
     color_at: Callable[[torch.Tensor], torch.Tensor]
     cell_size: float
     mesh_base: Optional[torch.Tensor] = None

@@ -22,6 +22,21 @@ from framework.core.errors import ConfigError, InputError
 from framework.geometry import grid
 
 
+def project_cells(points: torch.Tensor, camera_to_head: torch.Tensor, K: torch.Tensor,
+                  height: int, width: int):
+    """The pixel (``row``, ``col`` ``[N]``, clamped into the view) each head-frame point
+    projects to, and ``in_frame [N]``: in front of the camera and inside the view."""
+    R, t = camera_to_head[:3, :3], camera_to_head[:3, 3]
+    p = (points - t) @ R  # head -> camera: R^T (x - t)
+    z = p[:, 2]
+    front = z > 1e-6
+    zs = torch.where(front, z, torch.ones_like(z))
+    u = K[0, 0] * p[:, 0] / zs + K[0, 2]
+    v = K[1, 1] * p[:, 1] / zs + K[1, 2]
+    in_frame = front & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    return v.clamp(0, height - 1).long(), u.clamp(0, width - 1).long(), in_frame
+
+
 def carve(dataset, resolution: int = 64, split: str = "train", tolerance: float = 0.05,
           min_views: int = 1) -> torch.Tensor:
     """Boolean visual hull ``[R, R, R]`` over ``dataset.scene_aabb`` (see the module docstring).
@@ -44,22 +59,15 @@ def carve(dataset, resolution: int = 64, split: str = "train", tolerance: float 
     seen = torch.zeros(len(centres), dtype=torch.int32)
     inside = torch.zeros(len(centres), dtype=torch.int32)
     for c2h, K, mask in zip(cameras, intrinsics, masks):
-        R, t = c2h[:3, :3], c2h[:3, 3]
-        p = (centres - t) @ R  # head -> camera: R^T (x - t)
-        z = p[:, 2]
+        row, col, in_frame = project_cells(centres, c2h, K, H, W)
+        z = (centres - c2h[:3, 3]) @ c2h[:3, 2]
         front = z > 1e-6
-        zs = torch.where(front, z, torch.ones_like(z))
-        u = K[0, 0] * p[:, 0] / zs + K[0, 2]
-        v = K[1, 1] * p[:, 1] / zs + K[1, 2]
-        in_frame = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
         if front.any():
             radius_px = math.ceil(float(K[0, 0]) * half_diagonal / float(z[front].min()))
         else:
             radius_px = 0
         grown = F.max_pool2d(mask[None, None], 2 * radius_px + 1, stride=1,
                              padding=radius_px)[0, 0] if radius_px else mask
-        col = u.clamp(0, W - 1).long()
-        row = v.clamp(0, H - 1).long()
         hit = grown[row, col] > 0.5
         seen += in_frame.int()
         inside += (in_frame & hit).int()

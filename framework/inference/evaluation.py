@@ -53,6 +53,63 @@ def image_metrics(render: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor
     return metrics
 
 
+#: the regions ``region_metrics`` scores, in the order of ``region_map``'s labels 1..4
+REGIONS = ("face", "hair", "border", "background")
+#: the mask border's half-width in pixels (the silhouette, where masks and splats disagree)
+BORDER_PX = 2
+
+
+def region_map(mask: torch.Tensor, landmarks: np.ndarray) -> torch.Tensor:
+    """``[H, W]`` labels: 1 face (inside the convex hull of the frame's 2-D landmarks), 2 hair
+    (the rest of the mask: hair, ears, neck), 3 border (within ``BORDER_PX`` of the mask's
+    edge), 4 background -- so a score says *where* an avatar is wrong, not only how much."""
+    import cv2
+    import torch.nn.functional as F
+
+    inside = (mask > 0.5).float()[None, None]
+    k = 2 * BORDER_PX + 1
+    grown = F.max_pool2d(inside, k, 1, BORDER_PX)[0, 0] > 0
+    shrunk = -F.max_pool2d(-inside, k, 1, BORDER_PX)[0, 0] > 0
+    hull = np.zeros(mask.shape, np.uint8)
+    points = np.asarray(landmarks, np.float32).reshape(-1, 2)
+    points = points[np.isfinite(points).all(1)]
+    if len(points) >= 3:
+        cv2.fillConvexPoly(hull, cv2.convexHull(points).astype(np.int32), 1)
+    face = torch.from_numpy(hull.astype(bool)).to(mask.device)
+    labels = torch.full(mask.shape, 4, dtype=torch.uint8, device=mask.device)
+    labels[shrunk] = 2
+    labels[shrunk & face] = 1
+    labels[grown & ~shrunk] = 3
+    return labels
+
+
+def region_metrics(render: torch.Tensor, truth: torch.Tensor, labels: torch.Tensor
+                   ) -> Dict[str, float]:
+    """PSNR per region of ``region_map`` (``psnr_face``, ``psnr_hair``, ``psnr_border``,
+    ``psnr_background``; NaN for a region the frame lacks)."""
+    squared = ((render - truth) ** 2).mean(dim=-1)
+    out = {}
+    for label, name in enumerate(REGIONS, start=1):
+        part = labels == label
+        out[f"psnr_{name}"] = psnr(squared[part].mean().item()) if part.any() else float("nan")
+    return out
+
+
+def error_regions(render: torch.Tensor, truth: torch.Tensor, labels: torch.Tensor
+                  ) -> torch.Tensor:
+    """truth | render | error (x4) | the regions (face red, hair green, border blue,
+    background black), ``[H, 4W, 3]``: where the error sits, at a glance."""
+    error = ((render - truth).abs().mean(-1, keepdim=True) * 4).clamp(0, 1).expand(-1, -1, 3)
+    palette = torch.tensor([[0, 0, 0], [1, 0.2, 0.2], [0.2, 0.8, 0.2], [0.3, 0.4, 1], [0, 0, 0]],
+                           device=render.device)
+    return torch.cat([truth, render, error, palette[labels.long()]], dim=1)
+
+
+def _mean_ignoring_nan(values: List[float]) -> float:
+    finite = [v for v in values if v == v]
+    return float(np.mean(finite)) if finite else float("nan")
+
+
 def side_by_side(render: Dict[str, torch.Tensor], truth: torch.Tensor) -> torch.Tensor:
     """truth | render | error (x4, clipped) | depth (normalised over the head), ``[H, 4W, 3]``."""
     error = ((render["rgb"] - truth).abs().mean(-1, keepdim=True) * 4).clamp(0, 1).expand(-1, -1, 3)
@@ -67,7 +124,7 @@ def side_by_side(render: Dict[str, torch.Tensor], truth: torch.Tensor) -> torch.
 def _summarise(prefix: str, rows: List[Dict[str, float]]) -> Dict[str, float]:
     if not rows:
         return {}
-    return {f"{k}_{prefix}": float(np.mean([r[k] for r in rows])) for k in rows[0]}
+    return {f"{k}_{prefix}": _mean_ignoring_nan([r[k] for r in rows]) for k in rows[0]}
 
 
 def render_held_out(avatar: Avatar, renderer: Renderer, val: Dict[str, torch.Tensor], i: int,
@@ -119,6 +176,7 @@ def evaluate(avatar: Avatar, renderer: Renderer, dataset: Dataset, output_dir: P
     (their pose and code come from an occluded or badly fitted frame) are skipped."""
     bg, device = avatar.background, avatar.device
     val = dataset.tensors("val", device=device)
+    landmarks = dataset.landmarks("val")
     n = len(val["images"]) if not max_frames else min(max_frames, len(val["images"]))
     height, width = dataset.image_size
     rows, seconds, spr = [], [], []
@@ -131,9 +189,12 @@ def evaluate(avatar: Avatar, renderer: Renderer, dataset: Dataset, output_dir: P
         spr.append(out["samples_per_ray"].mean().item())
         mask = val["masks"][i]
         truth = val["images"][i] * mask[..., None] + bg * (1 - mask[..., None])
-        rows.append(image_metrics(out["rgb"], truth, mask))
+        labels = region_map(mask, landmarks[i])
+        rows.append({**image_metrics(out["rgb"], truth, mask),
+                     **region_metrics(out["rgb"], truth, labels)})
         if i == 0:
             write_png(output_dir / "eval_val.png", side_by_side(out, truth))
+            write_png(output_dir / "error_regions.png", error_regions(out["rgb"], truth, labels))
     metrics = _summarise("val", rows)
 
     excluded = dataset.excluded()

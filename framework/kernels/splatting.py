@@ -29,6 +29,8 @@ wp = warp()
 wp.set_module_options({"enable_backward": False})  # the backward is written by hand below
 
 BAND = wp.constant(ref.BAND)
+NEAR = wp.constant(ref.NEAR)
+LOW_PASS = wp.constant(ref.LOW_PASS)
 ALPHA_MIN = wp.constant(ref.ALPHA_MIN)
 ALPHA_MAX = wp.constant(ref.ALPHA_MAX)
 T_MIN = wp.constant(ref.T_MIN)
@@ -164,6 +166,80 @@ def _blend_backward(first: int, band_start: wp.array(dtype=wp.int32),
 def _band_launch(kernel, bins: Bins, inputs, device: str) -> None:
     """One thread per band (bands differ in cost: the pool balances small ranges)."""
     launch(kernel, bins.bands, inputs, device, grain=1)
+
+
+@wp.kernel
+def _project_forward(first: int, means: wp.array(dtype=wp.vec3),
+                     rotations: wp.array(dtype=wp.mat33), scales: wp.array(dtype=wp.vec3),
+                     R: wp.mat33, t: wp.vec3, fx: float, fy: float, cx: float, cy: float,
+                     lim_x: float, lim_y: float, width: int, height: int,
+                     out_means2d: wp.array(dtype=wp.vec2), out_conics: wp.array(dtype=wp.vec3),
+                     out_depths: wp.array(dtype=float), out_rects: wp.array(dtype=wp.vec4i)):
+    """One thread per splat: the reference's ``project`` (its rules, in float32)."""
+    i = wp.tid() + first
+    p = wp.transpose(R) * (means[i] - t)
+    z = p[2]
+    out_depths[i] = z
+    out_rects[i] = wp.vec4i(0, 0, 0, 0)
+    out_conics[i] = wp.vec3(0.0, 0.0, 0.0)
+    if not (z > NEAR):
+        out_means2d[i] = wp.vec2(cx, cy)
+        return
+    out_means2d[i] = wp.vec2(fx * p[0] / z + cx, fy * p[1] / z + cy)
+    tx = wp.clamp(p[0] / z, -lim_x, lim_x)
+    ty = wp.clamp(p[1] / z, -lim_y, lim_y)
+    J = wp.mat33(fx / z, 0.0, -fx * tx / z, 0.0, fy / z, -fy * ty / z, 0.0, 0.0, 0.0)
+    s = scales[i]
+    rs = rotations[i] * wp.diag(s)
+    M = J * wp.transpose(R)
+    cov = M * (rs * wp.transpose(rs)) * wp.transpose(M)
+    a = cov[0, 0] + LOW_PASS
+    b = cov[0, 1]
+    c = cov[1, 1] + LOW_PASS
+    det = a * c - b * b
+    if not (det > 0.0) or not wp.isfinite(det):
+        return
+    out_conics[i] = wp.vec3(c / det, -b / det, a / det)
+    half_x = 3.0 * wp.sqrt(wp.max(a, 0.0))
+    half_y = 3.0 * wp.sqrt(wp.max(c, 0.0))
+    m = out_means2d[i]
+    if not (wp.isfinite(half_x) and wp.isfinite(half_y) and wp.isfinite(m[0])
+            and wp.isfinite(m[1])):
+        return
+    w = float(width)
+    h = float(height)
+    x0 = wp.clamp(wp.ceil(m[0] - half_x - 0.5), 0.0, w)
+    x1 = wp.clamp(wp.floor(m[0] + half_x - 0.5) + 1.0, -1.0, w)
+    y0 = wp.clamp(wp.ceil(m[1] - half_y - 0.5), 0.0, h)
+    y1 = wp.clamp(wp.floor(m[1] + half_y - 0.5) + 1.0, -1.0, h)
+    out_rects[i] = wp.vec4i(int(x0), int(x1), int(y0), int(y1))
+
+
+def project_fused(means: torch.Tensor, rotations: torch.Tensor, scales: torch.Tensor,
+                  K: torch.Tensor, camera_to_head: torch.Tensor, height: int, width: int
+                  ) -> Projected:
+    """The reference's ``project_splats`` as one Warp kernel, for views nobody differentiates
+    (inference): under autograd with a tensor that needs a gradient (training, a refined
+    camera) it is the torch projection, whose backward autograd derives."""
+    inputs = (means, rotations, scales, K, camera_to_head)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
+        return ref.project_splats(means, rotations, scales, K, camera_to_head, height, width)
+    device = device_of(means)
+    n = len(means)
+    f = means.new_zeros
+    out = Projected(f(n, 2), f(n, 3), f(n), torch.zeros(n, 4, dtype=torch.int32,
+                                                       device=means.device))
+    Kc, T = K.detach().double().cpu(), camera_to_head.detach().to(torch.float32).cpu()
+    fx, fy, cx, cy = (float(Kc[0, 0]), float(Kc[1, 1]), float(Kc[0, 2]), float(Kc[1, 2]))
+    lim_x = (1.3 * width / 2 + abs(width / 2 - cx)) / fx
+    lim_y = (1.3 * height / 2 + abs(height / 2 - cy)) / fy
+    launch(_project_forward, n, [
+        array(_f32(means), wp.vec3), array(_f32(rotations), wp.mat33),
+        array(_f32(scales), wp.vec3), wp.mat33(*T[:3, :3].reshape(-1).tolist()),
+        wp.vec3(*T[:3, 3].tolist()), fx, fy, cx, cy, lim_x, lim_y, width, height,
+        array(out.means2d, wp.vec2), array(out.conics, wp.vec3), array(out.depths),
+        array(out.rect, wp.vec4i)], device, grain=4096)
+    return out
 
 
 def _f32(x: torch.Tensor) -> torch.Tensor:

@@ -189,11 +189,29 @@ def blend_reference(projected: Projected, opacities: torch.Tensor, colors: torch
     return {"rgb": rgb, "T": T, "depth_sum": depth, "count": count.to(torch.int32)}
 
 
-def blender(kernels: str) -> Callable:
-    """The blend ``kernels`` names: ``warp`` (framework/kernels/splatting.py, imported here
-    so that ``torch`` never imports Warp) or ``torch`` (:func:`blend_reference`)."""
-    if kernels == "warp":
-        from framework.kernels.splatting import blend_fused
+def project_splats(means: torch.Tensor, rotations: torch.Tensor, scales: torch.Tensor,
+                   K: torch.Tensor, camera_to_head: torch.Tensor, height: int, width: int
+                   ) -> Projected:
+    """:func:`project` of Gaussians given as rotations ``[N, 3, 3]`` and standard deviations
+    ``[N, 3]`` (``Sigma = R diag(s^2) R^T``)."""
+    rs = rotations * scales[:, None, :]
+    return project(means, rs @ rs.transpose(1, 2), K, camera_to_head, height, width)
 
-        return blend_fused
-    return blend_reference
+
+class Splatter(NamedTuple):
+    """One implementation of the two splatting stages with work to speed up:
+    ``project(means, rotations, scales, K, camera_to_head, H, W) -> Projected`` and
+    ``blend(projected, opacities, colors, background, bins) -> {rgb, T, depth_sum, count}``."""
+
+    project: Callable
+    blend: Callable
+
+
+def splatter(kernels: str) -> Splatter:
+    """The implementation ``kernels`` names: ``warp`` (framework/kernels/splatting.py,
+    imported here so that ``torch`` never imports Warp) or ``torch`` (this module)."""
+    if kernels == "warp":
+        from framework.kernels.splatting import blend_fused, project_fused
+
+        return Splatter(project_fused, blend_fused)
+    return Splatter(project_splats, blend_reference)

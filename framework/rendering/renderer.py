@@ -48,7 +48,7 @@ from framework.geometry.cameras import pixel_rays
 from framework.geometry.warp_lattice import WarpLattice
 from framework.rendering.compositing import COMPOSITORS
 from framework.rendering.culling import projected_bounds
-from framework.kernels.splatting_reference import blender
+from framework.kernels.splatting_reference import splatter
 from framework.rendering.graph import AvatarGraph, FrameContext
 from framework.rendering.splatting import rasterise
 
@@ -87,8 +87,8 @@ class Renderer:
         self.fused: Optional[SparseGrid] = self.graph.field.sparse_grid() \
             if self.path == "fused_march" else None
         self.rounds = self.path == "march_rounds"
-        #: a splat field's blend, by ``inference.kernels`` (``path == "rasterise"``)
-        self.blend = blender(options.kernels) if self.path == "rasterise" else None
+        #: a splat field's projection and blend, by ``inference.kernels`` (``rasterise``)
+        self.splatter = splatter(options.kernels) if self.path == "rasterise" else None
 
     def _path_needs(self, options: InferenceConfig) -> Dict[str, List[Tuple[bool, str]]]:
         """Each accelerated render path, fastest first, with what it needs: ``(holds, what is
@@ -216,9 +216,8 @@ class Renderer:
         outputs = []
         max_splats = len(frame.splats)
         for view in views:
-            with PROFILER.section("render.rasterise"):
-                out = rasterise(frame.splats, view.K, view.camera_to_head, view.height,
-                                view.width, self.background, self.blend, max_splats)
+            out = rasterise(frame.splats, view.K, view.camera_to_head, view.height,
+                            view.width, self.background, self.splatter, max_splats)
             out = {k: out[k] for k in OUTPUTS}
             if view.mask is not None:
                 check_tensor("mask", view.mask, (view.height, view.width), finite=False)
@@ -231,7 +230,7 @@ class Renderer:
 
     def _render(self, views: Sequence[ViewRequest], frame: FrameContext
                 ) -> List[Dict[str, torch.Tensor]]:
-        if self.blend is not None:
+        if self.splatter is not None:
             return self._rasterise(views, frame)
         flats, batches = [], []
         for view in views:

@@ -12,13 +12,14 @@ drives densification) and which splats the view saw.
 
 from __future__ import annotations
 
-from typing import Callable, Dict
+from typing import Dict
 
 import torch
 
 from framework.core.contracts import Splats
 from framework.core.errors import InputError
-from framework.kernels.splatting_reference import bin_bands, project
+from framework.core.profiling import PROFILER
+from framework.kernels.splatting_reference import Splatter, bin_bands
 
 #: the degree-1 spherical-harmonic constant
 SH_C1 = 0.4886025119029199
@@ -41,21 +42,28 @@ def sh_colors(sh: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
 
 
 def rasterise(splats: Splats, K: torch.Tensor, camera_to_head: torch.Tensor, height: int,
-              width: int, background: torch.Tensor, blend: Callable, max_splats: int
+              width: int, background: torch.Tensor, splatter: Splatter, max_splats: int
               ) -> Dict[str, torch.Tensor]:
     """``rgb [H, W, 3]``, ``opacity``, ``depth``, ``samples_per_ray`` ``[H, W]``, and
-    ``means2d [N, 2]`` (the projected centres) and ``visible [N]``. ``max_splats``: a count
-    beyond it is refused before anything is allocated for the view."""
+    ``means2d [N, 2]`` (the projected centres) and ``visible [N]``, with ``splatter``'s
+    projection and blend (``splatter(kernels)``). ``max_splats``: a count beyond it is refused
+    before anything is allocated for the view."""
     if len(splats) > max_splats:
         raise InputError(f"splatting: {len(splats):,} splats exceed the limit of "
                          f"{max_splats:,} (field.max_gaussians)")
     K = K.to(splats.means)
     camera_to_head = camera_to_head.to(splats.means)
-    projected = project(splats.means, splats.covariances(), K, camera_to_head, height, width)
-    bins = bin_bands(projected, height, width)
-    directions = torch.nn.functional.normalize(splats.means - camera_to_head[:3, 3], dim=-1)
-    colors = sh_colors(splats.sh, directions)
-    out = blend(projected, splats.opacities, colors, background.to(splats.means), bins)
+    # the Table 4.1 categories: where the splats land is the march, their blend the composite
+    with PROFILER.section("render.raymarching"):
+        projected = splatter.project(splats.means, splats.rotations, splats.scales, K,
+                                     camera_to_head, height, width)
+        bins = bin_bands(projected, height, width)
+    with PROFILER.section("model.field"):
+        directions = torch.nn.functional.normalize(splats.means - camera_to_head[:3, 3], dim=-1)
+        colors = sh_colors(splats.sh, directions)
+    with PROFILER.section("render.composite"):
+        out = splatter.blend(projected, splats.opacities, colors, background.to(splats.means),
+                             bins)
     opacity = 1.0 - out["T"]
     # z-depth -> distance along each pixel's ray (pixel_rays' unit directions)
     rows, cols = torch.meshgrid(torch.arange(height, device=K.device, dtype=K.dtype),

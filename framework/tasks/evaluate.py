@@ -12,6 +12,11 @@ Metric keys (``metrics.json``; the main job returns the same keys):
   the evaluated held-out frames;
 - ``psnr_masked_val``, ``ssim_masked_val``: only the mask's pixels count;
 - ``l1_val``: mean absolute error inside the mask;
+- ``psnr_face_val``, ``psnr_hair_val``, ``psnr_border_val``, ``psnr_background_val``: where the
+  error is -- inside the convex hull of the frame's landmarks, the rest of the mask (hair,
+  ears, neck), within 2 px of the mask's edge, and outside it
+  (``framework/inference/evaluation.py`` ``region_map``; ``evaluate/error_regions.png`` shows
+  the first held-out frame's error beside its regions);
 - ``frames_val``: held-out frames evaluated; ``frames_val_excluded``: held-out frames skipped
   because preprocessing excluded them (occluded face or poor pose fit,
   ``framework/data/quality.py``);

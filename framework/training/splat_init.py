@@ -11,31 +11,48 @@ normalised code, ``base + code . basis`` -- the same surface the face-surface pr
 
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 import torch
 
 from framework.core.contracts import SplatEvidence
 from framework.geometry import grid
-from framework.geometry.carving import carve
+from framework.geometry.carving import carve, project_cells
 
 #: the hull's cells per side
 HULL_RESOLUTION = 64
 #: train frames a point's colour is averaged over (spread over the clip)
 COLOR_FRAMES = 8
+#: how far in front of the fitted face surface space counts as seen empty (m): the face
+#: prior's tolerance (train.face_prior_tolerance's default)
+FACE_TOLERANCE = 0.005
 
 
-def splat_evidence(dataset, code_mean: torch.Tensor, code_std: torch.Tensor) -> SplatEvidence:
+def splat_evidence(dataset, code_mean: torch.Tensor, code_std: torch.Tensor,
+                   face_depth: Optional[np.ndarray] = None) -> SplatEvidence:
     """The evidence of ``dataset``'s train split; codes are normalised by ``code_mean`` and
-    ``code_std`` (the checkpoint's expression normalisation)."""
+    ``code_std`` (the checkpoint's expression normalisation). ``face_depth [F, H, W]``: each
+    train frame's distance to its fitted face surface (framework/training/face_prior.py),
+    computed here when None and the face model has a mesh."""
     from framework.data.face_model import FaceModel
     from framework.data.landmarks.mediapipe import packaged_face_triangles
-    from framework.training.face_prior import MESH_LAYOUT
+    from framework.training.face_prior import MESH_LAYOUT, face_depth_maps
 
     box = torch.as_tensor(dataset.scene_aabb, dtype=torch.float64)
-    hull = carve(dataset, HULL_RESOLUTION).reshape(-1)
-    points = grid.cell_points(torch.nonzero(hull).squeeze(1), box, HULL_RESOLUTION).float()
+    hull = carve(dataset, HULL_RESOLUTION)
+    if face_depth is None:
+        face_depth = face_depth_maps(dataset)
+    if face_depth is not None:
+        hull &= ~in_front_of_face(dataset, face_depth, box)
+    # the hull's surface: cells with an empty neighbour (what a camera can see of it)
+    empty = (~hull).float()[None, None]
+    outside = torch.nn.functional.max_pool3d(empty, 3, 1, 1)[0, 0] > 0
+    cells = torch.nonzero(hull.reshape(-1)).squeeze(1)
+    points = grid.cell_points(cells, box, HULL_RESOLUTION).float()
     cell = float((box[3:] - box[:3]).max()) / HULL_RESOLUTION
-    evidence = SplatEvidence(points=points, color_at=_photographed(dataset), cell_size=cell)
+    evidence = SplatEvidence(points=points, surface=outside.reshape(-1)[cells],
+                             color_at=_photographed(dataset), cell_size=cell)
     if dataset.face_model_path is None:
         return evidence
     model = FaceModel.load(dataset.face_model_path)
@@ -50,6 +67,22 @@ def splat_evidence(dataset, code_mean: torch.Tensor, code_std: torch.Tensor) -> 
     evidence.mesh_basis = torch.from_numpy(basis).float()
     evidence.triangles = torch.from_numpy(triangles)
     return evidence
+
+
+def in_front_of_face(dataset, face_depth: np.ndarray, box: torch.Tensor) -> torch.Tensor:
+    """``[R, R, R]`` hull cells some train camera saw the fitted face *through* (nearer than
+    the face surface at their pixel by more than the prior's 5 mm): empty space, which the
+    masks alone cannot carve from a frontal clip (its hull is a prism along the view)."""
+    centres = grid.cell_points(torch.arange(HULL_RESOLUTION ** 3), box, HULL_RESOLUTION)
+    depth = torch.from_numpy(face_depth).double()
+    empty = torch.zeros(len(centres), dtype=torch.bool)
+    for c2h, K, D in zip(torch.from_numpy(dataset.cameras("train")).double(),
+                         torch.from_numpy(dataset.intrinsics("train")).double(), depth):
+        row, col, in_frame = project_cells(centres, c2h, K, *D.shape)
+        surface = D[row, col]
+        distance = (centres - c2h[:3, 3]).norm(dim=1)
+        empty |= in_frame & torch.isfinite(surface) & (distance < surface - FACE_TOLERANCE)
+    return empty.reshape((HULL_RESOLUTION,) * 3)
 
 
 def _photographed(dataset):
@@ -68,12 +101,7 @@ def _photographed(dataset):
         total = torch.zeros(len(points), 3)
         weight = torch.zeros(len(points))
         for image, mask, c2h, K in zip(images, masks, cameras, intrinsics):
-            p = (points - c2h[:3, 3]) @ c2h[:3, :3]
-            z = p[:, 2].clamp(min=1e-6)
-            u = (K[0, 0] * p[:, 0] / z + K[0, 2]).floor().long()
-            v = (K[1, 1] * p[:, 1] / z + K[1, 2]).floor().long()
-            inside = (p[:, 2] > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-            u, v = u.clamp(0, W - 1), v.clamp(0, H - 1)
+            v, u, inside = project_cells(points, c2h, K, H, W)
             w = inside.float() * mask[v, u]
             total += w[:, None] * image[v, u]
             weight += w

@@ -185,15 +185,11 @@ class Trainer:
         #: a splat field trains on whole frames (its rasteriser and blend are chosen here)
         self.splatting = self.graph.splatted
         if self.splatting:
-            from framework.kernels.splatting_reference import blender
-            from framework.training.splat_init import splat_evidence
+            from framework.kernels.splatting_reference import splatter
 
             self.train_frames = train
-            self.blend = blender(self.opts.kernels)
+            self.splatter = splatter(self.opts.kernels)
             self.batcher = ImageBatcher(len(self.codes), cfg.seed)
-            if not self.distilling:
-                self.graph.field.initialise(splat_evidence(dataset, self.code_mean,
-                                                           self.code_std))
         else:
             self.batcher = RayBatcher(train, self.codes, self.aabb, self.background,
                                       self.opts.foreground_fraction, self.opts.frames_per_batch,
@@ -214,6 +210,12 @@ class Trainer:
                       f"({MESH_LAYOUT}); this dataset's has none, so the prior is off")
             else:
                 self.face_depth = torch.from_numpy(maps).to(device)
+        if self.splatting and not self.distilling:  # the splats start from the data
+            from framework.training.splat_init import splat_evidence
+
+            self.graph.field.initialise(splat_evidence(
+                dataset, self.code_mean, self.code_std,
+                None if self.face_depth is None else self.face_depth.cpu().numpy()))
         #: the face prior's rays from the other seats (train.face_prior_seats); a splat
         #: field's bound splats sit on the face model already, and it renders whole views,
         #: not rays: the prior from the seats is a ray field's
@@ -400,7 +402,7 @@ class Trainer:
             splats, aux = graph.splats(codes[i] if codes.shape[1] else None)
             try:
                 out = rasterise(splats, data["intrinsics"][frame], cameras[i], height, width,
-                                self.background, self.blend, len(splats))
+                                self.background, self.splatter, len(splats))
             except InputError as err:
                 if self.step == self.first_step:
                     raise

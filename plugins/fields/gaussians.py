@@ -73,6 +73,9 @@ class GaussianField(SplatField):
         per_triangle: int = 4
         #: free splats drawn inside the visual hull at the start
         free_gaussians: int = 6000
+        #: where in the hull: ``surface`` (its cells next to empty ones: what a camera can
+        #: see) or ``volume`` (all of it)
+        free_init: str = "surface"
         sh_degree: int = 1
         #: the starting opacity of every splat
         init_opacity: float = 0.3
@@ -105,7 +108,7 @@ class GaussianField(SplatField):
         def __post_init__(self):
             check_ranges("field", self, max_gaussians=within(1, MAX_GAUSSIANS_LIMIT),
                          per_triangle=at_least(0), free_gaussians=at_least(0),
-                         sh_degree=one_of((0, 1)), init_opacity=within(0, 1, low_open=True),
+                         sh_degree=one_of((0, 1)), free_init=one_of(("surface", "volume")), init_opacity=within(0, 1, low_open=True),
                          lr_means=above(0), lr_scales=above(0), lr_quats=above(0),
                          lr_opacity=above(0), lr_sh=above(0), sh_rest_lr_ratio=at_least(0),
                          densify_every=at_least(1), densify_from=at_least(0),
@@ -168,9 +171,11 @@ class GaussianField(SplatField):
             local = ((points - origin[tri])[:, None, :] @ frame[tri])[:, 0]
             means.append((local, points, tri))
         n_free = min(cfg.free_gaussians, cfg.max_gaussians - sum(len(m[0]) for m in means))
-        if n_free > 0 and len(evidence.points):
-            pick = torch.randint(len(evidence.points), (n_free,))
-            points = evidence.points[pick].to(device, torch.float32)
+        pool = evidence.points[evidence.surface] if cfg.free_init == "surface" and \
+            bool(evidence.surface.any()) else evidence.points
+        if n_free > 0 and len(pool):
+            pick = torch.randint(len(pool), (n_free,))
+            points = pool[pick].to(device, torch.float32)
             points = points + (torch.rand_like(points) - 0.5) * evidence.cell_size
             means.append((points, points, torch.full((n_free,), -1, device=device)))
         if not means:
