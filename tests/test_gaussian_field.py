@@ -178,3 +178,28 @@ def test_rasterise_refuses_an_onnx_backend():
     graph.backend = object()  # any radiance backend: a splat field has no per-sample query
     with pytest.raises(ConfigError, match="cannot render"):
         Renderer(graph, torch.zeros(3), InferenceConfig())
+
+
+@pytest.mark.parametrize("damage", ["short_quats", "bad_triangle", "over_cap"])
+def test_a_damaged_splat_state_is_refused_in_one_line(damage, tmp_path):
+    from framework.core import checkpoint
+
+    graph = graph_of("deformer=none", "field.max_gaussians=5000")
+    graph.field.initialise(evidence())
+    state = graph.state_dict()
+    if damage == "short_quats":
+        state["field.quats"] = state["field.quats"][:-1]
+    elif damage == "bad_triangle":
+        state["field.triangle"] = state["field.triangle"].clone().fill_(7)
+    else:
+        for key, value in list(state.items()):
+            if key.startswith("field.") and value.ndim and len(value) == len(graph.field) and \
+                    key not in ("field.mesh_base",):
+                state[key] = value.repeat((3,) + (1,) * (value.ndim - 1))[:6000]
+    from framework.core.errors import InputError
+
+    with pytest.raises(InputError, match="does not fit") as err:
+        checkpoint.load_state(tmp_path / "x.pt", graph_of("deformer=none",
+                                                          "field.max_gaussians=5000"),
+                              state, "model")
+    assert "\n" not in str(err.value)

@@ -2,11 +2,12 @@
 masks' visual hull, the photographed colour at a point, and the clip's face mesh.
 
 The hull (framework/geometry/carving.py) is where free Gaussians may start: nothing outside
-it was ever seen in front of the background. A point's colour is the mean over a few train
+it was ever seen in front of the background, nor in front of the fitted face surface. A point's colour is the mean over a few train
 frames that see it inside their mask (the first guess a splat's SH starts from; training
 refines it). The mesh is MediaPipe's canonical triangles with the face model's vertices for a
 normalised code, ``base + code . basis`` -- the same surface the face-surface prior ray-casts
-(framework/training/face_prior.py); a face model on another layout has no mesh.
+(framework/training/face_prior.py); a face model on another layout (the synthetic head's 56
+landmarks) gets the Delaunay triangulation of its landmarks seen from the front.
 """
 
 from __future__ import annotations
@@ -56,9 +57,10 @@ def splat_evidence(dataset, code_mean: torch.Tensor, code_std: torch.Tensor,
     if dataset.face_model_path is None:
         return evidence
     model = FaceModel.load(dataset.face_model_path)
-    if model.layout != MESH_LAYOUT:
+    triangles = np.asarray(packaged_face_triangles(), np.int64) \
+        if model.layout == MESH_LAYOUT else landmark_triangles(model.identity_shape())
+    if not len(triangles):
         return evidence
-    triangles = np.asarray(packaged_face_triangles(), np.int64)
     n_vertices = int(triangles.max()) + 1
     mean, std = code_mean.double().numpy(), code_std.double().numpy()
     base = model.shape(mean)[:n_vertices]
@@ -67,6 +69,20 @@ def splat_evidence(dataset, code_mean: torch.Tensor, code_std: torch.Tensor,
     evidence.mesh_basis = torch.from_numpy(basis).float()
     evidence.triangles = torch.from_numpy(triangles)
     return evidence
+
+
+def landmark_triangles(landmarks: np.ndarray, max_edge: float = 2.5) -> np.ndarray:
+    """``[T, 3]`` a mesh over a landmark layout that has none (the synthetic head's 56
+    points): the Delaunay triangulation of the frontal (x, y) projection, without triangles
+    whose longest edge exceeds ``max_edge`` times the median edge (the hull's slivers)."""
+    from scipy.spatial import Delaunay
+
+    if len(landmarks) < 3:
+        return np.zeros((0, 3), np.int64)
+    triangles = Delaunay(landmarks[:, :2]).simplices.astype(np.int64)
+    corners = landmarks[triangles]
+    edges = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max(1)
+    return triangles[edges <= max_edge * np.median(edges)]
 
 
 def in_front_of_face(dataset, face_depth: np.ndarray, box: torch.Tensor) -> torch.Tensor:

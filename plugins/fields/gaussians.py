@@ -69,7 +69,8 @@ class GaussianField(SplatField):
     class Config(ComponentConfig):
         #: the hard cap on the splat count (densification never exceeds it)
         max_gaussians: int = 60000
-        #: splats per face-mesh triangle at the start (0: no bound splats)
+        #: splats per face-mesh triangle at the start, on average (spread by area; 0: no
+        #: bound splats)
         per_triangle: int = 4
         #: free splats drawn inside the visual hull at the start
         free_gaussians: int = 6000
@@ -146,6 +147,30 @@ class GaussianField(SplatField):
                     state_dict[key].ndim == tensor.ndim:
                 tensor.data = tensor.data.new_empty(state_dict[key].shape)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self._check_state()
+
+    def _check_state(self) -> None:
+        """One splat count for every per-splat tensor, triangles that exist, a mesh basis
+        for the code: a damaged or hand-edited checkpoint is refused here, in one line, not
+        deep inside a render (ValueError: ``checkpoint.load_state`` names the file)."""
+        n, k = len(self.means), (self.cfg.sh_degree + 1) ** 2
+        shapes = {"means": (n, 3), "quats": (n, 4), "log_scales": (n, 3),
+                  "opacity_logits": (n,), "sh_dc": (n, 1, 3), "sh_rest": (n, k - 1, 3),
+                  "triangle": (n,), "grad_sum": (n,), "grad_count": (n,)}
+        for name, shape in shapes.items():
+            if tuple(getattr(self, name).shape) != shape:
+                raise ValueError(f"field.{name} is {list(getattr(self, name).shape)}, not "
+                                 f"{list(shape)} for {n} splats")
+        if n > self.cfg.max_gaussians:
+            raise ValueError(f"{n} splats exceed field.max_gaussians={self.cfg.max_gaussians}")
+        V, T = len(self.mesh_base), len(self.triangles)
+        if tuple(self.mesh_basis.shape) != (self.code_dim, V, 3):
+            raise ValueError(f"field.mesh_basis is {list(self.mesh_basis.shape)}, not "
+                             f"[{self.code_dim}, {V}, 3]")
+        if T and (int(self.triangles.min()) < 0 or int(self.triangles.max()) >= V):
+            raise ValueError(f"field.triangles index vertices outside [0, {V})")
+        if n and (int(self.triangle.min()) < -1 or int(self.triangle.max()) >= T):
+            raise ValueError(f"field.triangle binds splats to triangles outside [-1, {T})")
 
     def __len__(self) -> int:
         return self.means.shape[0]
@@ -159,8 +184,11 @@ class GaussianField(SplatField):
             self.mesh_base = evidence.mesh_base.to(device, torch.float32)
             self.mesh_basis = evidence.mesh_basis.to(device, torch.float32)
             self.triangles = evidence.triangles.to(device, torch.long)
-            T = len(self.triangles)
-            tri = torch.arange(T, device=device).repeat_interleave(cfg.per_triangle)
+            # per_triangle splats per triangle on average, spread by area (uniform density)
+            v = self.mesh_base[self.triangles]
+            area = torch.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0], dim=-1).norm(dim=-1)
+            tri = torch.multinomial(area + 1e-12, cfg.per_triangle * len(self.triangles),
+                                    replacement=True)
             # a uniform point of each triangle, as an offset in its frame
             uv = torch.rand(len(tri), 2, device=device)
             flip = uv.sum(1) > 1
