@@ -46,9 +46,23 @@ def test_encoder(name):
 
 @pytest.mark.parametrize("name", _params("field"))
 def test_field(name):
-    pos = registry.build("encoder", compose([]).encoder, in_dim=3)
+    from framework.core.contracts import SplatEvidence, SplatField
+
+    uses_encoder = registry.get("field", name).cls.uses_encoder
+    pos = registry.build("encoder", compose([]).encoder, in_dim=3) if uses_encoder else None
     field = registry.build("field", _component_cfg("field", name), pos_encoder=pos, aabb=AABB,
                            code_dim=CODE_DIM)
+    if isinstance(field, SplatField):  # rasterised: its contract is one frame's splats
+        points = torch.rand(50, 3) * 2 - 1
+        field.initialise(SplatEvidence(points=points, surface=torch.ones(50, dtype=torch.bool),
+                                       color_at=lambda p: torch.full((len(p), 3), 0.5),
+                                       cell_size=0.05))
+        splats = field.splats(torch.randn(CODE_DIM), None)
+        n = len(splats)
+        assert n > 0 and splats.rotations.shape == (n, 3, 3) and splats.scales.shape == (n, 3)
+        assert ((splats.opacities > 0) & (splats.opacities < 1)).all()
+        assert all(torch.isfinite(t).all() for t in (splats.means, splats.scales, splats.sh))
+        return
     x, d = torch.rand(7, 3) * 2 - 1, torch.nn.functional.normalize(torch.randn(7, 3), dim=1)
     sigma, rgb = field(x, d, torch.randn(7, CODE_DIM))
     assert sigma.shape == (7,) and rgb.shape == (7, 3)

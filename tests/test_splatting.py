@@ -10,7 +10,7 @@ import torch
 from framework.core.contracts import Splats
 from framework.core.errors import InputError
 from framework.kernels import splatting_reference as ref
-from framework.rendering.splatting import rasterise, sh_colors
+from framework.rendering.splatting import rasterise, sh_colors, splatter
 
 H, W = 24, 40
 K = torch.tensor([[40.0, 0.0, 20.0], [0.0, 40.0, 12.0], [0.0, 0.0, 1.0]])
@@ -31,7 +31,7 @@ def scene(n, seed=0, spread=0.15, size=0.02, dtype=torch.float32):
 def blend(kind, means, cov, opacity, colors, height=H, width=W, K=K, cam=EYE, bg=BG):
     projected = ref.project(means, cov, K.to(means), cam.to(means), height, width)
     bins = ref.bin_bands(projected, height, width)
-    return ref.splatter(kind).blend(projected, opacity, colors, bg.to(means), bins)
+    return splatter(kind).blend(projected, opacity, colors, bg.to(means), bins)
 
 
 def loss_of(out):
@@ -69,7 +69,7 @@ def test_fused_projection_matches_the_reference(scale):
     cam = torch.eye(4)
     cam[:3, 3] = torch.tensor([0.01, -0.02, 0.0])
     with torch.no_grad():
-        fused = ref.splatter("warp").project(means, rotations, scales, K, cam, H, W)
+        fused = splatter("warp").project(means, rotations, scales, K, cam, H, W)
         torch_ = ref.project_splats(means, rotations, scales, K, cam, H, W)
     assert torch.equal(fused.visible, torch_.visible)
     seen = torch_.visible
@@ -82,7 +82,7 @@ def test_fused_projection_matches_the_reference(scale):
 
 def test_the_fused_projection_defers_to_autograd_when_a_gradient_is_needed():
     means = torch.tensor([[0.0, 0.0, 1.0]], requires_grad=True)
-    out = ref.splatter("warp").project(means, torch.eye(3)[None], torch.full((1, 3), 0.01),
+    out = splatter("warp").project(means, torch.eye(3)[None], torch.full((1, 3), 0.01),
                                        K, EYE, H, W)
     out.means2d.sum().backward()
     assert means.grad is not None and means.grad.abs().sum() > 0
@@ -193,11 +193,11 @@ def test_rasterise_refuses_more_splats_than_the_cap_and_reports_ray_depth():
     splats = Splats(means, torch.eye(3).expand(30, 3, 3), torch.full((30, 3), 0.01), opacity,
                     ((colors - 0.5) / 0.28209479177387814)[:, None, :])
     with pytest.raises(InputError, match="exceed the limit"):
-        rasterise(splats, K, EYE, H, W, BG, ref.splatter("warp"), max_splats=29)
+        rasterise(splats, K, EYE, H, W, BG, splatter("warp"), max_splats=29)
     # one splat straight ahead at distance 1 along a slanted pixel ray: depth is the distance
     one = Splats(torch.tensor([[0.3, 0.0, 1.0]]), torch.eye(3)[None], torch.full((1, 3), 0.05),
                  torch.tensor([0.9]), torch.zeros(1, 1, 3))
-    out = rasterise(one, K, EYE, H, W, BG, ref.splatter("warp"), max_splats=1)
+    out = rasterise(one, K, EYE, H, W, BG, splatter("warp"), max_splats=1)
     row, col = 12, int(20 + 40 * 0.3)  # the projected centre's pixel
     ray = torch.tensor([(col + 0.5 - 20) / 40, (row + 0.5 - 12) / 40, 1.0])
     assert out["depth"][row, col].item() == pytest.approx(float(ray.norm()), rel=1e-5)

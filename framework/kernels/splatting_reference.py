@@ -206,12 +206,3 @@ class Splatter(NamedTuple):
     project: Callable
     blend: Callable
 
-
-def splatter(kernels: str) -> Splatter:
-    """The implementation ``kernels`` names: ``warp`` (framework/kernels/splatting.py,
-    imported here so that ``torch`` never imports Warp) or ``torch`` (this module)."""
-    if kernels == "warp":
-        from framework.kernels.splatting import blend_fused, project_fused
-
-        return Splatter(project_fused, blend_fused)
-    return Splatter(project_splats, blend_reference)

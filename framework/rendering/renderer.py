@@ -48,9 +48,8 @@ from framework.geometry.cameras import pixel_rays
 from framework.geometry.warp_lattice import WarpLattice
 from framework.rendering.compositing import COMPOSITORS
 from framework.rendering.culling import projected_bounds
-from framework.kernels.splatting_reference import splatter
 from framework.rendering.graph import AvatarGraph, FrameContext
-from framework.rendering.splatting import rasterise
+from framework.rendering.splatting import rasterise, splatter
 
 #: what a view render returns, each ``[H, W]`` but rgb ``[H, W, 3]``
 OUTPUTS = ("rgb", "opacity", "depth", "samples_per_ray")

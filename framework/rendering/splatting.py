@@ -19,7 +19,8 @@ import torch
 from framework.core.contracts import Splats
 from framework.core.errors import InputError
 from framework.core.profiling import PROFILER
-from framework.kernels.splatting_reference import Splatter, bin_bands
+from framework.kernels.splatting_reference import (Splatter, bin_bands, blend_reference,
+                                                   project_splats)
 
 #: the degree-1 spherical-harmonic constant
 SH_C1 = 0.4886025119029199
@@ -27,6 +28,17 @@ SH_C1 = 0.4886025119029199
 SH_C0 = 0.28209479177387814
 #: the expected-depth denominator's floor (the compositor's)
 DEPTH_EPS = 1e-10
+
+
+def splatter(kernels: str) -> Splatter:
+    """The implementation ``kernels`` names: ``warp`` (framework/kernels/splatting.py,
+    imported here so that ``kernels=torch`` never imports Warp) or ``torch`` (the plain-torch
+    reference, framework/kernels/splatting_reference.py)."""
+    if kernels == "warp":
+        from framework.kernels.splatting import blend_fused, project_fused
+
+        return Splatter(project_fused, blend_fused)
+    return Splatter(project_splats, blend_reference)
 
 
 def sh_colors(sh: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:

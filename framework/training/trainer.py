@@ -185,7 +185,7 @@ class Trainer:
         #: a splat field trains on whole frames (its rasteriser and blend are chosen here)
         self.splatting = self.graph.splatted
         if self.splatting:
-            from framework.kernels.splatting_reference import splatter
+            from framework.rendering.splatting import splatter
 
             self.train_frames = train
             self.splatter = splatter(self.opts.kernels)

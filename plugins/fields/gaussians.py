@@ -77,7 +77,11 @@ class GaussianField(SplatField):
         #: where in the hull: ``surface`` (its cells next to empty ones: what a camera can
         #: see) or ``volume`` (all of it)
         free_init: str = "surface"
-        sh_degree: int = 1
+        #: spherical-harmonic degree of the colour: 0 (one colour per splat) by measurement
+        #: on the synthetic head at 1500 steps, held-out / novel views 32.14 / 23.04 dB at
+        #: degree 1 against 32.72 / 23.64 at 0 (a monocular clip's view dependence does not
+        #: generalise to the other seats)
+        sh_degree: int = 0
         #: the starting opacity of every splat
         init_opacity: float = 0.3
         #: Adam learning rates per parameter (3DGS's, for a head-sized scene)
@@ -159,18 +163,20 @@ class GaussianField(SplatField):
                   "triangle": (n,), "grad_sum": (n,), "grad_count": (n,)}
         for name, shape in shapes.items():
             if tuple(getattr(self, name).shape) != shape:
-                raise ValueError(f"field.{name} is {list(getattr(self, name).shape)}, not "
-                                 f"{list(shape)} for {n} splats")
+                raise ValueError(f"the splat tensor '{name}' is "
+                                 f"{list(getattr(self, name).shape)}, not {list(shape)} for "
+                                 f"{n} splats")
         if n > self.cfg.max_gaussians:
             raise ValueError(f"{n} splats exceed field.max_gaussians={self.cfg.max_gaussians}")
         V, T = len(self.mesh_base), len(self.triangles)
         if tuple(self.mesh_basis.shape) != (self.code_dim, V, 3):
-            raise ValueError(f"field.mesh_basis is {list(self.mesh_basis.shape)}, not "
-                             f"[{self.code_dim}, {V}, 3]")
+            raise ValueError(f"the splat tensor 'mesh_basis' is {list(self.mesh_basis.shape)}, "
+                             f"not [{self.code_dim}, {V}, 3]")
         if T and (int(self.triangles.min()) < 0 or int(self.triangles.max()) >= V):
-            raise ValueError(f"field.triangles index vertices outside [0, {V})")
+            raise ValueError(f"the splat tensor 'triangles' indexes vertices outside [0, {V})")
         if n and (int(self.triangle.min()) < -1 or int(self.triangle.max()) >= T):
-            raise ValueError(f"field.triangle binds splats to triangles outside [-1, {T})")
+            raise ValueError(f"the splat tensor 'triangle' binds splats to triangles outside "
+                             f"[-1, {T})")
 
     def __len__(self) -> int:
         return self.means.shape[0]
@@ -213,13 +219,15 @@ class GaussianField(SplatField):
         world = torch.cat([m[1] for m in means])[:cfg.max_gaussians]
         self.triangle = torch.cat([m[2] for m in means])[:cfg.max_gaussians].long()
         n = len(local)
-        size = evidence.cell_size * 0.5 if evidence.triangles is None else 0.002
+        # free splats 0.6 hull cells wide (about one per surface cell: neighbours overlap, so
+        # no holes where no view refines them), bound ones at the mesh's 2 mm detail
+        size = torch.where(self.triangle < 0, 0.6 * evidence.cell_size, 0.002)
         color = evidence.color_at(world).to(device).clamp(0.02, 0.98)
         dc = ((color - 0.5) / SH_C0)[:, None, :]
         quats = torch.zeros(n, 4, device=device)
         quats[:, 0] = 1
         self._set(means=local, quats=quats,
-                  log_scales=torch.full((n, 3), math.log(size), device=device),
+                  log_scales=size.log()[:, None].expand(n, 3).clone(),
                   opacity_logits=torch.full((n,), math.log(cfg.init_opacity /
                                                            (1 - cfg.init_opacity)),
                                             device=device), sh_dc=dc,
