@@ -203,3 +203,26 @@ def test_a_damaged_splat_state_is_refused_in_one_line(damage, tmp_path):
                                                           "field.max_gaussians=5000"),
                               state, "model")
     assert "\n" not in str(err.value)
+
+
+def test_the_face_surface_prior_runs_from_the_frame_and_the_seats(sphere, tmp_path):
+    """The sphere has no face mesh: its depth maps are stood in (the sphere's own surface
+    distance is not needed -- the step must run and the loss must see the prior)."""
+    from types import SimpleNamespace
+
+    from framework.training.face_prior import face_surface_loss
+    from framework.training.trainer import Trainer
+
+    trainer = Trainer(splat_cfg(sphere, tmp_path, "train.steps=2"), sphere, tmp_path, "cpu")
+    frames, height, width = trainer.train_frames["masks"].shape
+    trainer.face_depth = torch.full((frames, height, width), 0.6)
+    cameras = trainer.train_frames["cameras"][:, None].repeat(1, 2, 1, 1)
+    trainer.seat_depth = SimpleNamespace(views=2, cameras=cameras,
+                                         depth=torch.full((frames, 2, height, width), 0.6))
+    stats = trainer.train_step()
+    assert math.isfinite(stats["loss"])
+    # the loss itself: 0 on the surface and opaque, growing off it or where transparent
+    target = torch.tensor([[0.5, float("nan")]])
+    assert face_surface_loss(torch.tensor([[0.5, 9.0]]), torch.ones(1, 2), target, 0.005) == 0
+    assert face_surface_loss(torch.tensor([[0.52, 9.0]]), torch.ones(1, 2), target, 0.005) > 1
+    assert face_surface_loss(torch.tensor([[0.5, 9.0]]), torch.zeros(1, 2), target, 0.005) == 1

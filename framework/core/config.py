@@ -75,6 +75,11 @@ class TrainConfig:
     #: 29.39 dB.
     face_prior_seats: List[float] = default(default_factory=lambda: [-60.0, -30.0, 30.0, 60.0])
     face_prior_seat_rays: int = 512
+    #: a splat field's face-surface prior (``field=gaussians``): on each step's frame and one
+    #: of its turned seat views, where the face model is seen, the rendered depth within
+    #: ``face_prior_tolerance`` of it and the opacity at 1 (framework/training/face_prior.py
+    #: ``face_surface_loss``; per pixel, not per sample, so its own weight; 0: off).
+    splat_face_prior: float = 0.1
     #: the occupancy grid never occupies a cell outside the train masks' visual hull
     #: (framework/geometry/carving.py, carved once at the start): no density, so no floater and
     #: no sample, where some training view saw background.
@@ -109,6 +114,7 @@ class TrainConfig:
                      ssim_weight=within(0, 1),
                      mask_weight=at_least(0), occupancy_codes=at_least(1),
                      face_prior=at_least(0), mirror=within(0, 1), distortion=at_least(0),
+                     splat_face_prior=at_least(0),
                      weight_entropy=at_least(0),
                      face_prior_tolerance=within(0, 0.1, low_open=True),
                      face_prior_seats=each(within(-90, 90)), face_prior_seat_rays=at_least(1),

@@ -88,6 +88,35 @@ def face_depth_loss(weights: torch.Tensor, t_mid: torch.Tensor, ray_indices: tor
     return (weights[valid] * excess ** 2).sum() / n
 
 
+class SeatDepthViews:
+    """Whole views for a rasterised field: each train frame's camera turned to ``yaws``
+    (degrees) with its depth map to the frame's face model -- ``cameras [F, V, 4, 4]``,
+    ``depth [F, V, H, W]`` (NaN where the view misses the model)."""
+
+    def __init__(self, dataset, yaws, device):
+        cameras = dataset.cameras("train")
+        turned = np.stack([turned_cameras(cameras, yaw) for yaw in yaws], 1)  # [F, V, 4, 4]
+        maps = np.stack([face_depth_maps(dataset, "train", turned[:, v])
+                         for v in range(len(yaws))], 1)  # [F, V, H, W]
+        self.views = len(yaws)
+        self.cameras = torch.as_tensor(turned, dtype=torch.float32, device=device)
+        self.depth = torch.from_numpy(maps).to(device)
+
+
+def face_surface_loss(depth: torch.Tensor, opacity: torch.Tensor, target: torch.Tensor,
+                      tolerance: float) -> torch.Tensor:
+    """A rasterised view's face-surface prior: where ``target [H, W]`` (the face model's
+    distance, NaN off it) is finite, the rendered expected ``depth`` within ``tolerance`` of
+    it (``(max(|d - D| - tol, 0) / tol)^2``) and the ``opacity`` at 1 (the face is a solid
+    surface there); 0 where the view misses the model."""
+    on = torch.isfinite(target)
+    if not bool(on.any()):
+        return depth.new_zeros(())
+    miss = (depth[on] - target[on]).abs()
+    return (torch.relu(miss - tolerance) / tolerance).pow(2).mean() + \
+        (1.0 - opacity[on]).pow(2).mean()
+
+
 class SeatDepthRays:
     """Rays from the training frames' cameras turned to ``yaws`` (degrees) that hit the frame's
     face model, with the depth of the hit: the face-surface prior at the other seats.

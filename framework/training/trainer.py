@@ -30,8 +30,9 @@ from framework.rendering.graph import AvatarGraph, graph_bytes, planned_graph
 from framework.rendering.renderer import Renderer
 from framework.training.distortion import distortion_loss
 from framework.training.ray_entropy import weight_entropy_loss
-from framework.training.face_prior import (MESH_LAYOUT, SeatDepthRays, face_depth_loss,
-                                           face_depth_maps)
+from framework.training.face_prior import (MESH_LAYOUT, SeatDepthRays, SeatDepthViews,
+                                           face_depth_loss, face_depth_maps,
+                                           face_surface_loss)
 from framework.core.images import psnr, write_png
 from framework.core.io import require_space, require_writable
 from framework.core.memory import require_memory
@@ -203,7 +204,8 @@ class Trainer:
             code_dim=dataset.expression_dim).to(device)
         #: each train frame's depth to its fitted face surface (framework/training/face_prior.py)
         self.face_depth = None
-        if self.opts.face_prior > 0 and not self.distilling:
+        prior = self.opts.splat_face_prior if self.splatting else self.opts.face_prior
+        if prior > 0 and not self.distilling:
             maps = face_depth_maps(dataset)
             if maps is None:
                 print("train: train.face_prior needs a face model on MediaPipe's mesh "
@@ -216,12 +218,13 @@ class Trainer:
             self.graph.field.initialise(splat_evidence(
                 dataset, self.code_mean, self.code_std,
                 None if self.face_depth is None else self.face_depth.cpu().numpy()))
-        #: the face prior's rays from the other seats (train.face_prior_seats); a splat
-        #: field's bound splats sit on the face model already, and it renders whole views,
-        #: not rays: the prior from the seats is a ray field's
-        self.seat_depth = None if self.face_depth is None or not self.opts.face_prior_seats \
-            or self.splatting else SeatDepthRays(dataset, self.opts.face_prior_seats,
-                                                 self.codes, self.aabb, cfg.seed)
+        #: the face prior from the other seats (train.face_prior_seats): rays for a ray
+        #: field, whole turned views for a splat field
+        self.seat_depth = None
+        if self.face_depth is not None and self.opts.face_prior_seats:
+            self.seat_depth = SeatDepthViews(dataset, self.opts.face_prior_seats, device) \
+                if self.splatting else SeatDepthRays(dataset, self.opts.face_prior_seats,
+                                                     self.codes, self.aabb, cfg.seed)
         occupancy = self.graph.occupancy_grid()
         if self.opts.carve and not self.distilling and occupancy is not None:
             from framework.geometry.carving import carve
@@ -421,12 +424,18 @@ class Trainer:
                 opts.ssim_weight * (1 - similarity) + \
                 opts.mask_weight * F.mse_loss(out["opacity"], mask) + sum(aux.values(), 0.0)
             if self.face_depth is not None:
-                depth = self.face_depth[frame]
-                on_face = torch.isfinite(depth) & (mask > 0.5)
-                if on_face.any():
-                    miss = (out["depth"][on_face] - depth[on_face]).abs()
-                    loss = loss + opts.face_prior * (F.relu(miss - opts.face_prior_tolerance) /
-                                                     opts.face_prior_tolerance).pow(2).mean()
+                on_face = torch.where(mask > 0.5, self.face_depth[frame],
+                                      torch.full_like(mask, float("nan")))
+                loss = loss + opts.splat_face_prior * face_surface_loss(
+                    out["depth"], out["opacity"], on_face, opts.face_prior_tolerance)
+            if self.seat_depth is not None:  # one seat's turned view of this frame a step
+                seat = int(torch.randint(self.seat_depth.views, ()))
+                turned = rasterise(splats, data["intrinsics"][frame],
+                                   self.seat_depth.cameras[frame, seat], height, width,
+                                   self.background, self.splatter, len(splats))
+                loss = loss + opts.splat_face_prior * face_surface_loss(
+                    turned["depth"], turned["opacity"], self.seat_depth.depth[frame, seat],
+                    opts.face_prior_tolerance)
             mse += F.mse_loss(rgb.detach(), target).item() / len(frames)
             blended += out["samples_per_ray"].mean().item() / len(frames)
         loss = loss + sum(graph.field.regularisers().values(), 0.0)

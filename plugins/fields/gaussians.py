@@ -219,9 +219,9 @@ class GaussianField(SplatField):
         world = torch.cat([m[1] for m in means])[:cfg.max_gaussians]
         self.triangle = torch.cat([m[2] for m in means])[:cfg.max_gaussians].long()
         n = len(local)
-        # free splats 0.6 hull cells wide (about one per surface cell: neighbours overlap, so
-        # no holes where no view refines them), bound ones at the mesh's 2 mm detail
-        size = torch.where(self.triangle < 0, 0.6 * evidence.cell_size, 0.002)
+        # every splat starts at 2 mm, the mesh's detail (free ones 0.6 hull cells wide scored
+        # 0.5 dB lower held out on the synthetic head at 1500 steps)
+        size = torch.full((n,), 0.002, device=device)
         color = evidence.color_at(world).to(device).clamp(0.02, 0.98)
         dc = ((color - 0.5) / SH_C0)[:, None, :]
         quats = torch.zeros(n, 4, device=device)
