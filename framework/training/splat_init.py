@@ -52,9 +52,8 @@ def splat_evidence(dataset, code_mean: torch.Tensor, code_std: torch.Tensor,
     cells = torch.nonzero(hull.reshape(-1)).squeeze(1)
     points = grid.cell_points(cells, box, HULL_RESOLUTION).float()
     cell = float((box[3:] - box[:3]).max()) / HULL_RESOLUTION
-    surface = outside.reshape(-1)[cells]
-    evidence = SplatEvidence(points=points, surface=surface, cell_size=cell,
-                             color_at=_photographed(dataset, points[surface], cell))
+    evidence = SplatEvidence(points=points, surface=outside.reshape(-1)[cells],
+                             cell_size=cell, color_at=_photographed(dataset))
     if dataset.face_model_path is None:
         return evidence
     model = FaceModel.load(dataset.face_model_path)
@@ -102,11 +101,11 @@ def in_front_of_face(dataset, face_depth: np.ndarray, box: torch.Tensor) -> torc
     return empty.reshape((HULL_RESOLUTION,) * 3)
 
 
-def _photographed(dataset, visible: torch.Tensor, cell: float):
+def _photographed(dataset):
     """``color_at(points [Q, 3]) -> [Q, 3]``: the mean colour of the train frames that see
-    each point inside their mask and not behind the hull's surface ``visible [S, 3]`` (a
-    z-buffer of its cells, ``cell`` wide: the back of the head must not take the face's
-    colour); mid grey where no frame does."""
+    each point inside their mask (mid grey where none does). Occlusion is ignored on purpose:
+    a z-buffer of the hull's surface (so the back of the head would not take the face's
+    colour) scored 1.4 dB lower on the synthetic head's novel views at 1500 steps."""
     n = len(dataset.ids("train"))
     chosen = np.unique(np.linspace(0, n - 1, min(COLOR_FRAMES, n)).round().astype(int))
     images = torch.from_numpy(dataset.images("train")[chosen]).float()
@@ -114,23 +113,14 @@ def _photographed(dataset, visible: torch.Tensor, cell: float):
     cameras = torch.from_numpy(dataset.cameras("train")[chosen]).float()
     intrinsics = torch.from_numpy(dataset.intrinsics("train")[chosen]).float()
     H, W = masks.shape[1:]
-    nearest = []  # per frame, the nearest hull surface along each pixel (min over 3x3)
-    for c2h, K in zip(cameras, intrinsics):
-        v, u, inside = project_cells(visible.float(), c2h, K, H, W)
-        z = (visible.float() - c2h[:3, 3]) @ c2h[:3, 2]
-        zbuffer = torch.full((H * W,), float("inf"))
-        zbuffer.scatter_reduce_(0, (v * W + u)[inside], z[inside], "amin")
-        nearest.append(-torch.nn.functional.max_pool2d(-zbuffer.reshape(1, 1, H, W), 3, 1, 1)
-                       [0, 0])
 
     def color_at(points: torch.Tensor) -> torch.Tensor:
         points = points.float().cpu()
         total = torch.zeros(len(points), 3)
         weight = torch.zeros(len(points))
-        for image, mask, c2h, K, front in zip(images, masks, cameras, intrinsics, nearest):
+        for image, mask, c2h, K in zip(images, masks, cameras, intrinsics):
             v, u, inside = project_cells(points, c2h, K, H, W)
-            z = (points - c2h[:3, 3]) @ c2h[:3, 2]
-            w = (inside & (z <= front[v, u] + 2 * cell)).float() * mask[v, u]
+            w = inside.float() * mask[v, u]
             total += w[:, None] * image[v, u]
             weight += w
         grey = torch.full_like(total, 0.5)
