@@ -22,7 +22,7 @@ from framework.inference.webrtc import (MARKER_BITS, Arrival, Mailbox, Pipeline,
 from tests.browser import DECODED, ServeProcess, browser, page_until  # noqa: E402
 from tests.conftest import compose  # noqa: E402
 from tests.tiny_avatar import DATA  # noqa: E402
-from tests.web_avatar import web_baked  # noqa: E402,F401  (the session fixture)
+from tests.web_avatar import signed_table, web_baked  # noqa: E402,F401  (the session fixture)
 
 
 # ------------------------------------------------------------------------- pure pieces
@@ -269,20 +269,17 @@ def test_serve_hosts_the_relay_two_python_participants_call_through_it(  # noqa:
     the relay on the video path's app; two participants (the packages' owners) join it,
     receive every packet of the other, the relay refuses a forgery, and Ctrl-C stops it all."""
     import aiohttp
-    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-    from framework.inference.web.package import export_web
     from framework.inference.web.packets import CodePacket, encode
     from framework.inference.web.participant import Participant
-    from framework.inference.web.provenance import consent_record, public_hex
+    from framework.inference.web.provenance import public_hex
     from framework.rendering.avatar import load_avatar
 
-    keys = {n: Ed25519PrivateKey.generate() for n in ("alice", "bob")}
+    # five at the table (issue 32: 5-8 crashed at the default render.seats=6); two call
     baked = load_avatar(web_baked)
-    for name, key in keys.items():
-        export_web(baked, tmp_path / "table" / name, consent_record(key, name, __file__),
-                   key.sign)
-    roster = {n: public_hex(k) for n, k in keys.items()}
+    table = signed_table(baked, tmp_path / "table", ["alice", "bob", "carol", "dave", "erin"])
+    roster = {n: public_hex(k) for n, k in table.items()}
+    keys = {n: table[n] for n in ("alice", "bob")}
     served = ServeProcess(DATA + [f"avatar={tiny_avatar}", "stream.size=32",
                                   f"serve.web_package={tmp_path / 'table'}", "serve.relay=true"],
                           tmp_path / "run")
@@ -321,7 +318,8 @@ def test_serve_hosts_the_relay_two_python_participants_call_through_it(  # noqa:
         announced = [re.search(r"relay: call (\S+), roster (.*) \(POST /join\)", line)
                      for line in served.lines]
         found = [m for m in announced if m]
-        assert found and found[0].group(2) == "alice, bob", "\n".join(served.lines[-20:])
+        assert found and found[0].group(2) == "alice, bob, carol, dave, erin", \
+            "\n".join(served.lines[-20:])
         call_id = found[0].group(1)
         page, received, refusals = asyncio.run(call(url, call_id))
         assert served.interrupt() == 0

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import json
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ import torch
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from tests.browser import browser, page_until
-from tests.web_avatar import avatar_variants, web_baked  # noqa: F401  (the session fixture)
+from tests.web_avatar import avatar_variants, signed_table, web_baked  # noqa: F401
 
 SIZE = 32
 WARP_RES = 8
@@ -68,12 +69,13 @@ def test_the_page_renders_every_participant_and_a_forgery_changes_no_seat(table)
     from framework.inference.web.participant import Participant
     from framework.inference.web.provenance import public_hex
     from framework.inference.web.relay import Relay
+    from framework.core.config import RenderConfig
     from framework.inference.web.server import seat_cameras, serving
 
     root, keys, avatars = table
     viewer = Ed25519PrivateKey.generate()
     roster = {**{n: public_hex(k) for n, k in keys.items()}, "dave": public_hex(viewer)}
-    cameras = seat_cameras(list(SEATED), 6, SIZE)
+    cameras = seat_cameras(list(SEATED), RenderConfig(), SIZE)
     log = []
     relay = Relay(CALL, roster, log=log.append)
     config = {"call": CALL, "me": "dave", "headMotion": False, "cameras": cameras,
@@ -163,3 +165,69 @@ def _sent(code):
 
 async def _raw(sender, data):
     sender.channel.send(data)
+
+
+@pytest.mark.parametrize("people", [2, 5, 8])
+def test_a_table_of_2_5_or_8_serves_at_the_default_settings(people, web_baked, tmp_path):  # noqa: F811
+    """Issue 32: at the default render.seats=6 a table of 5 to 8 died in seat_cameras; every
+    participant now gets a seat of its own (the table grows to people + 1 seats), all of them
+    join the relay of task=serve's routes and each receives every other's packets."""
+    import re
+
+    import aiohttp
+    from aiohttp import web
+
+    from framework.geometry.cameras import round_table_seats
+    from framework.inference.web.participant import Participant
+    from framework.inference.web.provenance import public_hex
+    from framework.inference.web.server import call_routes
+    from framework.rendering.avatar import load_avatar
+    from tests.conftest import compose
+
+    names = ["alice", "bob", "carol", "dave", "erin", "frank", "grace", "heidi"][:people]
+    keys = signed_table(load_avatar(web_baked), tmp_path, names)
+    roster = {n: public_hex(k) for n, k in keys.items()}
+    render = compose().render
+    assert render.seats == 6  # the defaults
+    log = []
+
+    async def call():
+        app = web.Application()
+        call_routes(str(tmp_path), True, SIZE, render, log.append)(app)
+        runner = web.AppRunner(app, access_log=None)
+        await runner.setup()
+        await web.TCPSite(runner, "127.0.0.1", 0).start()
+        url = f"http://127.0.0.1:{runner.addresses[0][1]}"
+        async with aiohttp.ClientSession() as session:
+            async with session.get(f"{url}/avatar?me=alice") as r:
+                page = await r.text()
+            call_id = re.search(r'"call": "(call-[0-9a-f]+)"', page).group(1)
+            seated = [Participant(n, keys[n], call_id, roster) for n in names]
+            for p in seated:
+                await p.join(session, url)
+            for _ in range(200):  # every hello
+                if all(len(p.streams) == people - 1 for p in seated):
+                    break
+                await asyncio.sleep(0.05)
+            for frame in range(2):
+                for p in seated:
+                    p.send(frame, 0.0, np.zeros(6), np.zeros(4))
+                await asyncio.sleep(0.05)
+            for _ in range(200):
+                if all(sum(p.received().values()) == 2 * (people - 1) for p in seated):
+                    break
+                await asyncio.sleep(0.05)
+            received = {p.name: p.received() for p in seated}
+            for p in seated:
+                await p.close()
+        await runner.cleanup()
+        return page, received
+
+    page, received = asyncio.run(call())
+    cameras = json.loads(re.search(r'"cameras": (\{.*?\}\}), "call"', page).group(1))
+    table = round_table_seats(max(6, people + 1), image_size=(SIZE, SIZE))
+    assert list(cameras) == names
+    for k, name in enumerate(names):  # the k-th participant at seat k + 1, each its own
+        assert np.allclose(cameras[name]["camToHead"], table[k][1])
+    assert len({json.dumps(c["camToHead"]) for c in cameras.values()}) == people
+    assert received == {n: {o: 2 for o in names if o != n} for n in names}

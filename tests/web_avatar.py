@@ -41,3 +41,17 @@ def avatar_variants(path):
         out.weight.copy_(torch.randn(out.weight.shape, generator=torch.Generator()
                                      .manual_seed(0)) * 0.1)
     return {"rigid": rigid, "deformed": deformed}
+
+
+def signed_table(avatar, root, names, **export):
+    """A table folder (server.read_table): ``avatar``'s web package under each name, signed by
+    a fresh Ed25519 key per name; returns ``{name: private key}``."""
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from framework.inference.web.package import export_web
+    from framework.inference.web.provenance import consent_record
+
+    keys = {name: Ed25519PrivateKey.generate() for name in names}
+    for name, key in keys.items():
+        export_web(avatar, root / name, consent_record(key, name, __file__), key.sign, **export)
+    return keys

@@ -43,7 +43,7 @@ class ServeTask(Task):
         opts, door = OmegaConf.to_object(cfg.stream), OmegaConf.to_object(cfg.serve)
         marker = webrtc.marker_for(opts.size) if door.marker else None
         # the browser path's page, packages (checked first) and, with serve.relay, its relay
-        routes = call_routes(door.web_package, door.relay, opts.size, cfg.render.seats)
+        routes = call_routes(door.web_package, door.relay, opts.size, cfg.render)
         avatar, renderer = load_for_inference(avatar_path(cfg), cfg)
         frames, detector, intrinsics, live_camera, fps = open_source(cfg, opts,
                                                                      avatar.code_source)
