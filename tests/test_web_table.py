@@ -79,7 +79,7 @@ def test_the_page_renders_every_participant_and_a_forgery_changes_no_seat(table)
     log = []
     relay = Relay(CALL, roster, log=log.append)
     config = {"call": CALL, "me": "dave", "headMotion": False, "cameras": cameras,
-              "roster": {n: roster[n] for n in SEATED}}
+              "roster": roster}  # the whole call's: a sender's slot is its place in it
     gen = torch.Generator().manual_seed(5)
     codes = {n: torch.randn(3, avatars[n].graph.code_dim, generator=gen) for n in SEATED}
 
@@ -94,8 +94,9 @@ def test_the_page_renders_every_participant_and_a_forgery_changes_no_seat(table)
         for name, p in people.items():
             p.send(frame, frame * 33.3, np.zeros(6), codes[name][frame].numpy())
 
-    async def leak(slot, data):  # a relay that forwards what it did not check
-        relay._outbox.setdefault(slot, []).append(data)
+    async def leak(data):  # a relay that forwards what it did not check, to the page
+        listener = next(m for m in relay.members if m.name is None)
+        relay._outbox.setdefault(listener, []).append(data)
 
     seats_state = "() => window.roundtable.seats.map(s => [s.name, s.renderedFrame, s.stream " \
                   "&& s.stream.counts])"
@@ -122,9 +123,8 @@ def test_the_page_renders_every_participant_and_a_forgery_changes_no_seat(table)
             as_bob = encode(CodePacket(bob.slot, 3, 0.0, (0,) * 6, -codes["bob"][2].numpy()),
                             alice.key, CALL)  # alice's key, bob's slot: forged for bob
             _run(loop, _raw(alice, bytes(forged)))  # the relay refuses it
-            dave = page.evaluate("() => window.roundtable.relay.slot")
             for data in (bytes(forged), as_bob):
-                _run(loop, leak(dave, data))  # the page must refuse these itself
+                _run(loop, leak(data))  # the page must refuse these itself
             page_until(page, "() => window.roundtable.seats.filter(s => s.stream.counts.forged)"
                              ".length === 2", "the page's refusals")
             _run(loop, asyncio.sleep(0.5))
@@ -132,6 +132,16 @@ def test_the_page_renders_every_participant_and_a_forgery_changes_no_seat(table)
             state = page.evaluate(seats_state)
             glass = page.evaluate("() => window.roundtable.glass.map(g => [g.participant, "
                                   "g.frame])")
+            # issue 32: bob's own valid hello claiming alice's slot, handed to the page by a
+            # relay that forwards it: the page keys streams by name, so alice's next frame
+            # still reaches alice's seat
+            listener = next(m for m in relay.members if m.name is None)
+            _run(loop, _raw(listener, hello_message("bob", bob.key, bob.grant, alice.slot)))
+            _run(loop, _raw(alice, encode(CodePacket(alice.slot, 3, 0.0, (0,) * 6,
+                                                     codes["alice"][1].numpy()), alice.key, CALL)))
+            page_until(page, "() => window.roundtable.seats.find(s => s.name === 'alice')"
+                             ".renderedFrame === 3", "alice's frame 3 at alice's seat")
+            claimed = page.evaluate(seats_state)
         finally:
             for p in people.values():
                 _run(loop, p.close())
@@ -153,6 +163,9 @@ def test_the_page_renders_every_participant_and_a_forgery_changes_no_seat(table)
     assert counts == {"alice": {**clean, "forged": 1}, "bob": {**clean, "forged": 1},
                       "carol": clean}
     assert [(n, f) for n, f, _ in state] == [(n, 2) for n in SEATED]  # frame 2 still shown
+    assert [(n, f) for n, f, _ in claimed] == [("alice", 3), ("bob", 2), ("carol", 2)]
+    assert {n: c for n, _, c in claimed} == {**counts, "alice": {**counts["alice"],
+                                                                 "accepted": 4}}
     for name in SEATED:  # each draw is logged for glass to glass: newer frames only, 2 last
         drawn = [f for n, f in glass if n == name]
         assert drawn == sorted(set(drawn)) and drawn[-1] == 2

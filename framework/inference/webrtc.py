@@ -40,7 +40,7 @@ from av import VideoFrame
 
 from framework.core.errors import ConfigError, InputError
 from framework.core.jsonread import parse_json
-from framework.inference.access import is_loopback, token_ok
+from framework.inference.access import is_loopback, one_line, token_ok, unusable_sdp
 from framework.inference.live import STAGES, FrameRecord, pad_even
 
 #: RTP's video clock
@@ -233,11 +233,6 @@ class Pipeline:
 
 # ------------------------------------------------------------------------ the door
 
-def one_line(status: int, message: str):
-    """An aiohttp error response whose body is one line."""
-    return web.Response(status=status, text=f"roundtable: error: {message}\n")
-
-
 @dataclass
 class Peer:
     pc: object  # aiortc RTCPeerConnection
@@ -363,9 +358,7 @@ class Table:
             await peer.pc.setLocalDescription(await peer.pc.createAnswer())
         except Exception as err:  # aiortc's SDP parser fails in many ways; none may crash us
             await self.close(peer)
-            reason = (str(err).splitlines() or [""])[0][:200]
-            return one_line(400, f"offer: the SDP cannot be used ({type(err).__name__}"
-                                 f"{': ' + reason if reason else ''})")
+            return unusable_sdp("offer", err)
         self._watch(peer)
         self.served += 1
         self.on_peers(len(self.peers))

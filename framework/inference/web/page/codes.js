@@ -8,6 +8,9 @@ const TAG = 16;
 
 function hexBytes(hex) { return Uint8Array.from(hex.match(/../g) || [], h => parseInt(h, 16)); }
 
+// A sender's slot follows from its name: its index in the sorted roster (relay.slot_of)
+export function slotOf(roster, name) { return Object.keys(roster).sort().indexOf(name); }
+
 function canonicalGrant(call, participant, keyDigest) {  // packets.grant_message, sorted keys
   return JSON.stringify({call, mac_key_sha256: keyDigest, participant});
 }
@@ -31,6 +34,7 @@ export class CodeStream {
     if (!await crypto.subtle.verify({name: "Ed25519"}, owner, hexBytes(hello.grant), message))
       throw new Error(`call key of ${hello.participant} refused: its grant is not signed by ` +
                       "the key of their avatar package");
+    this.callKey = hello.call_key;
     this.key = await crypto.subtle.importKey("raw", raw, {name: "HMAC", hash: "SHA-256"}, false,
                                              ["sign"]);
   }
@@ -82,9 +86,10 @@ export function unbundle(buffer) {
   return out;
 }
 
-// Join the relay as `me`; onHello(hello), onPacket(ArrayBuffer) and onRefuse(reason) hear
-// the channel
-export async function joinRelay(me, onHello, onPacket, onRefuse, query) {
+// Join the relay as a listener (relay.py: a page holds no owner's key, so it takes no name
+// and sends nothing); onHello(hello), onPacket(ArrayBuffer) and onRefuse(reason) hear the
+// channel
+export async function joinRelay(onHello, onPacket, onRefuse, query) {
   const pc = new RTCPeerConnection();
   const channel = pc.createDataChannel("codes");
   channel.binaryType = "arraybuffer";
@@ -98,7 +103,7 @@ export async function joinRelay(me, onHello, onPacket, onRefuse, query) {
     pc.onicegatheringstatechange = () => pc.iceGatheringState === "complete" && resolve();
   });
   const reply = await fetch("join" + query, {method: "POST", headers: {"Content-Type": "application/json"},
-                                     body: JSON.stringify({participant: me, sdp: pc.localDescription.sdp})});
+                                     body: JSON.stringify({sdp: pc.localDescription.sdp})});
   if (!reply.ok) throw new Error("the relay refused to join: " + (await reply.text()).trim());
   const answer = await reply.json();
   await pc.setRemoteDescription({type: "answer", sdp: answer.sdp});
