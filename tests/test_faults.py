@@ -238,6 +238,28 @@ def test_a_model_memory_cannot_hold_is_refused_before_training(capsys, tmp_path,
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
 
 
+def test_the_process_memory_limit_is_the_limit(capsys, tmp_path, sphere, monkeypatch):
+    """Issue 32: under ``ulimit -v`` the start-up check read the machine's free memory only,
+    so a model the limit cannot hold started training and died in Adam's allocator. The
+    limit (RLIMIT_AS less the address space in use) is what is available."""
+    import resource
+
+    from framework.core import memory
+
+    status = Path("/proc/self/status").read_text()
+    in_use = int(re.search(r"VmSize:\s+(\d+) kB", status).group(1)) * 1024
+    real = resource.getrlimit
+    monkeypatch.setattr(resource, "getrlimit", lambda which: (in_use + 2 ** 28, -1)
+                        if which == resource.RLIMIT_AS else real(which))
+    assert memory.available_memory_bytes() <= 2 ** 28 + 2 ** 26  # what this process has left
+    model = [o for o in TINY_MODEL if not o.startswith(("encoder.log2", "encoder.max_res"))]
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={sphere.root}", "train.steps=1", *model,
+                            "encoder.log2_table_size=24", "encoder.max_resolution=2048")
+    assert code == 2 and len(err.strip().splitlines()) == 1, err[-2000:]
+    assert "the model (its encoder/deformer/field/sampler settings) needs at least" in err
+
+
 def test_a_checkpoint_config_asking_for_a_huge_table_is_refused_unallocated(saved, tmp_path,
                                                                             monkeypatch):
     """Issue 21.2: a valid digest over a config asking for a 2^30-row hash table at resolution
@@ -580,6 +602,24 @@ def test_a_disk_filling_up_during_a_write_is_one_line(tmp_path, monkeypatch):
                                          "written"):
         io.write_json(tmp_path / "metrics.json", {"a": 1})
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_dataset_written_onto_a_full_disk_is_one_line(tmp_path, monkeypatch):
+    """Issue 32: task=preprocess on a disk with ~1 MB free ended in ``OSError: [Errno 28]``
+    from dataset.json's write: the folder's writer names the disk, the old dataset intact."""
+    import errno
+
+    write_sphere_dataset(tmp_path / "sphere", size=16, frames=4)
+    before = (tmp_path / "sphere" / "dataset.json").read_bytes()
+
+    def enospc(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", enospc)
+    with pytest.raises(InputError, match=f"no space left on {tmp_path}: sphere was not written"):
+        write_sphere_dataset(tmp_path / "sphere", size=16, frames=4)
+    assert (tmp_path / "sphere" / "dataset.json").read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sphere", "sphere_face_model.npz"]
 
 
 # ------------------------------------------ issue 21.8: one bad sweep job, the others run

@@ -68,7 +68,7 @@ def test_the_page_renders_every_participant_and_a_forgery_changes_no_seat(table)
     from framework.inference.web.packets import CodePacket, encode
     from framework.inference.web.participant import Participant
     from framework.inference.web.provenance import public_hex
-    from framework.inference.web.relay import Relay
+    from framework.inference.web.relay import Relay, hello_message
     from framework.core.config import RenderConfig
     from framework.inference.web.server import seat_cameras, serving
 

@@ -122,6 +122,10 @@ def atomic_dir(path: "str | os.PathLike[str]") -> Iterator[Path]:
         for written in [*tmp.rglob("*"), tmp]:
             fsync_path(written)
         replace_dir(tmp, path)
+    except OSError as err:  # any file of the folder (dataset.json, a PNG) on a full disk
+        if err.errno != errno.ENOSPC:
+            raise
+        raise no_space(path) from None
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

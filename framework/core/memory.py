@@ -40,9 +40,32 @@ def reset_peak_memory(device: "torch.device | str" = "cpu") -> None:
         _per_job = False
 
 
+def _process_limit() -> Optional[int]:
+    """What this process's own limits leave (``ulimit -v``: RLIMIT_AS less the address space
+    in use, ``VmSize``; RLIMIT_DATA less ``VmData``); None without a limit. Why: under
+    ``ulimit -v`` the machine's free memory says nothing about what an allocation may take
+    (issue 32: a 6.1 GB model passed the check and died in Adam's allocator)."""
+    try:
+        status = dict(line.split(":", 1) for line in _STATUS.read_text().splitlines()
+                      if ":" in line)
+    except OSError:
+        status = {}
+    left = []
+    for limit, used in ((resource.RLIMIT_AS, "VmSize"), (resource.RLIMIT_DATA, "VmData")):
+        soft = resource.getrlimit(limit)[0]
+        if soft != resource.RLIM_INFINITY:
+            try:
+                in_use = int(status[used].split()[0]) * 1024
+            except (KeyError, ValueError, IndexError):
+                in_use = 0
+            left.append(max(0, soft - in_use))
+    return min(left) if left else None
+
+
 def available_memory_bytes(device: "torch.device | str" = "cpu") -> Optional[int]:
     """What new allocations can still take: free CUDA memory; on Linux the kernel's
-    ``MemAvailable``, or less under a cgroup memory limit. None where it cannot be told."""
+    ``MemAvailable``, or less under a cgroup memory limit or this process's own limits
+    (RLIMIT_AS, RLIMIT_DATA). None where it cannot be told."""
     device = torch.device(device)
     if device.type == "cuda":
         return int(torch.cuda.mem_get_info(device)[0])
@@ -58,7 +81,8 @@ def available_memory_bytes(device: "torch.device | str" = "cpu") -> Optional[int
             available = min(available, int(limit) - used)
     except (OSError, ValueError):
         pass
-    return available
+    limit = _process_limit()
+    return available if limit is None else min(available, limit)
 
 
 def require_memory(subject: str, nbytes: float, what: str,
