@@ -439,6 +439,33 @@ def test_the_json_reader_bounds_size_and_finds_depth_outside_strings(tmp_path):
         parse_json(b'{"a": ', "x")
 
 
+def test_the_depth_check_streams_and_a_parse_out_of_memory_is_one_line(monkeypatch):
+    """Issue 32: the depth check took 18 bytes per byte of input (a traceback for a 626 MB
+    dataset.json under ``ulimit -v``); chunked, it needs the text less its strings plus a few
+    MiB, and across chunks it finds the same depth. A parse that runs out of memory is one
+    line."""
+    import tracemalloc
+
+    from framework.core import jsonread
+
+    data = b'{"a": [' + b'[1, "]]"],' * 2_000_000 + b'[[[1]]]]}'  # 20 MB
+    tracemalloc.start()
+    try:
+        assert jsonread.nesting_depth(data) == 5
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 1.5 * len(data), peak
+    assert jsonread.nesting_depth(b"[" * 70 + b"]" * 70, chunk=16) == 70  # carried over chunks
+
+    def no_memory(text):
+        raise MemoryError
+
+    monkeypatch.setattr(jsonread.json, "loads", no_memory)
+    with pytest.raises(InputError, match="x .0 MiB. is more JSON than the memory available"):
+        jsonread.parse_json(b"[1]", "x")
+
+
 # ------------------------------------------- issue 21.12: a huge seed, Ctrl-C mid-write
 
 def test_a_seed_beyond_64_bits_is_one_line(capsys, tmp_path, sphere):

@@ -57,6 +57,9 @@ def parse_json(data: bytes, what: str, max_bytes: int = MAX_BYTES) -> Any:
         return json.loads(text)
     except (json.JSONDecodeError, RecursionError) as err:
         raise InputError(f"{what} is not valid JSON ({err})") from None
+    except MemoryError:
+        raise InputError(f"{what} ({len(data) / 2 ** 20:.0f} MiB) is more JSON than the memory "
+                         "available to this process can parse") from None
 
 
 def read_json(path: "str | Path", what: str, max_bytes: int = MAX_BYTES) -> Any:
@@ -64,10 +67,18 @@ def read_json(path: "str | Path", what: str, max_bytes: int = MAX_BYTES) -> Any:
     return parse_json(read_bytes(path, what, max_bytes), f"{what} {path}", max_bytes)
 
 
-def nesting_depth(data: bytes) -> int:
-    """The deepest bracket nesting of JSON text, strings left out (vectorised: a dataset.json
-    of many frames is scanned in milliseconds)."""
-    codes = np.frombuffer(_STRING.sub(b"", data), dtype=np.uint8)
-    steps = np.isin(codes, (ord("["), ord("{"))).astype(np.int64) - \
-        np.isin(codes, (ord("]"), ord("}")))
-    return int(np.cumsum(steps).max(initial=0))
+def nesting_depth(data: bytes, chunk: int = 2 ** 20) -> int:
+    """The deepest bracket nesting of JSON text, strings left out. Vectorised a ``chunk`` at a
+    time with the depth carried, so it needs the text without its strings plus a few MiB
+    (issue 32: scanned whole, it took 18 bytes per byte, a traceback for a 626 MB file under
+    ``ulimit -v``)."""
+    bare = _STRING.sub(b"", data)
+    depth = deepest = 0
+    for at in range(0, len(bare), chunk):
+        codes = np.frombuffer(bare, np.uint8, count=min(chunk, len(bare) - at), offset=at)
+        steps = ((codes == ord("[")) | (codes == ord("{"))).astype(np.int32)
+        steps -= (codes == ord("]")) | (codes == ord("}"))
+        levels = np.cumsum(steps, dtype=np.int64)
+        deepest = max(deepest, depth + int(levels.max()))
+        depth += int(levels[-1])
+    return deepest
