@@ -32,15 +32,46 @@ JOB_ERROR = "error.txt"
 
 
 def _parse_cli(argv: List[str]) -> Any:
-    """Hydra's own parse of the command line (flags and overrides), or None if it fails."""
+    """Hydra's own parse of the command line (flags and overrides), or None if it fails; an
+    override Hydra cannot parse is one line (its message is two, and a link)."""
+    from hydra.errors import OverrideParseException
+
     try:
         from hydra._internal.utils import get_args_parser
         from hydra.core.override_parser.overrides_parser import OverridesParser
 
         args, _ = get_args_parser().parse_known_args(argv)
         return args, OverridesParser.create().parse_overrides(args.overrides)
+    except OverrideParseException as err:
+        raise ConfigError(f"override {err.override!r} cannot be parsed: "
+                          f"{err.message.splitlines()[0]}") from None
     except Exception:
         return None
+
+
+def _yaml_message(args: Any, overrides: List[Any]) -> str | None:
+    """A YAML syntax error in the files a ``--config-dir`` run composes (the primary config,
+    a ``group=name`` choice such as task=analyze's ``preset=recommended``), as one line naming
+    the file, line and column: Hydra would print the parser's traceback."""
+    import yaml
+
+    root = Path(args.config_dir)
+    files = [root / f"{args.config_name or 'config'}.yaml"]
+    for override in overrides:
+        if not override.is_delete() and isinstance(override.value(), str):
+            files.append(root / override.key_or_group / f"{override.value()}.yaml")
+    for path in files:
+        if not path.is_file():
+            continue
+        try:
+            yaml.safe_load(path.read_text(errors="replace"))
+        except yaml.MarkedYAMLError as err:
+            mark = err.problem_mark or err.context_mark
+            where = f", line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+            return f"{path}{where}: not valid YAML ({err.problem or err.context})"
+        except yaml.YAMLError as err:
+            return f"{path}: not valid YAML ({str(err).splitlines()[0]})"
+    return None
 
 
 def _unknown_component_message(overrides: List[Any]) -> str | None:
@@ -197,11 +228,16 @@ class SweepSummary(Callback):
 
 def main() -> None:
     load_plugins()
-    parsed = _parse_cli(sys.argv[1:])
     message = None
+    try:
+        parsed = _parse_cli(sys.argv[1:])
+    except ConfigError as err:
+        parsed, message = None, str(err)
     if parsed is not None:
         args, overrides = parsed
         message = _unknown_component_message(overrides)
+        if message is None and args.config_dir:
+            message = _yaml_message(args, overrides)
         plain_run = not (args.multirun or args.help or args.hydra_help or args.info
                          or args.shell_completion or args.cfg or args.config_path
                          or args.config_name or args.config_dir or args.experimental_rerun)

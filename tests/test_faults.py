@@ -13,13 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from framework.core import io
 from framework.core.errors import InputError
 from framework.data.dataset import Dataset
 from tests.conftest import run_killed, run_main
+from tests.hostile_json import PROPERTY, mutate
 from tests.sphere_dataset import TINY_MODEL, write_sphere_dataset
 
 
@@ -80,36 +81,12 @@ def test_a_dataset_write_killed_midway_keeps_the_previous_dataset(tmp_path):
 
 # ------------------------------------------------- random damage: success or one clear line
 
-#: what a damaged or hostile dataset.json may hold in place of a value
-JUNK = st.sampled_from([None, True, -1, 0, 0.5, 1e30, -1e300, float("nan"), float("inf"), "",
-                        "x", "../outside.png", "/etc/passwd", [], {}, [1, 2], [[0] * 4] * 4])
-#: property tests run in CI: few, fixed examples (every run tries the same ones)
-PROPERTY = settings(max_examples=12, derandomize=True, deadline=None, database=None,
-                    suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                           HealthCheck.too_slow])
 
 
 def _assert_success_or_one_error_line(code: int, err: str) -> None:
     assert "Traceback" not in err and "Error executing job" not in err, err[-3000:]
     errors = [line for line in err.splitlines() if line.startswith("roundtable: error: ")]
     assert code == 0 and not errors or code == 2 and len(errors) == 1, (code, err[-3000:])
-
-
-def _mutate(data, node):
-    """Replace or delete one value somewhere in the JSON tree ``node`` (in place), most often
-    deep inside it (a frame's camera, a path), where the checks are least obvious."""
-    while True:
-        keys = list(node) if isinstance(node, dict) else list(range(len(node)))
-        key = keys[data.draw(st.integers(0, len(keys) - 1), label="key")]
-        child = node[key]
-        if not (isinstance(child, (dict, list)) and child) or \
-                data.draw(st.integers(0, 3), label="stop here") == 3:
-            break
-        node = child
-    if isinstance(node, dict) and data.draw(st.booleans(), label="delete"):
-        del node[key]
-    else:
-        node[key] = data.draw(JUNK, label="value")
 
 
 @PROPERTY
@@ -121,7 +98,7 @@ def test_a_damaged_dataset_json_trains_or_fails_with_one_line(capsys, tmp_path, 
     dataset = Path(shutil.copytree(sphere.root, f"{work}/dataset"))
     meta = json.loads((dataset / "dataset.json").read_text())
     for _ in range(data.draw(st.integers(1, 3), label="mutations")):
-        _mutate(data, meta if data.draw(st.integers(0, 3)) == 3 else meta["frames"])
+        mutate(data, meta if data.draw(st.integers(0, 3)) == 3 else meta["frames"])
     (dataset / "dataset.json").write_text(json.dumps(meta))
     code, _, err = run_main(capsys, f"hydra.run.dir={work}/run", "task=train",
                             f"train.dataset={dataset}", "train.steps=1", *TINY_MODEL)
@@ -440,10 +417,10 @@ def test_the_json_reader_bounds_size_and_finds_depth_outside_strings(tmp_path):
 
 
 def test_the_depth_check_streams_and_a_parse_out_of_memory_is_one_line(monkeypatch):
-    """Issue 32: the depth check took 18 bytes per byte of input (a traceback for a 626 MB
-    dataset.json under ``ulimit -v``); chunked, it needs the text less its strings plus a few
-    MiB, and across chunks it finds the same depth. A parse that runs out of memory is one
-    line."""
+    """Issue 32: the depth check took 22 bytes per byte of input (a traceback for a 626 MB
+    dataset.json under ``ulimit -v``); chunked, it needs a few MiB whatever the size, and
+    finds the same depth whichever chunk a string, an escape or a bracket falls in. A parse
+    that runs out of memory is one line."""
     import tracemalloc
 
     from framework.core import jsonread
@@ -455,8 +432,11 @@ def test_the_depth_check_streams_and_a_parse_out_of_memory_is_one_line(monkeypat
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    assert peak < 1.5 * len(data), peak
-    assert jsonread.nesting_depth(b"[" * 70 + b"]" * 70, chunk=16) == 70  # carried over chunks
+    assert peak < 16 * 2 ** 20, peak  # 20 MB of input
+    for text, depth in ((b"[" * 70 + b"]" * 70, 70), (b'{"a": [[1], {"b": "[[[[\\"[["}]}', 3),
+                        (b'["\\\\", [1]]', 2), (b'["a\\\\\\"[", 1]', 1)):
+        for chunk in (1, 2, 3, 5, 2 ** 18):  # what is open carried from chunk to chunk
+            assert jsonread.nesting_depth(text, chunk=chunk) == depth, (text, chunk)
 
     def no_memory(text):
         raise MemoryError
@@ -699,7 +679,7 @@ def test_a_damaged_export_json_loads_or_fails_with_one_line(tmp_path, saved, exp
     root = Path(shutil.copytree(export_of_saved, Path(tempfile.mkdtemp(dir=tmp_path)) / "x"))
     manifest = json.loads((root / "export.json").read_text())
     for _ in range(data.draw(st.integers(1, 3), label="mutations")):
-        _mutate(data, manifest)
+        mutate(data, manifest)
     (root / "export.json").write_text(json.dumps(manifest))
     avatar = load_avatar(saved)
     try:
@@ -757,7 +737,7 @@ def test_a_damaged_camera_path_is_read_or_fails_with_one_line(tmp_path, sphere, 
     cameras = [{"camera_to_head": c.tolist(), "intrinsics": k.tolist()}
                for c, k in zip(sphere.cameras()[:3], sphere.intrinsics()[:3])]
     for _ in range(data.draw(st.integers(1, 3), label="mutations")):
-        _mutate(data, cameras)
+        mutate(data, cameras)
     path = Path(tempfile.mkdtemp(dir=tmp_path)) / "path.json"
     path.write_text(json.dumps(cameras))
     try:

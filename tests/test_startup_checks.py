@@ -39,7 +39,10 @@ def places(tmp_path, sphere, saved):
     readonly = tmp_path / "readonly"
     readonly.mkdir()
     readonly.chmod(0o555)
+    (tmp_path / "conf" / "preset").mkdir(parents=True)  # task=analyze's preset, badly edited
+    (tmp_path / "conf" / "preset" / "recommended.yaml").write_text("train:\n  lr: [1, 2\n")
     yield {"run": tmp_path / "run", "file": tmp_path / "file", "dataset": sphere.root,
+           "conf": tmp_path / "conf",
            "ckpt": saved, "occupied": occupied, "readonly": readonly,
            "other": _other_expression_size(sphere, tmp_path / "other")}
     readonly.chmod(0o755)
@@ -76,6 +79,9 @@ AS_ROOT = pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-on
     ([*TRAIN, "train.checkpoint={occupied}/checkpoint.pt"], "occupied/checkpoint.pt already "
      "holds a checkpoint: continue it with train.resume=true, replace it with "
      "train.overwrite=true"),
+    # issue 32: Hydra's two lines and a link; the YAML parser's traceback
+    (["task=inspect", "train.lr=[1,"], r"override 'train.lr=\[1,' cannot be parsed: no "
+     r"viable alternative at input '\[1,'$"),
 ])
 def test_bad_input_is_one_line_before_any_work(capsys, places, args, message):
     run = places["run"]
@@ -85,6 +91,16 @@ def test_bad_input_is_one_line_before_any_work(capsys, places, args, message):
     assert code == 2 and len(lines) == 1, err
     assert lines[0].startswith("roundtable: error: ") and re.search(message, lines[0]), lines[0]
     assert not (run / "resolved_config.yaml").exists()  # refused before the job started
+
+
+def test_a_yaml_syntax_error_in_a_config_dir_is_one_line(capsys, places):
+    """Issue 32: task=analyze's preset, edited into invalid YAML and run as it says
+    (``--config-dir <run> preset=recommended``), was the YAML parser's traceback."""
+    code, _, err = run_main(capsys, "--config-dir", str(places["conf"]), "preset=recommended",
+                            f"hydra.run.dir={places['run']}")
+    assert code == 2 and err.strip().splitlines() == [
+        f"roundtable: error: {places['conf']}/preset/recommended.yaml, line 3, column 1: not "
+        "valid YAML (expected ',' or ']', but got '<stream end>')"], err
 
 
 def test_evaluating_on_a_dataset_of_another_expression_size_is_one_line(capsys, places):

@@ -4,12 +4,17 @@ framework holds, and a package that is damaged, replaced, renamed or oversized i
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from framework.core.errors import ConfigError, InputError
+from tests.hostile_json import PROPERTY, mutate
 from tests.web_avatar import web_baked  # noqa: F401  (the session fixture)
 
 
@@ -74,6 +79,18 @@ def _rewrite(copy, edit):
     (lambda c: _rewrite(c, lambda m: m["files"]["occupancy"].update(
         shape=[30 * 2 ** 20], bytes=30 * 2 ** 20)), "over the 20 MiB budget"),
     (lambda c: (c / "manifest.json").write_text("{" * 100), "nests 100 levels"),
+    # issue 32: tracebacks, or messages that named nothing
+    (lambda c: _rewrite(c, lambda m: m["files"].update(density=["x"])),
+     "the manifest's entry for density is list"),
+    (lambda c: _rewrite(c, lambda m: m["files"].update(density="x")),
+     "the manifest's entry for density is str"),
+    (lambda c: _rewrite(c, lambda m: m["occupancy"].update(res="x")),
+     'manifest field occupancy.res is str "x"; expected an integer in [1, 1024]'),
+    (lambda c: _rewrite(c, lambda m: m["avatar"].update(aabb=[0, 0, float("nan")])),
+     "manifest field avatar.aabb is list"),
+    (lambda c: _rewrite(c, lambda m: m.update(warp=None)),
+     "a deformer without a warp lattice"),
+    (lambda c: _rewrite(c, lambda m: m.pop("baked")), "the manifest lacks baked"),
 ])
 def test_a_damaged_or_forged_package_is_refused_in_one_line(package, tmp_path, damage, reason):
     from framework.inference.web.package import read_package
@@ -82,6 +99,27 @@ def test_a_damaged_or_forged_package_is_refused_in_one_line(package, tmp_path, d
     damage(copy)
     with pytest.raises(InputError, match=reason.replace("[", r"\[").replace("]", r"\]")):
         read_package(copy)
+
+
+@settings(PROPERTY, max_examples=30)  # cheap: a copy and a read each
+@given(data=st.data())
+def test_a_damaged_manifest_loads_or_is_refused_in_one_line(package, tmp_path, data):
+    """The property of tests/test_faults.py's dataset.json fuzzing, for the package loader:
+    any value replaced or deleted anywhere in the manifest is one line naming the package, or
+    the package loads; never a traceback (issue 32: AttributeError, TypeError)."""
+    import tempfile
+
+    from framework.inference.web.package import read_package
+
+    copy = _copy(package[1], Path(tempfile.mkdtemp(dir=tmp_path)))
+    manifest = json.loads((copy / "manifest.json").read_text())
+    for _ in range(data.draw(st.integers(1, 3), label="mutations")):  # the files table, often
+        mutate(data, manifest["files"] if data.draw(st.integers(0, 3)) == 3 else manifest)
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    try:
+        read_package(copy)
+    except InputError as err:
+        assert "\n" not in str(err) and str(copy) in str(err), err
 
 
 def test_oversized_package_is_refused_before_writing(package, tmp_path):

@@ -23,7 +23,6 @@ from framework.core.errors import InputError
 MAX_DEPTH = 64
 #: the default size bound of a JSON input
 MAX_BYTES = 64 * 2 ** 20
-_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
 
 
 def read_bytes(path: "str | Path", what: str, max_bytes: int = MAX_BYTES) -> bytes:
@@ -67,18 +66,27 @@ def read_json(path: "str | Path", what: str, max_bytes: int = MAX_BYTES) -> Any:
     return parse_json(read_bytes(path, what, max_bytes), f"{what} {path}", max_bytes)
 
 
-def nesting_depth(data: bytes, chunk: int = 2 ** 20) -> int:
+def nesting_depth(data: bytes, chunk: int = 2 ** 18) -> int:
     """The deepest bracket nesting of JSON text, strings left out. Vectorised a ``chunk`` at a
-    time with the depth carried, so it needs the text without its strings plus a few MiB
-    (issue 32: scanned whole, it took 18 bytes per byte, a traceback for a 626 MB file under
-    ``ulimit -v``)."""
-    bare = _STRING.sub(b"", data)
+    time, what is open (the depth, a string, a run of backslashes) carried from one to the
+    next, so it needs a few MiB whatever the size (issue 32: with the strings cut out by a
+    regex and the whole text scanned at once it took 22 bytes per byte, a traceback for a
+    626 MB dataset.json under ``ulimit -v``)."""
     depth = deepest = 0
-    for at in range(0, len(bare), chunk):
-        codes = np.frombuffer(bare, np.uint8, count=min(chunk, len(bare) - at), offset=at)
-        steps = ((codes == ord("[")) | (codes == ord("{"))).astype(np.int32)
-        steps -= (codes == ord("]")) | (codes == ord("}"))
+    inside, slashes = 0, 0  # within a string at the chunk's start; backslashes ending it
+    for at in range(0, len(data), chunk):
+        codes = np.frombuffer(data, np.uint8, count=min(chunk, len(data) - at), offset=at)
+        index = np.arange(len(codes), dtype=np.int32)
+        slash = codes == ord("\\")
+        last_other = np.maximum.accumulate(np.where(slash, -1, index))
+        run = index - last_other + np.where(last_other < 0, slashes, 0)  # backslashes up to i
+        escaped = np.concatenate(([slashes], run[:-1])) % 2 == 1
+        quotes = np.cumsum((codes == ord('"')) & ~escaped, dtype=np.int32) + inside
+        outside = quotes % 2 == 0
+        steps = (outside & ((codes == ord("[")) | (codes == ord("{")))).astype(np.int32)
+        steps -= outside & ((codes == ord("]")) | (codes == ord("}")))
         levels = np.cumsum(steps, dtype=np.int64)
         deepest = max(deepest, depth + int(levels.max()))
         depth += int(levels[-1])
+        inside, slashes = int(quotes[-1] % 2), int(run[-1])
     return deepest

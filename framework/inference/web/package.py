@@ -33,6 +33,7 @@ framework/inference/web/provenance.py's.
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import re
 from dataclasses import dataclass
@@ -312,23 +313,116 @@ def _allowed(name: str) -> str:
     raise InputError(f"web package: unknown file {name!r} in the manifest")
 
 
+@dataclass(frozen=True)
+class _Field:
+    """One manifest value's rule: a test and what it expects, in words."""
+
+    test: Callable[[Any], bool]
+    what: str
+
+
+def _is_int(value: Any, lo: int = 0, hi: int = 2 ** 31) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi
+
+
+def _count(lo: int = 0, hi: int = 2 ** 31) -> _Field:
+    return _Field(lambda v: _is_int(v, lo, hi), f"an integer in [{lo}, {hi}]")
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and \
+        math.isfinite(value)
+
+
+def _vector(n: Optional[int] = None) -> _Field:
+    return _Field(lambda v: isinstance(v, list) and (n is None or len(v) == n) and
+                  all(_finite(x) for x in v), f"a list of {n or 'finite'} numbers")
+
+
+_NUMBER = _Field(_finite, "a finite number")
+_TEXT = _Field(lambda v: isinstance(v, str), "a string")
+_LAYERS = _Field(lambda v: isinstance(v, list) and bool(v) and all(
+    isinstance(shape, list) and len(shape) == 2 and all(_is_int(x, 1) for x in shape)
+    for shape in v), "a list of [out, in] sizes")
+
+
+class _Maybe(dict):
+    """A section that may be null (a rigid avatar has no deformer and no warp lattice)."""
+
+
+#: every field of the manifest a reader uses, and its type (issue 32: ``occupancy.res: "x"``
+#: was "the manifest lacks unsupported operand type(s) for ** or pow()")
+_SCHEMA = {
+    "avatar": {"code_dim": _count(1, 255), "aabb": _vector(6), "background": _vector(3),
+               "expression_mean": _vector(), "expression_std": _vector(), "step": _count(),
+               "code_source": _TEXT},
+    "occupancy": {"res": _count(1, 1024), "aabb": _vector(6), "box": _vector(6),
+                  "step": _NUMBER, "early_stop_eps": _NUMBER},
+    "baked": {"res": _count(1, 1024), "aabb": _vector(6), "rows": _count(1),
+              "max_log_density": _NUMBER,
+              "feature_quant": {"lo": _vector(), "scale": _vector()}},
+    "color_head": {"layers": _LAYERS, "feature_dim": _count(1), "code_dim": _count(0, 255),
+                   "color_pad": _NUMBER,
+                   "direction": _Maybe({"encoder": _TEXT, "degree": _count(0, 8)})},
+    "deformer": _Maybe({"kind": _TEXT, "nodes": _count(1, 2 ** 16), "width": _count(1),
+                        "trunk_layers": _count(0), "out_dim": _count(1), "rotation": _TEXT,
+                        "scale": _NUMBER, "k": _count(1, 64)}),
+    "warp": _Maybe({"res": _count(1, 1024), "aabb": _vector(6)}),
+}
+
+
+def _check_fields(value: Any, rule: Any, name: str, where: str) -> None:
+    """``value`` against ``rule`` (a :class:`_Field`, or a section of them), before any use."""
+    if isinstance(rule, _Field):
+        if not rule.test(value):
+            raise InputError(f"{where}: manifest field {name} is {_shown(value)}; expected "
+                             f"{rule.what}")
+        return
+    if value is None and isinstance(rule, _Maybe):
+        return
+    if not isinstance(value, dict):
+        raise InputError(f"{where}: manifest field {name} is {_shown(value)}; expected an "
+                         f"object{' or null' if isinstance(rule, _Maybe) else ''}")
+    for key, inner in rule.items():
+        if key not in value:
+            raise InputError(f"{where}: the manifest lacks {name}.{key}")
+        _check_fields(value[key], inner, f"{name}.{key}", where)
+
+
+def _shown(value: Any) -> str:
+    text = json.dumps(value) if not isinstance(value, float) or math.isfinite(value) else \
+        str(value)
+    return f"{type(value).__name__} {text[:40]}{'...' if len(text) > 40 else ''}"
+
+
 def check_manifest(manifest: Any, where: str) -> Dict[str, Dict[str, Any]]:
-    """The manifest's format, version and file table, checked (one line naming the cause)."""
+    """The manifest's format, version, every field a reader uses and the file table, each
+    type-checked before it is used (one line naming the cause)."""
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise InputError(f"{where} is not a Roundtable web avatar package (format "
-                         f"{manifest.get('format') if isinstance(manifest, dict) else None!r})")
+                         f"{manifest.get('format') if isinstance(manifest, dict) else None!r:.60})")
     if manifest.get("version") != VERSION:
-        raise InputError(f"{where}: package version {manifest.get('version')!r}; this "
+        raise InputError(f"{where}: package version {manifest.get('version')!r:.60}; this "
                          f"Roundtable reads version {VERSION} (export it again)")
+    for key, rule in _SCHEMA.items():
+        if key not in manifest:
+            raise InputError(f"{where}: the manifest lacks {key}")
+        _check_fields(manifest[key], rule, key, where)
+    if (manifest["deformer"] is None) != (manifest["warp"] is None):
+        raise InputError(f"{where}: the manifest has a deformer without a warp lattice, or a "
+                         "warp lattice without a deformer")
     files = manifest.get("files")
     if not isinstance(files, dict) or not files:
         raise InputError(f"{where}: the manifest lists no files")
     total = 0
     for name, entry in files.items():
         dtype = _allowed(name)
-        shape = entry.get("shape") if isinstance(entry, dict) else None
+        if not isinstance(entry, dict):
+            raise InputError(f"{where}: the manifest's entry for {name} is {_shown(entry)}; "
+                             "expected an object {dtype, shape, bytes, sha256}")
+        shape = entry.get("shape")
         if entry.get("dtype") != dtype or not isinstance(shape, list) or \
-                not all(isinstance(s, int) and s >= 0 for s in shape):
+                not all(_is_int(s, 0, 2 ** 40) for s in shape):
             raise InputError(f"{where}: {name} must be {dtype} with a shape of sizes")
         nbytes = math.prod(shape) * np.dtype(dtype).itemsize
         if entry.get("bytes") != nbytes or not re.fullmatch(r"[0-9a-f]{64}",
@@ -366,23 +460,22 @@ def read_package(folder: "str | Path") -> WebPackage:
 def _check_shapes(manifest: Dict[str, Any], package: WebPackage, where: str) -> None:
     """The arrays agree with the numbers the page indexes them by (a row out of range would be
     read as garbage, not an error, on a GPU)."""
-    arrays = package.arrays
-    try:
-        occ, baked = manifest["occupancy"]["res"], manifest["baked"]
-        rows, feature_dim = baked["rows"], manifest["color_head"]["feature_dim"]
-        needs = {"occupancy": [-(-occ ** 3 // 8)], "baked_cells": [-(-baked["res"] ** 3 // 8)],
-                 "density": [rows], "features": [rows, feature_dim]}
-        deformer = manifest["deformer"]
-        if deformer is not None:
-            from framework.geometry import grid
+    arrays = package.arrays  # (check_manifest checked every field used here)
+    occ, baked = manifest["occupancy"]["res"], manifest["baked"]
+    rows, feature_dim = baked["rows"], manifest["color_head"]["feature_dim"]
+    needs = {"occupancy": [-(-occ ** 3 // 8)], "baked_cells": [-(-baked["res"] ** 3 // 8)],
+             "density": [rows], "features": [rows, feature_dim]}
+    deformer = manifest["deformer"]
+    if deformer is not None:
+        from framework.geometry import grid
 
-            wres = manifest["warp"]["res"]
-            w = len(grid.cell_vertices(package.cells("warp_cells", wres), wres))
-            needs.update({"warp_cells": [-(-wres ** 3 // 8)], "warp_slots": [w, deformer["k"]],
-                          "warp_weights": [w, deformer["k"]], "deform_nodes": [deformer["nodes"], 3],
-                          "deform_pos": [deformer["nodes"], deformer["width"]]})
-    except (KeyError, TypeError) as err:
-        raise InputError(f"{where}: the manifest lacks {err}") from None
+        wres = manifest["warp"]["res"]
+        if list(arrays.get("warp_cells", np.zeros(0)).shape) != [-(-wres ** 3 // 8)]:
+            raise InputError(f"{where}: warp_cells must have shape [{-(-wres ** 3 // 8)}]")
+        w = len(grid.cell_vertices(package.cells("warp_cells", wres), wres))
+        needs.update({"warp_slots": [w, deformer["k"]], "warp_weights": [w, deformer["k"]],
+                      "deform_nodes": [deformer["nodes"], 3],
+                      "deform_pos": [deformer["nodes"], deformer["width"]]})
     for name, shape in needs.items():
         if name not in arrays or list(arrays[name].shape) != shape:
             raise InputError(f"{where}: {name} must have shape {shape}, has "
