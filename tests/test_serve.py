@@ -349,6 +349,61 @@ def test_hostile_offer_bodies_are_client_errors():
     _with_client(_table(), check)
 
 
+RAW = {  # what aiohttp refuses before any handler runs
+    "a request line over 8190 bytes": b"GET /" + b"a" * 9000 + b" HTTP/1.1\r\nHost: x\r\n\r\n",
+    "a header over 8190 bytes": b"GET / HTTP/1.1\r\nHost: x\r\nX-Big: " + b"a" * 9000 +
+    b"\r\n\r\n",
+    "a bad chunk size": b"POST /offer HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n"
+    b"zz\r\nabc\r\n0\r\n\r\n",
+    "TLS on the HTTP port": b"\x16\x03\x01\x02\x00\x01\x00\x01\xfc\x03\x03" + bytes(64),
+}
+
+
+@pytest.mark.parametrize("case", list(RAW))
+def test_what_aiohttp_refuses_itself_is_one_line_too(case, caplog):
+    """Issue 32: these got aiohttp's own plain-text pages (and a traceback in the log); the
+    door's runner (webrtc.serve's) answers them in the server's one line, logged in one."""
+    from aiohttp import web
+
+    from framework.inference.door import OneLineRunner
+
+    async def main():
+        runner = OneLineRunner(_table().app(), access_log=None)
+        await runner.setup()
+        await web.TCPSite(runner, "127.0.0.1", 0).start()
+        try:
+            reader, writer = await asyncio.open_connection("127.0.0.1", runner.addresses[0][1])
+            writer.write(RAW[case])
+            await writer.drain()
+            answer = await asyncio.wait_for(reader.read(), 30)
+            writer.close()
+            page = await _get(runner.addresses[0][1])  # and the server carries on
+        finally:
+            await runner.cleanup()
+        return answer, page
+
+    with caplog.at_level("DEBUG"):
+        answer, page = asyncio.run(main())
+    head, _, body = answer.partition(b"\r\n\r\n")
+    assert head.split(b"\r\n")[0].endswith(b"400 Bad Request"), answer[:200]
+    text = body.decode()
+    assert text.count("\n") == 1 and text.startswith("roundtable: error: the request cannot be "
+                                                      "read: "), text
+    expected = {"TLS on the HTTP port": "this port speaks HTTP, not TLS",
+                "a bad chunk size": "chunk size"}.get(case, "line over 8190 bytes")
+    assert expected in text
+    assert not any(r.exc_info for r in caplog.records), [r.getMessage() for r in caplog.records]
+    assert page == 200
+
+
+async def _get(port):
+    import aiohttp
+
+    async with aiohttp.ClientSession() as session:
+        async with session.get(f"http://127.0.0.1:{port}/") as r:
+            return r.status
+
+
 def test_a_table_on_loopback_drops_an_offers_other_candidates():
     """Issue 21.5: bound to 127.0.0.1, a client's offer naming another address of the host made
     the server send STUN checks there; only loopback candidates are kept."""

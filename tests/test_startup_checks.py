@@ -41,8 +41,12 @@ def places(tmp_path, sphere, saved):
     readonly.chmod(0o555)
     (tmp_path / "conf" / "preset").mkdir(parents=True)  # task=analyze's preset, badly edited
     (tmp_path / "conf" / "preset" / "recommended.yaml").write_text("train:\n  lr: [1, 2\n")
+    tiny_std = shutil.copytree(sphere.root, tmp_path / "tiny_std")
+    meta = json.loads((tiny_std / "dataset.json").read_text())
+    meta["expression_normalisation"]["std"][0] = 1e-300  # 0 in float32
+    (tiny_std / "dataset.json").write_text(json.dumps(meta))
     yield {"run": tmp_path / "run", "file": tmp_path / "file", "dataset": sphere.root,
-           "conf": tmp_path / "conf",
+           "conf": tmp_path / "conf", "tiny_std": tiny_std,
            "ckpt": saved, "occupied": occupied, "readonly": readonly,
            "other": _other_expression_size(sphere, tmp_path / "other")}
     readonly.chmod(0o755)
@@ -79,7 +83,7 @@ AS_ROOT = pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-on
     ([*TRAIN, "train.checkpoint={occupied}/checkpoint.pt"], "occupied/checkpoint.pt already "
      "holds a checkpoint: continue it with train.resume=true, replace it with "
      "train.overwrite=true"),
-    # issue 32: Hydra's two lines and a link; the YAML parser's traceback
+    # issue 32: Hydra's two lines and a link
     (["task=inspect", "train.lr=[1,"], r"override 'train.lr=\[1,' cannot be parsed: no "
      r"viable alternative at input '\[1,'$"),
 ])
@@ -91,6 +95,23 @@ def test_bad_input_is_one_line_before_any_work(capsys, places, args, message):
     assert code == 2 and len(lines) == 1, err
     assert lines[0].startswith("roundtable: error: ") and re.search(message, lines[0]), lines[0]
     assert not (run / "resolved_config.yaml").exists()  # refused before the job started
+
+
+@pytest.mark.parametrize("args, message", [
+    ([*TRAIN, "train.background=[1e30,0,0]"],  # was blamed on the learning rate
+     r"train.background=\[1e\+30, 0.0, 0.0\]: must be an RGB colour: 3 values in \[0, 1\]$"),
+    (["task=train", "train.dataset={tiny_std}", "train.steps=1", *TINY_MODEL],  # was "deformer
+     # expression code (one row per point) contains NaN or inf"
+     r"tiny_std/dataset.json.*expression_normalisation.std must be at least 1e-06 \(the floor "
+     r"task=preprocess writes\), has 1e-300$"),
+])
+def test_inputs_out_of_range_are_named_before_step_one(capsys, places, args, message):
+    """Issue 32: inputs that train into NaN are refused, naming the key, before any step."""
+    run = places["run"]
+    code, _, err = run_main(capsys, f"hydra.run.dir={run}", *(a.format(**places) for a in args))
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and re.search(message, lines[0]), err
+    assert not (run / "checkpoint.pt").exists()
 
 
 def test_a_yaml_syntax_error_in_a_config_dir_is_one_line(capsys, places):

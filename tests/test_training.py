@@ -106,6 +106,14 @@ def _nan_with_a_valid_digest(payload) -> None:
     payload["digest"] = checkpoint.digest(payload)
 
 
+def _valid_digest(edit):
+    """``edit``, then the digest of the edited payload (damage a reader must find itself)."""
+    def apply(payload) -> None:
+        edit(payload)
+        payload["digest"] = checkpoint.digest(payload)
+    return apply
+
+
 class _NotAllowed:
     pass
 
@@ -119,7 +127,15 @@ class _NotAllowed:
     (lambda p: _resave(p, lambda c: c["model_config"]["field"].update(hidden_dim=8)),
      "is damaged: its contents do not match the digest"),
     (lambda p: _resave(p, _nan_with_a_valid_digest),  # the model's aabb is the payload's
-     r"holds NaN/inf weights \(\w+|aabb is a tensor \[6\] of torch.float32, expected 6 finite"),
+     r"holds NaN/inf values \(payload\['model'\]|aabb is a tensor \[6\] of torch.float32, "
+     "expected 6 finite"),
+    # issue 32: the finiteness check covered the model's weights only; a refiner nobody
+    # registered was evaluated with rc 0
+    (lambda p: _resave(p, _valid_digest(lambda c: c.update(refiner={
+        **c.get("refiner", {}), "delta": torch.tensor([0.0, float("nan")])}))),
+     r"holds NaN/inf values \(payload\['refiner'\]\['delta'\]\)"),
+    (lambda p: _resave(p, _valid_digest(lambda c: c.update(refiner_config={"name": "nosuch"}))),
+     "refiner_config names refiner 'nosuch', which is not registered; choices: "),
     (lambda p: _resave(p, lambda c: c.update(version=1)), "has format version 1; this "
      "Roundtable reads version 2"),
     (lambda p: p.unlink(), "does not exist"),

@@ -123,12 +123,14 @@ def load(path: "str | Path") -> Dict[str, Any]:
         raise InputError(f"checkpoint {path} is damaged: its contents do not match the digest "
                          "stored when it was written")
     _check_fields(path, payload)
-    bad = [k for k, v in payload["model"].items()
+    bad = [k for k, v in _tensors(payload, "payload")
            if v.is_floating_point() and not v.isfinite().all()]
-    if bad:
-        raise InputError(f"checkpoint {path} holds NaN/inf weights ({', '.join(bad[:3])}); "
-                         "it cannot be rendered or resumed")
+    if bad:  # any tensor: the model's weights, the refiner's, the face model, Adam's moments
+        more = f" and {len(bad) - 3} more" if len(bad) > 3 else ""
+        raise InputError(f"checkpoint {path} holds NaN/inf values ({', '.join(bad[:3])}{more})"
+                         "; it cannot be rendered or resumed")
     return payload
+
 
 
 def _check_fields(path: Path, payload: Dict[str, Any]) -> None:
@@ -180,6 +182,15 @@ def _check_fields(path: Path, payload: Dict[str, Any]) -> None:
     need("refiner_config", "refiner_config" not in payload or
          (isinstance(refiner, dict) and isinstance(refiner.get("name"), str)),
          "a mapping with the refiner's name")
+    if refiner is not None:  # checked whatever the task, not only by those that build it
+        from framework.core import registry
+        from framework.core.discovery import load_plugins
+
+        load_plugins()
+        if refiner["name"] not in registry.names("refiner"):
+            raise InputError(f"checkpoint {path}: refiner_config names refiner "
+                             f"{refiner['name'][:40]!r}, which is not registered; choices: "
+                             f"{', '.join(registry.names('refiner'))}")
     need("refiner", "refiner" not in payload or tensors("refiner"),
          "a state dict (names -> tensors)")
     for key in ("optimizer", "scheduler"):  # the resume state, absent from bakes

@@ -16,7 +16,7 @@ from typing import Any, List, Optional
 from omegaconf import DictConfig
 
 from framework.core.errors import ConfigError
-from framework.core.ranges import (Rule, above, at_least, box, check_ranges, each, length,
+from framework.core.ranges import (Rule, above, at_least, box, check_ranges, colour, each,
                                    one_of, optional, within)
 
 
@@ -104,7 +104,7 @@ class TrainConfig:
                      face_prior_seats=each(within(-90, 90)), face_prior_seat_rays=at_least(1),
                      val_every=at_least(1), checkpoint_every=at_least(1),
                      log_every=at_least(1), chunk=at_least(1), kernels=one_of(KERNELS),
-                     background=length(3))
+                     background=colour())
 
 
 #: radiance backends: the torch modules, or ONNX Runtime on an export (task=export)

@@ -41,10 +41,6 @@ def one_of(choices: Sequence[Any]) -> Rule:
     return Rule(lambda v: v in choices, f"one of {', '.join(map(str, choices))}")
 
 
-def length(n: int) -> Rule:
-    return Rule(lambda v: len(v) == n, f"a list of {n} values")
-
-
 def optional(rule: Rule) -> Rule:
     """null, or a value ``rule`` accepts."""
     return Rule(lambda v: v is None or rule.ok(v), f"null or {rule.text}")
@@ -53,6 +49,13 @@ def optional(rule: Rule) -> Rule:
 def each(rule: Rule) -> Rule:
     """A list whose every value ``rule`` accepts."""
     return Rule(lambda v: all(rule.ok(x) for x in v), f"a list of values {rule.text}")
+
+
+def colour() -> Rule:
+    """An RGB colour: three numbers in [0, 1] (issue 32: ``[1e30, 0, 0]`` trained into NaN,
+    blamed on the learning rate)."""
+    return Rule(lambda v: len(v) == 3 and all(0.0 <= float(x) <= 1.0 for x in v),
+                "an RGB colour: 3 values in [0, 1]")
 
 
 def box() -> Rule:

@@ -450,8 +450,10 @@ class Dataset:
             norm = meta["expression_normalisation"]
             _matrix(norm["mean"], (C,), f"{index}: expression_normalisation.mean")
             std = _matrix(norm["std"], (C,), f"{index}: expression_normalisation.std")
-            if (std <= 0).any():
-                raise InputError(f"{index}: expression_normalisation.std must be positive")
+            if (std < STD_FLOOR).any():  # 1e-300 is 0 in float32: codes / std is inf
+                raise InputError(f"{index}: expression_normalisation.std must be at least "
+                                 f"{STD_FLOOR:g} (the floor task=preprocess writes), has "
+                                 f"{float(std.min()):g}")
             frames = meta["frames"]
             if not isinstance(frames, list) or not frames:
                 raise InputError(f"{index}: no frames")

@@ -1,5 +1,5 @@
 """Who may connect to ``task=view`` / ``task=serve``: loopback by default; elsewhere only with a
-token that the server generates and prints in its URL. And how the door says no: one line."""
+token that the server generates and prints in its URL."""
 
 from __future__ import annotations
 
@@ -29,17 +29,3 @@ def token_ok(given: Optional[str], expected: Optional[str]) -> bool:
     return expected is None or (given is not None and
                                 hmac.compare_digest(given.encode(), expected.encode()))
 
-
-def one_line(status: int, message: str):
-    """An aiohttp error response whose body is one line (docs/robustness.md)."""
-    from aiohttp import web
-
-    return web.Response(status=status, text=f"roundtable: error: {message}\n")
-
-
-def unusable_sdp(where: str, err: Exception):
-    """The 400 for an SDP that aiortc refused (its parser fails in many ways; none may crash
-    the server): the exception's type and first line."""
-    reason = (str(err).splitlines() or [""])[0][:200]
-    return one_line(400, f"{where}: the SDP cannot be used ({type(err).__name__}"
-                         f"{': ' + reason if reason else ''})")

@@ -40,7 +40,8 @@ from av import VideoFrame
 
 from framework.core.errors import ConfigError, InputError
 from framework.core.jsonread import parse_json
-from framework.inference.access import is_loopback, one_line, token_ok, unusable_sdp
+from framework.inference.access import is_loopback, token_ok
+from framework.inference.door import OneLineRunner, one_line, unusable_sdp
 from framework.inference.live import STAGES, FrameRecord, pad_even
 
 #: RTP's video clock
@@ -452,7 +453,7 @@ async def serve(pipeline: Pipeline, table: Table, host: str, port: int,
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stopping.set)
     table.on_peers = lambda n: pipeline.active.set() if n else pipeline.active.clear()
-    runner = web.AppRunner(table.app(), handle_signals=False, access_log=None)
+    runner = OneLineRunner(table.app(), handle_signals=False, access_log=None)
     await runner.setup()
     closed = 0
     try:

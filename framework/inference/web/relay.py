@@ -43,7 +43,7 @@ from aiortc import RTCConfiguration, RTCPeerConnection, RTCSessionDescription
 
 from framework.core.errors import InputError
 from framework.core.jsonread import parse_json
-from framework.inference.access import one_line, unusable_sdp
+from framework.inference.door import one_line, unusable_sdp
 from framework.inference.web.packets import MAX_PACKET, CodeStream, bundle, check_grant
 
 #: an offer is a few kB; a hello a few hundred bytes

@@ -29,6 +29,7 @@ from aiohttp import web
 from framework.core.errors import InputError
 from framework.inference.web.package import MANIFEST, SIGNATURE, read_package
 from framework.inference.web.provenance import verify_package
+from framework.inference.door import OneLineRunner
 from framework.inference.web.relay import Relay
 
 PAGE_DIR = Path(__file__).with_name("page")
@@ -162,7 +163,7 @@ def serving(package: "str | Path", host: str = "127.0.0.1",
     loop = loop or asyncio.new_event_loop()
     app = app or web.Application()
     page_routes(read_table(package), page_config)(app)
-    runner = web.AppRunner(app, access_log=None)
+    runner = OneLineRunner(app, access_log=None)
     loop.run_until_complete(runner.setup())
     site = web.TCPSite(runner, host, 0)
     loop.run_until_complete(site.start())
