@@ -166,21 +166,13 @@ def _one_line(status, text, expected_status, *words):
 
 def test_a_name_is_taken_only_with_its_key():
     """Issue 32: a stranger's valid offer as ``dave`` got 200 and the real dave then 403."""
-    from framework.inference.web.packets import grant_message, new_call_key
-    from framework.inference.web.relay import join_message
-
     async def run():
         async with _relay(["alice", "dave"]) as t:
             mallory = Ed25519PrivateKey.generate()
             pc, sdp = await _offer()
             status, text = await _post(t, "/join", {"participant": "dave", "sdp": sdp})
             _one_line(status, text, 400, "nonce, proof, call_key and grant")  # no proof
-            key = new_call_key()
-            nonce = json_of(await _post(t, "/join/challenge", {"participant": "dave"}))["nonce"]
-            forged = {"participant": "dave", "sdp": sdp, "nonce": nonce,
-                      "proof": mallory.sign(join_message("call-9", "dave", nonce)).hex(),
-                      "call_key": key.hex(),
-                      "grant": mallory.sign(grant_message("call-9", "dave", key)).hex()}
+            forged = await _join_body(t, "dave", sdp, mallory)
             _one_line(*await _post(t, "/join", forged), 403, "proof is not signed")
             _one_line(*await _post(t, "/join", forged), 403, "used or expired")  # one use
             await pc.close()
@@ -208,9 +200,6 @@ def json_of(answer):
 def test_malformed_joins_are_one_line_400s_and_lock_no_name():
     """Issue 32: garbage SDP for a roster name was a 500 that locked the name; a list or an
     object as the name an unhandled TypeError."""
-    from framework.inference.web.packets import grant_message, new_call_key
-    from framework.inference.web.relay import join_message
-
     async def run():
         async with _relay(["alice", "bob"]) as t:
             for body, words in (([1, 2], ["JSON object"]),
@@ -221,17 +210,12 @@ def test_malformed_joins_are_one_line_400s_and_lock_no_name():
             _one_line(*await _post(t, "/join/challenge", {"participant": []}), 400, "a name")
             async with t.session.post(f"{t.url}/join", data=b"\xff{") as r:
                 _one_line(r.status, await r.text(), 400, "join: the body")
-            key, owner = new_call_key(), t.keys["bob"]
             _one_line(*await _post(t, "/join", {"participant": "bob", "sdp": "garbage"}), 400,
                       "no m=application line")
             for sdp in ("v=0\r\nm=application 9 UDP/DTLS/SCTP x\r\nc=IN\r\n",
                         "m=application 9 UDP/DTLS/SCTP webrtc-datachannel\r\na=sctp-port:x\r\n"):
-                nonce = json_of(await _post(t, "/join/challenge", {"participant": "bob"}))["nonce"]
-                body = {"participant": "bob", "sdp": sdp, "nonce": nonce,
-                        "proof": owner.sign(join_message("call-9", "bob", nonce)).hex(),
-                        "call_key": key.hex(),
-                        "grant": owner.sign(grant_message("call-9", "bob", key)).hex()}
-                _one_line(*await _post(t, "/join", body), 400, "join: the SDP cannot be used")
+                _one_line(*await _post(t, "/join", await _join_body(t, "bob", sdp)), 400,
+                          "join: the SDP cannot be used")
             assert not t.relay.members  # nothing kept of them
             alice, bob = _person(t, "alice"), _person(t, "bob")
             await alice.join(t.session, t.url)
@@ -264,7 +248,8 @@ def test_a_dropped_participant_is_released_and_rejoins_with_the_same_key():
             got.append(await _exchange(third, alice, range(3)))
             assert [m.name for m in t.relay.members].count("bob") == 1
             stalled, _ = await _offer()  # a proven join whose channel never opens
-            await stalled_join(t, "bob", stalled)
+            json_of(await _post(t, "/join", await _join_body(t, "bob",
+                                                             stalled.localDescription.sdp)))
             await _until(lambda: t.relay.members == [t.relay.members[0]], "the join timeout")
             fourth = _person(t, "bob")
             await fourth.join(t.session, t.url)
@@ -279,17 +264,17 @@ def test_a_dropped_participant_is_released_and_rejoins_with_the_same_key():
     assert any("bob released: its channel did not open in 1 s" in line for line in log)
 
 
-async def stalled_join(t, name, pc):
-    """A proven join of ``name`` whose answer the client never applies."""
+async def _join_body(t, name, sdp, signer=None):
+    """A join of ``name`` with ``sdp``: a fresh challenge and call key, signed by ``signer``
+    (the owner's key unless given)."""
     from framework.inference.web.packets import grant_message, new_call_key
     from framework.inference.web.relay import join_message
 
-    key, owner = new_call_key(), t.keys[name]
+    key, signer = new_call_key(), signer or t.keys[name]
     nonce = json_of(await _post(t, "/join/challenge", {"participant": name}))["nonce"]
-    json_of(await _post(t, "/join", {
-        "participant": name, "sdp": pc.localDescription.sdp, "nonce": nonce,
-        "proof": owner.sign(join_message("call-9", name, nonce)).hex(), "call_key": key.hex(),
-        "grant": owner.sign(grant_message("call-9", name, key)).hex()}))
+    return {"participant": name, "sdp": sdp, "nonce": nonce, "call_key": key.hex(),
+            "proof": signer.sign(join_message("call-9", name, nonce)).hex(),
+            "grant": signer.sign(grant_message("call-9", name, key)).hex()}
 
 
 def test_a_participant_cannot_claim_anothers_slot():
