@@ -210,6 +210,8 @@ def test_malformed_joins_are_one_line_400s_and_lock_no_name():
             _one_line(*await _post(t, "/join/challenge", {"participant": []}), 400, "a name")
             async with t.session.post(f"{t.url}/join", data=b"\xff{") as r:
                 _one_line(r.status, await r.text(), 400, "join: the body")
+            async with t.session.get(f"{t.url}/join") as r:  # aiohttp's own 405, one line too
+                _one_line(r.status, await r.text(), 405, "method not allowed")
             _one_line(*await _post(t, "/join", {"participant": "bob", "sdp": "garbage"}), 400,
                       "no m=application line")
             for sdp in ("v=0\r\nm=application 9 UDP/DTLS/SCTP x\r\nc=IN\r\n",

@@ -16,6 +16,15 @@ def one_line(status: int, message: str):
     return web.Response(status=status, text=f"roundtable: error: {message}\n")
 
 
+@web.middleware
+async def one_line_errors(request, handler):
+    """aiohttp's HTTP errors raised in routing or a handler (404, 405, 413, ...) in one line."""
+    try:
+        return await handler(request)
+    except web.HTTPException as err:
+        return one_line(err.status, err.reason.lower())
+
+
 def unusable_sdp(where: str, err: Exception):
     """The 400 for an SDP that aiortc refused (its parser fails in many ways; none may crash
     the server): the exception's type and first line."""

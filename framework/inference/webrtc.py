@@ -41,7 +41,7 @@ from av import VideoFrame
 from framework.core.errors import ConfigError, InputError
 from framework.core.jsonread import parse_json
 from framework.inference.access import is_loopback, token_ok
-from framework.inference.door import OneLineRunner, one_line, unusable_sdp
+from framework.inference.door import OneLineRunner, one_line, one_line_errors, unusable_sdp
 from framework.inference.live import STAGES, FrameRecord, pad_even
 
 #: RTP's video clock
@@ -314,12 +314,9 @@ class Table:
             if not token_ok(request.query.get("token"), self.token):
                 return one_line(403, "this server needs the token printed at its start "
                                      "(?token=...)")
-            try:
-                return await handler(request)
-            except web.HTTPException as err:
-                return one_line(err.status, err.reason.lower())
+            return await handler(request)
 
-        app = web.Application(middlewares=[door], client_max_size=MAX_BODY)
+        app = web.Application(middlewares=[one_line_errors, door], client_max_size=MAX_BODY)
         app.router.add_get("/", self._page)
         app.router.add_post("/offer", self._offer)
         self.routes(app)

@@ -43,7 +43,7 @@ from aiortc import RTCConfiguration, RTCPeerConnection, RTCSessionDescription
 
 from framework.core.errors import InputError
 from framework.core.jsonread import parse_json
-from framework.inference.door import one_line, unusable_sdp
+from framework.inference.door import one_line, one_line_errors, unusable_sdp
 from framework.inference.web.packets import MAX_PACKET, CodeStream, bundle, check_grant
 
 #: an offer is a few kB; a hello a few hundred bytes
@@ -131,7 +131,7 @@ class Relay:
 
     def app(self) -> web.Application:
         """The relay alone on an app of its own."""
-        app = web.Application(client_max_size=MAX_BODY)
+        app = web.Application(middlewares=[one_line_errors], client_max_size=MAX_BODY)
         self.routes(app)
         return app
 
