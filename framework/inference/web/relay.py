@@ -199,9 +199,9 @@ class Relay:
             raise _Refused(403, f"{name[:64]!r} is not expected at this table")
 
     def _proven(self, body: dict) -> tuple:
-        """The proven join's name, call key and grant, or :class:`_Refused`."""
+        """The proven join's name (a roster name: :meth:`_join` checked it), call key and
+        grant, or :class:`_Refused`."""
         name = body["participant"]
-        self._expect(name)
         fields = {k: body.get(k) for k in ("nonce", "proof", "call_key", "grant")}
         try:
             proof, key, grant = (bytes.fromhex(fields[k]) for k in ("proof", "call_key", "grant"))
