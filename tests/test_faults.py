@@ -237,6 +237,24 @@ def test_the_process_memory_limit_is_the_limit(capsys, tmp_path, sphere, monkeyp
     assert "the model (its encoder/deformer/field/sampler settings) needs at least" in err
 
 
+def test_the_first_steps_memory_is_checked_again_once_the_model_is_built(capsys, tmp_path,
+                                                                         sphere, monkeypatch):
+    """Issue 32: what the process takes after the start-up check (the dataset, libraries) is
+    not there for Adam: the trainer checks its first step's share (gradients, moments, the
+    update's temporaries) against what is left, before step one."""
+    from framework.core import memory
+    from framework.training import trainer
+
+    monkeypatch.setattr(trainer, "check_model_size", lambda cfg, path: None)
+    monkeypatch.setattr(memory, "available_memory_bytes", lambda device="cpu": 300_000)
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={sphere.root}", "train.steps=1", *TINY_MODEL)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err[-2000:]
+    assert "(its gradients, Adam's two moments and its update's temporaries, made by the " \
+           "first step); cpu has 0.000279 GiB available" in err
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
 def test_a_checkpoint_config_asking_for_a_huge_table_is_refused_unallocated(saved, tmp_path,
                                                                             monkeypatch):
     """Issue 21.2: a valid digest over a config asking for a 2^30-row hash table at resolution

@@ -192,6 +192,12 @@ class Trainer:
 
             occupancy.restrict(carve(dataset, occupancy.res).reshape(-1).to(device))
         groups = param_groups or [{"params": list(self.graph.parameters())}]
+        sizes = [p.numel() * p.element_size() for g in groups for p in g["params"]]
+        # again, now that the model and the data hold their memory: what the first step adds
+        require_memory("the model (its encoder/deformer/field/sampler settings)",
+                       3 * sum(sizes) + ADAM_TEMPORARIES * max(sizes, default=0),
+                       "its gradients, Adam's two moments and its update's temporaries, made "
+                       "by the first step", device)
         self.optimizer = torch.optim.Adam(groups + self.refiner.param_groups(self.opts.lr),
                                           lr=self.opts.lr, betas=(0.9, 0.99), eps=1e-15)
         gamma = self.opts.lr_final_ratio ** (1.0 / self.opts.steps)
@@ -465,11 +471,19 @@ def check_training(cfg, output_dir: Path) -> None:
     check_model_size(cfg, path)
 
 
+#: Adam's update makes temporaries the size of the tensor it updates (torch's single-tensor
+#: path: the square root of the second moment, then its division), beside the moments: under
+#: ``ulimit -v`` a model whose weights, gradients and moments fitted died there (issue 32)
+ADAM_TEMPORARIES = 2
+
+
 def check_model_size(cfg, checkpoint_file: Path) -> None:
     """Refuse a model whose training state memory cannot hold (``encoder.log2_table_size=30``
     trained to 9 GB of RSS and a 4.2 GB checkpoint), or whose checkpoint the disk cannot hold,
     sized on the meta device before the dataset loads: in memory its weights, their gradients
-    and Adam's two moments plus its buffers; on disk the same less the gradients."""
+    and Adam's two moments plus its buffers and Adam's temporaries; on disk the weights, the
+    moments and the buffers. The trainer checks the first step's share again once the model
+    and the dataset are loaded."""
     graph = planned_graph(cfg, torch.tensor([-1.0] * 3 + [1.0] * 3), code_dim=1)
     if graph is None:
         return
@@ -479,10 +493,12 @@ def check_model_size(cfg, checkpoint_file: Path) -> None:
                   "its checkpoint (weights, Adam's two moments, buffers)")
     largest = max(graph.named_parameters(), key=lambda item: item[1].numel(), default=None)
     detail = f"; the largest, {largest[0]}, is {list(largest[1].shape)}" if largest else ""
+    largest_bytes = largest[1].numel() * largest[1].element_size() if largest else 0
     require_memory("the model (its encoder/deformer/field/sampler settings)",
-                   4 * size["parameters"] + size["buffers"],
+                   4 * size["parameters"] + size["buffers"] + ADAM_TEMPORARIES * largest_bytes,
                    f"{sum(p.numel() for p in graph.parameters()):,} parameters{detail}, with "
-                   "their gradients and Adam's two moments", device_of(cfg))
+                   "their gradients, Adam's two moments and its update's temporaries",
+                   device_of(cfg))
 
 
 def load_dataset(path: Optional[str]) -> Dataset:
