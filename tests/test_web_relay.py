@@ -135,13 +135,29 @@ async def _until(condition, what, timeout=30.0):
 
 async def _exchange(sender, receiver, frames):
     """``frames`` packets from ``sender``; the ones ``receiver`` accepted from them."""
-    await _until(lambda: sender.name in receiver.streams, f"{sender.name}'s hello")
-    before = receiver.streams[sender.name].counts["accepted"]
+    def stream():  # the receiver's stream of the sender's current call key (after a rejoin too)
+        held = receiver.streams.get(sender.name)
+        return held if held is not None and held.key == sender.key else None
+
+    await _until(lambda: stream() is not None, f"{sender.name}'s hello")
+    before = stream().counts["accepted"]
     for f in frames:
         sender.send(f, 0.0, np.zeros(6), np.full(16, 0.1, np.float32))
-    await _until(lambda: receiver.streams[sender.name].counts["accepted"] -
-                 before + len(receiver.refusals) >= len(frames), "the packets")
-    return receiver.streams[sender.name].counts["accepted"] - before
+    await _until(lambda: stream().counts["accepted"] - before + len(receiver.refusals) >=
+                 len(frames), "the packets")
+    return stream().counts["accepted"] - before
+
+
+async def _honest(t, name, frames):
+    """alice and ``name`` join, ``name`` sends ``frames`` packets: how many alice accepted, and
+    what she refused."""
+    alice, other = _person(t, "alice"), _person(t, name)
+    await alice.join(t.session, t.url)
+    await other.join(t.session, t.url)
+    got = await _exchange(other, alice, range(frames))
+    for p in (alice, other):
+        await p.close()
+    return got, alice.refusals
 
 
 async def _post(t, path, body):
@@ -177,13 +193,7 @@ def test_a_name_is_taken_only_with_its_key():
             _one_line(*await _post(t, "/join", forged), 403, "used or expired")  # one use
             await pc.close()
             assert not t.relay.members
-            alice, dave = _person(t, "alice"), _person(t, "dave")
-            await alice.join(t.session, t.url)
-            await dave.join(t.session, t.url)  # the real dave still joins
-            got = await _exchange(dave, alice, range(5))
-            for p in (alice, dave):
-                await p.close()
-            return got, alice.refusals
+            return await _honest(t, "dave", 5)  # the real dave still joins
 
     got, refusals = asyncio.run(run())
     assert got == 5 and refusals == []
@@ -219,15 +229,9 @@ def test_malformed_joins_are_one_line_400s_and_lock_no_name():
                 _one_line(*await _post(t, "/join", await _join_body(t, "bob", sdp)), 400,
                           "join: the SDP cannot be used")
             assert not t.relay.members  # nothing kept of them
-            alice, bob = _person(t, "alice"), _person(t, "bob")
-            await alice.join(t.session, t.url)
-            await bob.join(t.session, t.url)  # the name is not locked
-            got = await _exchange(bob, alice, range(3))
-            for p in (alice, bob):
-                await p.close()
-            return got
+            return await _honest(t, "bob", 3)  # the name is not locked
 
-    assert asyncio.run(run()) == 3
+    assert asyncio.run(run()) == (3, [])
 
 
 def test_a_dropped_participant_is_released_and_rejoins_with_the_same_key():

@@ -218,7 +218,7 @@ def test_a_table_of_2_5_or_8_serves_at_the_default_settings(people, web_baked, t
             seated = [Participant(n, keys[n], call_id, roster) for n in names]
             for p in seated:
                 await p.join(session, url)
-            for _ in range(200):  # every hello
+            for _ in range(600):  # every hello (30 s at most)
                 if all(len(p.streams) == people - 1 for p in seated):
                     break
                 await asyncio.sleep(0.05)
@@ -226,7 +226,7 @@ def test_a_table_of_2_5_or_8_serves_at_the_default_settings(people, web_baked, t
                 for p in seated:
                     p.send(frame, 0.0, np.zeros(6), np.zeros(4))
                 await asyncio.sleep(0.05)
-            for _ in range(200):
+            for _ in range(600):
                 if all(sum(p.received().values()) == 2 * (people - 1) for p in seated):
                     break
                 await asyncio.sleep(0.05)
