@@ -13,13 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from framework.core import io
 from framework.core.errors import InputError
 from framework.data.dataset import Dataset
 from tests.conftest import run_killed, run_main
+from tests.hostile_json import PROPERTY, mutate
 from tests.sphere_dataset import TINY_MODEL, write_sphere_dataset
 
 
@@ -80,36 +81,12 @@ def test_a_dataset_write_killed_midway_keeps_the_previous_dataset(tmp_path):
 
 # ------------------------------------------------- random damage: success or one clear line
 
-#: what a damaged or hostile dataset.json may hold in place of a value
-JUNK = st.sampled_from([None, True, -1, 0, 0.5, 1e30, -1e300, float("nan"), float("inf"), "",
-                        "x", "../outside.png", "/etc/passwd", [], {}, [1, 2], [[0] * 4] * 4])
-#: property tests run in CI: few, fixed examples (every run tries the same ones)
-PROPERTY = settings(max_examples=12, derandomize=True, deadline=None, database=None,
-                    suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                           HealthCheck.too_slow])
 
 
 def _assert_success_or_one_error_line(code: int, err: str) -> None:
     assert "Traceback" not in err and "Error executing job" not in err, err[-3000:]
     errors = [line for line in err.splitlines() if line.startswith("roundtable: error: ")]
     assert code == 0 and not errors or code == 2 and len(errors) == 1, (code, err[-3000:])
-
-
-def _mutate(data, node):
-    """Replace or delete one value somewhere in the JSON tree ``node`` (in place), most often
-    deep inside it (a frame's camera, a path), where the checks are least obvious."""
-    while True:
-        keys = list(node) if isinstance(node, dict) else list(range(len(node)))
-        key = keys[data.draw(st.integers(0, len(keys) - 1), label="key")]
-        child = node[key]
-        if not (isinstance(child, (dict, list)) and child) or \
-                data.draw(st.integers(0, 3), label="stop here") == 3:
-            break
-        node = child
-    if isinstance(node, dict) and data.draw(st.booleans(), label="delete"):
-        del node[key]
-    else:
-        node[key] = data.draw(JUNK, label="value")
 
 
 @PROPERTY
@@ -121,7 +98,7 @@ def test_a_damaged_dataset_json_trains_or_fails_with_one_line(capsys, tmp_path, 
     dataset = Path(shutil.copytree(sphere.root, f"{work}/dataset"))
     meta = json.loads((dataset / "dataset.json").read_text())
     for _ in range(data.draw(st.integers(1, 3), label="mutations")):
-        _mutate(data, meta if data.draw(st.integers(0, 3)) == 3 else meta["frames"])
+        mutate(data, meta if data.draw(st.integers(0, 3)) == 3 else meta["frames"])
     (dataset / "dataset.json").write_text(json.dumps(meta))
     code, _, err = run_main(capsys, f"hydra.run.dir={work}/run", "task=train",
                             f"train.dataset={dataset}", "train.steps=1", *TINY_MODEL)
@@ -235,6 +212,46 @@ def test_a_model_memory_cannot_hold_is_refused_before_training(capsys, tmp_path,
         line for line in err.strip().splitlines() if line.startswith("roundtable: error: ")]
     assert "the model (its encoder/deformer/field/sampler settings) needs at least" in err
     assert "the largest, field.pos_encoder.embeddings, is [" in err
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_the_process_memory_limit_is_the_limit(capsys, tmp_path, sphere, monkeypatch):
+    """Issue 32: under ``ulimit -v`` the start-up check read the machine's free memory only,
+    so a model the limit cannot hold started training and died in Adam's allocator. The
+    limit (RLIMIT_AS less the address space in use) is what is available."""
+    import resource
+
+    from framework.core import memory
+
+    status = Path("/proc/self/status").read_text()
+    in_use = int(re.search(r"VmSize:\s+(\d+) kB", status).group(1)) * 1024
+    real = resource.getrlimit
+    monkeypatch.setattr(resource, "getrlimit", lambda which: (in_use + 2 ** 28, -1)
+                        if which == resource.RLIMIT_AS else real(which))
+    assert memory.available_memory_bytes() <= 2 ** 28 + 2 ** 26  # what this process has left
+    model = [o for o in TINY_MODEL if not o.startswith(("encoder.log2", "encoder.max_res"))]
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={sphere.root}", "train.steps=1", *model,
+                            "encoder.log2_table_size=24", "encoder.max_resolution=2048")
+    assert code == 2 and len(err.strip().splitlines()) == 1, err[-2000:]
+    assert "the model (its encoder/deformer/field/sampler settings) needs at least" in err
+
+
+def test_the_first_steps_memory_is_checked_again_once_the_model_is_built(capsys, tmp_path,
+                                                                         sphere, monkeypatch):
+    """Issue 32: what the process takes after the start-up check (the dataset, libraries) is
+    not there for Adam: the trainer checks its first step's share (gradients, moments, the
+    update's temporaries) against what is left, before step one."""
+    from framework.core import memory
+    from framework.training import trainer
+
+    monkeypatch.setattr(trainer, "check_model_size", lambda cfg, path: None)
+    monkeypatch.setattr(memory, "available_memory_bytes", lambda device="cpu": 300_000)
+    code, _, err = run_main(capsys, f"hydra.run.dir={tmp_path}/run", "task=train",
+                            f"train.dataset={sphere.root}", "train.steps=1", *TINY_MODEL)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err[-2000:]
+    assert "(its gradients, Adam's two moments and its update's temporaries, made by the " \
+           "first step); cpu has 0.000279 GiB available" in err
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
 
 
@@ -417,6 +434,36 @@ def test_the_json_reader_bounds_size_and_finds_depth_outside_strings(tmp_path):
         parse_json(b'{"a": ', "x")
 
 
+def test_the_depth_check_streams_and_a_parse_out_of_memory_is_one_line(monkeypatch):
+    """Issue 32: the depth check took 22 bytes per byte of input (a traceback for a 626 MB
+    dataset.json under ``ulimit -v``); chunked, it needs a few MiB whatever the size, and
+    finds the same depth whichever chunk a string, an escape or a bracket falls in. A parse
+    that runs out of memory is one line."""
+    import tracemalloc
+
+    from framework.core import jsonread
+
+    data = b'{"a": [' + b'[1, "]]"],' * 2_000_000 + b'[[[1]]]]}'  # 20 MB
+    tracemalloc.start()
+    try:
+        assert jsonread.nesting_depth(data) == 5
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 16 * 2 ** 20, peak  # 20 MB of input
+    for text, depth in ((b"[" * 70 + b"]" * 70, 70), (b'{"a": [[1], {"b": "[[[[\\"[["}]}', 3),
+                        (b'["\\\\", [1]]', 2), (b'["a\\\\\\"[", 1]', 1)):
+        for chunk in (1, 2, 3, 5, 2 ** 18):  # what is open carried from chunk to chunk
+            assert jsonread.nesting_depth(text, chunk=chunk) == depth, (text, chunk)
+
+    def no_memory(text):
+        raise MemoryError
+
+    monkeypatch.setattr(jsonread.json, "loads", no_memory)
+    with pytest.raises(InputError, match="x .0 MiB. is more JSON than the memory available"):
+        jsonread.parse_json(b"[1]", "x")
+
+
 # ------------------------------------------- issue 21.12: a huge seed, Ctrl-C mid-write
 
 def test_a_seed_beyond_64_bits_is_one_line(capsys, tmp_path, sphere):
@@ -582,6 +629,24 @@ def test_a_disk_filling_up_during_a_write_is_one_line(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_dataset_written_onto_a_full_disk_is_one_line(tmp_path, monkeypatch):
+    """Issue 32: task=preprocess on a disk with ~1 MB free ended in ``OSError: [Errno 28]``
+    from dataset.json's write: the folder's writer names the disk, the old dataset intact."""
+    import errno
+
+    write_sphere_dataset(tmp_path / "sphere", size=16, frames=4)
+    before = (tmp_path / "sphere" / "dataset.json").read_bytes()
+
+    def enospc(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", enospc)
+    with pytest.raises(InputError, match=f"no space left on {tmp_path}: sphere was not written"):
+        write_sphere_dataset(tmp_path / "sphere", size=16, frames=4)
+    assert (tmp_path / "sphere" / "dataset.json").read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sphere", "sphere_face_model.npz"]
+
+
 # ------------------------------------------ issue 21.8: one bad sweep job, the others run
 
 def test_a_bad_sweep_job_does_not_stop_the_sweep(capsys, tmp_path, sphere):
@@ -632,7 +697,7 @@ def test_a_damaged_export_json_loads_or_fails_with_one_line(tmp_path, saved, exp
     root = Path(shutil.copytree(export_of_saved, Path(tempfile.mkdtemp(dir=tmp_path)) / "x"))
     manifest = json.loads((root / "export.json").read_text())
     for _ in range(data.draw(st.integers(1, 3), label="mutations")):
-        _mutate(data, manifest)
+        mutate(data, manifest)
     (root / "export.json").write_text(json.dumps(manifest))
     avatar = load_avatar(saved)
     try:
@@ -690,7 +755,7 @@ def test_a_damaged_camera_path_is_read_or_fails_with_one_line(tmp_path, sphere, 
     cameras = [{"camera_to_head": c.tolist(), "intrinsics": k.tolist()}
                for c, k in zip(sphere.cameras()[:3], sphere.intrinsics()[:3])]
     for _ in range(data.draw(st.integers(1, 3), label="mutations")):
-        _mutate(data, cameras)
+        mutate(data, cameras)
     path = Path(tempfile.mkdtemp(dir=tmp_path)) / "path.json"
     path.write_text(json.dumps(cameras))
     try:

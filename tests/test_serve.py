@@ -22,7 +22,7 @@ from framework.inference.webrtc import (MARKER_BITS, Arrival, Mailbox, Pipeline,
 from tests.browser import DECODED, ServeProcess, browser, page_until  # noqa: E402
 from tests.conftest import compose  # noqa: E402
 from tests.tiny_avatar import DATA  # noqa: E402
-from tests.web_avatar import web_baked  # noqa: E402,F401  (the session fixture)
+from tests.web_avatar import signed_table, web_baked  # noqa: E402,F401  (the session fixture)
 
 
 # ------------------------------------------------------------------------- pure pieces
@@ -269,20 +269,17 @@ def test_serve_hosts_the_relay_two_python_participants_call_through_it(  # noqa:
     the relay on the video path's app; two participants (the packages' owners) join it,
     receive every packet of the other, the relay refuses a forgery, and Ctrl-C stops it all."""
     import aiohttp
-    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-    from framework.inference.web.package import export_web
     from framework.inference.web.packets import CodePacket, encode
     from framework.inference.web.participant import Participant
-    from framework.inference.web.provenance import consent_record, public_hex
+    from framework.inference.web.provenance import public_hex
     from framework.rendering.avatar import load_avatar
 
-    keys = {n: Ed25519PrivateKey.generate() for n in ("alice", "bob")}
+    # five at the table (issue 32: 5-8 crashed at the default render.seats=6); two call
     baked = load_avatar(web_baked)
-    for name, key in keys.items():
-        export_web(baked, tmp_path / "table" / name, consent_record(key, name, __file__),
-                   key.sign)
-    roster = {n: public_hex(k) for n, k in keys.items()}
+    table = signed_table(baked, tmp_path / "table", ["alice", "bob", "carol", "dave", "erin"])
+    roster = {n: public_hex(k) for n, k in table.items()}
+    keys = {n: table[n] for n in ("alice", "bob")}
     served = ServeProcess(DATA + [f"avatar={tiny_avatar}", "stream.size=32",
                                   f"serve.web_package={tmp_path / 'table'}", "serve.relay=true"],
                           tmp_path / "run")
@@ -321,7 +318,8 @@ def test_serve_hosts_the_relay_two_python_participants_call_through_it(  # noqa:
         announced = [re.search(r"relay: call (\S+), roster (.*) \(POST /join\)", line)
                      for line in served.lines]
         found = [m for m in announced if m]
-        assert found and found[0].group(2) == "alice, bob", "\n".join(served.lines[-20:])
+        assert found and found[0].group(2) == "alice, bob, carol, dave, erin", \
+            "\n".join(served.lines[-20:])
         call_id = found[0].group(1)
         page, received, refusals = asyncio.run(call(url, call_id))
         assert served.interrupt() == 0
@@ -349,6 +347,61 @@ def test_hostile_offer_bodies_are_client_errors():
         assert (await client.get("/")).status == 200
 
     _with_client(_table(), check)
+
+
+RAW = {  # what aiohttp refuses before any handler runs
+    "a request line over 8190 bytes": b"GET /" + b"a" * 9000 + b" HTTP/1.1\r\nHost: x\r\n\r\n",
+    "a header over 8190 bytes": b"GET / HTTP/1.1\r\nHost: x\r\nX-Big: " + b"a" * 9000 +
+    b"\r\n\r\n",
+    "a bad chunk size": b"POST /offer HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n"
+    b"zz\r\nabc\r\n0\r\n\r\n",
+    "TLS on the HTTP port": b"\x16\x03\x01\x02\x00\x01\x00\x01\xfc\x03\x03" + bytes(64),
+}
+
+
+@pytest.mark.parametrize("case", list(RAW))
+def test_what_aiohttp_refuses_itself_is_one_line_too(case, caplog):
+    """Issue 32: these got aiohttp's own plain-text pages (and a traceback in the log); the
+    door's runner (webrtc.serve's) answers them in the server's one line, logged in one."""
+    from aiohttp import web
+
+    from framework.inference.door import OneLineRunner
+
+    async def main():
+        runner = OneLineRunner(_table().app(), access_log=None)
+        await runner.setup()
+        await web.TCPSite(runner, "127.0.0.1", 0).start()
+        try:
+            reader, writer = await asyncio.open_connection("127.0.0.1", runner.addresses[0][1])
+            writer.write(RAW[case])
+            await writer.drain()
+            answer = await asyncio.wait_for(reader.read(), 30)
+            writer.close()
+            page = await _get(runner.addresses[0][1])  # and the server carries on
+        finally:
+            await runner.cleanup()
+        return answer, page
+
+    with caplog.at_level("DEBUG"):
+        answer, page = asyncio.run(main())
+    head, _, body = answer.partition(b"\r\n\r\n")
+    assert head.split(b"\r\n")[0].endswith(b"400 Bad Request"), answer[:200]
+    text = body.decode()
+    assert text.count("\n") == 1 and text.startswith("roundtable: error: the request cannot be "
+                                                      "read: "), text
+    expected = {"TLS on the HTTP port": "this port speaks HTTP, not TLS",
+                "a bad chunk size": "chunk size"}.get(case, "line over 8190 bytes")
+    assert expected in text
+    assert not any(r.exc_info for r in caplog.records), [r.getMessage() for r in caplog.records]
+    assert page == 200
+
+
+async def _get(port):
+    import aiohttp
+
+    async with aiohttp.ClientSession() as session:
+        async with session.get(f"http://127.0.0.1:{port}/") as r:
+            return r.status
 
 
 def test_a_table_on_loopback_drops_an_offers_other_candidates():

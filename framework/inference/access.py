@@ -28,3 +28,4 @@ def token_ok(given: Optional[str], expected: Optional[str]) -> bool:
     """Constant-time check of a request's token (anything passes when none is expected)."""
     return expected is None or (given is not None and
                                 hmac.compare_digest(given.encode(), expected.encode()))
+

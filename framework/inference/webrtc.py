@@ -41,6 +41,7 @@ from av import VideoFrame
 from framework.core.errors import ConfigError, InputError
 from framework.core.jsonread import parse_json
 from framework.inference.access import is_loopback, token_ok
+from framework.inference.door import OneLineRunner, one_line, one_line_errors, unusable_sdp
 from framework.inference.live import STAGES, FrameRecord, pad_even
 
 #: RTP's video clock
@@ -233,11 +234,6 @@ class Pipeline:
 
 # ------------------------------------------------------------------------ the door
 
-def one_line(status: int, message: str):
-    """An aiohttp error response whose body is one line."""
-    return web.Response(status=status, text=f"roundtable: error: {message}\n")
-
-
 @dataclass
 class Peer:
     pc: object  # aiortc RTCPeerConnection
@@ -318,12 +314,9 @@ class Table:
             if not token_ok(request.query.get("token"), self.token):
                 return one_line(403, "this server needs the token printed at its start "
                                      "(?token=...)")
-            try:
-                return await handler(request)
-            except web.HTTPException as err:
-                return one_line(err.status, err.reason.lower())
+            return await handler(request)
 
-        app = web.Application(middlewares=[door], client_max_size=MAX_BODY)
+        app = web.Application(middlewares=[one_line_errors, door], client_max_size=MAX_BODY)
         app.router.add_get("/", self._page)
         app.router.add_post("/offer", self._offer)
         self.routes(app)
@@ -363,9 +356,7 @@ class Table:
             await peer.pc.setLocalDescription(await peer.pc.createAnswer())
         except Exception as err:  # aiortc's SDP parser fails in many ways; none may crash us
             await self.close(peer)
-            reason = (str(err).splitlines() or [""])[0][:200]
-            return one_line(400, f"offer: the SDP cannot be used ({type(err).__name__}"
-                                 f"{': ' + reason if reason else ''})")
+            return unusable_sdp("offer", err)
         self._watch(peer)
         self.served += 1
         self.on_peers(len(self.peers))
@@ -459,7 +450,7 @@ async def serve(pipeline: Pipeline, table: Table, host: str, port: int,
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stopping.set)
     table.on_peers = lambda n: pipeline.active.set() if n else pipeline.active.clear()
-    runner = web.AppRunner(table.app(), handle_signals=False, access_log=None)
+    runner = OneLineRunner(table.app(), handle_signals=False, access_log=None)
     await runner.setup()
     closed = 0
     try:
