@@ -132,7 +132,7 @@ def run_row(name: str, preset: str, out: Path, extra, field: str = "", seed: int
     clip, overrides, perturb = ROWS[name]
     overrides = overrides + ([f"field={field}"] if field else []) + \
         ([f"seed={seed}"] if seed else [])
-    label = name + (f"@{field}" if field else "") + (f"#{seed}" if seed else "")
+    label = name + (f"@{field}" if field else "") + (f"_seed{seed}" if seed else "")
     run_dir = out / label
     if run_dir.exists():
         shutil.rmtree(run_dir)

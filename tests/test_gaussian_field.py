@@ -226,3 +226,18 @@ def test_the_face_surface_prior_runs_from_the_frame_and_the_seats(sphere, tmp_pa
     assert face_surface_loss(torch.tensor([[0.5, 9.0]]), torch.ones(1, 2), target, 0.005) == 0
     assert face_surface_loss(torch.tensor([[0.52, 9.0]]), torch.ones(1, 2), target, 0.005) > 1
     assert face_surface_loss(torch.tensor([[0.5, 9.0]]), torch.zeros(1, 2), target, 0.005) == 1
+
+
+def test_free_splats_no_training_pixel_reached_are_pruned_and_bound_ones_stay():
+    graph = graph_of("deformer=none", "field.per_triangle=2", "field.free_gaussians=10",
+                     "field.densify_from=0", "field.densify_every=1", "field.densify_grad=1e9")
+    field = graph.field
+    field.initialise(evidence())
+    optimizer = torch.optim.Adam(graph.param_groups(1e-3))
+    bound = (field.triangle >= 0).clone()
+    grads = torch.zeros(len(field), 2)
+    grads[::2] = 1.0  # every other splat got a gradient at its centre; the rest never did
+    field.observe(grads, torch.ones(len(field), dtype=torch.bool), size=64)
+    assert field.densify(1, optimizer)
+    expected = int((bound | (torch.arange(len(bound)) % 2 == 0)).sum())
+    assert len(field) == expected and bool((field.triangle >= 0).sum() == bound.sum())

@@ -100,6 +100,11 @@ class GaussianField(SplatField):
         #: splats larger than this (m, largest axis) are split, smaller ones cloned
         split_scale: float = 0.004
         prune_opacity: float = 0.005
+        #: prune free splats that no training pixel ever blended (after ``densify_from``):
+        #: they change no training view, and from the other seats they are the floaters
+        #: behind and beside the head that a frontal clip never saw (bound splats stay: they
+        #: are the face model's surface)
+        prune_unseen: bool = True
         #: splats larger than this (m) are pruned
         prune_scale: float = 0.08
         #: weight of the penalty on scales above ``scale_limit`` (m)
@@ -142,6 +147,8 @@ class GaussianField(SplatField):
         # densification statistics since the last densification (checkpointed: exact resume)
         self.register_buffer("grad_sum", torch.zeros(0))
         self.register_buffer("grad_count", torch.zeros(0))
+        #: whether a training view's loss ever reached the splat (a gradient at its centre)
+        self.register_buffer("seen", torch.zeros(0, dtype=torch.bool))
 
     # -- state: every tensor takes the shape of the state it loads (the count is learned)
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
@@ -160,7 +167,7 @@ class GaussianField(SplatField):
         n, k = len(self.means), (self.cfg.sh_degree + 1) ** 2
         shapes = {"means": (n, 3), "quats": (n, 4), "log_scales": (n, 3),
                   "opacity_logits": (n,), "sh_dc": (n, 1, 3), "sh_rest": (n, k - 1, 3),
-                  "triangle": (n,), "grad_sum": (n,), "grad_count": (n,)}
+                  "triangle": (n,), "grad_sum": (n,), "grad_count": (n,), "seen": (n,)}
         for name, shape in shapes.items():
             if tuple(getattr(self, name).shape) != shape:
                 raise ValueError(f"the splat tensor '{name}' is "
@@ -226,6 +233,7 @@ class GaussianField(SplatField):
         dc = ((color - 0.5) / SH_C0)[:, None, :]
         quats = torch.zeros(n, 4, device=device)
         quats[:, 0] = 1
+        self.seen = torch.zeros(n, dtype=torch.bool, device=device)
         self._set(means=local, quats=quats,
                   log_scales=size.log()[:, None].expand(n, 3).clone(),
                   opacity_logits=torch.full((n,), math.log(cfg.init_opacity /
@@ -297,6 +305,7 @@ class GaussianField(SplatField):
         ndc = means2d_grad.norm(dim=1) * (0.5 * size)  # pixels -> NDC units, as 3DGS
         self.grad_sum += torch.where(visible, ndc, torch.zeros_like(ndc))
         self.grad_count += visible.to(self.grad_count.dtype)
+        self.seen |= visible & (ndc > 0)
 
     @torch.no_grad()
     def densify(self, step: int, optimizer: torch.optim.Optimizer) -> bool:
@@ -308,6 +317,8 @@ class GaussianField(SplatField):
         scale = self.log_scales.exp().amax(1)
         opacity = torch.sigmoid(self.opacity_logits)
         keep = (opacity >= cfg.prune_opacity) & (scale <= cfg.prune_scale)
+        if cfg.prune_unseen:  # free splats no training pixel ever blended: hidden floaters
+            keep &= self.seen | (self.triangle >= 0)
         grow = keep & (grad >= cfg.densify_grad)
         room = cfg.max_gaussians - int(keep.sum())
         candidates = torch.nonzero(grow).squeeze(1)
@@ -333,7 +344,9 @@ class GaussianField(SplatField):
         _resize_optimizer_state(optimizer, [getattr(self, name) for name in _PARAMETERS],
                                 kept, len(sources))
         self.triangle = self.triangle[sources]
+        seen = self.seen[sources]  # children of seen splats are seen
         self._set(**values)
+        self.seen = seen
         return True
 
     def _reset_stats(self) -> None:
