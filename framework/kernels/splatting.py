@@ -36,32 +36,44 @@ ALPHA_MAX = wp.constant(ref.ALPHA_MAX)
 T_MIN = wp.constant(ref.T_MIN)
 
 
+@wp.struct
+class BandedSplats:
+    """One view's splats in bands, as both blend kernels read them."""
+
+    band_start: wp.array(dtype=wp.int32)
+    splat: wp.array(dtype=wp.int32)
+    rects: wp.array(dtype=wp.vec4i)
+    width: int
+    height: int
+    means2d: wp.array(dtype=wp.vec2)
+    conics: wp.array(dtype=wp.vec3)
+    opacities: wp.array(dtype=float)
+    colors: wp.array(dtype=wp.vec3)
+    depths: wp.array(dtype=float)
+    background: wp.vec3
+
+
 @wp.kernel
-def _blend_forward(first: int, band_start: wp.array(dtype=wp.int32),
-                   splat: wp.array(dtype=wp.int32), rects: wp.array(dtype=wp.vec4i),
-                   width: int, height: int,
-                   means2d: wp.array(dtype=wp.vec2), conics: wp.array(dtype=wp.vec3),
-                   opacities: wp.array(dtype=float), colors: wp.array(dtype=wp.vec3),
-                   depths: wp.array(dtype=float), background: wp.vec3,
+def _blend_forward(first: int, s: BandedSplats,
                    out_rgb: wp.array(dtype=wp.vec3), out_T: wp.array(dtype=float),
                    out_depth: wp.array(dtype=float), out_last: wp.array(dtype=wp.int32),
                    out_count: wp.array(dtype=wp.int32), stopped: wp.array(dtype=wp.int32)):
     """Band ``b``'s pixels (outputs zeroed, ``out_T`` 1, by the caller)."""
     b = wp.tid() + first
     y_lo = b * BAND
-    y_hi = wp.min(y_lo + BAND, height)
-    for k in range(int(band_start[b]), int(band_start[b + 1])):
-        g = int(splat[k])
-        r = rects[g]
-        m = means2d[g]
-        q = conics[g]
-        o = opacities[g]
-        c = colors[g]
-        z = depths[g]
+    y_hi = wp.min(y_lo + BAND, s.height)
+    for k in range(int(s.band_start[b]), int(s.band_start[b + 1])):
+        g = int(s.splat[k])
+        r = s.rects[g]
+        m = s.means2d[g]
+        q = s.conics[g]
+        o = s.opacities[g]
+        c = s.colors[g]
+        z = s.depths[g]
         for y in range(wp.max(r[2], y_lo), wp.min(r[3], y_hi)):
             dy = float(y) + 0.5 - m[1]
             for x in range(r[0], r[1]):
-                p = y * width + x
+                p = y * s.width + x
                 if stopped[p] != 0:
                     continue
                 dx = float(x) + 0.5 - m[0]
@@ -83,18 +95,13 @@ def _blend_forward(first: int, band_start: wp.array(dtype=wp.int32),
                 out_last[p] = wp.int32(k + 1)
                 out_count[p] = out_count[p] + 1
     for y in range(y_lo, y_hi):
-        for x in range(width):
-            p = y * width + x
-            out_rgb[p] = out_rgb[p] + out_T[p] * background
+        for x in range(s.width):
+            p = y * s.width + x
+            out_rgb[p] = out_rgb[p] + out_T[p] * s.background
 
 
 @wp.kernel
-def _blend_backward(first: int, band_start: wp.array(dtype=wp.int32),
-                    splat: wp.array(dtype=wp.int32), rects: wp.array(dtype=wp.vec4i),
-                    width: int, height: int,
-                    means2d: wp.array(dtype=wp.vec2), conics: wp.array(dtype=wp.vec3),
-                    opacities: wp.array(dtype=float), colors: wp.array(dtype=wp.vec3),
-                    depths: wp.array(dtype=float), background: wp.vec3,
+def _blend_backward(first: int, s: BandedSplats,
                     out_T: wp.array(dtype=float), out_last: wp.array(dtype=wp.int32),
                     grad_rgb: wp.array(dtype=wp.vec3), grad_T: wp.array(dtype=float),
                     grad_depth: wp.array(dtype=float),
@@ -107,16 +114,16 @@ def _blend_backward(first: int, band_start: wp.array(dtype=wp.int32),
     ``out_T * background``, ``behind_depth`` at 0 (the caller's copies)."""
     b = wp.tid() + first
     y_lo = b * BAND
-    y_hi = wp.min(y_lo + BAND, height)
-    k = int(band_start[b + 1]) - 1
-    while k >= int(band_start[b]):
-        g = int(splat[k])
-        r = rects[g]
-        m = means2d[g]
-        q = conics[g]
-        o = opacities[g]
-        c = colors[g]
-        z = depths[g]
+    y_hi = wp.min(y_lo + BAND, s.height)
+    k = int(s.band_start[b + 1]) - 1
+    while k >= int(s.band_start[b]):
+        g = int(s.splat[k])
+        r = s.rects[g]
+        m = s.means2d[g]
+        q = s.conics[g]
+        o = s.opacities[g]
+        c = s.colors[g]
+        z = s.depths[g]
         acc_m = wp.vec2(0.0, 0.0)
         acc_q = wp.vec3(0.0, 0.0, 0.0)
         acc_o = float(0.0)
@@ -125,7 +132,7 @@ def _blend_backward(first: int, band_start: wp.array(dtype=wp.int32),
         for y in range(wp.max(r[2], y_lo), wp.min(r[3], y_hi)):
             dy = float(y) + 0.5 - m[1]
             for x in range(r[0], r[1]):
-                p = y * width + x
+                p = y * s.width + x
                 if k >= int(out_last[p]):  # after the pixel's last blended splat
                     continue
                 dx = float(x) + 0.5 - m[0]
@@ -257,10 +264,14 @@ class _FusedBlend(torch.autograd.Function):
         out_last, out_count, stopped = (torch.zeros(P, dtype=torch.int32,
                                                     device=means2d.device) for _ in range(3))
         ins = [_f32(means2d), _f32(conics), _f32(opacities), _f32(colors), _f32(depths)]
-        bg = wp.vec3(*[float(v) for v in background.detach().cpu().reshape(3)])
-        common = [array(bins.band_start), array(bins.splat), array(rects, wp.vec4i),
-                  bins.width, bins.height, array(ins[0], wp.vec2), array(ins[1], wp.vec3),
-                  array(ins[2]), array(ins[3], wp.vec3), array(ins[4]), bg]
+        banded = BandedSplats()
+        banded.band_start, banded.splat = array(bins.band_start), array(bins.splat)
+        banded.rects, banded.width, banded.height = array(rects, wp.vec4i), bins.width, bins.height
+        banded.means2d, banded.conics = array(ins[0], wp.vec2), array(ins[1], wp.vec3)
+        banded.opacities, banded.colors = array(ins[2]), array(ins[3], wp.vec3)
+        banded.depths = array(ins[4])
+        banded.background = wp.vec3(*[float(v) for v in background.detach().cpu().reshape(3)])
+        common = [banded]
         _band_launch(_blend_forward, bins, common + [
             array(out_rgb, wp.vec3), array(out_T), array(out_depth), array(out_last),
             array(out_count), array(stopped)], device)
