@@ -53,6 +53,23 @@ class BandedSplats:
     background: wp.vec3
 
 
+@wp.func
+def _falloff(s: BandedSplats, g: int, x: int, y: int):
+    """Splat ``g`` at pixel ``(x, y)``: ``(G, alpha, dx, dy)`` with ``G = exp(-power)`` and
+    ``alpha = min(0.99, o G)``; alpha is 0 where the pixel skips the splat (negative power or
+    alpha < 1/255), the one rule both kernels apply."""
+    m = s.means2d[g]
+    q = s.conics[g]
+    dx = float(x) + 0.5 - m[0]
+    dy = float(y) + 0.5 - m[1]
+    power = 0.5 * (q[0] * dx * dx + q[2] * dy * dy) + q[1] * dx * dy
+    G = wp.exp(-power)
+    alpha = wp.min(ALPHA_MAX, s.opacities[g] * G)
+    if power < 0.0 or alpha < ALPHA_MIN:
+        alpha = 0.0
+    return wp.vec4(G, alpha, dx, dy)
+
+
 @wp.kernel
 def _blend_forward(first: int, s: BandedSplats,
                    out_rgb: wp.array(dtype=wp.vec3), out_T: wp.array(dtype=float),
@@ -65,23 +82,15 @@ def _blend_forward(first: int, s: BandedSplats,
     for k in range(int(s.band_start[b]), int(s.band_start[b + 1])):
         g = int(s.splat[k])
         r = s.rects[g]
-        m = s.means2d[g]
-        q = s.conics[g]
-        o = s.opacities[g]
         c = s.colors[g]
         z = s.depths[g]
         for y in range(wp.max(r[2], y_lo), wp.min(r[3], y_hi)):
-            dy = float(y) + 0.5 - m[1]
             for x in range(r[0], r[1]):
                 p = y * s.width + x
                 if stopped[p] != 0:
                     continue
-                dx = float(x) + 0.5 - m[0]
-                power = 0.5 * (q[0] * dx * dx + q[2] * dy * dy) + q[1] * dx * dy
-                if power < 0.0:
-                    continue
-                alpha = wp.min(ALPHA_MAX, o * wp.exp(-power))
-                if alpha < ALPHA_MIN:
+                alpha = _falloff(s, g, x, y)[1]
+                if alpha == 0.0:
                     continue
                 T = out_T[p]
                 next_T = T * (1.0 - alpha)
@@ -119,9 +128,8 @@ def _blend_backward(first: int, s: BandedSplats,
     while k >= int(s.band_start[b]):
         g = int(s.splat[k])
         r = s.rects[g]
-        m = s.means2d[g]
         q = s.conics[g]
-        o = s.opacities[g]
+        raw_max = s.opacities[g]
         c = s.colors[g]
         z = s.depths[g]
         acc_m = wp.vec2(0.0, 0.0)
@@ -130,20 +138,18 @@ def _blend_backward(first: int, s: BandedSplats,
         acc_c = wp.vec3(0.0, 0.0, 0.0)
         acc_z = float(0.0)
         for y in range(wp.max(r[2], y_lo), wp.min(r[3], y_hi)):
-            dy = float(y) + 0.5 - m[1]
             for x in range(r[0], r[1]):
                 p = y * s.width + x
                 if k >= int(out_last[p]):  # after the pixel's last blended splat
                     continue
-                dx = float(x) + 0.5 - m[0]
-                power = 0.5 * (q[0] * dx * dx + q[2] * dy * dy) + q[1] * dx * dy
-                if power < 0.0:
+                f = _falloff(s, g, x, y)
+                G = f[0]
+                alpha = f[1]
+                dx = f[2]
+                dy = f[3]
+                if alpha == 0.0:
                     continue
-                G = wp.exp(-power)
-                raw = o * G
-                alpha = wp.min(ALPHA_MAX, raw)
-                if alpha < ALPHA_MIN:
-                    continue
+                raw = raw_max * G
                 T = T_now[p] / (1.0 - alpha)
                 T_now[p] = T
                 w = alpha * T
