@@ -507,6 +507,11 @@ class SplatField(Field):
     def param_groups(self) -> List[Dict[str, Any]]:
         ...
 
+    @property
+    @abstractmethod
+    def max_splats(self) -> int:
+        """The hard cap on the splat count (a renderer refuses more before it allocates)."""
+
     def regularisers(self) -> Dict[str, torch.Tensor]:
         """Already-weighted loss terms on the field's own parameters."""
         return {}

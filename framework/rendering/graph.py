@@ -62,14 +62,14 @@ class AvatarGraph(nn.Module):
         self.register_buffer("aabb", torch.as_tensor(aabb, dtype=torch.float32).reshape(6))
         # a field declares whether it samples points (uses_encoder / uses_sampler): the slots it
         # does not use are not built (their config stays in the checkpoint's model config)
-        field_cls = registry.resolve_config("field", cfg.field, where="field")
-        field_cls = registry.get("field", field_cls.name).cls
+        field_config = registry.resolve_config("field", cfg.field, where="field")
+        field_cls = registry.get("field", field_config.name).cls
         pos_encoder = registry.build("encoder", cfg.encoder, where="encoder", in_dim=3) \
             if field_cls.uses_encoder else None
         self.deformer = registry.build("deformer", cfg.deformer, where="deformer",
                                        aabb=self.aabb, code_dim=code_dim)
-        self.field = registry.build("field", cfg.field, where="field", pos_encoder=pos_encoder,
-                                    aabb=self.aabb, code_dim=code_dim)
+        self.field = registry.build("field", field_config, where="field",
+                                    pos_encoder=pos_encoder, aabb=self.aabb, code_dim=code_dim)
         self.sampler = registry.build("sampler", cfg.sampler, where="sampler", aabb=self.aabb) \
             if field_cls.uses_sampler else None
         self._check_capabilities()

@@ -24,7 +24,7 @@ The options, each an acceleration a user trades for speed (measured in ``bench/r
   path, ``inference.chunk`` rays at a time.
 
 * a splat field (``field=gaussians``) has one path, ``rasterise``: its Gaussians placed once
-  per frame, then per view projected, binned into tiles and blended front to back
+  per frame, then per view projected, binned into row bands and blended front to back
   (framework/rendering/splatting.py; the Warp kernels, or with ``kernels=torch`` their torch
   reference); cull, warp grid and chunking do not apply to it.
 
@@ -213,10 +213,10 @@ class Renderer:
         each view projects, bins and blends them. A view's mask keeps its pixels, the rest
         show the background, as the ray paths' masks do."""
         outputs = []
-        max_splats = len(frame.splats)
         for view in views:
             out = rasterise(frame.splats, view.K, view.camera_to_head, view.height,
-                            view.width, self.background, self.splatter, max_splats)
+                            view.width, self.background, self.splatter,
+                            self.graph.field.max_splats)
             out = {k: out[k] for k in OUTPUTS}
             if view.mask is not None:
                 check_tensor("mask", view.mask, (view.height, view.width), finite=False)

@@ -3,8 +3,8 @@ field, for training and inference alike.
 
 Colour is evaluated once per splat and view (spherical harmonics of degree 0 or 1 towards the
 camera, 3DGS's ``0.5 + SH`` convention, clamped at 0), the splats are projected and binned
-(framework/kernels/splatting.py) and blended by the chosen implementation (``BLENDERS``: the
-Warp kernels or the torch reference). The outputs are the volumetric renderer's: rgb,
+(framework/kernels/splatting_reference.py) and blended by the implementation
+``splatter(kernels)`` names (the Warp kernels or the torch reference). The outputs are the volumetric renderer's: rgb,
 opacity, depth (along the ray, normalised by the opacity, as the compositor's) and the splats
 blended per pixel in the ``samples_per_ray`` slot, plus the projected centres (their gradient
 drives densification) and which splats the view saw.

@@ -2,9 +2,9 @@
 masks' visual hull, the photographed colour at a point, and the clip's face mesh.
 
 The hull (framework/geometry/carving.py) is where free Gaussians may start: nothing outside
-it was ever seen in front of the background, nor in front of the fitted face surface. A point's colour is the mean over a few train
-frames that see it inside their mask (the first guess a splat's SH starts from; training
-refines it). The mesh is MediaPipe's canonical triangles with the face model's vertices for a
+it was ever seen in front of the background, nor in front of the fitted face surface. A
+point's colour is the mean over a few train frames that see it inside their mask (the first
+guess a splat's SH starts from; training refines it). The mesh is MediaPipe's canonical triangles with the face model's vertices for a
 normalised code, ``base + code . basis`` -- the same surface the face-surface prior ray-casts
 (framework/training/face_prior.py); a face model on another layout (the synthetic head's 56
 landmarks) gets the Delaunay triangulation of its landmarks seen from the front.
@@ -12,7 +12,7 @@ landmarks) gets the Delaunay triangulation of its landmarks seen from the front.
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Dict, Optional
 
 import numpy as np
 import torch
@@ -25,17 +25,17 @@ from framework.geometry.carving import carve, project_cells
 HULL_RESOLUTION = 64
 #: train frames a point's colour is averaged over (spread over the clip)
 COLOR_FRAMES = 8
-#: how far in front of the fitted face surface space counts as seen empty (m): the face
-#: prior's tolerance (train.face_prior_tolerance's default)
-FACE_TOLERANCE = 0.005
 
 
-def splat_evidence(dataset, code_mean: torch.Tensor, code_std: torch.Tensor,
+def splat_evidence(dataset, train: Dict[str, torch.Tensor], code_mean: torch.Tensor,
+                   code_std: torch.Tensor, tolerance: float,
                    face_depth: Optional[np.ndarray] = None) -> SplatEvidence:
-    """The evidence of ``dataset``'s train split; codes are normalised by ``code_mean`` and
+    """The evidence of ``dataset``'s train split, whose tensors the trainer already holds
+    (``train``: ``Dataset.tensors("train")``); codes are normalised by ``code_mean`` and
     ``code_std`` (the checkpoint's expression normalisation). ``face_depth [F, H, W]``: each
     train frame's distance to its fitted face surface (framework/training/face_prior.py),
-    computed here when None and the face model has a mesh."""
+    computed here when None and the face model has a mesh; space nearer than it by more than
+    ``tolerance`` (m, the face prior's) was seen empty."""
     from framework.data.face_model import FaceModel
     from framework.data.landmarks.mediapipe import packaged_face_triangles
     from framework.training.face_prior import MESH_LAYOUT, face_depth_maps
@@ -45,7 +45,7 @@ def splat_evidence(dataset, code_mean: torch.Tensor, code_std: torch.Tensor,
     if face_depth is None:
         face_depth = face_depth_maps(dataset)
     if face_depth is not None:
-        hull &= ~in_front_of_face(dataset, face_depth, box)
+        hull &= ~in_front_of_face(train, face_depth, box, tolerance)
     # the hull's surface: cells with an empty neighbour (what a camera can see of it)
     empty = (~hull).float()[None, None]
     outside = torch.nn.functional.max_pool3d(empty, 3, 1, 1)[0, 0] > 0
@@ -53,7 +53,7 @@ def splat_evidence(dataset, code_mean: torch.Tensor, code_std: torch.Tensor,
     points = grid.cell_points(cells, box, HULL_RESOLUTION).float()
     cell = float((box[3:] - box[:3]).max()) / HULL_RESOLUTION
     evidence = SplatEvidence(points=points, surface=outside.reshape(-1)[cells],
-                             cell_size=cell, color_at=_photographed(dataset))
+                             cell_size=cell, color_at=_photographed(train))
     if dataset.face_model_path is None:
         return evidence
     model = FaceModel.load(dataset.face_model_path)
@@ -85,33 +85,33 @@ def landmark_triangles(landmarks: np.ndarray, max_edge: float = 2.5) -> np.ndarr
     return triangles[edges <= max_edge * np.median(edges)]
 
 
-def in_front_of_face(dataset, face_depth: np.ndarray, box: torch.Tensor) -> torch.Tensor:
+def in_front_of_face(train: Dict[str, torch.Tensor], face_depth: np.ndarray,
+                     box: torch.Tensor, tolerance: float) -> torch.Tensor:
     """``[R, R, R]`` hull cells some train camera saw the fitted face *through* (nearer than
-    the face surface at their pixel by more than the prior's 5 mm): empty space, which the
-    masks alone cannot carve from a frontal clip (its hull is a prism along the view)."""
+    the face surface at their pixel by more than ``tolerance``): empty space, which the masks
+    alone cannot carve from a frontal clip (its hull is a prism along the view)."""
     centres = grid.cell_points(torch.arange(HULL_RESOLUTION ** 3), box, HULL_RESOLUTION)
     depth = torch.from_numpy(face_depth).double()
     empty = torch.zeros(len(centres), dtype=torch.bool)
-    for c2h, K, D in zip(torch.from_numpy(dataset.cameras("train")).double(),
-                         torch.from_numpy(dataset.intrinsics("train")).double(), depth):
+    for c2h, K, D in zip(train["cameras"].double().cpu(), train["intrinsics"].double().cpu(),
+                         depth):
         row, col, in_frame = project_cells(centres, c2h, K, *D.shape)
         surface = D[row, col]
         distance = (centres - c2h[:3, 3]).norm(dim=1)
-        empty |= in_frame & torch.isfinite(surface) & (distance < surface - FACE_TOLERANCE)
+        empty |= in_frame & torch.isfinite(surface) & (distance < surface - tolerance)
     return empty.reshape((HULL_RESOLUTION,) * 3)
 
 
-def _photographed(dataset):
+def _photographed(train: Dict[str, torch.Tensor]):
     """``color_at(points [Q, 3]) -> [Q, 3]``: the mean colour of the train frames that see
     each point inside their mask (mid grey where none does). Occlusion is ignored on purpose:
     a z-buffer of the hull's surface (so the back of the head would not take the face's
     colour) scored 1.4 dB lower on the synthetic head's novel views at 1500 steps."""
-    n = len(dataset.ids("train"))
-    chosen = np.unique(np.linspace(0, n - 1, min(COLOR_FRAMES, n)).round().astype(int))
-    images = torch.from_numpy(dataset.images("train")[chosen]).float()
-    masks = torch.from_numpy(dataset.masks("train")[chosen]).float()
-    cameras = torch.from_numpy(dataset.cameras("train")[chosen]).float()
-    intrinsics = torch.from_numpy(dataset.intrinsics("train")[chosen]).float()
+    n = len(train["images"])
+    chosen = torch.from_numpy(np.unique(np.linspace(0, n - 1, min(COLOR_FRAMES, n)).round()
+                                        .astype(np.int64)))
+    images, masks, cameras, intrinsics = (train[k].cpu()[chosen].float() for k in
+                                          ("images", "masks", "cameras", "intrinsics"))
     H, W = masks.shape[1:]
 
     def color_at(points: torch.Tensor) -> torch.Tensor:

@@ -216,7 +216,7 @@ class Trainer:
             from framework.training.splat_init import splat_evidence
 
             self.graph.field.initialise(splat_evidence(
-                dataset, self.code_mean, self.code_std,
+                dataset, train, self.code_mean, self.code_std, self.opts.face_prior_tolerance,
                 None if self.face_depth is None else self.face_depth.cpu().numpy()))
         #: the face prior from the other seats (train.face_prior_seats): rays for a ray
         #: field, whole turned views for a splat field
@@ -411,7 +411,7 @@ class Trainer:
             splats, aux = graph.splats(codes[i] if codes.shape[1] else None)
             try:
                 out = rasterise(splats, data["intrinsics"][frame], cameras[i], height, width,
-                                self.background, self.splatter, len(splats))
+                                self.background, self.splatter, graph.field.max_splats)
             except InputError as err:
                 if self.step == self.first_step:
                     raise
@@ -438,7 +438,7 @@ class Trainer:
                 seat = int(torch.randint(self.seat_depth.views, ()))
                 turned = rasterise(splats, data["intrinsics"][frame],
                                    self.seat_depth.cameras[frame, seat], height, width,
-                                   self.background, self.splatter, len(splats))
+                                   self.background, self.splatter, graph.field.max_splats)
                 loss = loss + opts.splat_face_prior * face_surface_loss(
                     turned["depth"], turned["opacity"], self.seat_depth.depth[frame, seat],
                     opts.face_prior_tolerance)

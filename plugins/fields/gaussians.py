@@ -42,9 +42,8 @@ from framework.core.contracts import SplatEvidence, SplatField, Splats
 from framework.core.errors import ConfigError
 from framework.core.ranges import above, at_least, check_ranges, one_of, within
 from framework.core.registry import ComponentConfig, register
+from framework.rendering.splatting import SH_C0
 
-#: the degree-0 spherical-harmonic constant (colour = 0.5 + SH_C0 * dc at degree 0)
-SH_C0 = 0.28209479177387814
 #: the largest ``max_gaussians`` a config may ask for (~240 bytes each with Adam's moments)
 MAX_GAUSSIANS_LIMIT = 4_000_000
 #: the rows each splat parameter has per splat, by name (for resizing and checkpoints)
@@ -187,6 +186,10 @@ class GaussianField(SplatField):
 
     def __len__(self) -> int:
         return self.means.shape[0]
+
+    @property
+    def max_splats(self) -> int:
+        return self.cfg.max_gaussians
 
     # -- initialisation from the data
     @torch.no_grad()
