@@ -15,7 +15,7 @@ clip (the synthetic clip's landmarks cost nothing to "detect").
 The baked rows also compare the warp grid's lattice (the occupancy grid's own resolution
 against ``inference.warp_grid_res``'s coarse ones, ``--lattices``) and, with ``--compare-baked
 NAME=PATH``, other bakes of the same avatar (e.g. the unsharpened one against a bake with
-``bake.weight_entropy``/``bake.prune_weight``), each through the fused marcher.
+``bake.distil.weight_entropy``/``bake.prune_weight``), each through the fused marcher.
 
     python bench/realtime.py --checkpoint run/checkpoint.pt --baked bake/baked.pt \
         [--compare-baked plain=other/baked.pt] [--fused-only] [--onnx export/onnx] \

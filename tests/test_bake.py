@@ -15,14 +15,11 @@ from tests.conftest import run_killed
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """A tiny trained avatar and its bake (a few distillation steps)."""
-    from framework.core.config import BakeConfig
-    from framework.training.bake import bake_checkpoint
-    from tests.tiny_avatar import train_tiny_avatar
+    from tests.tiny_avatar import bake_tiny, train_tiny_avatar
 
     root = tmp_path_factory.mktemp("bake")
     checkpoint = train_tiny_avatar(root)
-    report = bake_checkpoint(checkpoint, root / "baked.pt",
-                             BakeConfig(resolution=24, steps=4, batch_rays=128))
+    report = bake_tiny(checkpoint, root / "baked.pt")
     return checkpoint, root / "baked.pt", report
 
 
@@ -185,20 +182,17 @@ def test_a_bake_killed_midway_keeps_the_previous_bake(tiny, tmp_path):
     """SIGKILL while the checkpoint is half written: the previous bake still loads, unchanged,
     and the next bake succeeds and leaves no temporaries."""
     from framework.core import checkpoint as ckpt
-    from framework.core.config import BakeConfig
-    from framework.training.bake import bake_checkpoint
+    from tests.tiny_avatar import bake_tiny
 
     trained, baked, _ = tiny
     output = tmp_path / "baked.pt"
     shutil.copy(baked, output)
-    run_killed(f"from framework.core.config import BakeConfig\n"
-               f"from framework.training.bake import bake_checkpoint\n"
-               f"bake_checkpoint({str(trained)!r}, {str(output)!r}, "
-               f"BakeConfig(resolution=8, steps=0))",
+    run_killed(f"from tests.tiny_avatar import bake_tiny\n"
+               f"bake_tiny({str(trained)!r}, {str(output)!r}, steps=0, resolution=8)",
                "torch:save", path_arg=1)
     assert [p.name for p in tmp_path.iterdir()] != ["baked.pt"]  # the half-written temporary
     assert output.read_bytes() == baked.read_bytes() and ckpt.load(output)
-    bake_checkpoint(trained, output, BakeConfig(resolution=8, steps=0))
+    bake_tiny(trained, output, steps=0, resolution=8)
     assert ckpt.load(output)["model_config"]["field"]["resolution"] == 8
     assert [p.name for p in tmp_path.iterdir()] == ["baked.pt"]
 
@@ -208,32 +202,32 @@ def test_visibility_pruning_drops_only_cells_no_training_pixel_weighs(tiny, tmp_
     ``prune_weight`` keeps only occupied cells, fewer of them, and fewer stored vertices,
     renders the training views nearly as the unpruned bake, and carries its
     ``early_stop_eps`` into the baked avatar."""
-    from framework.core.config import BakeConfig, InferenceConfig
+    from framework.core.config import InferenceConfig
     from framework.rendering.avatar import load_avatar
-    from framework.training.bake import bake_checkpoint, seen_cells
+    from framework.training.bake import seen_cells
     from framework.rendering.compositing import composite
+    from tests.tiny_avatar import bake_tiny
 
     trained, baked, _ = tiny
     avatar = load_avatar(baked)
     graph, dataset = avatar.graph, avatar.training_dataset()
     codes = avatar.normalise(dataset.tensors("train")["expressions"])
     occupied = graph.sampler.occupancy_grid().occupied.clone()
-    seen = seen_cells(graph, dataset, codes, composite, frames=3)
+    seen = seen_cells(graph, dataset, codes, composite, 3, InferenceConfig().warp_grid_res)
     assert seen.shape == occupied.shape and (seen >= 0).all() and (seen <= 1).all()
     assert (seen[~occupied] == 0).all() and (seen[occupied] > 0).any()
 
     output = tmp_path / "pruned.pt"
     threshold = float(seen[occupied].quantile(0.1))
-    report = bake_checkpoint(trained, output, BakeConfig(
-        resolution=24, steps=0, prune_weight=threshold, prune_frames=3, early_stop_eps=0.02))
+    report = bake_tiny(trained, output, steps=0, prune_weight=threshold, prune_frames=3,
+                       early_stop_eps=0.02)
     pruned = load_avatar(output)
     assert pruned.graph.sampler.occupancy_grid().early_stop_eps == 0.02  # the bake's own rule
     kept = pruned.graph.sampler.occupancy_grid().occupied
     before = load_avatar(trained).graph.sampler.occupancy_grid().occupied
     assert report.occupied_before == int(before.sum()) > report.occupied_after == int(kept.sum())
     assert not (kept & ~before).any()
-    bake_checkpoint(trained, tmp_path / "full.pt",
-                    BakeConfig(resolution=24, steps=0, prune_weight=0, early_stop_eps=0.02))
+    bake_tiny(trained, tmp_path / "full.pt", steps=0, prune_weight=0, early_stop_eps=0.02)
     full = load_avatar(tmp_path / "full.pt")  # the same bake, unpruned
     # the tables compacted to the vertices the remaining cells reach
     assert pruned.graph.field.stored_vertices < full.graph.field.stored_vertices
@@ -246,3 +240,23 @@ def test_visibility_pruning_drops_only_cells_no_training_pixel_weighs(tiny, tmp_
             images.append(r.render_view(views["intrinsics"][i], views["cameras"][i], h, w,
                                         r.prepare(a.normalise(views["expressions"][i])))["rgb"])
         assert (images[0] - images[1]).abs().mean() < 0.01
+
+
+def test_visibility_counts_the_seats(tiny):
+    """The seats of the table see cells the webcam's frames do not: with them, every cell
+    weighs at least what it did, some more (issue 33: holes at the seats after pruning)."""
+    from framework.core.config import InferenceConfig, RenderConfig
+    from framework.inference.live import seat_cameras
+    from framework.rendering.avatar import load_avatar
+    from framework.rendering.compositing import composite
+    from framework.training.bake import seen_cells
+
+    _, baked, _ = tiny
+    avatar = load_avatar(baked)
+    graph, dataset = avatar.graph, avatar.training_dataset()
+    codes = avatar.normalise(dataset.tensors("train")["expressions"])
+    lattice = InferenceConfig().warp_grid_res
+    seats = [(K, c2h, 24) for K, c2h in seat_cameras(RenderConfig(), [], 24)]
+    alone = seen_cells(graph, dataset, codes, composite, 3, lattice)
+    both = seen_cells(graph, dataset, codes, composite, 3, lattice, seats, seat_frames=2)
+    assert (both >= alone).all() and (both > alone).any()

@@ -137,8 +137,8 @@ def splat_cfg(dataset, out, *extra):
 def test_training_runs_through_the_trainer_and_bake_and_export_refuse(sphere, tmp_path):
     from framework.inference.onnx_export import export_onnx
     from framework.rendering.avatar import load_avatar
-    from framework.training.bake import bake_checkpoint
     from framework.training.trainer import Trainer
+    from tests.tiny_avatar import bake_tiny
 
     cfg = splat_cfg(sphere, tmp_path, "train.steps=6")
     trainer = Trainer(cfg, sphere, tmp_path, "cpu")
@@ -149,7 +149,7 @@ def test_training_runs_through_the_trainer_and_bake_and_export_refuse(sphere, tm
     avatar = load_avatar(trainer.ckpt_path)
     assert len(avatar.graph.field) == len(trainer.graph.field)
     with pytest.raises(ConfigError, match="Gaussian head"):
-        bake_checkpoint(trainer.ckpt_path, tmp_path / "baked.pt")
+        bake_tiny(trainer.ckpt_path, tmp_path / "baked.pt")
     with pytest.raises(ConfigError, match="Gaussian head"):
         export_onnx(avatar.graph, tmp_path / "onnx")
 

@@ -37,3 +37,18 @@ def train_tiny_avatar(root: Path, model: List[str] = ()) -> Path:
     trainer = Trainer(cfg, Dataset.load(cfg.train.dataset), root / "train", "cpu")
     trainer.run()
     return trainer.ckpt_path
+
+
+def bake_tiny(checkpoint: Path, output: Path, steps: int = 4, batch_rays: int = 128, seats=(),
+              **bake) -> object:
+    """``bake_checkpoint`` of a tiny avatar with ``bake.*`` values ``bake`` (resolution 24
+    unless given), ``steps`` distillation steps of ``batch_rays`` rays, the default
+    ``inference.*``; returns the BakeReport."""
+    from dataclasses import replace
+
+    from framework.core.config import BakeConfig, InferenceConfig
+    from framework.training.bake import bake_checkpoint
+
+    opts = BakeConfig(**{"resolution": 24, **bake})
+    opts.distil = replace(opts.distil, steps=steps, batch_rays=batch_rays)
+    return bake_checkpoint(checkpoint, output, opts, InferenceConfig(), seats)

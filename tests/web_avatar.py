@@ -12,13 +12,10 @@ import pytest
 @pytest.fixture(scope="session")
 def web_baked(tmp_path_factory):
     """The baked checkpoint's path."""
-    from framework.core.config import BakeConfig
-    from framework.training.bake import bake_checkpoint
-    from tests.tiny_avatar import train_tiny_avatar
+    from tests.tiny_avatar import bake_tiny, train_tiny_avatar
 
     root = tmp_path_factory.mktemp("web")
-    bake_checkpoint(train_tiny_avatar(root), root / "baked.pt",
-                    BakeConfig(resolution=24, steps=4, batch_rays=128))
+    bake_tiny(train_tiny_avatar(root), root / "baked.pt")
     return root / "baked.pt"
 
 

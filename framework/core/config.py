@@ -32,6 +32,7 @@ class TrainConfig:
     #: replace a checkpoint already at ``checkpoint`` with a new run (without it, or ``resume``,
     #: a run that finds one there is refused before any work).
     overwrite: bool = False
+    #: optimisation steps (0: none, e.g. a bake without distillation, ``bake.distil.steps=0``).
     steps: int = 2000
     #: wall-clock budget in seconds (0: none); training stops at whichever budget ends first.
     max_seconds: float = 0.0
@@ -107,7 +108,7 @@ class TrainConfig:
     kernels: str = "warp"
 
     def __post_init__(self) -> None:
-        check_ranges("train", self, steps=at_least(1), batch_rays=at_least(1), lr=above(0),
+        check_ranges("train", self, steps=at_least(0), batch_rays=at_least(1), lr=above(0),
                      max_seconds=at_least(0), foreground_fraction=within(0, 1),
                      frames_per_batch=at_least(0), lr_final_ratio=within(0, 1, low_open=True),
                      lr_decay_steps=at_least(0), images_per_step=at_least(1),
@@ -386,42 +387,36 @@ class BakeConfig:
     #: keep only cells where the trained density's optical thickness per marching step reaches
     #: this somewhere (plus a ring around them); 0: keep every occupied cell.
     min_thickness: float = 1e-3
-    #: fine-tuning steps of the baked tables + shading MLP on the training images (0: none).
-    steps: int = 200
-    batch_rays: int = 2048
-    #: frames each distillation batch is drawn from (few codes: the deformer's node network
-    #: runs once per distinct code); 0: all.
-    frames_per_batch: int = 4
-    lr: float = 1e-2
-    mask_weight: float = 0.1
-    #: sharpening in the distillation: the weights of the distortion loss and of the ray
-    #: weights' entropy (``train.distortion``, ``train.weight_entropy``; 0: off). Entropy
-    #: 1e-2 by measurement (docs/performance.md "Sharp density"): the main job's bake went
-    #: from 17.6 to 7.9 samples per pixel with pruning, at +0.1 dB held out; distortion 1e-2
-    #: and entropy 1e-3 sharpened less.
-    distortion: float = 0.0
-    weight_entropy: float = 1e-2
+    #: the distillation: the ``Trainer``'s options (every ``train.*`` key, checked by
+    #: TrainConfig) with the bake's own defaults, e.g. ``bake.distil.steps=0`` (none). Only
+    #: the baked tables and the colour head train. Sharpening: ``weight_entropy`` 1e-2 by
+    #: measurement (docs/performance.md "Sharp density"): the main job's bake went from 17.6
+    #: to 7.9 samples per pixel with pruning, at +0.1 dB held out; ``distortion`` 1e-2 and
+    #: entropy 1e-3 sharpened less. ``frames_per_batch`` 4: the deformer's node network runs
+    #: once per distinct code. ``occupancy_codes``: the training codes (farthest-point bank)
+    #: whose warps decide the bake cells, as training's occupancy grid took them; ``kernels``:
+    #: the compositor of the distillation and of the visibility pass.
+    distil: TrainConfig = default(default_factory=lambda: TrainConfig(
+        steps=200, frames_per_batch=4, lr_final_ratio=1.0, weight_entropy=1e-2))
     #: after distillation, empty every occupancy cell whose samples weigh less than this in
-    #: every pixel of ``prune_frames`` training frames rendered as inference renders
-    #: (framework/training/bake.py ``seen_cells``; 0: keep all): haze and unseen floaters
-    #: that rays would still step through. The baked vertices no remaining cell reaches are
-    #: then dropped from the tables.
+    #: every pixel of the visibility pass (framework/training/bake.py ``seen_cells``; 0: keep
+    #: all): ``prune_frames`` training frames from their own cameras, and the codes of
+    #: ``prune_seat_frames`` of them from every seat of ``render.*``'s table at ``render.size``
+    #: (what the other participants see; 0: the webcam's views only). Haze and unseen
+    #: floaters that rays would still step through go; the baked vertices no remaining cell
+    #: reaches are then dropped from the tables.
     prune_weight: float = 0.01
     prune_frames: int = 32
+    prune_seat_frames: int = 8
     #: the baked avatar's early-termination transmittance (``sampler.early_stop_eps``; null:
     #: the trained avatar's, 1e-4): a ray stops once this little light is left behind it.
     #: 1e-2 by measurement: 7.9 -> 5.3 samples per pixel for -0.1 dB.
     early_stop_eps: Optional[float] = 1e-2
-    #: the compositor of the distillation and of the visibility pass (``train.kernels``'s
-    #: choice: ``warp`` or the ``torch`` reference).
-    kernels: str = "warp"
 
     def __post_init__(self) -> None:
-        check_ranges("bake", self, kernels=one_of(KERNELS), frames_per_batch=at_least(0), resolution=within(2, 1024),
-                     dilation=at_least(0), min_thickness=at_least(0), steps=at_least(0),
-                     batch_rays=at_least(1), lr=above(0), mask_weight=at_least(0),
-                     distortion=at_least(0), weight_entropy=at_least(0),
-                     prune_weight=within(0, 1), prune_frames=at_least(0),
+        check_ranges("bake", self, resolution=within(2, 1024), dilation=at_least(0),
+                     min_thickness=at_least(0), prune_weight=within(0, 1),
+                     prune_frames=at_least(0), prune_seat_frames=at_least(0),
                      early_stop_eps=optional(within(0, 1)))
 
 

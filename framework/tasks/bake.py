@@ -1,7 +1,8 @@
 """``task=bake``: a trained checkpoint -> a baked one (sparse grid + per-ray shading).
 
 The output is a checkpoint whose field is ``baked`` (``framework/training/bake.py``): give it to
-``avatar=`` of any other task like a trained one.
+``avatar=`` of any other task like a trained one. Its visibility pruning renders as
+``inference.*`` renders, from the training frames and from the seats of ``render.*``'s table.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from framework.inference.avatar import avatar_path
+from framework.inference.live import seat_cameras
 from framework.training.bake import bake_checkpoint
 from framework.core.config import BakeConfig, device_of
 from framework.core.contracts import Task
@@ -33,7 +35,10 @@ class BakeTask(Task):
     def run(self, cfg, output_dir):
         opts: BakeConfig = OmegaConf.to_object(cfg.bake)
         output = self._output(cfg, output_dir)
-        report = bake_checkpoint(avatar_path(cfg), output, opts, seed=cfg.seed,
+        size = cfg.render.size  # the seats' views as task=render draws them
+        seats = [(K, c2h, size) for K, c2h in seat_cameras(cfg.render, [], size)]
+        report = bake_checkpoint(avatar_path(cfg), output, opts,
+                                 OmegaConf.to_object(cfg.inference), seats, seed=cfg.seed,
                                  device=device_of(cfg))
         print(f"bake: {report.cells} cells, {report.vertices} stored vertices, occupancy "
               f"{report.occupied_before} -> {report.occupied_after} cells, distillation "

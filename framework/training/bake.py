@@ -16,9 +16,9 @@ bench`` load it exactly like the trained one.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Optional, Tuple
+from typing import Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -26,7 +26,7 @@ from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from framework.core import checkpoint, registry
-from framework.core.config import BakeConfig, InferenceConfig, TrainConfig
+from framework.core.config import BakeConfig, InferenceConfig
 from framework.core.contracts import Rays, SplitField
 from framework.core.errors import ConfigError, InputError
 from framework.geometry import grid
@@ -114,44 +114,63 @@ def bake_graph(graph, codes: torch.Tensor, resolution: int, dilation: int = 1,
 
 
 @torch.no_grad()
-def seen_cells(graph, dataset, codes: torch.Tensor, compositor: Compositor, frames: int = 0,
-               warp_grid_res: Optional[int] = InferenceConfig.warp_grid_res,
-               chunk: int = 16384) -> torch.Tensor:
-    """The largest weight ``[res^3]`` any training pixel gives a sample in each occupancy
-    cell, rendered as inference renders (each frame's code and warp grid, early
-    termination): what a cell can contribute to an image the avatar was fitted to.
-    ``frames > 0``: that many training frames, evenly spaced (a clip's neighbouring frames
-    see the same cells); 0: all.
+def seen_cells(graph, dataset, codes: torch.Tensor, compositor: Compositor, frames: int,
+               warp_grid_res: Optional[int], seats: Sequence[Tuple] = (),
+               seat_frames: int = 0, chunk: int = 16384) -> torch.Tensor:
+    """The largest weight ``[res^3]`` any pixel of the avatar's views gives a sample in each
+    occupancy cell, rendered as inference renders (each frame's code and warp grid on the
+    ``warp_grid_res`` lattice, ``inference.warp_grid_res``; early termination). The views:
+    ``frames`` training frames (evenly spaced: a clip's neighbouring frames see the same
+    cells; 0: all) from their own cameras, and the codes of ``seat_frames`` of them from
+    every seat camera ``(K, camera_to_head, size)`` of ``seats``.
 
-    Why: a cell whose samples never weigh more than a fraction of a grey level in any
-    training pixel is haze or an unseen floater; rays still have to step through it (the
-    samples per pixel the fused marcher pays), and from the other seats it is speckle.
+    Why: a cell whose samples never weigh more than a fraction of a grey level in any of
+    these pixels is haze or an unseen floater; rays still have to step through it (the
+    samples per pixel the fused marcher pays). The seats count because they are what the
+    other participants see: a cheek the webcam saw only edge-on weighs little in the training
+    frames but is the face at a 60-degree seat (issue 33: pruning by the training frames
+    alone left holes there).
     """
     occupancy = graph.occupancy_grid()
     lattice = None if graph.deformer.rigid else WarpLattice.of(occupancy, warp_grid_res)
     data = dataset.tensors("train", device=occupancy.aabb.device)
     height, width = dataset.image_size
     seen = torch.zeros(occupancy.res ** 3, device=occupancy.aabb.device)
-    background = torch.zeros(3, device=seen.device)
-    count = len(data["images"])
-    chosen = range(count) if not frames or frames >= count else \
-        torch.linspace(0, count - 1, frames).round().long().tolist()
+    seat_views = [(torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(c2h,
+                   dtype=torch.float32), size, size) for K, c2h, size in seats]
+    chosen = _evenly(len(data["images"]), frames)
+    with_seats = {chosen[j] for j in _evenly(len(chosen), seat_frames)} if seat_views else set()
     for i in tqdm(chosen, desc="bake: visibility", unit="frame", dynamic_ncols=True):
         frame = graph.prepare(codes[i] if graph.code_dim else None, lattice)
-        rays = pixel_rays(data["intrinsics"][i], data["cameras"][i], height, width,
-                          aabb=graph.aabb)
-        for start in range(0, len(rays), chunk):
-            sl = slice(start, start + chunk)
-            part = Rays(rays.origins[sl], rays.directions[sl], rays.near[sl], rays.far[sl])
-            out = graph.render_rays(part, frame.codes(len(part)), training=False,
-                                    background=background, frame=frame,
-                                    compositor=compositor)
-            ids = out["sample_ray"]
-            t = 0.5 * (out["sample_t_start"] + out["sample_t_end"])
-            x = part.origins[ids] + part.directions[ids] * t[:, None]
-            seen.scatter_reduce_(0, grid.cell_of(x, occupancy.aabb, occupancy.res),
-                                 out["weights"], "amax")
+        views = [(data["intrinsics"][i], data["cameras"][i], height, width)]
+        for K, c2h, h, w in views + (seat_views if i in with_seats else []):
+            _weigh(graph, frame, pixel_rays(K.to(seen.device), c2h.to(seen.device), h, w,
+                                            aabb=graph.aabb), compositor, seen, chunk)
     return seen
+
+
+def _evenly(count: int, frames: int) -> list:
+    """``frames`` of ``count`` indices, evenly spaced (0, or ``count`` or more: all)."""
+    if not frames or frames >= count:
+        return list(range(count))
+    return torch.linspace(0, count - 1, frames).round().long().tolist()
+
+
+def _weigh(graph, frame, rays: Rays, compositor: Compositor, seen: torch.Tensor,
+           chunk: int) -> None:
+    """Raise ``seen`` to the largest weight each cell's samples get on ``rays``."""
+    occupancy = graph.occupancy_grid()
+    background = torch.zeros(3, device=seen.device)
+    for start in range(0, len(rays), chunk):
+        sl = slice(start, start + chunk)
+        part = Rays(rays.origins[sl], rays.directions[sl], rays.near[sl], rays.far[sl])
+        out = graph.render_rays(part, frame.codes(len(part)), training=False,
+                                background=background, frame=frame, compositor=compositor)
+        ids = out["sample_ray"]
+        t = 0.5 * (out["sample_t_start"] + out["sample_t_end"])
+        x = part.origins[ids] + part.directions[ids] * t[:, None]
+        seen.scatter_reduce_(0, grid.cell_of(x, occupancy.aabb, occupancy.res),
+                             out["weights"], "amax")
 
 
 def distil(trainer: Trainer, steps: int) -> Tuple[float, float]:
@@ -163,11 +182,12 @@ def distil(trainer: Trainer, steps: int) -> Tuple[float, float]:
     return sum(head) / len(head), sum(tail) / len(tail)
 
 
-def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path",
-                    opts: BakeConfig = BakeConfig(), seed: int = 0, device: str = "cpu",
-                    occupancy_codes: int = 8) -> BakeReport:
+def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path", opts: BakeConfig,
+                    inference: InferenceConfig, seats: Sequence[Tuple] = (), seed: int = 0,
+                    device: str = "cpu") -> BakeReport:
     """Bake a trained checkpoint into ``output`` (a checkpoint whose field is ``baked``) with
-    the ``bake.*`` options ``opts``; ``occupancy_codes`` training codes decide the cells."""
+    the ``bake.*`` options ``opts``; the visibility pass renders as ``inference.*`` renders
+    and from ``seats`` (``(K, camera_to_head, size)`` each: the table's seat cameras)."""
     start = time.perf_counter()
     torch.manual_seed(seed)
     saved = checkpoint.load(checkpoint_path)
@@ -178,28 +198,25 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path",
                           "is already explicit and renders by rasterising, with nothing to bake")
     dataset = avatar.training_dataset()
     codes = avatar.normalise(dataset.tensors("train", device=device)["expressions"])
-    bank = farthest_codes(codes, occupancy_codes)
+    train = replace(opts.distil, background=avatar.background.tolist())
+    bank = farthest_codes(codes, train.occupancy_codes)
     graph.field, cells = bake_graph(graph, bank, opts.resolution, opts.dilation,
                                     opts.min_thickness)
     loss0 = loss1 = float("nan")
-    if opts.steps:
+    if train.steps:
         field = graph.field
         # the tables learn at lr, the shared colour head (already trained) at a tenth of it
-        groups = [{"params": [field.density_table, field.feature_table], "lr": opts.lr},
-                  {"params": list(field.color_head.parameters()), "lr": opts.lr * 0.1}]
-        train = TrainConfig(steps=opts.steps, batch_rays=opts.batch_rays, lr=opts.lr,
-                            lr_final_ratio=1.0, mask_weight=opts.mask_weight,
-                            frames_per_batch=opts.frames_per_batch,
-                            distortion=opts.distortion, weight_entropy=opts.weight_entropy,
-                            background=avatar.background.tolist(), kernels=opts.kernels)
+        groups = [{"params": [field.density_table, field.feature_table], "lr": train.lr},
+                  {"params": list(field.color_head.parameters()), "lr": train.lr * 0.1}]
         cfg = OmegaConf.create({**saved["model_config"], "seed": seed})
         trainer = Trainer(cfg, dataset, Path(output).parent, device, opts=train, graph=graph,
                           param_groups=groups)
-        loss0, loss1 = distil(trainer, opts.steps)
+        loss0, loss1 = distil(trainer, train.steps)
     occupancy = graph.occupancy_grid()
     before = int(occupancy.occupied.sum())
     if opts.prune_weight > 0:
-        seen = seen_cells(graph, dataset, codes, COMPOSITORS[opts.kernels], opts.prune_frames)
+        seen = seen_cells(graph, dataset, codes, COMPOSITORS[train.kernels], opts.prune_frames,
+                          inference.warp_grid_res, seats, opts.prune_seat_frames)
         occupancy.set_occupied(occupancy.occupied & (seen >= opts.prune_weight))
         # the baked vertices the remaining cells still reach (as the bake chose its cells)
         reachable = bake_cells(graph, opts.resolution, bank, opts.dilation)

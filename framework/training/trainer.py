@@ -241,7 +241,7 @@ class Trainer:
                                           lr=self.opts.lr, betas=(0.9, 0.99), eps=1e-15)
         # exponential decay to lr_final_ratio at lr_decay_steps (default: the last step), then
         # constant: a time budget may run more steps than the schedule's horizon
-        horizon = self.opts.lr_decay_steps or self.opts.steps
+        horizon = self.opts.lr_decay_steps or max(1, self.opts.steps)
         ratio = self.opts.lr_final_ratio
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda step: ratio ** (min(step, horizon) / horizon))
