@@ -401,13 +401,15 @@ class BakeConfig:
     #: after distillation, empty every occupancy cell whose samples weigh less than this in
     #: every pixel of the visibility pass (framework/training/bake.py ``seen_cells``; 0: keep
     #: all): ``prune_frames`` training frames from their own cameras, and the codes of
-    #: ``prune_seat_frames`` of them from every seat of ``render.*``'s table at ``render.size``
-    #: (what the other participants see; 0: the webcam's views only). Haze and unseen
+    #: ``prune_seat_frames`` of them from every seat of ``render.*``'s table, ``prune_seat_size``
+    #: pixels square (what the other participants see, at the largest size a seat is drawn,
+    #: the page's and ``view.size``; 0 frames: the webcam's views only). Haze and unseen
     #: floaters that rays would still step through go; the baked vertices no remaining cell
     #: reaches are then dropped from the tables.
     prune_weight: float = 0.01
     prune_frames: int = 32
     prune_seat_frames: int = 8
+    prune_seat_size: int = 224
     #: the baked avatar's early-termination transmittance (``sampler.early_stop_eps``; null:
     #: the trained avatar's, 1e-4): a ray stops once this little light is left behind it.
     #: 1e-2 by measurement: 7.9 -> 5.3 samples per pixel for -0.1 dB.
@@ -417,6 +419,7 @@ class BakeConfig:
         check_ranges("bake", self, resolution=within(2, 1024), dilation=at_least(0),
                      min_thickness=at_least(0), prune_weight=within(0, 1),
                      prune_frames=at_least(0), prune_seat_frames=at_least(0),
+                     prune_seat_size=at_least(1),
                      early_stop_eps=optional(within(0, 1)))
 
 

@@ -35,7 +35,7 @@ class BakeTask(Task):
     def run(self, cfg, output_dir):
         opts: BakeConfig = OmegaConf.to_object(cfg.bake)
         output = self._output(cfg, output_dir)
-        size = cfg.render.size  # the seats' views as task=render draws them
+        size = opts.prune_seat_size
         seats = [(K, c2h, size) for K, c2h in seat_cameras(cfg.render, [], size)]
         report = bake_checkpoint(avatar_path(cfg), output, opts,
                                  OmegaConf.to_object(cfg.inference), seats, seed=cfg.seed,
