@@ -138,8 +138,9 @@ def seen_cells(graph, dataset, codes: torch.Tensor, compositor: Compositor, fram
     seen = torch.zeros(occupancy.res ** 3, device=occupancy.aabb.device)
     seat_views = [(torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(c2h,
                    dtype=torch.float32), size, size) for K, c2h, size in seats]
-    chosen = _evenly(len(data["images"]), frames)
-    with_seats = {chosen[j] for j in _evenly(len(chosen), seat_frames)} if seat_views else set()
+    chosen = evenly_spaced(len(data["images"]), frames)
+    with_seats = {chosen[j] for j in evenly_spaced(len(chosen), seat_frames)} \
+        if seat_views else set()
     for i in tqdm(chosen, desc="bake: visibility", unit="frame", dynamic_ncols=True):
         frame = graph.prepare(codes[i] if graph.code_dim else None, lattice)
         views = [(data["intrinsics"][i], data["cameras"][i], height, width)]
@@ -149,7 +150,7 @@ def seen_cells(graph, dataset, codes: torch.Tensor, compositor: Compositor, fram
     return seen
 
 
-def _evenly(count: int, frames: int) -> list:
+def evenly_spaced(count: int, frames: int) -> list:
     """``frames`` of ``count`` indices, evenly spaced (0, or ``count`` or more: all)."""
     if not frames or frames >= count:
         return list(range(count))
