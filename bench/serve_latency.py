@@ -11,14 +11,17 @@ seat's track has it. Both layouts run one after the other in the same call, so t
 same machine; the tests' browser machinery (tests/browser.py) starts the server and Chromium.
 
 ``--web-package`` (the checkpoint's bake exported with ``task=export export.format=web``) adds
-the *code path* row: the package re-signed by two fresh owners, ``sender`` and ``viewer``, is
-the table of ``task=serve serve.relay=true``; a Python sender runs the live path without the
-render (``LiveStream.estimate``, bench/web_table.py) on the clip, paced at its frame rate (a
-frame already a frame late is dropped at the source), and sends each code through the relay;
-the page, joined as ``viewer``, verifies and draws it (WebGL2; ``window.roundtable.glass``).
-Glass to glass there: the source frame's timestamp -> the page's draw of that code finished
-(``gl.finish``); "server" is the sender's source -> code sent, the rest relay + verify + draw.
-Headless Chromium draws in SwiftShader on the CPU: the floor of the code path, not its goal.
+the *code path* row: the package re-signed by two fresh owners, ``sender`` and ``viewer``
+(their consent records keep the package's own source clip), is the table of ``task=serve
+serve.relay=true``; the sender is task=join's (framework/inference/web/sender.py: the live
+path without the render on the clip, paced at its frame rate, the newest frame estimated, a
+frame replaced meanwhile dropped) and sends each code through the relay; the page, joined as
+``viewer``, verifies and draws it (WebGL2; ``window.roundtable.glass``). Glass to glass there:
+the source frame's timestamp -> the page's draw of that code finished, stamped after a pixel
+read (which waits for the draw; ``gl.finish`` may return before it); "server" is the sender's
+source -> code sent, the rest relay + verify + draw. Its "fps" is the page's drawn codes per
+second (``window.roundtable.fps``), beside the codes sent per second. Headless Chromium draws
+in SwiftShader on the CPU: the floor of the code path, not its goal.
 
     python bench/serve_latency.py --checkpoint run/train/checkpoint.pt        # 224², seats 2,3
     python bench/serve_latency.py --checkpoint ckpt.pt --frames 200 --views 1,2,3,4,5
@@ -27,8 +30,9 @@ Headless Chromium draws in SwiftShader on the CPU: the floor of the code path, n
 
 ``--source`` omitted streams the synthetic clip (the checkpoint must then be trained on the
 synthetic head, as ``python -m framework.run`` does). Prints a table; writes
-``bench/results/serve_latency.json`` (per frame values, the machine and its load) and
-``serve_latency.png`` (the distributions).
+``serve_latency.json`` (per frame values, the machine and its load) and ``serve_latency.png``
+(the distributions) into ``--out`` (default: ``outputs/<date>/<time>_serve_latency`` under
+the working directory, as the tasks' run folders are).
 """
 
 from __future__ import annotations
@@ -40,9 +44,7 @@ import platform
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict
 
 import numpy as np
 
@@ -110,110 +112,79 @@ def measure(args, tiled: bool, out: Path) -> dict:
             "wall_s": t1 - t0}
 
 
-def code_table(package: Path, clip: str, root: Path) -> dict:
+def code_table(package: Path, clip, root: Path) -> dict:
     """``package`` re-signed by two fresh owners, ``sender`` and ``viewer``, as a table folder
-    at ``root`` (``clip``: the file the consent record names); their private keys."""
+    at ``root``; their private keys. The consent records name the clip the package's own
+    record names (a signed package), else ``clip`` (the streamed file)."""
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
     from framework.inference.web.package import read_package, write_package
     from framework.inference.web.provenance import consent_record
 
     read = read_package(package)
+    source = (read.manifest.get("consent") or {}).get("source_sha256")
+    if source is None and not (clip and Path(clip).is_file()):
+        raise SystemExit(f"--web-package {package} is unsigned and --source is not a clip: "
+                         "nothing names the clip its consent record must")
     manifest = {k: v for k, v in read.manifest.items() if k not in ("consent", "files")}
     keys = {name: Ed25519PrivateKey.generate() for name in ("sender", "viewer")}
     for name, key in keys.items():
-        write_package({**manifest, "consent": consent_record(key, name, clip)},
+        write_package({**manifest, "consent": consent_record(key, name, clip,
+                                                             source_sha256=source)},
                       dict(read.arrays), root / name, key.sign)
     return keys
-
-
-@dataclass
-class Fed:
-    """What the sender did: per frame number its source -> sent ms; frames dropped late."""
-
-    sent: Dict[int, float] = field(default_factory=dict)
-    dropped: int = 0
-
-
-def feed(sender, loop, clip, estimate, fps: float, stop, fed: Fed) -> None:
-    """The clip's codes to ``sender`` (on ``loop``) at their timestamps, replayed until
-    ``stop``; a frame already a frame late is dropped."""
-    t0, offset, seq = time.monotonic(), 0.0, 0
-    while not stop.is_set():
-        first = last = None
-        for frame in clip:
-            first = frame.time_s if first is None else first
-            last, due = frame.time_s, t0 + offset + frame.time_s - first
-            if stop.wait(max(0.0, due - time.monotonic())):
-                return
-            if time.monotonic() - due > 1.0 / fps:
-                fed.dropped += 1
-                continue
-            epoch_ms = 1e3 * (time.time() - (time.monotonic() - due))
-            found = estimate(frame)
-            if found is not None:
-                loop.call_soon_threadsafe(sender.send, seq, epoch_ms, *found)
-                fed.sent[seq] = 1e3 * time.time() - epoch_ms
-                seq += 1
-        offset += (last - first if first is not None else 0.0) + 1.0 / fps
 
 
 def measure_codes(args, out: Path) -> dict:
     """The code path (module docstring): the first ``args.code_frames`` draws after the
     warm-up."""
     import asyncio
-    import re
     import threading
 
-    import aiohttp
+    from bench.web_table import clip_runner
+    from framework.inference.web.sender import CodeSender, fetch_call
+    from framework.inference.webrtc import paced
 
-    from bench.web_table import clip_estimator
-    from framework.inference.web.participant import Participant
-    from framework.inference.web.provenance import public_hex
-
-    keys = code_table(Path(args.web_package), args.checkpoint, out / "table")
-    roster = {name: public_hex(key) for name, key in keys.items()}
+    keys = code_table(Path(args.web_package), args.source, out / "table")
     overrides = [f"avatar={args.checkpoint}", f"stream.size={args.size}",
                  f"serve.web_package={out / 'table'}", "serve.relay=true"]
     overrides += [f"stream.source={args.source}"] if args.source else []
     served = ServeProcess(overrides + args.override, out / "run")
-    clip, estimate, fps = clip_estimator(args.checkpoint, args.source, 1_000_000)
-    loop, stop, fed = asyncio.new_event_loop(), threading.Event(), Fed()
+    clip, runner, fps = clip_runner(args.checkpoint, args.source, 1_000_000)
+    sender = CodeSender(runner, "sender", keys["sender"])
+    loop, stop = asyncio.new_event_loop(), threading.Event()
     threading.Thread(target=loop.run_forever, daemon=True).start()
     need = CODE_WARM_UP + args.code_frames
 
     def run(coro):
         return asyncio.run_coroutine_threadsafe(coro, loop).result(120)
 
-    async def join(url, call):
-        sender = Participant("sender", keys["sender"], call, roster)
-        async with aiohttp.ClientSession() as session:
-            await sender.join(session, url)
-        return sender
+    def feed():
+        for arrival in paced(clip, False, True, 1.0 / fps, stop, time.monotonic()):
+            sender.offer(arrival)
 
     try:
-        url = served.url(timeout=600).rstrip("/")
-        call = next(m.group(1) for m in map(re.compile(r"^relay: call (\S+),").search,
-                                            served.lines) if m)
-        print(f"code path: {url}/avatar, measuring {args.code_frames} draws ...",
+        url = served.url(timeout=600)
+        print(f"code path: {url}avatar, measuring {args.code_frames} draws ...",
               file=sys.stderr, flush=True)
         with chromium(viewport=(1280, 720)) as context:
             page = context.new_page()
-            page.goto(f"{url}/avatar?me=viewer")
+            page.goto(f"{url}avatar?me=viewer")
             page_until(page, "() => window.roundtable.relay || window.roundtable.error",
                        "the page joining the relay")
             if page.evaluate("() => window.roundtable.error"):
                 raise SystemExit(f"code path: {page.evaluate('() => window.roundtable.error')}")
-            sender = run(join(url, call))
+            run(sender.join(url, *run(fetch_call(url, "the bench's sender"))))
             page_until(page, "() => window.roundtable.seats[0].stream", "the sender's grant")
-            feeder = threading.Thread(target=feed, args=(sender, loop, clip, estimate, fps,
-                                                         stop, fed))
+            feeder = threading.Thread(target=feed)
             cpu0, t0 = cpu_seconds(served.proc.pid), time.monotonic()
             feeder.start()
             page_until(page, f"() => window.roundtable.glass.length >= {need}",
                        f"{need} codes drawn", timeout=args.timeout)
             cpu1, t1 = cpu_seconds(served.proc.pid), time.monotonic()
             glass = page.evaluate("() => window.roundtable.glass")
+            drawn_fps = page.evaluate("() => window.roundtable.fps")
+            last_ms = page.evaluate("() => window.roundtable.lastMs")
             stop.set()
             feeder.join()
             run(sender.close())
@@ -222,13 +193,14 @@ def measure_codes(args, out: Path) -> dict:
         stop.set()
         served.close()
         loop.call_soon_threadsafe(loop.stop)
-    frames = [g for g in glass if g["frame"] in fed.sent][CODE_WARM_UP:need]
-    count = len(fed.sent)
+    frames = [g for g in glass if g["frame"] in sender.sent][CODE_WARM_UP:need]
+    count = len(sender.sent)
     return {"layout": "code path", "tracks": 1, "server_what": "source to code sent (sender)",
             "frames": len(frames), "seqs": [g["frame"] for g in frames],
             "glass_ms": [g["ms"] for g in frames],
-            "server_ms": [fed.sent[g["frame"]] for g in frames],
-            "published_fps": count / (t1 - t0), "dropped_at_source": fed.dropped,
+            "server_ms": [sender.sent[g["frame"]] for g in frames],
+            "published_fps": count / (t1 - t0), "drawn_fps": drawn_fps,
+            "last_draw_ms": last_ms, "dropped_at_source": sender.dropped,
             "codes_sent": count, "server_cpu_ms_per_frame": 1000 * (cpu1 - cpu0) / max(1, count),
             "wall_s": t1 - t0}
 
@@ -277,7 +249,9 @@ def main() -> None:
     parser.add_argument("--web-package", help="the checkpoint's web package: adds the code path")
     parser.add_argument("--code-frames", type=int, default=20,
                         help="code-path draws measured (SwiftShader draws a 224² view in s)")
-    parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    parser.add_argument("--out", type=Path, default=Path("outputs") / time.strftime(
+        "%Y-%m-%d") / time.strftime("%H-%M-%S_serve_latency"),
+                        help="folder of the results (default: the outputs folder)")
     parser.add_argument("override", nargs="*", help="more task=serve overrides (key=value)")
     args = parser.parse_args()
     load, started = os.getloadavg(), time.strftime("%Y-%m-%d %H:%M", time.gmtime())
@@ -288,20 +262,23 @@ def main() -> None:
         if args.web_package:
             runs.append(measure_codes(args, Path(tmp) / "codes"))
     head = (f"{'layout':<10}{'frames':>7}{'g2g p50':>9}{'g2g p95':>9}{'server p50':>11}"
-            f"{'rest p50':>9}{'rest p95':>9}{'fps':>6}{'cpu ms/f':>9}")
+            f"{'rest p50':>9}{'rest p95':>9}{'fps':>6}{'drawn':>6}{'cpu ms/f':>9}")
     print(head)
     print("-" * len(head))
     for run in runs:
         s = run["summary"] = summary(run)
         print(f"{run['layout']:<10}{run['frames']:>7}{s['glass_p50']:9.1f}{s['glass_p95']:9.1f}"
               f"{s['server_p50']:11.1f}{s['rest_p50']:9.1f}{s['rest_p95']:9.1f}"
-              f"{run['published_fps']:6.1f}{run['server_cpu_ms_per_frame']:9.1f}")
+              f"{run['published_fps']:6.1f}{run.get('drawn_fps', float('nan')):6.2f}"
+              f"{run['server_cpu_ms_per_frame']:9.1f}")
     print("g2g: source frame -> decoded in Chromium; server: source -> views rendered; rest: "
           "encode + transport + decode; cpu: the server process per published frame")
     if args.web_package:
-        print("code path: g2g: source frame -> its code drawn on the page (WebGL2); server: "
-              "source -> code sent (the sender's detect + pose); rest: relay + verify + draw, "
-              "waiting for the previous draw included; cpu: the server (relay) per code sent")
+        print("code path: g2g: source frame -> its code drawn on the page (WebGL2, after a "
+              "pixel read); server: source -> code sent (the sender's detect + pose); rest: "
+              "relay + verify + draw, waiting for the previous draw included; fps: codes sent "
+              "per second; drawn: codes drawn per second on the page; cpu: the server (relay) "
+              "per code sent")
     meta = {"date_utc": started,
             "machine": f"{platform.machine()}, {os.cpu_count()} cores, "
                        f"Python {platform.python_version()}",

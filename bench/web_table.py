@@ -34,11 +34,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
-def clip_estimator(checkpoint: str, source, frames: int):
-    """The clip's frames (re-iterable), the live path's estimate of one frame (``(pose [6]:
-    axis-angle and translation of the head in the camera, code [C])``, or None: no face) and
-    the clip's frame rate."""
-    import cv2
+def clip_runner(checkpoint: str, source, frames: int):
+    """The clip's frames (re-iterable), the ``LiveStream`` whose ``estimate`` is the live path
+    without the render (what framework/inference/web/sender.py sends) and the clip's frame
+    rate."""
     from omegaconf import open_dict
 
     from framework.inference.avatar import load_for_inference
@@ -51,27 +50,19 @@ def clip_estimator(checkpoint: str, source, frames: int):
         cfg.inference.kernels = "torch"
     avatar, renderer = load_for_inference(checkpoint, cfg)
     clip, detector, intrinsics, live, fps = open_source(cfg, cfg.stream, avatar.code_source)
-    runner = live_runner(avatar, renderer, cfg, cfg.stream, detector, intrinsics, live)
-
-    def estimate(frame):
-        found = runner.estimate(frame)
-        if found is None:
-            return None
-        head_to_camera, code, _ = found
-        rotation = cv2.Rodrigues(np.asarray(head_to_camera[:3, :3], np.float64))[0].ravel()
-        return np.concatenate([rotation, head_to_camera[:3, 3]]), code.numpy()
-
-    return clip, estimate, fps
+    return clip, live_runner(avatar, renderer, cfg, cfg.stream, detector, intrinsics, live), fps
 
 
 def clip_codes(checkpoint: str, source, frames: int):
     """``(poses [F, 6], codes [F, C])`` of the clip from the live path's estimate."""
-    clip, estimate, _ = clip_estimator(checkpoint, source, frames)
-    found = [e for e in map(estimate, clip) if e is not None]
+    from framework.inference.web.sender import pose_vector
+
+    clip, runner, _ = clip_runner(checkpoint, source, frames)
+    found = [e for e in map(runner.estimate, clip) if e is not None]
     if not found:
         raise SystemExit(f"no face found in {source or 'the synthetic clip'}")
-    return (np.array([pose for pose, _ in found], np.float32),
-            np.array([code for _, code in found], np.float32))
+    return (np.array([pose_vector(head) for head, _, _ in found], np.float32),
+            np.array([code.numpy() for _, code, _ in found], np.float32))
 
 
 def relay_process(call, roster, conn):

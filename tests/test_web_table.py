@@ -193,7 +193,7 @@ def test_a_table_of_2_5_or_8_serves_at_the_default_settings(people, web_baked, t
     from framework.geometry.cameras import round_table_seats
     from framework.inference.web.participant import Participant
     from framework.inference.web.provenance import public_hex
-    from framework.inference.web.server import call_routes
+    from framework.inference.web.server import call_routes, read_table
     from framework.rendering.avatar import load_avatar
     from tests.conftest import compose
 
@@ -206,7 +206,7 @@ def test_a_table_of_2_5_or_8_serves_at_the_default_settings(people, web_baked, t
 
     async def call():
         app = web.Application()
-        call_routes(str(tmp_path), True, SIZE, render, log.append)(app)
+        call_routes(read_table(tmp_path), True, SIZE, render, log.append)(app)
         runner = web.AppRunner(app, access_log=None)
         await runner.setup()
         await web.TCPSite(runner, "127.0.0.1", 0).start()

@@ -336,13 +336,38 @@ class ServeConfig:
     #: host the code path's relay on the same app (``POST /join``): the signed packages of
     #: ``web_package`` are the call's roster, and their owners' code packets are relayed.
     relay: bool = False
+    #: send the host's own codes into the call (``stream.source``, the same source the video
+    #: path reads) as this participant of ``web_package``'s table, signing with ``key`` (the
+    #: ``export.signing_key`` that signed its package); null: the host only serves.
+    me: Optional[str] = None
+    key: Optional[str] = None
 
     def __post_init__(self) -> None:
         check_ranges("serve", self, port=within(0, 65535), max_peers=at_least(1),
                      idle_timeout_s=above(0),
                      relay=Rule(lambda v: not v or self.web_package is not None,
                                 "false without serve.web_package (the roster is its packages' "
-                                "keys)"))
+                                "keys)"),
+                     me=Rule(lambda v: v is None or (self.relay and self.key is not None),
+                             "null unless serve.relay=true and serve.key=<the key that signed "
+                             "that participant's package>"))
+
+
+@dataclass
+class JoinConfig:
+    """The join task's options (``join.*``): a participant's camera into a running call
+    (``task=serve serve.relay=true``; docs/live.md). What is sent is ``avatar``'s codes from
+    ``stream.source``, as the host's ``serve.me`` sends its own."""
+
+    #: the call's address as task=serve printed it (``http://host:port/``, off loopback with
+    #: its ``?token=...``).
+    url: Optional[str] = None
+    #: who you are at the table: your package's folder name in the host's table.
+    me: Optional[str] = None
+    #: your owner key: the ``export.signing_key`` that signed your package.
+    key: Optional[str] = None
+    #: replay a clip from its start when it ends (cameras never end).
+    loop: bool = True
 
 
 @dataclass
@@ -444,6 +469,7 @@ class RoundtableConfig:
     stream: StreamConfig = default(default_factory=StreamConfig)
     view: ViewConfig = default(default_factory=ViewConfig)
     serve: ServeConfig = default(default_factory=ServeConfig)
+    join: JoinConfig = default(default_factory=JoinConfig)
     export: ExportConfig = default(default_factory=ExportConfig)
     bake: BakeConfig = default(default_factory=BakeConfig)
     inference: InferenceConfig = default(default_factory=InferenceConfig)

@@ -327,13 +327,19 @@ def open_source(cfg, opts, code_source: str = "fit"):
                               "synthetic clip does not give: set stream.source=<video>")
         return frames, detector, clip.intrinsics, False, data.fps
     video = VideoSource(opts.source, stride=opts.stride, max_frames=opts.max_frames)
+    return video, landmark_detector(opts, code_source), None, video.kind == "camera", \
+        video.fps / opts.stride
+
+
+def landmark_detector(opts, code_source: str = "fit"):
+    """MediaPipe's detector of ``stream.*`` for one thread (its LiteRT interpreter is not
+    shared: the host's code sender, serve.me, has its own beside the render thread's)."""
     from framework.data.landmarks.mediapipe import MediaPipeLandmarks
 
     landmarker = MediaPipeLandmarks(opts.landmark_model, opts.min_detection_confidence,
                                     opts.min_presence_confidence,
                                     blendshapes=code_source == "blendshapes")
-    return video, lambda frame: landmarker.detect(frame.image), None, \
-        video.kind == "camera", video.fps / opts.stride
+    return lambda frame: landmarker.detect(frame.image)
 
 
 def live_pose(cfg, face_model):

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 from functools import cached_property
 from pathlib import Path
-from typing import Callable, Dict, Iterable, List, Optional
+from typing import Callable, Dict, Iterable, Iterator, List, Optional
 
 import numpy as np
 from aiohttp import web
@@ -140,16 +140,43 @@ class Result:
                            "ms": {k: round(self.ms[k], 2) for k in STAGES if k in self.ms}})
 
 
+def paced(frames: Iterable, live_camera: bool, replay: bool, period: float,
+          stop: threading.Event, t0: float) -> Iterator[Arrival]:
+    """The source's frames as they are due: a clip at its timestamps from ``t0`` (monotonic)
+    on, replayed (``replay``; the next pass ``period`` after the last frame), a camera as it
+    delivers; until ``stop`` is set."""
+    offset = 0.0
+    while not stop.is_set():
+        first = last = None
+        for frame in frames:
+            if live_camera:
+                at = time.monotonic()
+            else:
+                first = frame.time_s if first is None else first
+                at = t0 + offset + frame.time_s - first
+                if stop.wait(max(0.0, at - time.monotonic())):
+                    return
+            last = frame.time_s
+            if stop.is_set():
+                return
+            yield Arrival(frame, at, 1000.0 * (time.time() - (time.monotonic() - at)))
+        if live_camera or not replay or first is None:
+            return
+        offset += last - first + period
+
+
 class Pipeline:
     """``frames`` through ``runner`` (a ``LiveStream``) in real time, on the source and render
-    threads; ``publish(result)`` is called from the render thread. Runs only while
+    threads; ``publish(result)`` is called from the render thread. Renders only while
     ``active`` is set (someone is watching). ``marker``: the geometry of the frame-number
-    marker to burn into every view (None: none)."""
+    marker to burn into every view (None: none). ``tap(arrival)`` hears every frame the source
+    delivers, watched or not (the host's code sender, serve.me: one reader of the camera)."""
 
     def __init__(self, runner, frames: Iterable, live_camera: bool, replay: bool, fps: float,
-                 marker: Optional[Dict[str, int]] = None):
+                 marker: Optional[Dict[str, int]] = None,
+                 tap: Optional[Callable[[Arrival], None]] = None):
         self.runner, self.frames, self.live_camera = runner, frames, live_camera
-        self.replay, self.period, self.marker = replay, 1.0 / fps, marker
+        self.replay, self.period, self.marker, self.tap = replay, 1.0 / fps, marker, tap
         self.active = threading.Event()
         self.error: Optional[BaseException] = None
         self.dropped = 0
@@ -188,31 +215,17 @@ class Pipeline:
             self._mailbox.close()
 
     def _read(self) -> None:
-        offset = 0.0
-        while not self._stop.is_set():
-            first = last = None
-            for frame in self.frames:
-                if self.live_camera:
-                    at = time.monotonic()
-                else:
-                    first = frame.time_s if first is None else first
-                    at = self._t0 + offset + frame.time_s - first
-                    if self._stop.wait(max(0.0, at - time.monotonic())):
-                        return
-                last = frame.time_s
-                if self._stop.is_set():
-                    return
-                if not self.active.is_set():
-                    continue
-                epoch_ms = 1000.0 * (time.time() - (time.monotonic() - at))
-                replaced = self._mailbox.put(Arrival(frame, at, epoch_ms))
-                if replaced is not None:
-                    self.dropped += 1
-                    self.runner.stats.frames.append(FrameRecord(
-                        replaced.frame.index, 1000.0 * (replaced.at - self._t0), "dropped"))
-            if self.live_camera or not self.replay or first is None:
-                return
-            offset += last - first + self.period
+        for arrival in paced(self.frames, self.live_camera, self.replay, self.period,
+                             self._stop, self._t0):
+            if self.tap is not None:
+                self.tap(arrival)
+            if not self.active.is_set():
+                continue
+            replaced = self._mailbox.put(arrival)
+            if replaced is not None:
+                self.dropped += 1
+                self.runner.stats.frames.append(FrameRecord(
+                    replaced.frame.index, 1000.0 * (replaced.at - self._t0), "dropped"))
 
     def _render(self, publish) -> None:
         seq = 0

@@ -48,15 +48,15 @@ class Participant:
         self.channel = self.pc.createDataChannel("codes")
         self.channel.on("message", self._message)
 
-    async def join(self, session, url: str) -> None:
+    async def join(self, session, url: str, query: str = "") -> None:
         """Prove the key (the relay's challenge, signed), offer, join, wait for the channel
-        (``session``: an aiohttp client)."""
+        (``session``: an aiohttp client; ``query``: e.g. ``?token=...`` off loopback)."""
         opened = asyncio.Event()
         self.channel.on("open", opened.set)
         await self.pc.setLocalDescription(await self.pc.createOffer())
-        nonce = (await self._post(session, f"{url}/join/challenge",
+        nonce = (await self._post(session, f"{url}/join/challenge{query}",
                                   {"participant": self.name}))["nonce"]
-        answer = await self._post(session, f"{url}/join", {
+        answer = await self._post(session, f"{url}/join{query}", {
             "participant": self.name, "sdp": self.pc.localDescription.sdp, "nonce": nonce,
             "proof": self.owner_key.sign(join_message(self.call, self.name, nonce)).hex(),
             "call_key": self.key.hex(), "grant": self.grant.hex()})

@@ -52,13 +52,22 @@ def load_or_create_key(path: "str | Path") -> Tuple[Ed25519PrivateKey, bool]:
                                               serialization.NoEncryption()))
             os.chmod(tmp, 0o600)
         return key, True
+    return load_key(path), False
+
+
+def load_key(path: "str | Path") -> Ed25519PrivateKey:
+    """The Ed25519 key in ``path`` (PEM, PKCS#8), or one line saying why not."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"signing key {path} not found (task=export export.format=web "
+                         "export.signing_key=... makes one)")
     try:
         key = serialization.load_pem_private_key(read_bytes(path, "signing key", _KEY_MAX), None)
     except ValueError:
         raise InputError(f"signing key {path} is not a PEM private key") from None
     if not isinstance(key, Ed25519PrivateKey):
         raise InputError(f"signing key {path} is not an Ed25519 key")
-    return key, False
+    return key
 
 
 def file_sha256(path: "str | Path") -> str:
@@ -69,16 +78,19 @@ def file_sha256(path: "str | Path") -> str:
     return digest.hexdigest()
 
 
-def consent_record(key: Ed25519PrivateKey, who: str, source_clip: "str | Path",
-                   when: Optional[datetime] = None) -> Dict[str, str]:
-    """Who agreed to be rendered, when, from which clip (its SHA-256), under which key."""
+def consent_record(key: Ed25519PrivateKey, who: str, source_clip: "str | Path | None",
+                   when: Optional[datetime] = None,
+                   source_sha256: Optional[str] = None) -> Dict[str, str]:
+    """Who agreed to be rendered, when, from which clip (its SHA-256), under which key.
+    ``source_sha256`` instead of the clip: a package re-signed keeps its record's clip."""
     if not who or len(who) > 200 or any(ch in who for ch in "\n\r"):
         raise InputError("consent: the owner's name must be one line of 1-200 characters")
-    if not Path(source_clip).is_file():
+    if source_sha256 is None and (source_clip is None or not Path(source_clip).is_file()):
         raise InputError(f"consent: the source clip {source_clip} is not a file")
     when = when or datetime.now(timezone.utc)
     return {"who": who, "when": when.isoformat(timespec="seconds"),
-            "source_sha256": file_sha256(source_clip), "public_key": public_hex(key)}
+            "source_sha256": source_sha256 or file_sha256(source_clip),
+            "public_key": public_hex(key)}
 
 
 def owner_signature(key_path: "str | Path", who: str, source_clip: "str | Path"

@@ -136,9 +136,11 @@ class Relay:
         return app
 
     def routes(self, app: web.Application) -> None:
-        """``POST /join/challenge`` and ``POST /join`` on ``app`` (its own, or task=serve's
-        beside the video path), the tick started with the app and every member closed when it
-        shuts down."""
+        """``GET /join/call`` (the call id and roster a sender proves itself against: what
+        the page is told too), ``POST /join/challenge`` and ``POST /join`` on ``app`` (its
+        own, or task=serve's beside the video path), the tick started with the app and every
+        member closed when it shuts down."""
+        app.router.add_get("/join/call", self._call)
         app.router.add_post("/join/challenge", self._challenge)
         app.router.add_post("/join", self._join)
 
@@ -165,6 +167,9 @@ class Relay:
                     queue = queue[255:]
 
     # -- admission
+    async def _call(self, request) -> web.Response:
+        return web.json_response({"call": self.call, "roster": self.roster})
+
     async def _challenge(self, request) -> web.Response:
         try:
             body = await self._body(request)

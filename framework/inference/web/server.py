@@ -130,13 +130,12 @@ def page_routes(guests: Sequence[Guest], page_config: Optional[dict] = None
     return add
 
 
-def call_routes(table: Optional[str], relay: bool, size: int, render_opts,
+def call_routes(guests: Sequence[Guest], relay: bool, size: int, render_opts,
                 log: Callable[[str], None] = print) -> Callable[[web.Application], None]:
     """``task=serve``'s browser path (``serve.web_package``, ``serve.relay``): the page with
-    every participant of ``table`` at its seat of ``render.*``'s table, and with ``relay`` the
-    call's relay on the same app (``POST /join``; a fresh call id per start, so no grant
-    outlives its call)."""
-    guests = read_table(table) if table is not None else []
+    every participant of the table ``guests`` (:func:`read_table`) at its seat of
+    ``render.*``'s table, and with ``relay`` the call's relay on the same app (``POST
+    /join``; a fresh call id per start, so no grant outlives its call)."""
     config = {"cameras": seat_cameras([g.name for g in guests], render_opts, size)}
     adds = []
     if relay:
@@ -150,6 +149,20 @@ def call_routes(table: Optional[str], relay: bool, size: int, render_opts,
             add(app)
 
     return add_all
+
+
+def participant_urls(url: str, guests: Sequence[Guest], relay: bool,
+                     me: Optional[str]) -> List[str]:
+    """What task=serve prints beside the video path's ``url`` (``http://host:port/``, its
+    token kept): each participant's page, and how each one not sending from the host
+    (``me``) joins the relayed call."""
+    base, _, query = url.partition("?")
+    lines = [f"page of {g.name}: {base}avatar?{query + '&' if query else ''}me={g.name}"
+             for g in guests]
+    lines += [f"{g.name} joins: python -m framework.run task=join join.url={url} "
+              f"join.me={g.name} join.key=<{g.name}'s signing key> avatar=<{g.name}'s "
+              "avatar> stream.source=0" for g in guests if relay and g.key and g.name != me]
+    return lines
 
 
 @contextlib.contextmanager
