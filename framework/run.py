@@ -21,6 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 from framework.core import registry
 from framework.core.discovery import load_plugins
 from framework.core.errors import ConfigError, Interrupted, RoundtableError
+from framework.core.home import expand_config, expand_overrides
 from framework.core.io import require_writable, write_json, write_text
 
 #: Installed (and checked-out) configs; ``conf`` is shipped as a package for non-editable installs.
@@ -161,6 +162,7 @@ def run_task(cfg: DictConfig) -> Any:
     from framework.core.memory import reset_peak_memory
 
     report = load_plugins()  # again: joblib workers are fresh processes
+    expand_config(cfg)  # ~ in a path from a YAML file (the command line's: main())
     missing = sorted(OmegaConf.missing_keys(cfg))
     if missing:
         raise ConfigError(f"missing required value(s): {', '.join(missing)}; set them on the "
@@ -227,6 +229,7 @@ class SweepSummary(Callback):
 
 
 def main() -> None:
+    sys.argv[1:] = expand_overrides(sys.argv[1:])  # ~ in a path: Hydra cannot parse it
     load_plugins()
     message = None
     try:

@@ -44,7 +44,7 @@ class ExportTask(Task):
                 if opts.signing_key else (None, None, False)
             metrics = export_web(avatar, out, consent, sign, cfg.inference.warp_grid_res)
             print(f"export: {out} (web package, {metrics['package_bytes'] / 2 ** 20:.2f} MiB, "
-                  + (f"signed by {opts.owner}" + (f", new key {opts.signing_key}" if made else "")
+                  + (f"signed by {opts.owner}" + (f", new key {Path(opts.signing_key).resolve()}" if made else "")
                      if consent else "unsigned") + ")")
             return metrics
         metrics = export_onnx(avatar.graph, out, opts.verify_samples, seed=cfg.seed,
