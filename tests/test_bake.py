@@ -243,13 +243,14 @@ def test_visibility_pruning_drops_only_cells_no_training_pixel_weighs(tiny, tmp_
 
 
 def test_visibility_counts_the_seats(tiny):
-    """The seats of the table see cells the webcam's frames do not: with them, every cell
-    weighs at least what it did, some more (issue 33: holes at the seats after pruning)."""
+    """The seats of the table see cells the webcam's frames do not: some occupied cells weigh
+    more from a seat than from any training frame (issue 33: holes at the seats after
+    pruning by the training frames alone), none outside the occupied cells."""
     from framework.core.config import InferenceConfig, RenderConfig
     from framework.inference.live import seat_cameras
     from framework.rendering.avatar import load_avatar
     from framework.rendering.compositing import composite
-    from framework.training.bake import seen_cells
+    from framework.training.bake import seat_cells, seen_cells
 
     _, baked, _ = tiny
     avatar = load_avatar(baked)
@@ -257,6 +258,8 @@ def test_visibility_counts_the_seats(tiny):
     codes = avatar.normalise(dataset.tensors("train")["expressions"])
     lattice = InferenceConfig().warp_grid_res
     seats = [(K, c2h, 24) for K, c2h in seat_cameras(RenderConfig(), [], 24)]
-    alone = seen_cells(graph, dataset, codes, composite, 3, lattice)
-    both = seen_cells(graph, dataset, codes, composite, 3, lattice, seats, seat_frames=2)
-    assert (both >= alone).all() and (both > alone).any()
+    occupied = graph.sampler.occupancy_grid().occupied
+    frames = seen_cells(graph, dataset, codes, composite, 3, lattice)
+    from_seats = seat_cells(graph, dataset, codes, composite, 2, lattice, seats)
+    assert (from_seats[~occupied] == 0).all() and (from_seats <= 1).all()
+    assert (from_seats > frames).any()

@@ -423,27 +423,34 @@ class BakeConfig:
     #: the compositor of the distillation and of the visibility pass.
     distil: TrainConfig = default(default_factory=lambda: TrainConfig(
         steps=200, frames_per_batch=4, lr_final_ratio=1.0, weight_entropy=1e-2))
-    #: after distillation, empty every occupancy cell whose samples weigh less than this in
-    #: every pixel of the visibility pass (framework/training/bake.py ``seen_cells``; 0: keep
-    #: all): ``prune_frames`` training frames from their own cameras, and the codes of
-    #: ``prune_seat_frames`` of them from every seat of ``render.*``'s table, ``prune_seat_size``
-    #: pixels square (what the other participants see, at the largest size a seat is drawn,
-    #: the page's and ``view.size``; 0 frames: the webcam's views only). Haze and unseen
-    #: floaters that rays would still step through go; the baked vertices no remaining cell
-    #: reaches are then dropped from the tables.
+    #: after distillation, empty every occupancy cell whose samples weigh less than
+    #: ``prune_weight`` in every pixel of ``prune_frames`` training frames from their own
+    #: cameras (framework/training/bake.py ``seen_cells``) and less than
+    #: ``prune_seat_weight`` in every pixel of each seat of ``render.*``'s table at the codes
+    #: of ``prune_seat_frames`` training frames, ``prune_seat_size`` pixels square
+    #: (``seat_cells``: what the other participants see, at the largest size a seat is drawn;
+    #: 0 frames: the webcam's views only); 0: keep all. Haze and unseen floaters that rays
+    #: would still step through go; the baked vertices no remaining cell reaches are then
+    #: dropped from the tables. The seats' threshold by measurement (docs/performance.md
+    #: "Holes at the seats", single_face.mp4): at 0.01 the seats keep their haze too (7.2
+    #: samples per pixel), at 0.02 the face stays as whole as the unpruned bake's.
     prune_weight: float = 0.01
     prune_frames: int = 32
+    prune_seat_weight: float = 0.02
     prune_seat_frames: int = 8
     prune_seat_size: int = 224
     #: the baked avatar's early-termination transmittance (``sampler.early_stop_eps``; null:
     #: the trained avatar's, 1e-4): a ray stops once this little light is left behind it.
-    #: 1e-2 by measurement: 7.9 -> 5.3 samples per pixel for -0.1 dB.
-    early_stop_eps: Optional[float] = 1e-2
+    #: 3e-2 by measurement (docs/performance.md "Holes at the seats"): with the seats'
+    #: cells kept, single_face.mp4's bake marches 5.8 samples per pixel at 3e-2 against 7.2
+    #: at 1e-2, for -0.07 dB held out (1e-2 had taken the synthetic head from 7.9 to 5.3).
+    early_stop_eps: Optional[float] = 3e-2
 
     def __post_init__(self) -> None:
         check_ranges("bake", self, resolution=within(2, 1024), dilation=at_least(0),
                      min_thickness=at_least(0), prune_weight=within(0, 1),
                      prune_frames=at_least(0), prune_seat_frames=at_least(0),
+                     prune_seat_weight=within(0, 1),
                      prune_seat_size=at_least(1),
                      early_stop_eps=optional(within(0, 1)))
 

@@ -115,38 +115,53 @@ def bake_graph(graph, codes: torch.Tensor, resolution: int, dilation: int = 1,
 
 @torch.no_grad()
 def seen_cells(graph, dataset, codes: torch.Tensor, compositor: Compositor, frames: int,
-               warp_grid_res: Optional[int], seats: Sequence[Tuple] = (),
-               seat_frames: int = 0, chunk: int = 16384) -> torch.Tensor:
-    """The largest weight ``[res^3]`` any pixel of the avatar's views gives a sample in each
-    occupancy cell, rendered as inference renders (each frame's code and warp grid on the
-    ``warp_grid_res`` lattice, ``inference.warp_grid_res``; early termination). The views:
-    ``frames`` training frames (evenly spaced: a clip's neighbouring frames see the same
-    cells; 0: all) from their own cameras, and the codes of ``seat_frames`` of them from
-    every seat camera ``(K, camera_to_head, size)`` of ``seats``.
+               warp_grid_res: Optional[int], chunk: int = 16384) -> torch.Tensor:
+    """The largest weight ``[res^3]`` any pixel of ``frames`` training frames (evenly
+    spaced: a clip's neighbouring frames see the same cells; 0: all), from their own cameras,
+    gives a sample in each occupancy cell, rendered as inference renders (each frame's code
+    and warp grid on the ``warp_grid_res`` lattice, ``inference.warp_grid_res``; early
+    termination): what a cell can contribute to an image the avatar was fitted to.
 
-    Why: a cell whose samples never weigh more than a fraction of a grey level in any of
-    these pixels is haze or an unseen floater; rays still have to step through it (the
-    samples per pixel the fused marcher pays). The seats count because they are what the
-    other participants see: a cheek the webcam saw only edge-on weighs little in the training
-    frames but is the face at a 60-degree seat (issue 33: pruning by the training frames
-    alone left holes there).
+    Why: a cell whose samples never weigh more than a fraction of a grey level in any
+    training pixel is haze or an unseen floater; rays still have to step through it (the
+    samples per pixel the fused marcher pays).
     """
+    data = dataset.tensors("train", device=graph.aabb.device)
+    height, width = dataset.image_size
+    return _max_weights(graph, codes, evenly_spaced(len(data["images"]), frames),
+                        lambda i: [(data["intrinsics"][i], data["cameras"][i], height, width)],
+                        compositor, warp_grid_res, chunk)
+
+
+@torch.no_grad()
+def seat_cells(graph, dataset, codes: torch.Tensor, compositor: Compositor, frames: int,
+               warp_grid_res: Optional[int], seats: Sequence[Tuple],
+               chunk: int = 16384) -> torch.Tensor:
+    """:func:`seen_cells` from every seat camera ``(K, camera_to_head, size)`` of ``seats``
+    (the table's), at the codes of ``frames`` training frames.
+
+    Why: the seats are what the other participants see. A cheek the webcam saw edge-on
+    weighs little in the training frames but is the face at a 60-degree seat: pruning by the
+    training frames alone left holes there (issue 33).
+    """
+    views = [(torch.as_tensor(K, dtype=torch.float32, device=graph.aabb.device),
+              torch.as_tensor(c2h, dtype=torch.float32, device=graph.aabb.device), size, size)
+             for K, c2h, size in seats]
+    return _max_weights(graph, codes, evenly_spaced(len(codes), frames), lambda i: views,
+                        compositor, warp_grid_res, chunk)
+
+
+def _max_weights(graph, codes, frames, views_of, compositor, warp_grid_res, chunk):
+    """Per occupancy cell, the largest weight of its samples over the views ``views_of(i)``
+    ``(K, camera_to_head, H, W)`` of each frame ``i`` at its code."""
     occupancy = graph.occupancy_grid()
     lattice = None if graph.deformer.rigid else WarpLattice.of(occupancy, warp_grid_res)
-    data = dataset.tensors("train", device=occupancy.aabb.device)
-    height, width = dataset.image_size
     seen = torch.zeros(occupancy.res ** 3, device=occupancy.aabb.device)
-    seat_views = [(torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(c2h,
-                   dtype=torch.float32), size, size) for K, c2h, size in seats]
-    chosen = evenly_spaced(len(data["images"]), frames)
-    with_seats = {chosen[j] for j in evenly_spaced(len(chosen), seat_frames)} \
-        if seat_views else set()
-    for i in tqdm(chosen, desc="bake: visibility", unit="frame", dynamic_ncols=True):
+    for i in tqdm(frames, desc="bake: visibility", unit="frame", dynamic_ncols=True):
         frame = graph.prepare(codes[i] if graph.code_dim else None, lattice)
-        views = [(data["intrinsics"][i], data["cameras"][i], height, width)]
-        for K, c2h, h, w in views + (seat_views if i in with_seats else []):
-            _weigh(graph, frame, pixel_rays(K.to(seen.device), c2h.to(seen.device), h, w,
-                                            aabb=graph.aabb), compositor, seen, chunk)
+        for K, c2h, h, w in views_of(i):
+            _weigh(graph, frame, pixel_rays(K, c2h, h, w, aabb=graph.aabb), compositor, seen,
+                   chunk)
     return seen
 
 
@@ -216,9 +231,13 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path", opts: B
     occupancy = graph.occupancy_grid()
     before = int(occupancy.occupied.sum())
     if opts.prune_weight > 0:
-        seen = seen_cells(graph, dataset, codes, COMPOSITORS[train.kernels], opts.prune_frames,
-                          inference.warp_grid_res, seats, opts.prune_seat_frames)
-        occupancy.set_occupied(occupancy.occupied & (seen >= opts.prune_weight))
+        compositor = COMPOSITORS[train.kernels]
+        keep = seen_cells(graph, dataset, codes, compositor, opts.prune_frames,
+                          inference.warp_grid_res) >= opts.prune_weight
+        if seats and opts.prune_seat_frames:
+            keep |= seat_cells(graph, dataset, codes, compositor, opts.prune_seat_frames,
+                               inference.warp_grid_res, seats) >= opts.prune_seat_weight
+        occupancy.set_occupied(occupancy.occupied & keep)
         # the baked vertices the remaining cells still reach (as the bake chose its cells)
         reachable = bake_cells(graph, opts.resolution, bank, opts.dilation)
         graph.field.keep_cells(torch.nonzero(reachable).squeeze(1))
