@@ -87,3 +87,29 @@ def test_start_a_call_join_it_and_every_avatar_moves_with_its_codes(web_baked, t
     for old, new in zip(before, after):  # each avatar moved: its codes (and pose) changed
         assert old.max() > 0 and np.abs(new - old).mean() > 0.5, (frames, state)
     assert "codes sent" in out and "join: sending bob's codes into call-" in out
+
+
+def test_a_wrong_name_key_or_address_is_one_line():
+    """What serve.me and task=join check before the avatar loads: the name is at the table,
+    the key signed its package, the call answers."""
+    import asyncio
+    import socket
+
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from framework.core.errors import InputError
+    from framework.inference.web.provenance import public_hex
+    from framework.inference.web.sender import check_owner, fetch_call
+
+    alice, mallory = Ed25519PrivateKey.generate(), Ed25519PrivateKey.generate()
+    roster = {"alice": public_hex(alice)}
+    check_owner(roster, "alice", alice, "join.me")
+    with pytest.raises(InputError, match=r"join.me=bob: not in this call's roster \(alice"):
+        check_owner(roster, "bob", alice, "join.me")
+    with pytest.raises(InputError, match="alice's package is signed by"):
+        check_owner(roster, "alice", mallory, "join.me")
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(InputError, match="the call cannot be reached"):
+        asyncio.run(fetch_call(f"http://127.0.0.1:{port}/", "join.url"))
