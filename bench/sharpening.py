@@ -1,7 +1,8 @@
 """Sharp density: bakes of one avatar side by side -- samples per pixel against held-out PSNR.
 
 Every bake of the same trained avatar (``task=bake`` with different ``bake.*`` sharpening
-options: ``weight_entropy``, ``distortion``, ``prune_weight``, ``early_stop_eps``) renders the
+options: ``distil.weight_entropy``, ``distil.distortion``, ``prune_weight``,
+``early_stop_eps``) renders the
 dataset's held-out frames through the product's renderer (the fused marcher, default
 ``inference.*`` options): the occupied cells it marches through, the samples per pixel at
 ``--size`` (all pixels, and rays of opacity > 0.5), and the held-out PSNR / SSIM against the
