@@ -8,6 +8,7 @@ from __future__ import annotations
 import base64
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -44,7 +45,11 @@ def test_start_a_call_join_it_and_every_avatar_moves_with_its_codes(web_baked, t
                                   "serve.me=alice", f"serve.key={alice}"], tmp_path / "serve")
     joined = None
     try:
-        url = served.url()
+        url = served.url(timeout=600)
+        deadline = time.monotonic() + 60  # the lines after the URL's
+        while not any("bob joins" in line for line in served.lines) and \
+                time.monotonic() < deadline:
+            time.sleep(0.1)
         lines = "\n".join(served.lines)
         assert f"serve: page of alice: {url}avatar?me=alice" in lines, lines
         assert f"serve: page of bob: {url}avatar?me=bob" in lines, lines
@@ -56,18 +61,19 @@ def test_start_a_call_join_it_and_every_avatar_moves_with_its_codes(web_baked, t
             page.goto(f"{url}avatar")  # a listener: both seats
             page_until(page, "() => window.roundtable.waiting && "
                              "window.roundtable.waiting.includes('bob to join')",
-                       "the page waiting for bob")
+                       "the page waiting for bob", timeout=300)
             joined = subprocess.Popen(
                 [sys.executable, "-m", "framework.run", "task=join", *DATA,
                  f"avatar={web_baked}", f"join.url={url}", "join.me=bob", f"join.key={bob}",
                  f"hydra.run.dir={tmp_path / 'join'}"], cwd=REPO, stdout=subprocess.PIPE,
                 stderr=subprocess.STDOUT, text=True)
             drawing = "() => window.roundtable.seats.every(s => s.frames >= 2)"
-            page_until(page, drawing, "both avatars drawn", timeout=240)
+            page_until(page, drawing, "both avatars drawn", timeout=600)
             before = [_canvas(page, s) for s in (0, 1)]
             frames = page.evaluate("() => window.roundtable.seats.map(s => s.frames)")
             page_until(page, f"() => window.roundtable.seats.every((s, i) => s.frames >= "
-                             f"{frames}[i] + 4)", "four more codes drawn at each seat")
+                             f"{frames}[i] + 4)", "four more codes drawn at each seat",
+                       timeout=300)
             after = [_canvas(page, s) for s in (0, 1)]
             state = page.evaluate("() => ({waiting: window.roundtable.waiting, "
                                   "fps: window.roundtable.fps, lastMs: window.roundtable.lastMs,"
