@@ -135,12 +135,16 @@ def test_page_shows_whose_avatar_and_refuses_another_key_or_a_forged_signature(p
             page = context.new_page()
             page.goto(url)
             page_until(page, "() => window.roundtable.ready || window.roundtable.error", "page")
+            waiting.append(page.evaluate("() => window.roundtable.waiting"))
             return (page.evaluate("() => window.roundtable.error"),
                     page.inner_text("#seat-0 figcaption"))
 
+    waiting = []
     error, shown = status(tmp_path / "alice" / "alice")
     assert error is None and shown.startswith(f"alice: Alice's avatar (key "
                                               f"{public_hex(alice)[:16]}")
+    # served without a relay: the page says nothing will arrive (issue 33)
+    assert waiting[0].startswith("nothing: this server has no relay (serve.relay=false)")
 
     error, _ = status(tmp_path / "mallory" / "alice")
     assert error.startswith(f"the package is signed by key {public_hex(mallory)[:16]}..., not "
