@@ -92,6 +92,31 @@ class Deformer(nn.Module, ABC):
         """Follow the sampler's occupancy grid after it changed (dq_grid keeps its nodes in
         occupied cells). Default: nothing to follow."""
 
+    def frame_warp(self, points: torch.Tensor) -> nn.Module:
+        """The deformer's per-frame work on fixed ``points [N, 3]`` as a module ``code [C] ->
+        moved points [N, 3]``: what a receiver evaluates per frame (the web package exports it
+        as ONNX, framework/inference/web/deformer_graph.py, so a deformer plugin reaches the
+        browser with no JavaScript of its own). The default composes :meth:`frame_state` and
+        :meth:`warp_with_state` (or ``forward`` when there is no state); a deformer whose
+        per-point work depends on the points alone (dq_grid's neighbours) overrides it to do
+        that work once, here."""
+        return FixedPointsWarp(self, points)
+
+
+class FixedPointsWarp(nn.Module):
+    """:meth:`Deformer.frame_warp`'s default: the deformer at fixed points for one code."""
+
+    def __init__(self, deformer: Deformer, points: torch.Tensor):
+        super().__init__()
+        self.deformer = deformer
+        self.register_buffer("points", points.detach().clone())
+
+    def forward(self, code: torch.Tensor) -> torch.Tensor:
+        state = self.deformer.frame_state(code)
+        if state is not None:
+            return self.deformer.warp_with_state(self.points, state)
+        return self.deformer(self.points, code.reshape(1, -1).expand(len(self.points), -1))[0]
+
 
 class OccupancyGrid(ABC):
     """What a sampler with an occupancy grid shares with the rest of the graph (the deformer's
@@ -459,6 +484,32 @@ class Splats:
 
 
 @dataclass
+class BoundSplats:
+    """A splat field's Gaussians before a frame places them, in the one binding rule a
+    receiver implements (framework/inference/web/page/splats.js): splat ``i`` with
+    ``triangle[i] = t >= 0`` has its mean and rotation in triangle ``t``'s frame of the face
+    mesh ``mesh_base [V, 3] + code . mesh_basis [C, V, 3]`` (``triangles [T, 3]``; the frame's
+    origin is the centroid, its columns the first edge, the in-plane normal to it and the face
+    normal): ``mean = origin + frame @ means[i]``, ``rotation = frame @ R(quats[i])``; a free
+    splat (``triangle -1``) has head-frame ``means[i]`` moved by the deformer and its rotation
+    ``R(quats[i])``. ``quats [N, 4]`` are unit (w, x, y, z), ``scales [N, 3]`` standard
+    deviations, ``opacities [N]`` in (0, 1), ``sh [N, K, 3]`` as :class:`Splats`."""
+
+    means: torch.Tensor
+    quats: torch.Tensor
+    scales: torch.Tensor
+    opacities: torch.Tensor
+    sh: torch.Tensor
+    triangle: torch.Tensor
+    triangles: torch.Tensor
+    mesh_base: torch.Tensor
+    mesh_basis: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.means.shape[0]
+
+
+@dataclass
 class SplatEvidence:
     """What a splat field is initialised from (framework/training/splat_init.py): points
     inside the masks' visual hull ``[P, 3]`` (``surface [P]``: those on its surface) and
@@ -524,6 +575,11 @@ class SplatField(Field):
         """Clone, split and prune after the optimiser step of ``step``; True when the splat
         count changed (the optimiser's state was resized to match)."""
         return False
+
+    @abstractmethod
+    def bound_splats(self) -> "BoundSplats":
+        """The field's Gaussians in their canonical form (:class:`BoundSplats`): what a
+        receiver needs to place them for any code itself (the web package, issue 29)."""
 
 
 #: the base class every registered component of a kind must subclass (checked by register())

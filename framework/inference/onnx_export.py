@@ -119,7 +119,7 @@ def _signbit(x):
     return op.Less(op.Reciprocal(x), op.CastLike(0.0, x))
 
 
-def _export(module: nn.Module, inputs: Dict[str, Optional[torch.Tensor]], outputs,
+def export_module(module: nn.Module, inputs: Dict[str, Optional[torch.Tensor]], outputs,
             path: Path) -> None:
     """One ``torch.onnx.export(dynamo=True)`` of ``module(**inputs)`` (None: an absent input);
     every input but ``state`` and ``code`` has the dynamic sample axis 0. Written atomically."""
@@ -234,12 +234,12 @@ def _write_export(graph, out: Path, verify_samples: int, seed: int, source: str
     codes = code.reshape(1, -1).expand(len(x), -1).contiguous() if has_code else None
     state = None if graph.deformer.rigid or not has_code else graph.deformer.frame_state(code)
     started = time.perf_counter()
-    _export(_Radiance(graph), dict(x=x, dirs=dirs, codes=codes, state=state), ("sigma", "rgb"),
-            out / "radiance.onnx")
+    export_module(_Radiance(graph), dict(x=x, dirs=dirs, codes=codes, state=state),
+                  ("sigma", "rgb"), out / "radiance.onnx")
     _density_from_radiance(out / "radiance.onnx", out / "density.onnx")
     if state is not None:
-        _export(_FrameState(graph), dict(code=code.reshape(1, -1)), ("state",),
-                out / "frame.onnx")
+        export_module(_FrameState(graph), dict(code=code.reshape(1, -1)), ("state",),
+                      out / "frame.onnx")
     seconds = time.perf_counter() - started
 
     manifest = {"format": FORMAT, "version": VERSION, "code_dim": graph.code_dim,

@@ -244,6 +244,11 @@ class DualQuaternionGridDeformer(LearnedDeformer):
             return x
         return self._blend(x, state[None], None)
 
+    def frame_warp(self, points: torch.Tensor) -> torch.nn.Module:
+        """Fixed points' neighbours found once: a frame costs the node network and the
+        blend (the web package's per-frame graph)."""
+        return _FixedPointsBlend(self, points)
+
     def _blend(self, x: torch.Tensor, table: torch.Tensor, which: Optional[torch.Tensor]
                ) -> torch.Tensor:
         """DQ blend of the node transforms ``table [U, A, 8]`` (``which [N]``: each point's
@@ -269,6 +274,25 @@ class DualQuaternionGridDeformer(LearnedDeformer):
             dq = _rows(table.flatten(0, 1), code_of[:, None] * table.shape[1] + slot)
         moved = dq_transform_points(dq_blend(dq, weights), x)
         return moved if rows is None else x_all.index_copy(0, rows, moved)
+
+
+class _FixedPointsBlend(torch.nn.Module):
+    """:meth:`DualQuaternionGridDeformer.frame_warp`: the neighbours and weights of fixed
+    points found once (they depend on positions only), so a frame is the node network and
+    the blend."""
+
+    def __init__(self, deformer: DualQuaternionGridDeformer, points: torch.Tensor):
+        super().__init__()
+        self.deformer = deformer
+        slot, weights = deformer.neighbours(points.detach())
+        self.register_buffer("points", points.detach().clone())
+        self.register_buffer("slot", slot.to(torch.int32))
+        self.register_buffer("weights", weights.detach().clone())
+
+    def forward(self, code: torch.Tensor) -> torch.Tensor:
+        table = self.deformer.frame_state(code)
+        dq = _rows(table, self.slot.long())
+        return dq_transform_points(dq_blend(dq, self.weights), self.points)
 
 
 def _rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:

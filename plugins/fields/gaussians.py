@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from kornia.geometry.conversions import quaternion_to_rotation_matrix
 from torch import nn
 
-from framework.core.contracts import SplatEvidence, SplatField, Splats
+from framework.core.contracts import BoundSplats, SplatEvidence, SplatField, Splats
 from framework.core.errors import ConfigError
 from framework.core.ranges import above, at_least, check_ranges, one_of, within
 from framework.core.registry import ComponentConfig, register
@@ -277,6 +277,14 @@ class GaussianField(SplatField):
                 means = means.index_copy(0, free, deform(means[free]))
         return Splats(means, rotations, self.log_scales.exp(), torch.sigmoid(self.opacity_logits),
                       torch.cat([self.sh_dc, self.sh_rest], dim=1))
+
+    @torch.no_grad()
+    def bound_splats(self) -> BoundSplats:
+        return BoundSplats(self.means.detach().clone(), F.normalize(self.quats.detach(), dim=-1),
+                           self.log_scales.detach().exp(), torch.sigmoid(self.opacity_logits.detach()),
+                           torch.cat([self.sh_dc, self.sh_rest], dim=1).detach(),
+                           self.triangle.clone(), self.triangles.clone(), self.mesh_base.clone(),
+                           self.mesh_basis.clone())
 
     # -- training
     def param_groups(self) -> List[Dict[str, Any]]:

@@ -1,7 +1,8 @@
 """The avatar page and the table's packages over HTTP: mounted on ``task=serve``'s app, or alone.
 
-Why its own routes: the page (``page/avatar.html``, ``page/avatar.js``, ``page/codes.js``) is
-static, but packages come from users, so only the files a verified manifest names (plus the
+Why its own routes: the page (``page/avatar.html``, its modules :data:`PAGE_SCRIPTS` and the
+vendored ONNX Runtime Web, :data:`VENDORED`) is static, but packages come from users, so only
+the files a verified manifest names (plus the
 manifest and its signature) are served, each under its participant's name: no request can name
 a path outside a package folder, and a package that fails :func:`read_package` (or, signed,
 :func:`verify_package`) is refused at start, in one line. The page checks it all again: it
@@ -33,6 +34,14 @@ from framework.inference.door import OneLineRunner
 from framework.inference.web.relay import Relay
 
 PAGE_DIR = Path(__file__).with_name("page")
+#: the page's own modules
+PAGE_SCRIPTS = frozenset(("avatar.js", "codes.js", "package.js", "deformer.js", "splats.js",
+                          "webgl.js"))
+#: the pinned JavaScript builds the page imports (web/vendor.py put them there), by name
+VENDOR_DIR = PAGE_DIR / "vendor"
+VENDORED = {name: {**item, "type": "application/wasm" if name.endswith(".wasm")
+                   else "text/javascript"}
+            for name, item in json.loads((VENDOR_DIR / "vendor.json").read_text()).items()}
 #: the page draws one canvas per remote participant (avatar.html says why)
 MAX_PARTICIPANTS = 8
 _NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
@@ -112,9 +121,19 @@ def page_routes(guests: Sequence[Guest], page_config: Optional[dict] = None
 
     async def script(request):
         name = request.match_info["name"]
-        if name not in ("avatar.js", "codes.js"):
+        if name not in PAGE_SCRIPTS:
             raise web.HTTPNotFound(reason="not a script of the avatar page")
         return web.FileResponse(PAGE_DIR / name, headers={"Content-Type": "text/javascript"})
+
+    async def vendored(request):
+        item = VENDORED.get(request.match_info["name"])
+        if item is None:
+            raise web.HTTPNotFound(reason="not a vendored file of the avatar page")
+        body = (VENDOR_DIR / item["stored"]).read_bytes()
+        headers = {"Content-Type": item["type"], "Cache-Control": "max-age=86400"}
+        if item["stored"].endswith(".gz"):
+            headers["Content-Encoding"] = "gzip"
+        return web.Response(body=body, headers=headers)
 
     async def package_file(request):
         path = files.get(request.match_info["who"], {}).get(request.match_info["name"])
@@ -125,6 +144,7 @@ def page_routes(guests: Sequence[Guest], page_config: Optional[dict] = None
     def add(app: web.Application) -> None:
         app.router.add_get("/avatar", page)
         app.router.add_get("/avatar/{name:[a-z]+\\.js}", script)
+        app.router.add_get("/avatar/vendor/{name}", vendored)
         app.router.add_get("/avatar/package/{who}/{name}", package_file)
 
     return add

@@ -1,210 +1,34 @@
-// The receiver's renderer: a web avatar package (framework/inference/web/package.py) ray-marched
-// in a WebGL2 fragment shader with framework/kernels/march.py's rule, one fragment per ray:
-// clip to the occupied box, fixed steps kept where the midpoint's occupancy cell is occupied
-// (an empty cell skipped in one step, the kernel's DDA),
-// the frame's warp grid (trilinear on the warp lattice's vertices), the baked grid's
-// trilinear lookup (sigma = exp(min(raw, 15))), front-to-back compositing with early
-// termination, then deferred shading: the colour head once per ray on the composited features.
-// The per-frame warp table is the deformer (dq_grid) evaluated here on the frame's code.
+// The receiver's renderer of a baked package: ray-marched in a WebGL2 fragment shader with
+// framework/kernels/march.py's rule, one fragment per ray: clip to the occupied box, fixed
+// steps kept where the midpoint's occupancy cell is occupied (an empty cell skipped in one
+// step, the kernel's DDA), the frame's warp grid (trilinear on the warp lattice's vertices),
+// the baked grid's trilinear lookup (sigma = exp(min(raw, 15))), front-to-back compositing with
+// early termination, then deferred shading: the colour head once per ray on the composited
+// features. The per-frame warp table is the package's deformer graph run on the frame's code
+// (deformer.js: ONNX Runtime Web).
 "use strict";
+
+const query = new URL(import.meta.url).search;
+const {cellBit, cellVertices} = await import("./package.js" + query);
+const {compileProgram, context, invert3, readRows} = await import("./webgl.js" + query);
 
 const TEX_W = 2048;  // width of the 2-D row textures (a table row r is texel r, row-major)
 
-// ------------------------------------------------------------------ package, verified
-
-function hex(buffer) {
-  return Array.from(new Uint8Array(buffer), b => b.toString(16).padStart(2, "0")).join("");
-}
-
-const VIEWS = {uint8: Uint8Array, uint16: Uint16Array, float16: Uint16Array,
-               float32: Float32Array};
-
-export function halfToFloat(h) {  // IEEE binary16 bits -> number
-  const e = (h >> 10) & 31, f = h & 1023, sign = h & 0x8000 ? -1 : 1;
-  if (e === 0) return sign * f * 2 ** -24;
-  if (e === 31) return f ? NaN : sign * Infinity;
-  return sign * (1 + f / 1024) * 2 ** (e - 15);
-}
-
-function cellBit(bits, c) { return (bits[c >> 3] >> (c & 7)) & 1; }
-
-// The sorted vertex ids of the cells set in a res^3 bit mask (grid.cell_vertices)
-export function cellVertices(bits, res) {
-  const n = res + 1, mark = new Uint8Array(n * n * n);
-  for (let c = 0; c < res * res * res; c++) {
-    if (!cellBit(bits, c)) continue;
-    const i = Math.floor(c / (res * res)), j = Math.floor(c / res) % res, k = c % res;
-    for (let o = 0; o < 8; o++)
-      mark[((i + (o >> 2)) * n + j + ((o >> 1) & 1)) * n + k + (o & 1)] = 1;
-  }
-  let count = 0;
-  for (let v = 0; v < mark.length; v++) count += mark[v];
-  const out = new Uint32Array(count);
-  for (let v = 0, r = 0; v < mark.length; v++) if (mark[v]) out[r++] = v;
-  return out;
-}
-
-// The package at base/: the manifest, then every file it lists, each checked against its
-// size and SHA-256 (``query``: the page's, on every request); returns {manifest,
-// manifestBytes, arrays} or throws a one-line reason.
-export async function loadPackage(base, query) {
-  const get = async name => {
-    const r = await fetch(base + name + query);
-    if (!r.ok) throw new Error(`package file ${name}: HTTP ${r.status}`);
-    return new Uint8Array(await r.arrayBuffer());
-  };
-  const manifestBytes = await get("manifest.json");
-  const manifest = JSON.parse(new TextDecoder().decode(manifestBytes));
-  if (manifest.format !== "roundtable-web-avatar")
-    throw new Error(`not a Roundtable web avatar package (format ${manifest.format})`);
-  if (manifest.version !== 1)
-    throw new Error(`package version ${manifest.version}; this page reads version 1`);
-  const arrays = {};
-  for (const [name, entry] of Object.entries(manifest.files)) {
-    if (!/^[a-z0-9_]{1,48}$/.test(name)) throw new Error(`package file name ${name} refused`);
-    const View = VIEWS[entry.dtype];
-    if (!View) throw new Error(`package file ${name}: dtype ${entry.dtype} refused`);
-    const bytes = await get(name + ".bin");
-    const count = entry.shape.reduce((a, b) => a * b, 1);
-    if (bytes.byteLength !== entry.bytes || count * View.BYTES_PER_ELEMENT !== entry.bytes)
-      throw new Error(`package file ${name}.bin has ${bytes.byteLength} bytes, the manifest ` +
-                      `says ${entry.bytes}`);
-    if (hex(await crypto.subtle.digest("SHA-256", bytes)) !== entry.sha256)
-      throw new Error(`package file ${name}.bin does not match its SHA-256 (damaged or replaced)`);
-    arrays[name] = new View(bytes.buffer, bytes.byteOffset, count);
-  }
-  manifest.signature = await verifySignature(manifest, manifestBytes, get);
-  arrays.baked_vertices = cellVertices(arrays.baked_cells, manifest.baked.res);
-  if (arrays.baked_vertices.length !== manifest.baked.rows - 1)
-    throw new Error(`baked_cells stores ${arrays.baked_vertices.length} vertices, the tables ` +
-                    `have ${manifest.baked.rows - 1} rows`);
-  const occ = new Uint8Array(manifest.occupancy.res ** 3);
-  for (let c = 0; c < occ.length; c++) occ[c] = cellBit(arrays.occupancy, c);
-  arrays.occupied = occ;
-  if (manifest.deformer !== null) {
-    arrays.warp_vertices = cellVertices(arrays.warp_cells, manifest.warp.res);
-    arrays.warp_weights = Float32Array.from(arrays.warp_weights, halfToFloat);
-    for (const s of arrays.warp_slots)
-      if (s >= manifest.deformer.nodes) throw new Error("warp_slots names a node outside the deformer");
-  }
-  return {manifest, manifestBytes, arrays};
-}
-
-// The owner's Ed25519 signature of the manifest's bytes (provenance.py): "verified", or
-// "unsigned" when the package has neither a consent record nor a signature; throws otherwise
-async function verifySignature(manifest, manifestBytes, get) {
-  const record = manifest.consent;
-  let signature = null;
-  try { signature = await get("manifest.sig"); } catch (err) { signature = null; }
-  if (!record && !signature) return "unsigned";
-  if (!record || !signature) throw new Error("the package's consent record or signature is missing");
-  const raw = Uint8Array.from(record.public_key.match(/../g) || [], h => parseInt(h, 16));
-  const key = await crypto.subtle.importKey("raw", raw, {name: "Ed25519"}, false, ["verify"]);
-  if (!await crypto.subtle.verify({name: "Ed25519"}, key, signature, manifestBytes))
-    throw new Error(`the package's signature does not verify with the key of ${record.who} ` +
-                    "(forged or altered)");
-  return "verified";
-}
-
-// ------------------------------------------------------------------ the deformer, per frame
-
-function quatMul(a, b) {
-  return [a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
-          a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
-          a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
-          a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0]];
-}
-
-function quatRotate(q, v) {  // v + 2 (w (u x v) + u x (u x v)), u = q's vector part
-  const u = [q[1], q[2], q[3]];
-  const cross = (a, b) => [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                           a[0] * b[1] - a[1] * b[0]];
-  const uv = cross(u, v), uuv = cross(u, uv);
-  return [0, 1, 2].map(i => v[i] + 2 * (q[0] * uv[i] + uuv[i]));
-}
-
-function dense(weights, offset, inDim, outDim, x, relu) {  // W [out, in] row-major, then b
-  const y = new Float64Array(outDim);
-  for (let o = 0; o < outDim; o++) {
-    let s = weights[offset + outDim * inDim + o];
-    for (let i = 0; i < inDim; i++) s += weights[offset + o * inDim + i] * x[i];
-    y[o] = relu ? Math.max(s, 0) : s;
-  }
-  return y;
-}
-
-// dq_grid's node transforms for one code: unit dual quaternions [A][8]
-function nodeTransforms(m, a, code) {
-  const d = m.deformer, W = d.width, C = m.avatar.code_dim;
-  const out = [];
-  for (let n = 0; n < d.nodes; n++) {
-    let h = new Float64Array(W);
-    for (let w = 0; w < W; w++) {
-      let s = a.deform_pos[n * W + w];
-      if (a.deform_code) for (let c = 0; c < C; c++) s += a.deform_code[w * C + c] * code[c];
-      h[w] = Math.max(s, 0);
-    }
-    let off = 0;
-    for (let l = 0; l < d.trunk_layers; l++) {
-      h = dense(a.deform_net, off, W, W, h, true);
-      off += W * W + W;
-    }
-    const o = dense(a.deform_net, off, W, d.out_dim, h, false);
-    let q;
-    if (d.rotation === "axis_angle") {
-      const theta = Math.hypot(o[0], o[1], o[2]);
-      const k = theta > 0 ? Math.sin(theta / 2) / theta : 0.5;
-      q = [Math.cos(theta / 2), o[0] * k, o[1] * k, o[2] * k];
-    } else {
-      const r = [o[0] + 1, o[1], o[2], o[3]], len = Math.max(Math.hypot(...r), 1e-12);
-      q = r.map(v => v / len);
-    }
-    const g = [0, 1, 2].map(i => a.deform_nodes[n * 3 + i]);
-    const rg = quatRotate(q, g);
-    const t = [0, 1, 2].map(i => o[d.out_dim - 3 + i] * d.scale + g[i] - rg[i]);
-    const dual = quatMul([0, t[0], t[1], t[2]], q).map(v => 0.5 * v);
-    out.push([...q, ...dual]);
-  }
-  return out;
-}
-
-// The frame's warp table [(W + 1) * 4] (row 0 unused): every warp-lattice vertex moved by the
-// dual-quaternion blend of its nodes (plugins/deformers/dq_grid.py, geometry/dual_quaternion.py)
-export function warpTable(pkg, code) {
-  const m = pkg.manifest, a = pkg.arrays, d = m.deformer, k = d.k;
-  const dq = nodeTransforms(m, a, code);
-  const lat = m.warp, n = lat.res + 1, lo = lat.aabb.slice(0, 3), hi = lat.aabb.slice(3);
-  const verts = a.warp_vertices, table = new Float32Array((verts.length + 1) * 4);
-  for (let v = 0; v < verts.length; v++) {
-    const id = verts[v], ijk = [Math.floor(id / (n * n)), Math.floor(id / n) % n, id % n];
-    const x = [0, 1, 2].map(i => lo[i] + ijk[i] / lat.res * (hi[i] - lo[i]));
-    let pivot = 0, total = 0;
-    for (let j = 0; j < k; j++) {
-      const w = a.warp_weights[v * k + j];
-      total += w;
-      if (w > a.warp_weights[v * k + pivot]) pivot = j;
-    }
-    let b = [1, 0, 0, 0, 0, 0, 0, 0];
-    if (total > 1.1920929e-7) {
-      const p = dq[a.warp_slots[v * k + pivot]];
-      b = [0, 0, 0, 0, 0, 0, 0, 0];
-      for (let j = 0; j < k; j++) {
-        const e = dq[a.warp_slots[v * k + j]];
-        const dot = e[0] * p[0] + e[1] * p[1] + e[2] * p[2] + e[3] * p[3];
-        const w = a.warp_weights[v * k + j] * (dot < 0 ? -1 : 1);
-        for (let c = 0; c < 8; c++) b[c] += w * e[c];
-      }
-    }
-    const norm = Math.max(Math.hypot(b[0], b[1], b[2], b[3]), 1e-12);
-    const r = b.slice(0, 4).map(s => s / norm);
-    let du = b.slice(4).map(s => s / norm);
-    const rd = r[0] * du[0] + r[1] * du[1] + r[2] * du[2] + r[3] * du[3];
-    du = du.map((s, i) => s - r[i] * rd);
-    const t = quatMul(du, [r[0], -r[1], -r[2], -r[3]]).map(s => 2 * s);
-    const moved = quatRotate(r, x);
-    for (let i = 0; i < 3; i++) table[(v + 1) * 4 + i] = moved[i] + t[i + 1];
-  }
-  return table;
+// What the shader indexes, derived once from the verified arrays: the stored baked vertices,
+// the occupancy as one byte per cell, the warp lattice's vertices
+function bakedTables(pkg) {
+  const m = pkg.manifest, a = pkg.arrays;
+  const vertices = cellVertices(a.baked_cells, m.baked.res);
+  if (vertices.length !== m.baked.rows - 1)
+    throw new Error(`baked_cells stores ${vertices.length} vertices, the tables have ` +
+                    `${m.baked.rows - 1} rows`);
+  const occupied = new Uint8Array(m.occupancy.res ** 3);
+  for (let c = 0; c < occupied.length; c++) occupied[c] = cellBit(a.occupancy, c);
+  const warp = m.deformer === null ? null : cellVertices(a.warp_cells, m.warp.res);
+  if (warp !== null && warp.length !== m.deformer.points)
+    throw new Error(`the deformer moves ${m.deformer.points} points; the warp lattice has ` +
+                    `${warp.length} vertices`);
+  return {vertices, occupied, warp};
 }
 
 // ------------------------------------------------------------------ the shader
@@ -380,18 +204,18 @@ void main() { gl_Position = vec4(gl_VertexID == 1 ? 3.0 : -1.0, gl_VertexID == 2
 // ------------------------------------------------------------------ the renderer
 
 export class WebAvatar {
-  constructor(canvas, pkg) {
-    const gl = canvas.getContext("webgl2", {antialias: false, preserveDrawingBuffer: true});
-    if (!gl) throw new Error("this browser has no WebGL2: use the server's video path");
-    this.gl = gl; this.pkg = pkg; this.canvas = canvas;
-    const m = pkg.manifest, a = pkg.arrays;
-    this.program = this.compile(fragmentSource(m));
+  // warp: the package's FrameWarp (deformer.js), null for a rigid avatar
+  constructor(canvas, pkg, warp) {
+    const gl = this.gl = context(canvas);
+    this.pkg = pkg; this.canvas = canvas; this.warp = warp;
+    const m = pkg.manifest, a = {...pkg.arrays, ...bakedTables(pkg)};
+    this.program = compileProgram(gl, VERTEX, fragmentSource(m));
     gl.useProgram(this.program);
     const occ = m.occupancy, baked = m.baked;
     this.units = 0;
     this.texture3d("occ", gl.R8UI, gl.RED_INTEGER, gl.UNSIGNED_BYTE, occ.res, a.occupied);
     this.texture3d("bakedIndex", gl.R32I, gl.RED_INTEGER, gl.INT, baked.res + 1,
-                   this.index(a.baked_vertices, baked.res + 1));
+                   this.index(a.vertices, baked.res + 1));
     this.texture2d("density", gl.R16F, gl.RED, gl.HALF_FLOAT, 1, a.density);
     const FT = Math.ceil(m.color_head.feature_dim / 4);
     this.texture2d("features", gl.RGBA8UI, gl.RGBA_INTEGER, gl.UNSIGNED_BYTE, 4,
@@ -400,9 +224,9 @@ export class WebAvatar {
     const useWarp = m.deformer !== null;
     if (useWarp) {
       this.texture3d("warpIndex", gl.R32I, gl.RED_INTEGER, gl.INT, m.warp.res + 1,
-                     this.index(a.warp_vertices, m.warp.res + 1));
+                     this.index(a.warp, m.warp.res + 1));
       this.warpTexture = this.texture2d("warpTable", gl.RGBA32F, gl.RGBA, gl.FLOAT, 4,
-                                        new Float32Array((a.warp_vertices.length + 1) * 4));
+                                        new Float32Array((a.warp.length + 1) * 4));
     } else {
       this.texture3d("warpIndex", gl.R32I, gl.RED_INTEGER, gl.INT, 1, new Int32Array(1));
       this.texture2d("warpTable", gl.RGBA32F, gl.RGBA, gl.FLOAT, 4, new Float32Array(4));
@@ -412,7 +236,7 @@ export class WebAvatar {
     const u = this.uniforms = {
       useWarp: ["1i", useWarp ? 1 : 0], occRes: ["1i", occ.res], bakedRes: ["1i", baked.res],
       bakedRows: ["1i", baked.rows],
-      warpRows: ["1i", useWarp ? a.warp_vertices.length + 1 : 1],
+      warpRows: ["1i", useWarp ? a.warp.length + 1 : 1],
       warpRes: ["1i", useWarp ? m.warp.res : 1],
       warpLo: ["3fv", useWarp ? lo(m.warp.aabb) : [0, 0, 0]],
       warpHi: ["3fv", useWarp ? hi(m.warp.aabb) : [1, 1, 1]],
@@ -431,21 +255,6 @@ export class WebAvatar {
     u["layerIn[0]"] = ["1iv", m.color_head.layers.map(l => l[1])];
     u["layerOffset[0]"] = ["1iv", offsets];
     for (const [name, [kind, value]] of Object.entries(u)) this.set(name, kind, value);
-  }
-
-  compile(fragment) {
-    const gl = this.gl, program = gl.createProgram();
-    for (const [type, src] of [[gl.VERTEX_SHADER, VERTEX], [gl.FRAGMENT_SHADER, fragment]]) {
-      const s = gl.createShader(type);
-      gl.shaderSource(s, src); gl.compileShader(s);
-      if (!gl.getShaderParameter(s, gl.COMPILE_STATUS))
-        throw new Error("shader: " + gl.getShaderInfoLog(s).split("\n")[0]);
-      gl.attachShader(program, s);
-    }
-    gl.linkProgram(program);
-    if (!gl.getProgramParameter(program, gl.LINK_STATUS))
-      throw new Error("shader link: " + gl.getProgramInfoLog(program).split("\n")[0]);
-    return program;
   }
 
   set(name, kind, value) {
@@ -502,12 +311,15 @@ export class WebAvatar {
 
   // One frame: the code's per-frame work (warp table, the colour head's code bias), then the
   // view of camera {K [3][3], camToHead [4][4]} at width x height.
-  setFrame(code) {
+  async setFrame(code) {
     const gl = this.gl, m = this.pkg.manifest, a = this.pkg.arrays;
     if (code.length !== m.avatar.code_dim)
       throw new Error(`a code of ${code.length} numbers; this avatar takes ${m.avatar.code_dim}`);
     if (m.deformer !== null) {
-      this.lastWarp = warpTable(this.pkg, code);
+      const moved = await this.warp.points(code);
+      this.lastWarp = new Float32Array((moved.length / 3 + 1) * 4);  // row 0 unused
+      for (let v = 0; v < moved.length / 3; v++)
+        for (let i = 0; i < 3; i++) this.lastWarp[(v + 1) * 4 + i] = moved[v * 3 + i];
       const t = this.warpTexture, full = new Float32Array(TEX_W * t.h * 4);
       full.set(this.lastWarp);
       gl.activeTexture(gl.TEXTURE0 + t.unit);
@@ -539,21 +351,5 @@ export class WebAvatar {
     gl.drawArrays(gl.TRIANGLES, 0, 3);
   }
 
-  pixels(width, height) {  // RGBA rows top to bottom
-    const gl = this.gl, raw = new Uint8Array(width * height * 4);
-    gl.readPixels(0, 0, width, height, gl.RGBA, gl.UNSIGNED_BYTE, raw);
-    const out = new Uint8Array(raw.length), line = width * 4;
-    for (let y = 0; y < height; y++)
-      out.set(raw.subarray((height - 1 - y) * line, (height - y) * line), y * line);
-    return out;
-  }
-}
-
-function invert3(m) {
-  const [a, b, c] = m[0], [d, e, f] = m[1], [g, h, i] = m[2];
-  const A = e * i - f * h, B = -(d * i - f * g), C = d * h - e * g;
-  const det = a * A + b * B + c * C;
-  return [[A / det, -(b * i - c * h) / det, (b * f - c * e) / det],
-          [B / det, (a * i - c * g) / det, -(a * f - c * d) / det],
-          [C / det, -(a * h - b * g) / det, (a * e - b * d) / det]];
+  pixels(width, height) { return readRows(this.gl, width, height); }  // RGBA, top row first
 }

@@ -1,0 +1,44 @@
+"""The tiny Gaussian head of the browser-path tests (tests/test_web_splats.py), made once a
+session: ``field=gaussians`` trained 4 steps on the analytic sphere (bound splats on the
+Delaunay mesh of its 40 landmarks, whose first expression moves 10 of them; free splats from
+its hull), and the two avatars the tests render from it."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def splat_checkpoint(tmp_path_factory):
+    """The trained checkpoint's path."""
+    from framework.data.dataset import Dataset
+    from framework.training.trainer import Trainer
+    from tests.sphere_dataset import write_sphere_dataset
+    from tests.test_gaussian_field import splat_cfg
+
+    root = tmp_path_factory.mktemp("splats")
+    data = Dataset.load(write_sphere_dataset(root / "sphere", size=24, frames=10))
+    cfg = splat_cfg(data, root, "train.steps=4", "deformer=dq_grid")
+    trainer = Trainer(cfg, data, root, "cpu")
+    trainer.run()
+    return trainer.ckpt_path
+
+
+def splat_variants(path):
+    """``rigid`` (the identity deformer: free splats stay) and ``deformed`` (dq_grid's output
+    layer given weights that move the free splats by millimetres to centimetres)."""
+    import torch
+
+    from framework.rendering.avatar import load_avatar
+    from plugins.deformers.none import NoDeformer
+
+    base = load_avatar(path)
+    rigid, deformed = base, copy.deepcopy(base)
+    rigid.graph.deformer = NoDeformer(NoDeformer.Config(name="none"))
+    out = deformed.graph.deformer.mlp.out
+    with torch.no_grad():
+        out.weight.copy_(torch.randn(out.weight.shape, generator=torch.Generator()
+                                     .manual_seed(0)) * 0.1)
+    return {"rigid": rigid, "deformed": deformed}
