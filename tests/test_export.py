@@ -165,7 +165,7 @@ def test_an_export_killed_midway_keeps_the_previous_export(exported, tmp_path):
     run_killed(f"from framework.rendering.avatar import load_avatar\n"
                f"from framework.inference.onnx_export import export_onnx\n"
                f"export_onnx(load_avatar({str(checkpoint)!r}).graph, {str(out)!r}, 256)",
-               "framework.inference.onnx_export:_export", path_arg=3)
+               "framework.inference.onnx_export:export_module", path_arg=3)
     assert len(list(tmp_path.iterdir())) == 2  # the export and the killed writer's temporary
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     OnnxRadiance(out)

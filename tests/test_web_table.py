@@ -1,6 +1,7 @@
 """A table of three on the code path: one page (headless Chromium) joined to the relay renders
 every remote participant from their own signed package and their own code stream, each at its
-seat, as the framework's fused marcher renders that participant's code; a forged packet for
+seat, as the framework renders that participant's code (two baked avatars through the fused
+marcher, a Gaussian head through the rasteriser); a forged packet for
 one participant (through the relay, or handed to the page by a relay that does not check)
 changes neither that participant's seat nor anyone else's."""
 
@@ -17,21 +18,22 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from tests.browser import browser, page_until
 from tests.web_avatar import avatar_variants, signed_table, web_baked  # noqa: F401
+from tests.web_splats import splat_checkpoint, splat_variants  # noqa: F401
 
 SIZE = 32
 WARP_RES = 8
 MIN_PSNR = 40.0  # tests/test_web_page.py's tolerance
 CALL = "call-3"
-#: who sits at the table with which avatar (two different packages, three signatures)
-SEATED = {"alice": "rigid", "bob": "deformed", "carol": "rigid"}
+#: who sits at the table with which avatar (three different packages, three signatures)
+SEATED = {"alice": "rigid", "bob": "deformed", "carol": "splats"}
 
 
 @pytest.fixture(scope="module")
-def table(web_baked, tmp_path_factory):  # noqa: F811
+def table(web_baked, splat_checkpoint, tmp_path_factory):  # noqa: F811
     from framework.inference.web.package import export_web
     from framework.inference.web.provenance import consent_record
 
-    avatars = avatar_variants(web_baked)
+    avatars = {**avatar_variants(web_baked), "splats": splat_variants(splat_checkpoint)["deformed"]}
     root = tmp_path_factory.mktemp("table")
     keys = {name: Ed25519PrivateKey.generate() for name in SEATED}
     for name, variant in SEATED.items():
@@ -56,7 +58,8 @@ def _truth(avatar, camera, code):
     from framework.core.config import InferenceConfig
 
     renderer = avatar.renderer(InferenceConfig(kernels="warp", warp_grid_res=WARP_RES))
-    assert renderer.active["fused_march"]
+    assert renderer.path_report() == "render path rasterise" if avatar.graph.splatted else \
+        renderer.active["fused_march"]
     K, c2h = (torch.as_tensor(camera[k], dtype=torch.float32) for k in ("K", "camToHead"))
     rgb = renderer.render_view(K, c2h, SIZE, SIZE, renderer.prepare(code))["rgb"]
     return rgb.clamp(0, 1).numpy()
@@ -151,7 +154,7 @@ def test_the_page_renders_every_participant_and_a_forgery_changes_no_seat(table)
     for name, data in shown:
         image = _image(data)
         scores = {other: _psnr(image, truth) for other, truth in truths.items()}
-        print(f"{name}: page vs fused marcher {scores[name]:.1f} dB; vs the others' "
+        print(f"{name}: page vs the framework {scores[name]:.1f} dB; vs the others' "
               + ", ".join(f"{o} {s:.1f}" for o, s in scores.items() if o != name))
         assert scores[name] >= MIN_PSNR  # this participant's code at this participant's seat
         assert all(s < scores[name] - 10 for o, s in scores.items() if o != name)
