@@ -92,6 +92,9 @@ def test_page_splats_match_the_rasteriser(packages, variant):
         means = np.array(page.evaluate("() => Array.from(window.roundtable.seats[0]"
                                        ".avatar.means)")).reshape(-1, 3)
         side = _page_view(page, code, seat=4)
+        # a GPU whose points are small: the wide splats go as triangle pairs, in order
+        page.evaluate("() => { window.roundtable.seats[0].avatar.maxPoint = 3; }")
+        as_quads = _page_view(page, code)
     # every splat where the framework puts it: bound ones by the mesh, free ones by the graph
     np.testing.assert_allclose(means, frame.splats.means.numpy(), atol=2e-4)  # float16 means
     if variant == "deformed":
@@ -103,6 +106,7 @@ def test_page_splats_match_the_rasteriser(packages, variant):
     print(f"{variant}: page vs rasteriser {psnr:.1f} dB, another seat "
           f"{_psnr(side, side_truth):.1f} dB ({SIZE}x{SIZE})")
     assert psnr >= MIN_PSNR and _psnr(side, side_truth) >= MIN_PSNR
+    assert _psnr(as_quads, image) > 60
     other = _framework_view(avatar, -code)[0]["rgb"].clamp(0, 1).numpy()
     assert _psnr(image, other) < psnr - 10  # another code is another image: the code arrives
 

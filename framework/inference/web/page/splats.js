@@ -3,8 +3,9 @@
 // (BoundSplats' rule, framework/core/contracts.py), the deformer graph (deformer.js) moves the
 // free ones; per view every splat is projected with framework/kernels/splatting_reference.py's
 // maths (EWA Jacobian with its clamp, the 0.3 px low-pass, the 3-sigma pixel rect), sorted by
-// depth and drawn as one instanced quad over exactly its rect, front to back ("under"
-// blending) into a float framebuffer, then the background and an 8-bit copy to the canvas.
+// depth and drawn as one point (a square over its rect, the rest discarded) front to back
+// ("under" blending) into a float framebuffer, then the background and an 8-bit copy to the
+// canvas.
 //
 // Why the projection and the sort on the CPU: they are O(splats) (~20k: a few ms in
 // JavaScript), and doing them here in float64 with the reference's own rules gives the
@@ -22,30 +23,37 @@ const {compileProgram, context, readRows} = await import("./webgl.js" + query);
 const LOW_PASS = 0.3, ALPHA_MIN = 1 / 255, ALPHA_MAX = 0.99, NEAR = 0.01;
 const SH_C0 = 0.28209479177387814, SH_C1 = 0.4886025119029199;
 const FLOATS = 16;  // per splat instance: rect (4), centre + conic (2 + 3), opacity, rgb, pad
+const INDEX_SPAN = 2 ** 22;  // > MAX_GAUSSIANS_LIMIT (plugins/fields/gaussians.py)
 
 const SPLAT_VS = `#version 300 es
 layout(location = 0) in vec4 rect;       // x0, x1, y0, y1: the pixels it covers
 layout(location = 1) in vec4 centreConic; // centre x, y; conic a, b
 layout(location = 2) in vec4 conicOpacity; // conic c; opacity; rgb.r, rgb.g
 layout(location = 3) in vec4 rgbPad;      // rgb.b
-uniform vec2 size;
-flat out vec2 centre; flat out vec3 conic; flat out float opacity; flat out vec3 rgb;
+uniform vec2 size; uniform int quads;  // 0: one point per splat; 1: two triangles (6 vertices)
+flat out vec4 box; flat out vec2 centre; flat out vec3 conic; flat out float opacity;
+flat out vec3 rgb;
 void main() {
-  vec2 corner = vec2(gl_VertexID & 1, gl_VertexID >> 1);
+  int v = gl_VertexID % 6, c = v < 3 ? v : (v == 3 ? 1 : (v == 4 ? 3 : 2));
+  vec2 corner = quads == 1 ? vec2(c & 1, c >> 1) : vec2(0.5);
   vec2 pixel = vec2(mix(rect.x, rect.y, corner.x), mix(rect.z, rect.w, corner.y));
   gl_Position = vec4(pixel.x / size.x * 2.0 - 1.0, 1.0 - pixel.y / size.y * 2.0, 0.0, 1.0);
-  centre = centreConic.xy; conic = vec3(centreConic.zw, conicOpacity.x);
+  gl_PointSize = max(rect.y - rect.x, rect.w - rect.z);  // a square over the rect
+  box = rect; centre = centreConic.xy; conic = vec3(centreConic.zw, conicOpacity.x);
   opacity = conicOpacity.y; rgb = vec3(conicOpacity.zw, rgbPad.x);
 }`;
 
 const SPLAT_FS = `#version 300 es
 precision highp float;
 uniform vec2 size;
-flat in vec2 centre; flat in vec3 conic; flat in float opacity; flat in vec3 rgb;
+flat in vec4 box; flat in vec2 centre; flat in vec3 conic; flat in float opacity;
+flat in vec3 rgb;
 out vec4 color;
 void main() {
   // the pixel (col, row) with row 0 at the top, its centre at (col + 0.5, row + 0.5)
-  vec2 d = vec2(floor(gl_FragCoord.x) + 0.5, size.y - floor(gl_FragCoord.y) - 0.5) - centre;
+  vec2 at = vec2(floor(gl_FragCoord.x), size.y - 1.0 - floor(gl_FragCoord.y));
+  if (at.x < box.x || at.x >= box.y || at.y < box.z || at.y >= box.w) discard;  // the rect
+  vec2 d = at + 0.5 - centre;
   float power = 0.5 * (conic.x * d.x * d.x + conic.z * d.y * d.y) + conic.y * d.x * d.y;
   float alpha = min(${ALPHA_MAX}, opacity * exp(-power));
   if (power < 0.0 || alpha < ${ALPHA_MIN}) discard;
@@ -117,9 +125,9 @@ export class SplatAvatar {
     for (let l = 0; l < 4; l++) {
       gl.enableVertexAttribArray(l);
       gl.vertexAttribPointer(l, 4, gl.FLOAT, false, FLOATS * 4, l * 16);
-      gl.vertexAttribDivisor(l, 1);
     }
     gl.bindVertexArray(null);
+    this.maxPoint = gl.getParameter(gl.ALIASED_POINT_SIZE_RANGE)[1];
     this.target = null;
   }
 
@@ -144,81 +152,127 @@ export class SplatAvatar {
     }
     const moved = this.warp ? await this.warp.points(code) : null;
     const means = new Float64Array(n * 3), covariances = new Float64Array(n * 6);
-    let f = 0;
-    for (let i = 0; i < n; i++) {
-      const t = this.triangle[i], x = this.local.subarray(3 * i, 3 * i + 3);
-      let R = this.rotations[i];
+    const local = this.local, scales = this.scales, R = this.rotations;
+    for (let i = 0, f = 0; i < n; i++) {
+      const t = this.triangle[i], r = R[i];
+      let g = r;  // the splat's rotation in the head frame
       if (t >= 0) {
-        const F = frames[t];
-        for (let r = 0; r < 3; r++)
-          means[3 * i + r] = origins[3 * t + r] + F[3 * r] * x[0] + F[3 * r + 1] * x[1] + F[3 * r + 2] * x[2];
-        R = matmul3(F, R);
+        const F = frames[t], x = local[3 * i], y = local[3 * i + 1], z = local[3 * i + 2];
+        means[3 * i] = origins[3 * t] + F[0] * x + F[1] * y + F[2] * z;
+        means[3 * i + 1] = origins[3 * t + 1] + F[3] * x + F[4] * y + F[5] * z;
+        means[3 * i + 2] = origins[3 * t + 2] + F[6] * x + F[7] * y + F[8] * z;
+        g = matmul3(F, r);
       } else {
-        for (let r = 0; r < 3; r++) means[3 * i + r] = moved ? moved[3 * f + r] : x[r];
+        const from = moved || local, at = moved ? 3 * f : 3 * i;
+        means[3 * i] = from[at]; means[3 * i + 1] = from[at + 1]; means[3 * i + 2] = from[at + 2];
         f++;
       }
-      // Sigma = (R S)(R S)^T: xx, xy, xz, yy, yz, zz
-      const s = this.scales.subarray(3 * i, 3 * i + 3);
-      const M = [0, 1, 2].map(r => [0, 1, 2].map(c => R[r * 3 + c] * s[c]));
-      const dot = (p, q) => M[p][0] * M[q][0] + M[p][1] * M[q][1] + M[p][2] * M[q][2];
-      covariances.set([dot(0, 0), dot(0, 1), dot(0, 2), dot(1, 1), dot(1, 2), dot(2, 2)], 6 * i);
+      // Sigma = (G S)(G S)^T: xx, xy, xz, yy, yz, zz
+      const s0 = scales[3 * i], s1 = scales[3 * i + 1], s2 = scales[3 * i + 2];
+      const a0 = g[0] * s0, a1 = g[1] * s1, a2 = g[2] * s2, b0 = g[3] * s0, b1 = g[4] * s1,
+            b2 = g[5] * s2, c0 = g[6] * s0, c1 = g[7] * s1, c2 = g[8] * s2, o = 6 * i;
+      covariances[o] = a0 * a0 + a1 * a1 + a2 * a2;
+      covariances[o + 1] = a0 * b0 + a1 * b1 + a2 * b2;
+      covariances[o + 2] = a0 * c0 + a1 * c1 + a2 * c2;
+      covariances[o + 3] = b0 * b0 + b1 * b1 + b2 * b2;
+      covariances[o + 4] = b0 * c0 + b1 * c1 + b2 * c2;
+      covariances[o + 5] = c0 * c0 + c1 * c1 + c2 * c2;
     }
     this.means = means; this.covariances = covariances;
   }
 
-  // Every visible splat's instance (splatting_reference.project and sh_colors), front first
+  // Every visible splat's instance (splatting_reference.project and sh_colors), front first;
+  // scalar code: this runs over every splat for every view
   project(camera, width, height) {
-    const K = camera.K, T = camera.camToHead, n = this.n;
-    const R = [0, 1, 2].map(r => [0, 1, 2].map(c => T[r][c])), t = [T[0][3], T[1][3], T[2][3]];
+    const K = camera.K, T = camera.camToHead, n = this.n, means = this.means;
+    const r00 = T[0][0], r01 = T[0][1], r02 = T[0][2], r10 = T[1][0], r11 = T[1][1],
+          r12 = T[1][2], r20 = T[2][0], r21 = T[2][1], r22 = T[2][2];
+    const ex = T[0][3], ey = T[1][3], ez = T[2][3];
     const fx = K[0][0], fy = K[1][1], cx = K[0][2], cy = K[1][2];
     const limX = (1.3 * width / 2 + Math.abs(width / 2 - cx)) / fx;
     const limY = (1.3 * height / 2 + Math.abs(height / 2 - cy)) / fy;
-    const data = new Float32Array(n * FLOATS), depth = new Float64Array(n), order = [];
-    const clamp = (v, lo, hi) => Math.min(Math.max(v, lo), hi);
+    const data = new Float32Array(n * FLOATS), keys = new Float64Array(n);
+    const f32 = new Float32Array(1), bits = new Uint32Array(f32.buffer);
+    const k = this.k, sh = this.sh, opacity = this.opacity;
+    let visible = 0;
     for (let i = 0; i < n; i++) {
-      const x = [0, 1, 2].map(r => this.means[3 * i + r] - t[r]);
-      const p = [0, 1, 2].map(c => R[0][c] * x[0] + R[1][c] * x[1] + R[2][c] * x[2]);  // R^T x
-      const z = p[2];
+      const x = means[3 * i] - ex, y = means[3 * i + 1] - ey, w = means[3 * i + 2] - ez;
+      const px = r00 * x + r10 * y + r20 * w, py = r01 * x + r11 * y + r21 * w;
+      const z = r02 * x + r12 * y + r22 * w;  // R^T (x - t)
       if (!(z > NEAR)) continue;
-      const tx = clamp(p[0] / z, -limX, limX), ty = clamp(p[1] / z, -limY, limY);
-      const J = [[fx / z, 0, -fx * tx / z], [0, fy / z, -fy * ty / z]];
-      const M = J.map(row => [0, 1, 2].map(c => row[0] * R[c][0] + row[1] * R[c][1] + row[2] * R[c][2]));
-      const s = this.covariances.subarray(6 * i, 6 * i + 6);
-      const S = [[s[0], s[1], s[2]], [s[1], s[3], s[4]], [s[2], s[4], s[5]]];
-      const MS = M.map(row => [0, 1, 2].map(c => row[0] * S[0][c] + row[1] * S[1][c] + row[2] * S[2][c]));
-      const cov = (r, c) => MS[r][0] * M[c][0] + MS[r][1] * M[c][1] + MS[r][2] * M[c][2];
-      const A = cov(0, 0) + LOW_PASS, B = cov(0, 1), Cc = cov(1, 1) + LOW_PASS;
-      const det = A * Cc - B * B;
+      const tx = Math.min(Math.max(px / z, -limX), limX);
+      const ty = Math.min(Math.max(py / z, -limY), limY);
+      // M = J R^T: J = [[fx/z, 0, -fx tx/z], [0, fy/z, -fy ty/z]]
+      const j0 = fx / z, j2 = -fx * tx / z, k1 = fy / z, k2 = -fy * ty / z;
+      const m00 = j0 * r00 + j2 * r02, m01 = j0 * r10 + j2 * r12, m02 = j0 * r20 + j2 * r22;
+      const m10 = k1 * r01 + k2 * r02, m11 = k1 * r11 + k2 * r12, m12 = k1 * r21 + k2 * r22;
+      const c = this.covariances, o = 6 * i;
+      const sxx = c[o], sxy = c[o + 1], sxz = c[o + 2], syy = c[o + 3], syz = c[o + 4], szz = c[o + 5];
+      const a0 = m00 * sxx + m01 * sxy + m02 * sxz, a1 = m00 * sxy + m01 * syy + m02 * syz,
+            a2 = m00 * sxz + m01 * syz + m02 * szz;
+      const b0 = m10 * sxx + m11 * sxy + m12 * sxz, b1 = m10 * sxy + m11 * syy + m12 * syz,
+            b2 = m10 * sxz + m11 * syz + m12 * szz;
+      const A = a0 * m00 + a1 * m01 + a2 * m02 + LOW_PASS, B = a0 * m10 + a1 * m11 + a2 * m12;
+      const C = b0 * m10 + b1 * m11 + b2 * m12 + LOW_PASS;
+      const det = A * C - B * B;
       if (!(det > 0) || !Number.isFinite(det)) continue;
-      const mx = fx * p[0] / z + cx, my = fy * p[1] / z + cy;
-      const hx = 3 * Math.sqrt(Math.max(A, 0)), hy = 3 * Math.sqrt(Math.max(Cc, 0));
-      const x0 = Math.max(clamp(Math.ceil(mx - hx - 0.5), -1, width), 0);
-      const x1 = clamp(Math.floor(mx + hx - 0.5) + 1, -1, width);
-      const y0 = Math.max(clamp(Math.ceil(my - hy - 0.5), -1, height), 0);
-      const y1 = clamp(Math.floor(my + hy - 0.5) + 1, -1, height);
+      const mx = fx * px / z + cx, my = fy * py / z + cy;
+      const hx = 3 * Math.sqrt(Math.max(A, 0)), hy = 3 * Math.sqrt(Math.max(C, 0));
+      const x0 = Math.max(Math.min(Math.max(Math.ceil(mx - hx - 0.5), -1), width), 0);
+      const x1 = Math.min(Math.max(Math.floor(mx + hx - 0.5) + 1, -1), width);
+      const y0 = Math.max(Math.min(Math.max(Math.ceil(my - hy - 0.5), -1), height), 0);
+      const y1 = Math.min(Math.max(Math.floor(my + hy - 0.5) + 1, -1), height);
       if (!(x1 > x0 && y1 > y0)) continue;
-      const rgb = this.color(i, t);
-      data.set([x0, x1, y0, y1, mx, my, Cc / det, -B / det, A / det, this.opacity[i],
-                rgb[0], rgb[1], rgb[2]], i * FLOATS);
-      depth[i] = z;
-      order.push(i);
+      // sh_colors along the unit direction camera -> splat
+      const dn = Math.max(Math.hypot(x, y, w), 1e-12), dx = x / dn, dy = y / dn, dz = w / dn;
+      const q = i * FLOATS, base = i * k * 3;
+      data[q] = x0; data[q + 1] = x1; data[q + 2] = y0; data[q + 3] = y1;
+      data[q + 4] = mx; data[q + 5] = my;
+      data[q + 6] = C / det; data[q + 7] = -B / det; data[q + 8] = A / det;
+      data[q + 9] = opacity[i];
+      for (let ch = 0; ch < 3; ch++) {
+        let v = 0.5 + SH_C0 * sh[base + ch];
+        if (k === 4) v += SH_C1 * (-dy * sh[base + 3 + ch] + dz * sh[base + 6 + ch] -
+                                   dx * sh[base + 9 + ch]);
+        data[q + 10 + ch] = Math.max(v, 0);
+      }
+      // the reference's stable order by float32 depth: a positive float's bits grow with it,
+      // so (bits, index) packed in one exact double sorts natively (2^31 * 2^22 < 2^53)
+      f32[0] = z;
+      keys[visible++] = bits[0] * INDEX_SPAN + i;
     }
-    order.sort((a, b) => depth[a] - depth[b] || a - b);  // the reference's stable depth order
-    const sorted = new Float32Array(order.length * FLOATS);
-    order.forEach((i, j) => sorted.set(data.subarray(i * FLOATS, (i + 1) * FLOATS), j * FLOATS));
+    const front = keys.subarray(0, visible).sort();
+    const sorted = new Float32Array(visible * FLOATS);
+    for (let j = 0; j < visible; j++) {
+      const i = front[j] % INDEX_SPAN;
+      sorted.set(data.subarray(i * FLOATS, (i + 1) * FLOATS), j * FLOATS);
+    }
     return sorted;
   }
 
-  color(i, eye) {  // sh_colors along the unit direction camera -> splat
-    const k = this.k, sh = this.sh, base = i * k * 3, rgb = [0, 0, 0];
-    const d = normalize([0, 1, 2].map(r => this.means[3 * i + r] - eye[r]));
-    for (let c = 0; c < 3; c++) {
-      let v = 0.5 + SH_C0 * sh[base + c];
-      if (k === 4) v += SH_C1 * (-d[1] * sh[base + 3 + c] + d[2] * sh[base + 6 + c] -
-                                 d[0] * sh[base + 9 + c]);
-      rgb[c] = Math.max(v, 0);
+  // The sorted splats as draw runs [quads, vertices]: one point each (one vertex: SwiftShader
+  // pays ~20 us per instance of an instanced draw, so no instancing), or, for a splat wider
+  // than the largest point this GPU draws, two triangles (the same vertex six times)
+  runs(instances) {
+    const count = instances.length / FLOATS, runs = [];
+    let start = 0;
+    const wide = i => Math.max(instances[i * FLOATS + 1] - instances[i * FLOATS],
+                               instances[i * FLOATS + 3] - instances[i * FLOATS + 2]) > this.maxPoint;
+    while (start < count) {
+      const quads = wide(start) ? 1 : 0;
+      let end = start + 1;
+      while (end < count && (wide(end) ? 1 : 0) === quads) end++;
+      const run = instances.subarray(start * FLOATS, end * FLOATS);
+      if (!quads) runs.push([0, run]);
+      else {
+        const six = new Float32Array(run.length * 6);
+        for (let i = 0; i < end - start; i++)
+          for (let j = 0; j < 6; j++) six.set(run.subarray(i * FLOATS, (i + 1) * FLOATS), (i * 6 + j) * FLOATS);
+        runs.push([1, six]);
+      }
+      start = end;
     }
-    return rgb;
+    return runs;
   }
 
   framebuffer(width, height) {  // the float accumulation target, remade when the size changes
@@ -259,8 +313,11 @@ export class SplatAvatar {
     gl.uniform2f(gl.getUniformLocation(this.splatProgram, "size"), width, height);
     gl.bindVertexArray(this.vao);
     gl.bindBuffer(gl.ARRAY_BUFFER, this.instances);
-    gl.bufferData(gl.ARRAY_BUFFER, instances, gl.DYNAMIC_DRAW);
-    gl.drawArraysInstanced(gl.TRIANGLE_STRIP, 0, 4, instances.length / FLOATS);
+    for (const [quads, vertices] of this.runs(instances)) {  // in depth order, run by run
+      gl.uniform1i(gl.getUniformLocation(this.splatProgram, "quads"), quads);
+      gl.bufferData(gl.ARRAY_BUFFER, vertices, gl.DYNAMIC_DRAW);
+      gl.drawArrays(quads ? gl.TRIANGLES : gl.POINTS, 0, vertices.length / FLOATS);
+    }
     gl.bindVertexArray(null);
     gl.useProgram(this.backgroundProgram);  // what the splats left: T * background
     gl.uniform3fv(gl.getUniformLocation(this.backgroundProgram, "background"), this.background);
