@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import copy
+import math
 from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
@@ -28,6 +29,7 @@ from framework.core.config import InferenceConfig
 from framework.core.contracts import DeferredField
 from framework.core.errors import ConfigError, InputError
 from framework.geometry import grid
+from framework.geometry.spherical_harmonics import MAX_DEGREE, real_sh
 from framework.geometry.warp_lattice import WarpLattice, lattice_cells
 from framework.inference.web.deformer_graph import frame_warp_graph
 from framework.inference.web.manifest import (NUMBER, TEXT, Maybe, Rule, bits, count, floats,
@@ -63,14 +65,36 @@ def _linear(layer: torch.nn.Linear, weight: Optional[torch.Tensor] = None) -> np
                            layer.bias.detach().float().numpy().ravel()])
 
 
-def _identity_scale(encoder, where: str) -> float:
-    """The scale of an identity code encoder (folded into the weights); others are refused."""
+def _identity_scale(encoder, dim: int, where: str) -> float:
+    """The factor of a code encoder that scales the code (folded into the weights), read off
+    the encoder itself on probe codes; any other encoder is refused (the page scales only)."""
     if encoder is None:
         return 1.0
-    if type(encoder).__name__ != "IdentityEncoder":
-        raise ConfigError(f"export.format=web: {where} is {type(encoder).__name__}; the page "
+    probe = torch.randn(8, dim, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        out = encoder(probe)
+    scale = float(out[0, 0] / probe[0, 0]) if out.shape == probe.shape else math.nan
+    if not (math.isfinite(scale) and torch.allclose(out, probe * scale, rtol=1e-5, atol=1e-6)):
+        raise ConfigError(f"export.format=web: {where} does not scale the code (its output "
+                          f"{list(out.shape)} is not a multiple of the code); the page "
                           "evaluates an identity code encoder only")
-    return float(encoder.scale)
+    return scale
+
+
+def _direction_degree(encoder) -> int:
+    """The degree of a direction encoder that computes :func:`real_sh` (what the page's
+    ``encodeDir`` evaluates), read off the encoder on probe directions; others are refused."""
+    d = torch.nn.functional.normalize(
+        torch.randn(32, 3, generator=torch.Generator().manual_seed(0)), dim=-1)
+    with torch.no_grad():
+        out = encoder(d)
+    degree = round(math.sqrt(out.shape[-1]))
+    if not (1 <= degree <= MAX_DEGREE and out.shape == (32, degree ** 2) and
+            torch.allclose(out, real_sh(d, degree), atol=1e-6)):
+        raise ConfigError(f"export.format=web: the colour head's direction encoder "
+                          f"{type(encoder).__name__} is not the real spherical harmonics the "
+                          "page evaluates")
+    return degree
 
 
 def _color_pad(head) -> float:
@@ -98,14 +122,12 @@ def _color_head(head, feature_dim: int) -> Tuple[Dict[str, Any], np.ndarray]:
     layers = [m for m in head.net if isinstance(m, torch.nn.Linear)]
     direction = None
     if head.dir_encoder is not None:
-        if type(head.dir_encoder).__name__ != "SphericalHarmonicsEncoder":
-            raise ConfigError(f"export.format=web: the colour head's direction encoder is "
-                              f"{type(head.dir_encoder).__name__}; the page evaluates 'sh'")
-        direction = {"encoder": "sh", "degree": int(head.dir_encoder.degree)}
+        direction = {"encoder": "sh", "degree": _direction_degree(head.dir_encoder)}
     code_dim = head.code_dim if head.uses_code else 0
     first = layers[0].weight.detach().clone()
     if code_dim:
-        first[:, -code_dim:] *= _identity_scale(head.code_encoder, "field.code_encoder")
+        first[:, -code_dim:] *= _identity_scale(head.code_encoder, code_dim,
+                                                "field.code_encoder")
     blobs = [_linear(layers[0], first)] + [_linear(layer) for layer in layers[1:]]
     meta = {"layers": [[int(m.out_features), int(m.in_features)] for m in layers],
             "feature_dim": feature_dim, "direction": direction, "code_dim": int(code_dim),
