@@ -22,6 +22,10 @@ from framework.core.ranges import Rule, at_least, check_ranges, optional, within
 from framework.core.registry import ComponentConfig, register
 
 
+#: Levenberg-Marquardt's stop: 200 steps or a step below 1e-12
+REFINE = (3, 200, 1e-12)  # cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS
+
+
 @dataclass
 class PoseConfig(ComponentConfig):
     """Fields both pose estimators share: the camera and the face model."""
@@ -82,7 +86,10 @@ def solve_pnp(model: FaceModel, landmarks: np.ndarray, K: np.ndarray) -> np.ndar
     ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_SQPNP)
     if not ok:
         raise InputError("pose: solvePnP found no pose for the stable landmarks")
-    rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, None, rvec, tvec)
+    # refined to convergence (OpenCV's default stops after 20 steps, ~1e-4 deg short of the
+    # minimum): the page's own solver (framework/inference/web/page/pose.js) reaches the
+    # same minimum, so a browser sender and this one agree to ~1e-6
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, None, rvec, tvec, REFINE)
     T = np.eye(4)
     T[:3, :3] = cv2.Rodrigues(rvec)[0]
     T[:3, 3] = tvec.ravel()
