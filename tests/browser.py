@@ -33,13 +33,27 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
          "--disable-features=WebRtcHideLocalIpsWithMdns"]
 
 
+def write_y4m(images, path: Path, fps: int = 30) -> Path:
+    """RGB frames ``[H, W, 3]`` uint8 as a YUV4MPEG2 4:2:0 clip (Chromium's fake camera)."""
+    import cv2
+
+    h, w = images[0].shape[:2]
+    with open(path, "wb") as out:
+        out.write(f"YUV4MPEG2 W{w} H{h} F{fps}:1 Ip A1:1 C420jpeg\n".encode())
+        for image in images:
+            out.write(b"FRAME\n" + cv2.cvtColor(image, cv2.COLOR_RGB2YUV_I420).tobytes())
+    return path
+
+
 class BrowserUnavailable(RuntimeError):
     """Playwright or Chromium is missing or does not start; the message says which."""
 
 
 @contextlib.contextmanager
-def chromium(viewport=(1000, 640)) -> Iterator[object]:
-    """A fresh headless Chromium context (its own empty profile), closed afterwards."""
+def chromium(viewport=(1000, 640), camera: "Path | None" = None) -> Iterator[object]:
+    """A fresh headless Chromium context (its own empty profile), closed afterwards; with
+    ``camera`` (a ``.y4m`` clip, :func:`write_y4m`) its fake camera plays that clip, allowed
+    without asking."""
     try:
         from playwright.sync_api import Error, sync_playwright
     except ImportError:
@@ -53,7 +67,9 @@ def chromium(viewport=(1000, 640)) -> Iterator[object]:
         with sync_playwright() as pw:
             try:
                 context = pw.chromium.launch_persistent_context(
-                    profile, executable_path=CHROMIUM, args=FLAGS, headless=True,
+                    profile, executable_path=CHROMIUM, headless=True, args=FLAGS + ([
+                        "--use-fake-device-for-media-stream", "--use-fake-ui-for-media-stream",
+                        f"--use-file-for-fake-video-capture={camera}"] if camera else []),
                     viewport={"width": viewport[0], "height": viewport[1]})
             except Error as err:
                 raise BrowserUnavailable(f"{CHROMIUM} did not start: "
@@ -67,13 +83,13 @@ def chromium(viewport=(1000, 640)) -> Iterator[object]:
 
 
 @contextlib.contextmanager
-def browser(viewport=(1000, 640)) -> Iterator[object]:
+def browser(viewport=(1000, 640), camera: "Path | None" = None) -> Iterator[object]:
     """``chromium()`` for a test: skips it, saying why, when no browser can be had."""
     import pytest
 
     with contextlib.ExitStack() as stack:
         try:
-            context = stack.enter_context(chromium(viewport))
+            context = stack.enter_context(chromium(viewport, camera))
         except BrowserUnavailable as err:
             pytest.skip(f"no headless browser: {err}")
         yield context

@@ -87,3 +87,133 @@ def _preprocessed(clip, tmp_path):
     load_plugins()
     registry.build("task", cfg.task, where="task").run(cfg, tmp_path)
     return Dataset.load(tmp_path / "dataset")
+
+
+# ---------------------------------------------------------------- the page's camera, sending
+
+#: the page's (MediaPipe for the web) landmarks against the framework's landmarker on the same
+#: frame, and what follows from them (measured on single_face.mp4's first frame at 640x360:
+#: mean 0.5 px, max 2.2 px; rotation 0.5 deg, translation 3.7 mm, code L2 2.2 of a code of
+#: norm 4.7 -- the fitted code amplifies sub-pixel landmark differences; a blendshape avatar's
+#: scores come from the landmarker itself)
+LANDMARKER = {"mean_px": 1.5, "rotation_deg": 1.5, "translation_mm": 10.0, "code_l2": 3.5}
+
+
+@pytest.fixture(scope="module")
+def camera_call(tmp_path_factory):
+    """A table of alice and bob (one real-clip Gaussian avatar, two owners' keys), alice's
+    key file, and a fake camera playing single_face.mp4's first frame."""
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from framework.data.video import read_frames
+    from framework.inference.web.package import export_web
+    from framework.inference.web.provenance import consent_record
+    from framework.rendering.avatar import load_avatar
+    from framework.training.trainer import Trainer
+    from tests.browser import write_y4m
+    from tests.test_gaussian_field import splat_cfg
+
+    root = tmp_path_factory.mktemp("camera")
+    clip = shared_file("single_face.mp4")
+    dataset = _preprocessed(clip, root)
+    trainer = Trainer(splat_cfg(dataset, root, "train.steps=2"), dataset, root, "cpu")
+    trainer.run()
+    avatar = load_avatar(trainer.ckpt_path)
+    keys = {name: Ed25519PrivateKey.generate() for name in ("alice", "bob")}
+    for name, key in keys.items():
+        export_web(avatar, root / "table" / name, consent_record(key, name, clip), key.sign)
+    (root / "alice.pem").write_bytes(keys["alice"].private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+        serialization.NoEncryption()))
+    frame = read_frames(clip, max_frames=1)[0].image
+    return {"root": root, "keys": keys, "avatar": avatar, "frame": frame,
+            "camera": write_y4m([frame] * 30, root / "camera.y4m")}
+
+
+def test_a_page_joins_with_its_camera_and_sends_what_the_python_sender_would(camera_call):
+    import asyncio
+
+    import aiohttp
+    import cv2
+    import torch
+
+    from framework.core.config import RenderConfig
+    from framework.data.face_model import FaceModel
+    from framework.data.landmarks.mediapipe import MediaPipeLandmarks
+    from framework.geometry.cameras import intrinsics_from_fov
+    from framework.inference.web.participant import Participant
+    from framework.inference.web.provenance import public_hex
+    from framework.inference.web.relay import Relay
+    from framework.inference.web.server import seat_cameras, serving
+    from plugins.pose.landmark import LandmarkPose
+    from tests.browser import page_until
+
+    c = camera_call
+    roster = {name: public_hex(key) for name, key in c["keys"].items()}
+    relay = Relay("call-cam", roster, log=lambda line: None)
+    pose_opts = {"fov_deg": 60.0, "intrinsics": None, "expression_ridge": 0.1}
+    config = {"call": "call-cam", "cameras": seat_cameras(["bob"], RenderConfig(), 32),
+              "roster": roster, "pose": pose_opts}
+    loop = asyncio.new_event_loop()
+
+    def run(coro):
+        return asyncio.run_coroutine_threadsafe(coro, loop).result(60)
+
+    bob = Participant("bob", c["keys"]["bob"], "call-cam", roster)
+    with serving(c["root"] / "table", page_config=config, app=relay.app(), loop=loop) as url, \
+            browser(camera=c["camera"]) as context:
+        async def join():
+            async with aiohttp.ClientSession() as session:
+                await bob.join(session, url.rsplit("/", 1)[0])
+        run(join())
+        page = context.new_page()
+        page.goto(url + "?me=alice")
+        page_until(page, "() => window.roundtable.sender", "the join button")
+        page.click("#camera")  # no key chosen yet: one line, nothing sent
+        page_until(page, "() => window.roundtable.sender.error", "the refusal")
+        assert page.inner_text("#sending") == "refused: choose your avatar's key file first"
+        page.set_input_files("#key", str(c["root"] / "alice.pem"))
+        page.evaluate("() => { window.roundtable.sender.error = null; }")
+        page.click("#camera")
+        page_until(page, "() => window.roundtable.sender.sent >= 5 || window.roundtable.sender"
+                         ".error", "five code packets sent", timeout=240)
+        assert page.evaluate("() => window.roundtable.sender.error") is None
+        page.evaluate("() => { window.roundtable.sender.stopped = true; }")
+        page_until(page, "() => document.getElementById('sending').textContent"
+                         ".startsWith('stopped')", "the camera stopped")
+        last = page.evaluate("() => window.roundtable.sender.last")
+        run(asyncio.sleep(0.5))
+        received = bob.streams["alice"].last
+        assert received.frame == last["frame"]
+        run(bob.close())
+        run(relay.close())
+    # the packets reach the other participant verified, carrying the page's numbers
+    assert bob.refusals == [] and bob.received()["alice"] >= 5
+    np.testing.assert_allclose(received.code, np.float16(last["code"]), atol=1e-3)
+    # the page's pose and code are landmark.py's on the page's own landmarks
+    model = FaceModel(**{k: np.asarray(v) for k, v in c["avatar"].face_model.items()
+                         if k in ("mean", "expression_basis", "stable", "identity_basis",
+                                  "identity", "stable_weights")})
+    estimator = LandmarkPose(LandmarkPose.Config(name="landmark", **pose_opts), model)
+    normalise = lambda code: c["avatar"].normalise(torch.as_tensor(code, dtype=torch.float32))\
+        .numpy()  # noqa: E731
+    own = estimator.estimate(np.array(last["landmarks"]), np.array(last["K"]))
+    R = cv2.Rodrigues(np.array(last["pose"][:3]))[0]
+    np.testing.assert_allclose(R, own.head_to_camera[:3, :3], atol=1e-5)
+    np.testing.assert_allclose(last["pose"][3:], own.head_to_camera[:3, 3], atol=1e-6)
+    np.testing.assert_allclose(last["code"], normalise(own.expression), atol=1e-3)
+    # ... and close to the Python sender's on the same frame (another landmarker build)
+    h, w = c["frame"].shape[:2]
+    python = MediaPipeLandmarks(None, 0.5, 0.5).detect(c["frame"])
+    live = estimator.estimate(python.points_2d, intrinsics_from_fov(60.0, w, h))
+    gap = np.linalg.norm(python.points_2d - np.array(last["landmarks"]), axis=1)
+    cos = (np.trace(live.head_to_camera[:3, :3].T @ R) - 1) / 2
+    measured = {"mean_px": float(gap.mean()),
+                "rotation_deg": float(np.degrees(np.arccos(np.clip(cos, -1, 1)))),
+                "translation_mm": float(np.abs(live.head_to_camera[:3, 3] - last["pose"][3:])
+                                        .max() * 1e3),
+                "code_l2": float(np.linalg.norm(normalise(live.expression) - last["code"]))}
+    print("page vs the Python sender on the same frame:", json.dumps(measured))
+    for key, limit in LANDMARKER.items():
+        assert measured[key] <= limit, (key, measured[key])

@@ -17,6 +17,10 @@ from tests.web_splats import splat_checkpoint, splat_variants  # noqa: F401  (th
 PAGE = REPO / "framework" / "inference" / "web" / "page"
 
 
+def licence_file(package):  # web/vendor.py's rule
+    return "LICENSE-" + package.lstrip("@").replace("/", "-") + ".txt"
+
+
 def _vendor():
     return json.loads((PAGE / "vendor" / "vendor.json").read_text())
 
@@ -31,8 +35,8 @@ def test_vendored_files_are_what_the_lock_pins_with_their_licences():
         if item["stored"].endswith(".gz"):
             data = gzip.decompress(data)
         assert hashlib.sha256(data).hexdigest() == item["sha256"], name
-        assert (PAGE / "vendor" / f"LICENSE-{item['package']}.txt").read_text().startswith(
-            "MIT License")
+        licence = (PAGE / "vendor" / licence_file(item["package"])).read_text()
+        assert "MIT License" in licence or "Apache License" in licence
 
 
 def test_no_page_file_loads_code_from_another_origin():

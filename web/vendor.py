@@ -22,8 +22,10 @@ from pathlib import Path
 
 WEB = Path(__file__).resolve().parent
 OUT = WEB.parent / "framework" / "inference" / "web" / "page" / "vendor"
-#: package -> (its files the page needs, from its dist/; the licence text to ship)
-FILES = {"onnxruntime-web": ["ort.wasm.bundle.min.mjs", "ort-wasm-simd-threaded.wasm"]}
+#: package -> the files the page needs, relative to the package's folder
+FILES = {"onnxruntime-web": ["dist/ort.wasm.bundle.min.mjs", "dist/ort-wasm-simd-threaded.wasm"],
+         "@mediapipe/tasks-vision": ["vision_bundle.mjs", "wasm/vision_wasm_internal.js",
+                                     "wasm/vision_wasm_internal.wasm"]}
 MIT = """MIT License
 
 Copyright (c) Microsoft Corporation. All rights reserved.
@@ -51,7 +53,17 @@ https://github.com/microsoft/onnxruntime/blob/main/ThirdPartyNotices.txt
 (onnxruntime-web's npm package, from which these files are copied unchanged,
 declares the MIT licence).
 """
-LICENCES = {"onnxruntime-web": MIT}
+#: MediaPipe's npm package ships no licence file: it declares Apache-2.0, the licence of the
+#: MediaPipe models already shipped (framework/data/models/LICENSE), whose text is copied
+LICENCES = {"onnxruntime-web": MIT,
+            "@mediapipe/tasks-vision": "The files of @mediapipe/tasks-vision (Copyright Google LLC) "
+            "are copied unchanged; its npm package declares the Apache License 2.0:\n\n" +
+            (WEB.parent / "framework" / "data" / "models" / "LICENSE").read_text()}
+
+
+def licence_file(package: str) -> str:
+    """``LICENSE-<package>.txt``, the scope's ``@`` and ``/`` made plain."""
+    return "LICENSE-" + package.lstrip("@").replace("/", "-") + ".txt"
 
 
 def sha256(data: bytes) -> str:
@@ -64,20 +76,21 @@ def main() -> int:
     manifest = {}
     for package, names in FILES.items():
         version = lock[f"node_modules/{package}"]["version"]
-        dist = WEB / "node_modules" / package / "dist"
-        if not dist.is_dir():
-            print(f"vendor: {dist} is missing: run `npm ci` in {WEB} first", file=sys.stderr)
+        root = WEB / "node_modules" / package
+        if not root.is_dir():
+            print(f"vendor: {root} is missing: run `npm ci` in {WEB} first", file=sys.stderr)
             return 2
-        for name in names:
-            data = (dist / name).read_bytes()
+        for relative in names:
+            name = Path(relative).name
+            data = (root / relative).read_bytes()
             shipped = name + ".gz" if name.endswith(".wasm") else name
             if shipped != name:  # mtime 0: the same input gives the same bytes
                 (OUT / shipped).write_bytes(gzip.compress(data, 9, mtime=0))
             else:
-                shutil.copyfile(dist / name, OUT / shipped)
+                shutil.copyfile(root / relative, OUT / shipped)
             manifest[name] = {"package": package, "version": version, "sha256": sha256(data),
                               "stored": shipped}
-        (OUT / f"LICENSE-{package}.txt").write_text(LICENCES[package])
+        (OUT / licence_file(package)).write_text(LICENCES[package])
     (OUT / "vendor.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     print(f"vendor: {len(manifest)} files into {OUT}")
     return 0

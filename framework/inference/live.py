@@ -20,7 +20,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, Iterable, Iterator, List, Optional
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional
 
 import numpy as np
 import torch
@@ -336,17 +336,34 @@ def open_source(cfg, opts, code_source: str = "fit"):
         video.kind == "camera", video.fps / opts.stride
 
 
+_LIVE_POSE_FIELDS = ("fov_deg", "intrinsics", "expression_ridge")
+
+
+def _live_pose_config(cfg) -> Dict[str, Any]:
+    """``pose=landmark``'s config with the camera fields (:data:`_LIVE_POSE_FIELDS`) of the
+    ``pose`` section, whichever estimator it names (training typically used ``threedmm``)."""
+    pose = cfg.get("pose")
+    return {"name": "landmark", **{k: pose[k] for k in _LIVE_POSE_FIELDS
+                                   if pose is not None and k in pose}}
+
+
 def live_pose(cfg, face_model):
-    """``pose=landmark`` with the checkpoint's face model; the camera fields (``fov_deg``,
-    ``intrinsics``, ``expression_ridge``) are read from the ``pose`` section whichever
-    estimator it names (training typically used ``threedmm``)."""
+    """The live estimator with the checkpoint's face model (:func:`_live_pose_config`)."""
     from framework.core import registry
 
-    pose = cfg.get("pose")
-    fields = {k: pose[k] for k in ("fov_deg", "intrinsics", "expression_ridge")
-              if pose is not None and k in pose}
-    return registry.build("pose", {"name": "landmark", **fields}, where="pose",
-                          face_model=face_model)
+    return registry.build("pose", _live_pose_config(cfg), where="pose", face_model=face_model)
+
+
+def live_pose_fields(cfg) -> Dict[str, Any]:
+    """The live estimator's resolved camera fields (defaults filled in), as plain values: what
+    a page joining with its camera uses (framework/inference/web/page/sender.js)."""
+    from framework.core import registry
+
+    resolved = registry.resolve_config("pose", _live_pose_config(cfg), where="pose")
+    fields = {k: getattr(resolved, k) for k in _LIVE_POSE_FIELDS}
+    fields["intrinsics"] = None if fields["intrinsics"] is None else \
+        [float(v) for v in fields["intrinsics"]]
+    return fields
 
 
 def seat_cameras(render_opts, views, size):

@@ -34,7 +34,8 @@ class ServeTask(Task):
 
         from framework.inference.access import token_for
         from framework.inference.avatar import avatar_path, load_for_inference
-        from framework.inference.live import live_runner, open_source, write_frame_log
+        from framework.inference.live import (live_pose_fields, live_runner, open_source,
+                                              write_frame_log)
         from framework.inference.web.server import call_routes
         from framework.kernels.warp_runtime import shutdown_pool
 
@@ -43,7 +44,8 @@ class ServeTask(Task):
         opts, door = OmegaConf.to_object(cfg.stream), OmegaConf.to_object(cfg.serve)
         marker = webrtc.marker_for(opts.size) if door.marker else None
         # the browser path's page, packages (checked first) and, with serve.relay, its relay
-        routes = call_routes(door.web_package, door.relay, opts.size, cfg.render)
+        routes = call_routes(door.web_package, door.relay, opts.size, cfg.render,
+                             pose=live_pose_fields(cfg))
         avatar, renderer = load_for_inference(avatar_path(cfg), cfg)
         frames, detector, intrinsics, live_camera, fps = open_source(cfg, opts,
                                                                      avatar.code_source)

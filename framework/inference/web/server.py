@@ -28,6 +28,7 @@ from typing import Callable, Dict, Iterator, List, Optional, Sequence
 from aiohttp import web
 
 from framework.core.errors import InputError
+from framework.data.models import FACE_LANDMARKER, packaged_model
 from framework.inference.web.package import MANIFEST, SIGNATURE, read_package
 from framework.inference.web.provenance import verify_package
 from framework.inference.door import OneLineRunner
@@ -36,7 +37,7 @@ from framework.inference.web.relay import Relay
 PAGE_DIR = Path(__file__).with_name("page")
 #: the page's own modules
 PAGE_SCRIPTS = frozenset(("avatar.js", "codes.js", "package.js", "deformer.js", "splats.js",
-                          "webgl.js"))
+                          "webgl.js", "pose.js", "sender.js"))
 #: the pinned JavaScript builds the page imports (web/vendor.py put them there), by name
 VENDOR_DIR = PAGE_DIR / "vendor"
 VENDORED = {name: {**item, "type": "application/wasm" if name.endswith(".wasm")
@@ -125,6 +126,11 @@ def page_routes(guests: Sequence[Guest], page_config: Optional[dict] = None
             raise web.HTTPNotFound(reason="not a script of the avatar page")
         return web.FileResponse(PAGE_DIR / name, headers={"Content-Type": "text/javascript"})
 
+    async def model(request):  # the landmarker a page joining with its camera runs
+        return web.Response(body=packaged_model(FACE_LANDMARKER)[1],
+                            headers={"Content-Type": "application/octet-stream",
+                                     "Cache-Control": "max-age=86400"})
+
     async def vendored(request):
         item = VENDORED.get(request.match_info["name"])
         if item is None:
@@ -145,19 +151,23 @@ def page_routes(guests: Sequence[Guest], page_config: Optional[dict] = None
         app.router.add_get("/avatar", page)
         app.router.add_get("/avatar/{name:[a-z]+\\.js}", script)
         app.router.add_get("/avatar/vendor/{name}", vendored)
+        app.router.add_get(f"/avatar/model/{FACE_LANDMARKER}", model)
         app.router.add_get("/avatar/package/{who}/{name}", package_file)
 
     return add
 
 
 def call_routes(table: Optional[str], relay: bool, size: int, render_opts,
-                log: Callable[[str], None] = print) -> Callable[[web.Application], None]:
+                log: Callable[[str], None] = print, pose: Optional[dict] = None
+                ) -> Callable[[web.Application], None]:
     """``task=serve``'s browser path (``serve.web_package``, ``serve.relay``): the page with
     every participant of ``table`` at its seat of ``render.*``'s table, and with ``relay`` the
     call's relay on the same app (``POST /join``; a fresh call id per start, so no grant
-    outlives its call)."""
+    outlives its call); ``pose``: the live estimate's camera fields
+    (``live.live_pose_fields``), which a page joining with its camera uses."""
     guests = read_table(table) if table is not None else []
-    config = {"cameras": seat_cameras([g.name for g in guests], render_opts, size)}
+    config = {"cameras": seat_cameras([g.name for g in guests], render_opts, size),
+              "pose": pose}
     adds = []
     if relay:
         call = Relay(f"call-{secrets.token_hex(6)}", roster_of(guests), log)
