@@ -54,6 +54,14 @@ def chromium(viewport=(1000, 640), camera: "Path | None" = None) -> Iterator[obj
     """A fresh headless Chromium context (its own empty profile), closed afterwards; with
     ``camera`` (a ``.y4m`` clip, :func:`write_y4m`) its fake camera plays that clip, allowed
     without asking."""
+    with chromiums([camera], viewport) as contexts:
+        yield contexts[0]
+
+
+@contextlib.contextmanager
+def chromiums(cameras, viewport=(1000, 640)) -> Iterator[list]:
+    """One Chromium per entry of ``cameras`` (a ``.y4m`` clip or None), each its own process
+    and profile -- a fake camera is per browser -- driven by one Playwright."""
     try:
         from playwright.sync_api import Error, sync_playwright
     except ImportError:
@@ -62,37 +70,47 @@ def chromium(viewport=(1000, 640), camera: "Path | None" = None) -> Iterator[obj
     if not Path(CHROMIUM).exists() and not shutil.which(CHROMIUM):
         raise BrowserUnavailable(f"{CHROMIUM} not found: apt-get install chromium "
                                  "(.ci/run does it)")
-    profile = tempfile.mkdtemp(prefix="roundtable-chromium-")
+    profiles = [tempfile.mkdtemp(prefix="roundtable-chromium-") for _ in cameras]
     try:
-        with sync_playwright() as pw:
-            try:
-                context = pw.chromium.launch_persistent_context(
-                    profile, executable_path=CHROMIUM, headless=True, args=FLAGS + ([
-                        "--use-fake-device-for-media-stream", "--use-fake-ui-for-media-stream",
-                        f"--use-file-for-fake-video-capture={camera}"] if camera else []),
-                    viewport={"width": viewport[0], "height": viewport[1]})
-            except Error as err:
-                raise BrowserUnavailable(f"{CHROMIUM} did not start: "
-                                         f"{str(err).splitlines()[0]}") from None
-            try:
-                yield context
-            finally:
-                context.close()
+        with sync_playwright() as pw, contextlib.ExitStack() as stack:
+            contexts = []
+            for profile, camera in zip(profiles, cameras):
+                try:
+                    context = pw.chromium.launch_persistent_context(
+                        profile, executable_path=CHROMIUM, headless=True, args=FLAGS + ([
+                            "--use-fake-device-for-media-stream",
+                            "--use-fake-ui-for-media-stream",
+                            f"--use-file-for-fake-video-capture={camera}"] if camera else []),
+                        viewport={"width": viewport[0], "height": viewport[1]})
+                except Error as err:
+                    raise BrowserUnavailable(f"{CHROMIUM} did not start: "
+                                             f"{str(err).splitlines()[0]}") from None
+                stack.callback(context.close)
+                contexts.append(context)
+            yield contexts
     finally:
-        shutil.rmtree(profile, ignore_errors=True)
+        for profile in profiles:
+            shutil.rmtree(profile, ignore_errors=True)
 
 
 @contextlib.contextmanager
 def browser(viewport=(1000, 640), camera: "Path | None" = None) -> Iterator[object]:
     """``chromium()`` for a test: skips it, saying why, when no browser can be had."""
+    with browsers([camera], viewport) as contexts:
+        yield contexts[0]
+
+
+@contextlib.contextmanager
+def browsers(cameras, viewport=(1000, 640)) -> Iterator[list]:
+    """``chromiums()`` for a test: skips it, saying why, when no browser can be had."""
     import pytest
 
     with contextlib.ExitStack() as stack:
         try:
-            context = stack.enter_context(chromium(viewport, camera))
+            contexts = stack.enter_context(chromiums(cameras, viewport))
         except BrowserUnavailable as err:
             pytest.skip(f"no headless browser: {err}")
-        yield context
+        yield contexts
 
 
 # ------------------------------------------------------------------ task=serve in a browser

@@ -4,6 +4,7 @@ plugins/pose/landmark.py computes from the same landmarks (issue 30: to 1e-4).""
 
 from __future__ import annotations
 
+import base64
 import json
 
 import numpy as np
@@ -123,12 +124,19 @@ def camera_call(tmp_path_factory):
     keys = {name: Ed25519PrivateKey.generate() for name in ("alice", "bob")}
     for name, key in keys.items():
         export_web(avatar, root / "table" / name, consent_record(key, name, clip), key.sign)
-    (root / "alice.pem").write_bytes(keys["alice"].private_bytes(
+    frame = read_frames(clip, max_frames=1)[0].image
+    other = read_frames(shared_file("carphone.mp4"), max_frames=1)[0].image
+    mallory = Ed25519PrivateKey.generate()  # a key that signed no package of this table
+    (root / "mallory.pem").write_bytes(mallory.private_bytes(
         serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
         serialization.NoEncryption()))
-    frame = read_frames(clip, max_frames=1)[0].image
+    for name, key in keys.items():
+        (root / f"{name}.pem").write_bytes(key.private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+            serialization.NoEncryption()))
     return {"root": root, "keys": keys, "avatar": avatar, "frame": frame,
-            "camera": write_y4m([frame] * 30, root / "camera.y4m")}
+            "camera": write_y4m([frame] * 30, root / "camera.y4m"),
+            "other_camera": write_y4m([other] * 30, root / "other.y4m")}
 
 
 def test_a_page_joins_with_its_camera_and_sends_what_the_python_sender_would(camera_call):
@@ -217,3 +225,70 @@ def test_a_page_joins_with_its_camera_and_sends_what_the_python_sender_would(cam
     print("page vs the Python sender on the same frame:", json.dumps(measured))
     for key, limit in LANDMARKER.items():
         assert measured[key] <= limit, (key, measured[key])
+
+
+def test_two_browsers_hold_a_call_each_drawing_the_other_from_the_codes_it_sent(camera_call):
+    """Issue 30's whole call: one server (page + relay), two Chromiums, each with a fake
+    camera on another clip, each sending its codes and drawing the other; a third page that
+    holds a key which signed no package of the table cannot send."""
+    import asyncio
+
+    import torch
+
+    from framework.core.config import InferenceConfig, RenderConfig
+    from framework.inference.web.provenance import public_hex
+    from framework.inference.web.relay import Relay
+    from framework.inference.web.server import seat_cameras, serving
+    from tests.browser import browsers, page_until
+
+    c, size = camera_call, 32
+    roster = {name: public_hex(key) for name, key in c["keys"].items()}
+    relay = Relay("call-two", roster, log=lambda line: None)
+    cameras = seat_cameras(["alice", "bob"], RenderConfig(), size)
+    config = {"call": "call-two", "roster": roster, "headMotion": False, "cameras": cameras,
+              "pose": {"fov_deg": 60.0, "intrinsics": None, "expression_ridge": 0.1}}
+    loop = asyncio.new_event_loop()
+    with serving(c["root"] / "table", page_config=config, app=relay.app(), loop=loop) as url, \
+            browsers([c["camera"], c["other_camera"]]) as contexts:
+        pages = {}
+        for name, context in zip(("alice", "bob"), contexts):
+            page = pages[name] = context.new_page()
+            page.goto(f"{url}?me={name}")
+            page_until(page, "() => window.roundtable.sender && window.roundtable.relay",
+                       f"{name}'s page in the call")
+            page.set_input_files("#key", str(c["root"] / f"{name}.pem"))
+            page.click("#camera")
+        for name, page in pages.items():
+            page_until(page, "() => window.roundtable.sender.sent >= 3 && window.roundtable"
+                             ".seats[0].renderedFrame !== null || window.roundtable.sender"
+                             ".error", f"{name} sending and drawing", timeout=300)
+            assert page.evaluate("() => window.roundtable.sender.error") is None
+        for page in pages.values():
+            page.evaluate("() => { window.roundtable.sender.stopped = true; }")
+        asyncio.run_coroutine_threadsafe(asyncio.sleep(1.5), loop).result(10)
+        drawn = {name: page.evaluate("""() => { const s = window.roundtable.seats[0];
+                     return [s.name, s.stream.last.code, s.shown(), s.stream.counts]; }""")
+                 for name, page in pages.items()}
+        # a page whose key signed no package of this table: refused at the relay, one line
+        intruder = contexts[0].new_page()
+        intruder.goto(f"{url}?me=bob")
+        page_until(intruder, "() => window.roundtable.sender", "the intruder's page")
+        intruder.set_input_files("#key", str(c["root"] / "mallory.pem"))
+        intruder.click("#camera")
+        page_until(intruder, "() => window.roundtable.sender.error", "the relay's refusal",
+                   timeout=120)
+        refused = intruder.inner_text("#sending")
+        asyncio.run_coroutine_threadsafe(relay.close(), loop).result(30)
+    renderer = c["avatar"].renderer(InferenceConfig(kernels="warp"))
+    for viewer, (other, code, shown, counts) in drawn.items():
+        assert other != viewer and counts["forged"] == 0 and counts["accepted"] >= 3
+        cam = cameras[other]
+        K, c2h = (torch.as_tensor(cam[k], dtype=torch.float32) for k in ("K", "camToHead"))
+        truth = renderer.render_view(K, c2h, size, size, renderer.prepare(
+            torch.tensor(code, dtype=torch.float32)))["rgb"].clamp(0, 1).numpy()
+        image = np.frombuffer(base64.b64decode(shown), np.uint8).reshape(size, size, 4)[
+            ..., :3] / 255.0
+        psnr = -10 * np.log10(max(np.mean((image - truth) ** 2), 1e-20))
+        print(f"{viewer}'s draw of {other}: {psnr:.1f} dB against the rasteriser")
+        assert psnr >= 35.0
+    assert refused.startswith("refused: the relay refused to join:"), refused
