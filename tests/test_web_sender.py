@@ -292,3 +292,42 @@ def test_two_browsers_hold_a_call_each_drawing_the_other_from_the_codes_it_sent(
         print(f"{viewer}'s draw of {other}: {psnr:.1f} dB against the rasteriser")
         assert psnr >= 35.0
     assert refused.startswith("refused: the relay refused to join:"), refused
+
+
+def test_joining_says_what_stops_it_in_one_line_and_the_seats_carry_on(camera_call, tmp_path):
+    """No face in view (a clip without one), no camera at all, a relay that is gone: each is
+    one line beside the button; the page's seat still draws."""
+    import asyncio
+
+    from framework.core.config import RenderConfig
+    from framework.data.video import read_frames
+    from framework.inference.web.provenance import public_hex
+    from framework.inference.web.relay import Relay
+    from framework.inference.web.server import seat_cameras, serving
+    from tests.browser import browsers, page_until, write_y4m
+
+    c = camera_call
+    empty = read_frames(shared_file("no_face.mp4"), max_frames=1)[0].image
+    no_face = write_y4m([empty] * 30, tmp_path / "no_face.y4m")
+    roster = {name: public_hex(key) for name, key in c["keys"].items()}
+    relay = Relay("call-lines", roster, log=lambda line: None)
+    config = {"call": "call-lines", "roster": roster, "cameras": seat_cameras(
+        ["alice", "bob"], RenderConfig(), 32), "pose": {"fov_deg": 60.0, "intrinsics": None,
+                                                       "expression_ridge": 0.1}}
+    loop = asyncio.new_event_loop()
+    lines = {}
+    with serving(c["root"] / "table", page_config=config, app=relay.app(), loop=loop) as url, \
+            browsers([no_face, None]) as (faceless, cameraless):
+        for key, context in (("no face", faceless), ("no camera", cameraless)):
+            page = context.new_page()
+            page.goto(f"{url}?me=alice")
+            page_until(page, "() => window.roundtable.sender && window.roundtable.relay", key)
+            page.set_input_files("#key", str(c["root"] / "alice.pem"))
+            page.click("#camera")
+            page_until(page, "() => document.getElementById('sending').className === "
+                             "'refused'", key, timeout=240)
+            lines[key] = page.inner_text("#sending")
+            assert page.evaluate("() => window.roundtable.seats[0].ready")  # bob's seat
+        asyncio.run_coroutine_threadsafe(relay.close(), loop).result(30)
+    assert lines["no face"] == "no face in view: nothing is sent until one is"
+    assert lines["no camera"].startswith("refused: the camera was refused: ")

@@ -54,24 +54,16 @@ export async function importOwnerKey(pem) {
 
 // The face model and statistics of the participant's own package, in the shapes pose.js takes
 function faceOf(pkg) {
-  const m = pkg.manifest, a = pkg.arrays, files = m.files;
-  const rows = (name, inner) => {
-    const data = a[name], shape = files[name].shape, out = [];
-    const step = inner.reduce((x, y) => x * y, 1);
-    for (let i = 0; i < data.length / step; i++) out.push(Array.from(data.subarray(i * step, (i + 1) * step)));
-    return out;
+  const a = pkg.arrays, files = pkg.manifest.files;
+  const points = (data, count) => Array.from({length: count}, (_, i) =>
+    Array.from(data.subarray(3 * i, 3 * i + 3)));
+  const layers = name => {  // [K][L][3]
+    const [k, l] = files[name].shape;
+    return Array.from({length: k}, (_, i) => points(a[name].subarray(i * l * 3), l));
   };
-  const grid = (name) => {  // [K][L][3]
-    const shape = files[name].shape, data = a[name], out = [];
-    for (let k = 0; k < shape[0]; k++) {
-      const layer = [];
-      for (let l = 0; l < shape[1]; l++) layer.push(Array.from(data.subarray((k * shape[1] + l) * 3, (k * shape[1] + l + 1) * 3)));
-      out.push(layer);
-    }
-    return out;
-  };
-  return {mean: rows("face_mean", [3]), expressionBasis: grid("face_expression_basis"),
-          identityBasis: files.face_identity_basis ? grid("face_identity_basis") : [],
+  return {mean: points(a.face_mean, files.face_mean.shape[0]),
+          expressionBasis: layers("face_expression_basis"),
+          identityBasis: files.face_identity_basis ? layers("face_identity_basis") : [],
           identity: a.face_identity ? Array.from(a.face_identity) : [],
           stable: Array.from(a.face_stable, Math.round)};
 }
@@ -102,8 +94,11 @@ export class Sender {
   // channel opened: after this, send() reaches every other participant
   async join(base) {
     const post = async (path, body) => {
-      const r = await fetch(base + path + query, {method: "POST", body: JSON.stringify(body),
-                                                  headers: {"Content-Type": "application/json"}});
+      let r;
+      try {
+        r = await fetch(base + path + query, {method: "POST", body: JSON.stringify(body),
+                                              headers: {"Content-Type": "application/json"}});
+      } catch (err) { throw new Error("the relay is unreachable (the server stopped?)"); }
       if (!r.ok) throw new Error("the relay refused to join: " + (await r.text()).trim());
       return r.json();
     };
