@@ -23,17 +23,25 @@ def web_baked(tmp_path_factory):
 
 
 def avatar_variants(path):
-    """Two avatars from the tiny bake: ``rigid`` (the identity deformer) and ``deformed``
-    (the dq_grid deformer given output weights that move the head by about a cell), both made
-    denser (the tiny bake is barely trained) so the views hold opaque, early-terminating rays."""
+    """Two avatars from the tiny bake (:func:`rigid_and_deformed`), both made denser (the
+    tiny bake is barely trained) so the views hold opaque, early-terminating rays."""
     import torch
 
     from framework.rendering.avatar import load_avatar
-    from plugins.deformers.none import NoDeformer
 
     base = load_avatar(path)
     with torch.no_grad():
         base.graph.field.density_table[1:] += 4.0
+    return rigid_and_deformed(base)
+
+
+def rigid_and_deformed(base):
+    """``rigid`` (``base`` with the identity deformer) and ``deformed`` (a copy whose dq_grid
+    output layer is given weights that move the head by millimetres to a grid cell)."""
+    import torch
+
+    from plugins.deformers.none import NoDeformer
+
     rigid, deformed = base, copy.deepcopy(base)
     rigid.graph.deformer = NoDeformer(NoDeformer.Config(name="none"))
     out = deformed.graph.deformer.mlp.out

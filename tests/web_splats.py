@@ -5,8 +5,6 @@ its hull), and the two avatars the tests render from it."""
 
 from __future__ import annotations
 
-import copy
-
 import pytest
 
 
@@ -27,18 +25,9 @@ def splat_checkpoint(tmp_path_factory):
 
 
 def splat_variants(path):
-    """``rigid`` (the identity deformer: free splats stay) and ``deformed`` (dq_grid's output
-    layer given weights that move the free splats by millimetres to centimetres)."""
-    import torch
-
+    """``rigid`` (free splats stay) and ``deformed`` (dq_grid moves them by millimetres to
+    centimetres): tests/web_avatar.py's :func:`rigid_and_deformed` of the trained head."""
     from framework.rendering.avatar import load_avatar
-    from plugins.deformers.none import NoDeformer
+    from tests.web_avatar import rigid_and_deformed
 
-    base = load_avatar(path)
-    rigid, deformed = base, copy.deepcopy(base)
-    rigid.graph.deformer = NoDeformer(NoDeformer.Config(name="none"))
-    out = deformed.graph.deformer.mlp.out
-    with torch.no_grad():
-        out.weight.copy_(torch.randn(out.weight.shape, generator=torch.Generator()
-                                     .manual_seed(0)) * 0.1)
-    return {"rigid": rigid, "deformed": deformed}
+    return rigid_and_deformed(load_avatar(path))
