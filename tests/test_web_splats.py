@@ -173,3 +173,28 @@ def test_a_replaced_deformer_graph_is_refused(packages, tmp_path):
     (copy / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(InputError, match="the deformer graph does not load or run"):
         read_package(copy)
+
+
+def test_the_page_checks_a_splat_package_itself(packages, tmp_path):
+    """A server that hands the page a package altered after its own check (a consistent
+    digest, a triangle outside the mesh): the page refuses it at that seat, in one line."""
+    import hashlib
+    import json
+    import shutil
+
+    from framework.inference.web.server import serving
+    from tests.browser import browser, page_until
+
+    bad = shutil.copytree(packages[0] / "rigid", tmp_path / "bad")
+    with serving(bad) as url, browser() as context:
+        triangle = np.frombuffer((bad / "splat_triangle.bin").read_bytes(), "<i4").copy()
+        triangle[0] = 1 << 20
+        (bad / "splat_triangle.bin").write_bytes(triangle.tobytes())
+        manifest = json.loads((bad / "manifest.json").read_text())
+        manifest["files"]["splat_triangle"]["sha256"] = hashlib.sha256(
+            triangle.tobytes()).hexdigest()
+        (bad / "manifest.json").write_text(json.dumps(manifest))
+        page = context.new_page()
+        page.goto(url)
+        error = page_until(page, "() => window.roundtable.error", "the refusal")
+    assert error == "splat_triangle names a triangle outside the mesh"

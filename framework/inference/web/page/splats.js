@@ -96,12 +96,36 @@ function matmul3(a, b) {  // row-major 3x3
   return out;
 }
 
+// The arrays against the counts this renderer indexes them by (splat_package.check_splats,
+// again: the page trusts no server); a reason in one line, or nothing
+function checkSplats(m, a) {
+  const s = m.splats, n = s.count, C = m.avatar.code_dim;
+  const sizes = {splat_means: n * 3, splat_quats: n * 4, splat_scales: n * 3, splat_opacity: n,
+                 splat_sh: n * s.sh_k * 3, splat_triangle: n, mesh_triangles: s.triangles * 3,
+                 mesh_base: s.vertices * 3, mesh_basis: C * s.vertices * 3};
+  for (const [name, size] of Object.entries(sizes))
+    if (!a[name] || a[name].length !== size)
+      throw new Error(`${name} has ${a[name] ? a[name].length : "no"} values; the manifest's ` +
+                      `counts need ${size}`);
+  if (![1, 4].includes(s.sh_k)) throw new Error(`${s.sh_k} SH coefficients per channel`);
+  let free = 0;
+  for (const t of a.splat_triangle) {
+    if (t < -1 || t >= s.triangles) throw new Error("splat_triangle names a triangle outside the mesh");
+    if (t < 0) free++;
+  }
+  for (const v of a.mesh_triangles)
+    if (v >= s.vertices) throw new Error("mesh_triangles names a vertex outside the mesh");
+  if (free !== s.free || (m.deformer && m.deformer.points !== free))
+    throw new Error(`${free} free splats; the manifest says ${s.free}`);
+}
+
 export class SplatAvatar {
   // warp: the package's FrameWarp (deformer.js), null when rigid or nothing is free
   constructor(canvas, pkg, warp) {
     const gl = this.gl = context(canvas);
     this.canvas = canvas; this.pkg = pkg; this.warp = warp;
     const m = pkg.manifest, a = pkg.arrays, s = m.splats;
+    checkSplats(m, a);
     this.n = s.count; this.k = s.sh_k;
     this.local = floats(a.splat_means); this.scales = floats(a.splat_scales);
     this.opacity = floats(a.splat_opacity); this.sh = floats(a.splat_sh);
