@@ -241,3 +241,24 @@ def test_free_splats_no_training_pixel_reached_are_pruned_and_bound_ones_stay():
     assert field.densify(1, optimizer)
     expected = int((bound | (torch.arange(len(bound)) % 2 == 0)).sum())
     assert len(field) == expected and bool((field.triangle >= 0).sum() == bound.sum())
+
+
+def test_a_drawn_frame_moves_the_free_splats_as_training_does():
+    """At inference the free means' warp is the deformer's frame_warp made once (their
+    neighbours found once); the splats equal the training path's, and a moved mean is seen."""
+    graph = graph_of("deformer=dq_grid", "field.per_triangle=2", "field.free_gaussians=40")
+    graph.field.initialise(evidence())
+    out = graph.deformer.mlp.out
+    with torch.no_grad():
+        out.weight.copy_(torch.randn(out.weight.shape, generator=torch.Generator()
+                                     .manual_seed(0)) * 0.1)
+    code = torch.tensor([0.7, -1.2])
+    trained = graph.splats(code)[0].means.detach()
+    with torch.no_grad():
+        drawn = graph.splats(code)[0].means
+        assert torch.allclose(drawn, trained, atol=1e-6)
+        free = int(torch.nonzero(graph.field.triangle < 0)[-1])
+        graph.field.means[free] += 0.01  # a free splat moved (training did a step)
+        moved = graph.splats(code)[0].means
+    assert not torch.allclose(moved[free], drawn[free])
+    assert torch.allclose(moved, graph.splats(code)[0].means.detach(), atol=1e-6)

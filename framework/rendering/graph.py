@@ -78,6 +78,8 @@ class AvatarGraph(nn.Module):
         PROFILER.time_module(self.field, "model.field")
         PROFILER.time_module(self.deformer, "model.deformation")
         self.backend: Optional[RadianceBackend] = None
+        #: (points, Deformer.frame_warp(points)) of a splat field's free means (_fixed_warp)
+        self._fixed_points_warp: Optional[tuple] = None
 
     def _check_capabilities(self) -> None:
         """What the components declare must be consistent; one line naming what is missing."""
@@ -116,6 +118,8 @@ class AvatarGraph(nn.Module):
         aux: Dict[str, torch.Tensor] = {}
         if self.deformer.rigid:
             return self.field.splats(code, None), aux
+        if code is not None and not torch.is_grad_enabled():  # a frame to draw, not to train
+            return self.field.splats(code, lambda x: self._fixed_warp(x)(code)), aux
 
         def deform(x: torch.Tensor) -> torch.Tensor:
             codes = None if code is None else code.reshape(1, -1).expand(len(x), -1)
@@ -123,6 +127,17 @@ class AvatarGraph(nn.Module):
             aux.update(terms)
             return moved
         return self.field.splats(code, deform), aux
+
+    def _fixed_warp(self, points: torch.Tensor) -> nn.Module:
+        """``Deformer.frame_warp`` of ``points`` (a splat field's free means), made once while
+        they stay the same: every frame moves the same points, so their per-point work
+        (dq_grid's neighbours) is done once, as in the web package's graph. A splat graph has
+        no occupancy grid, so the deformer's nodes never move under it."""
+        cached = self._fixed_points_warp
+        if cached is None or cached[0].shape != points.shape or \
+                not torch.equal(cached[0], points):
+            cached = self._fixed_points_warp = (points.clone(), self.deformer.frame_warp(points))
+        return cached[1]
 
     def use_radiance_backend(self, backend: Optional[RadianceBackend]) -> None:
         """Evaluate ``radiance``/``density`` (and per-frame preparation) with ``backend``, e.g.
@@ -191,10 +206,8 @@ class AvatarGraph(nn.Module):
         if self.backend is not None:
             return FrameContext(code, backend_state=self.backend.frame_state(code))
         if self.splatted:
-            base = FrameContext(code, deformer_state=None if self.deformer.rigid or code is None
-                                else self.deformer.frame_state(code))
             with PROFILER.section("model.deformation"):
-                return replace(base, splats=self.splats(code, base)[0])
+                return FrameContext(code, splats=self.splats(code)[0])
         if self.deformer.rigid or code is None:
             return FrameContext(code)
         state = self.deformer.frame_state(code)
