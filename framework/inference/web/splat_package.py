@@ -34,6 +34,10 @@ SCHEMA = {"splats": {"count": count(0, 4_000_000), "free": count(0, 4_000_000),
                      "triangles": count(0, 2 ** 20)}}
 
 
+def _half(t: torch.Tensor) -> np.ndarray:
+    return t.detach().float().numpy().astype(np.float16)
+
+
 def build_splats(avatar) -> Tuple[Dict[str, Any], Optional[Dict[str, Any]],
                                   Dict[str, np.ndarray]]:
     """The ``splats`` section, the ``deformer`` section (None when rigid or nothing is free)
@@ -46,10 +50,9 @@ def build_splats(avatar) -> Tuple[Dict[str, Any], Optional[Dict[str, Any]],
     if len(bound.mesh_base) > 65535:
         raise InputError(f"export.format=web: a face mesh of {len(bound.mesh_base)} vertices; "
                          "the package indexes at most 65535")
-    half = lambda t: t.detach().float().numpy().astype(np.float16)  # noqa: E731
-    arrays = {"splat_means": half(bound.means), "splat_quats": half(bound.quats),
-              "splat_scales": half(bound.scales), "splat_opacity": half(bound.opacities),
-              "splat_sh": half(bound.sh),
+    arrays = {"splat_means": _half(bound.means), "splat_quats": _half(bound.quats),
+              "splat_scales": _half(bound.scales), "splat_opacity": _half(bound.opacities),
+              "splat_sh": _half(bound.sh),
               "splat_triangle": bound.triangle.numpy().astype(np.int32),
               "mesh_triangles": bound.triangles.numpy().astype(np.uint16).reshape(-1, 3),
               "mesh_base": bound.mesh_base.float().numpy().reshape(-1, 3),
