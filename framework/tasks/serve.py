@@ -36,8 +36,8 @@ class ServeTask(Task):
 
         from framework.inference.access import token_for
         from framework.inference.avatar import avatar_path, load_for_inference
-        from framework.inference.live import (landmark_detector, live_runner, open_source,
-                                              write_frame_log)
+        from framework.inference.live import (landmark_detector, live_pose_fields,
+                                              live_runner, open_source, write_frame_log)
         from framework.inference.web.provenance import load_key
         from framework.inference.web.server import (call_routes, participant_urls,
                                                     read_table, roster_of)
@@ -53,7 +53,8 @@ class ServeTask(Task):
         key = load_key(door.key) if door.me is not None else None
         if key is not None:
             sender.check_owner(roster_of(guests), door.me, key, "serve.me")
-        routes = call_routes(guests, door.relay, opts.size, cfg.render)
+        routes = call_routes(guests, door.relay, opts.size, cfg.render,
+                             pose=live_pose_fields(cfg))
         avatar, renderer = load_for_inference(avatar_path(cfg), cfg)
         frames, detector, intrinsics, live_camera, fps = open_source(cfg, opts,
                                                                      avatar.code_source)

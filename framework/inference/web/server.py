@@ -1,7 +1,8 @@
 """The avatar page and the table's packages over HTTP: mounted on ``task=serve``'s app, or alone.
 
-Why its own routes: the page (``page/avatar.html``, ``page/avatar.js``, ``page/codes.js``) is
-static, but packages come from users, so only the files a verified manifest names (plus the
+Why its own routes: the page (``page/avatar.html``, its modules :data:`PAGE_SCRIPTS` and the
+vendored ONNX Runtime Web, :data:`VENDORED`) is static, but packages come from users, so only
+the files a verified manifest names (plus the
 manifest and its signature) are served, each under its participant's name: no request can name
 a path outside a package folder, and a package that fails :func:`read_package` (or, signed,
 :func:`verify_package`) is refused at start, in one line. The page checks it all again: it
@@ -27,12 +28,21 @@ from typing import Callable, Dict, Iterator, List, Optional, Sequence
 from aiohttp import web
 
 from framework.core.errors import InputError
+from framework.data.models import FACE_LANDMARKER, packaged_model
 from framework.inference.web.package import MANIFEST, SIGNATURE, read_package
 from framework.inference.web.provenance import verify_package
 from framework.inference.door import OneLineRunner
 from framework.inference.web.relay import Relay
 
 PAGE_DIR = Path(__file__).with_name("page")
+#: the page's own modules
+PAGE_SCRIPTS = frozenset(("avatar.js", "codes.js", "package.js", "deformer.js", "splats.js",
+                          "webgl.js", "pose.js", "sender.js"))
+#: the pinned JavaScript builds the page imports (web/vendor.py put them there), by name
+VENDOR_DIR = PAGE_DIR / "vendor"
+VENDORED = {name: {**item, "type": "application/wasm" if name.endswith(".wasm")
+                   else "text/javascript"}
+            for name, item in json.loads((VENDOR_DIR / "vendor.json").read_text()).items()}
 #: the page draws one canvas per remote participant (avatar.html says why)
 MAX_PARTICIPANTS = 8
 _NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
@@ -112,9 +122,24 @@ def page_routes(guests: Sequence[Guest], page_config: Optional[dict] = None
 
     async def script(request):
         name = request.match_info["name"]
-        if name not in ("avatar.js", "codes.js"):
+        if name not in PAGE_SCRIPTS:
             raise web.HTTPNotFound(reason="not a script of the avatar page")
         return web.FileResponse(PAGE_DIR / name, headers={"Content-Type": "text/javascript"})
+
+    async def model(request):  # the landmarker a page joining with its camera runs
+        return web.Response(body=packaged_model(FACE_LANDMARKER)[1],
+                            headers={"Content-Type": "application/octet-stream",
+                                     "Cache-Control": "max-age=86400"})
+
+    async def vendored(request):
+        item = VENDORED.get(request.match_info["name"])
+        if item is None:
+            raise web.HTTPNotFound(reason="not a vendored file of the avatar page")
+        body = (VENDOR_DIR / item["stored"]).read_bytes()
+        headers = {"Content-Type": item["type"], "Cache-Control": "max-age=86400"}
+        if item["stored"].endswith(".gz"):
+            headers["Content-Encoding"] = "gzip"
+        return web.Response(body=body, headers=headers)
 
     async def package_file(request):
         path = files.get(request.match_info["who"], {}).get(request.match_info["name"])
@@ -125,18 +150,24 @@ def page_routes(guests: Sequence[Guest], page_config: Optional[dict] = None
     def add(app: web.Application) -> None:
         app.router.add_get("/avatar", page)
         app.router.add_get("/avatar/{name:[a-z]+\\.js}", script)
+        app.router.add_get("/avatar/vendor/{name}", vendored)
+        app.router.add_get(f"/avatar/model/{FACE_LANDMARKER}", model)
         app.router.add_get("/avatar/package/{who}/{name}", package_file)
 
     return add
 
 
 def call_routes(guests: Sequence[Guest], relay: bool, size: int, render_opts,
-                log: Callable[[str], None] = print) -> Callable[[web.Application], None]:
+                log: Callable[[str], None] = print, pose: Optional[dict] = None
+                ) -> Callable[[web.Application], None]:
     """``task=serve``'s browser path (``serve.web_package``, ``serve.relay``): the page with
     every participant of the table ``guests`` (:func:`read_table`) at its seat of
     ``render.*``'s table, and with ``relay`` the call's relay on the same app (``POST
-    /join``; a fresh call id per start, so no grant outlives its call)."""
-    config = {"cameras": seat_cameras([g.name for g in guests], render_opts, size)}
+    /join``; a fresh call id per start, so no grant outlives its call); ``pose``: the live
+    estimate's camera fields (``live.live_pose_fields``), which a page joining with its
+    camera uses."""
+    config = {"cameras": seat_cameras([g.name for g in guests], render_opts, size),
+              "pose": pose}
     adds = []
     if relay:
         call = Relay(f"call-{secrets.token_hex(6)}", roster_of(guests), log)
