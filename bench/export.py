@@ -72,7 +72,7 @@ def main() -> None:
         code = avatar.normalise(torch.zeros(graph.code_dim))
         for size in args.view_size:
             K, c2h = (torch.as_tensor(m, dtype=torch.float32) for m in
-                      round_table_seats(6, 0.6, fov=30, image_size=(size, size))[2])
+                      round_table_seats(6, 0.6, 0.0, 30.0, (size, size))[2])
 
             def frame():
                 renderer = avatar.renderer(InferenceConfig())

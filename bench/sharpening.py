@@ -71,11 +71,11 @@ def seat_strip(avatar, size: int) -> torch.Tensor:
     """The round table's other seats (``render.*`` defaults) side by side, ``[size, S*size, 3]``,
     with the first training frame's code: what the other seats of a call would see."""
     from framework.core.config import InferenceConfig, RenderConfig
-    from framework.inference.live import seat_cameras
+    from framework.geometry.cameras import table_seats
     from framework.inference.render_outputs import codes_from_dataset
     from framework.rendering.renderer import ViewRequest
 
-    seats = seat_cameras(RenderConfig(), [], size)
+    seats = table_seats(RenderConfig(), size)
     renderer = avatar.renderer(InferenceConfig())
     frame = renderer.prepare(avatar.normalise(codes_from_dataset(avatar, [0])[0]))
     views = renderer.render_views([ViewRequest(torch.as_tensor(K, dtype=torch.float32),

@@ -47,7 +47,7 @@ def render(avatar, K, c2h, size, code, **options):
 def _view(avatar, size):
     from framework.geometry.cameras import round_table_seats
 
-    K, c2h = round_table_seats(6, image_size=(size, size))[1]
+    K, c2h = round_table_seats(6, 0.6, 0.0, 30.0, (size, size))[1]
     return (torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(c2h, dtype=torch.float32),
             avatar.normalise(torch.zeros(avatar.graph.code_dim)))
 

@@ -137,8 +137,7 @@ def test_look_at_degenerate_inputs_fail_clearly(eye, target, up):
 
 def test_round_table_seats_look_at_the_head_from_the_inscribed_angle():
     n, radius = 6, 0.6
-    seats = round_table_seats(n, radius=radius, target=(0.0, 0.0, 0.0), fov=30.0,
-                              image_size=(120, 160))
+    seats = round_table_seats(n, radius, 0.0, 30.0, (120, 160))
     assert len(seats) == n - 1
     for k, (K, c2h) in enumerate(seats, start=1):
         a = 2 * math.pi * k / n
@@ -160,3 +159,29 @@ def test_bad_intrinsics_raise_input_errors(bad):
 def test_points_behind_the_camera_do_not_project():
     uv, depth = project_points(np.eye(3), np.eye(4), np.array([[0.0, 0.0, -1.0]]))
     assert depth[0] < 0 and np.isnan(uv).all()
+
+
+def test_the_page_the_video_tracks_and_bench_sit_at_one_table():
+    """Issue 31: the browser page's seat cameras are the video path's (and bench's) for a
+    table that is not the default one -- every producer reads the resolved ``render.*``."""
+    from framework.inference.frame_profile import seat_views
+    from framework.inference.live import stream_seats
+    from framework.inference.web.server import page_cameras
+    from tests.conftest import compose
+
+    render = compose(["render.fov=40", "render.table_radius=0.8", "render.seat_height=0.05",
+                      "render.seats=5"]).render
+    names, size = ["alice", "bob", "carol"], 48
+    page = page_cameras(names, render, size)
+    video = stream_seats(render, [1, 2, 3], size)
+    bench = seat_views(render, 0, size, "cpu")
+    default = round_table_seats(6, 0.6, 0.0, 30.0, (size, size))
+    for k, name in enumerate(names):
+        K, c2h = video[k]
+        np.testing.assert_allclose(page[name]["K"], K)
+        np.testing.assert_allclose(page[name]["camToHead"], c2h)
+        np.testing.assert_allclose(bench[k].K.numpy(), K, rtol=1e-6)
+        np.testing.assert_allclose(bench[k].camera_to_head.numpy(), c2h, atol=1e-6)
+    assert len(bench) == 4 and not np.allclose(video[0][0], default[0][0])
+    assert np.linalg.norm(video[1][1][:3, 3] - [0.0, 0.0, -0.8]) == pytest.approx(
+        math.hypot(0.8, 0.05))

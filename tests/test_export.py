@@ -102,7 +102,7 @@ def test_onnx_render_path_gives_the_torch_image(exported):
     checkpoint, onnx_dir, _ = exported
     avatar = _avatar(checkpoint)
     K, c2h = (torch.as_tensor(m, dtype=torch.float32)
-              for m in round_table_seats(6, 0.6, fov=30, image_size=(20, 20))[2])
+              for m in round_table_seats(6, 0.6, 0.0, 30.0, (20, 20))[2])
     code = avatar.normalise(torch.zeros(avatar.graph.code_dim))
     def view():
         renderer = avatar.renderer(InferenceConfig())

@@ -26,7 +26,7 @@ def test_camera_angles_follow_the_head_frame():
 
 
 def test_six_seats_sit_at_plus_minus_60_30_and_0_degrees():
-    seats = round_table_seats(6, 0.6)
+    seats = round_table_seats(6, 0.6, 0.0, 30.0, (224, 224))
     yaw, _ = camera_angles(np.stack([c for _, c in seats]))
     assert yaw == pytest.approx([60.0, 30.0, 0.0, -30.0, -60.0], abs=1e-9)
 
@@ -36,7 +36,7 @@ def test_a_frontal_clip_warns_about_the_turned_seats():
                                  -0.5 * math.cos(math.radians(a))]) for a in (-0.3, 0.4, 1.0)])
     covered = coverage(clip)
     assert covered["coverage_yaw_deg"] == pytest.approx(1.3, abs=1e-6)
-    seats = [c for _, c in round_table_seats(6, 0.6)]
+    seats = [c for _, c in round_table_seats(6, 0.6, 0.0, 30.0, (224, 224))]
     assert [k for k, _ in extrapolated_seats(covered, seats)] == [1, 2, 4, 5]
     line = coverage_warning(covered, seats)
     assert "-0.3 to +1.0 deg" in line and "1 (+60 deg)" in line and "3 (" not in line
@@ -79,7 +79,7 @@ def test_seat_depth_error_is_zero_on_the_true_surface_and_sees_an_offset():
     d = rng.normal(size=(200, 3))
     d[:, 2] = -np.abs(d[:, 2])  # the face side (towards -z, the webcam)
     points = _SphereRenderer.R * d / np.linalg.norm(d, axis=1, keepdims=True)
-    seats = round_table_seats(6, 0.6, image_size=(96, 96))
+    seats = round_table_seats(6, 0.6, 0.0, 30.0, (96, 96))
     exact = seat_depth_errors(_SphereRenderer(), None, points, seats, 96)
     assert max(exact) < 1.0  # mm: only the pixel's quantisation of the landmark
     off = seat_depth_errors(_SphereRenderer(offset=0.01), None, points, seats, 96)

@@ -64,7 +64,7 @@ def _runner(avatar_path, clip, detector=None, **options):
     from framework.rendering.avatar import load_avatar
     from framework.data.face_model import FaceModel
     from framework.data.landmarks import LandmarkResult
-    from framework.inference.live import live_pose, seat_cameras
+    from framework.inference.live import live_pose, stream_seats
 
     from framework.core.config import InferenceConfig
 
@@ -73,7 +73,7 @@ def _runner(avatar_path, clip, detector=None, **options):
     pose = live_pose(cfg, FaceModel.from_arrays(avatar.face_model))
     detector = detector or (lambda f: LandmarkResult(clip.observed_landmarks_2d[f.index], 1.0))
     return LiveStream(avatar, avatar.renderer(InferenceConfig()), pose, detector,
-                      seat_cameras(cfg.render, [3], 12), 12, intrinsics=clip.intrinsics,
+                      stream_seats(cfg.render, [3], 12), 12, intrinsics=clip.intrinsics,
                       **options)
 
 

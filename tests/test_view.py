@@ -26,9 +26,9 @@ def _wait(condition, what: str, timeout: float = 60.0):
 def test_viser_camera_is_the_renderers_camera():
     from scipy.spatial.transform import Rotation
 
-    from framework.inference.live import seat_cameras
+    from framework.geometry.cameras import table_seats
 
-    for _, c2h in seat_cameras(compose().render, [], 64):
+    for _, c2h in table_seats(compose().render, 64):
         x, y, z, w = Rotation.from_matrix(c2h[:3, :3]).as_quat()
         K, back, h, w_px = viser_camera((w, x, y, z), c2h[:3, 3], math.radians(30), 1.5, 40)
         np.testing.assert_allclose(back, c2h, atol=1e-12)

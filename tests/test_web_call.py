@@ -39,7 +39,7 @@ def call(web_baked, tmp_path_factory):  # noqa: F811
 def _camera():
     from framework.geometry.cameras import round_table_seats
 
-    K, c2h = round_table_seats(6, image_size=(SIZE, SIZE))[1]
+    K, c2h = round_table_seats(6, 0.6, 0.0, 30.0, (SIZE, SIZE))[1]
     return torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(c2h, dtype=torch.float32)
 
 

@@ -24,7 +24,7 @@ MIN_PSNR = 40.0
 def _camera(size):
     from framework.geometry.cameras import round_table_seats
 
-    K, c2h = round_table_seats(6, image_size=(size, size))[2]
+    K, c2h = round_table_seats(6, 0.6, 0.0, 30.0, (size, size))[2]
     return torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(c2h, dtype=torch.float32)
 
 

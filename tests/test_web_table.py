@@ -70,12 +70,12 @@ def test_the_page_renders_every_participant_and_a_forgery_changes_no_seat(table)
     from framework.inference.web.provenance import public_hex
     from framework.inference.web.relay import Relay, hello_message
     from framework.core.config import RenderConfig
-    from framework.inference.web.server import seat_cameras, serving
+    from framework.inference.web.server import page_cameras, serving
 
     root, keys, avatars = table
     viewer = Ed25519PrivateKey.generate()
     roster = {**{n: public_hex(k) for n, k in keys.items()}, "dave": public_hex(viewer)}
-    cameras = seat_cameras(list(SEATED), RenderConfig(), SIZE)
+    cameras = page_cameras(list(SEATED), RenderConfig(), SIZE)
     log = []
     relay = Relay(CALL, roster, log=log.append)
     config = {"call": CALL, "me": "dave", "headMotion": False, "cameras": cameras,
@@ -238,7 +238,7 @@ def test_a_table_of_2_5_or_8_serves_at_the_default_settings(people, web_baked, t
 
     page, received = asyncio.run(call())
     cameras = json.loads(re.search(r'"cameras": (\{.*?\}\}), "call"', page).group(1))
-    table = round_table_seats(max(6, people + 1), image_size=(SIZE, SIZE))
+    table = round_table_seats(max(6, people + 1), 0.6, 0.0, 30.0, (SIZE, SIZE))
     assert list(cameras) == names
     for k, name in enumerate(names):  # the k-th participant at seat k + 1, each its own
         assert np.allclose(cameras[name]["camToHead"], table[k][1])

@@ -222,7 +222,8 @@ class BenchConfig:
     #: timed frames (views cycle if the dataset has fewer); untimed warm-up frames before them.
     frames: int = 8
     warmup: int = 1
-    #: side of the rendered square views; 0: the dataset's image size (64 for seats).
+    #: side of the rendered square views; 0: the dataset's image size (``render.size`` for
+    #: seats).
     size: int = 0
     #: rounds of the timer-overhead check (profiler off / hooks removed / on); 0: skip it.
     overhead_rounds: int = 5

@@ -151,7 +151,7 @@ class SyntheticClip:
         from framework.geometry.cameras import round_table_seats
 
         return round_table_seats(self.config.seats, self.config.seat_radius, 0.0,
-                                 (0.0, 0.0, 0.0), self.config.seat_fov, image_size)
+                                 self.config.seat_fov, image_size)
 
 
 def generate_clip(cfg: SyntheticConfig) -> SyntheticClip:

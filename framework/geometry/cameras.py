@@ -13,6 +13,7 @@ from typing import List, Sequence, Tuple
 import numpy as np
 import torch
 
+from framework.core.config import RenderConfig
 from framework.core.contracts import Rays
 from framework.core.errors import InputError
 from framework.geometry.aabb import check_aabb, ray_aabb
@@ -106,15 +107,14 @@ def look_at(eye, target, up: Sequence[float] = HEAD_UP):
     return same_kind(T, eye)
 
 
-def round_table_seats(n_seats: int, radius: float = 0.6, height: float = 0.0,
-                      target: Sequence[float] = (0.0, 0.0, 0.0), fov: float = 30.0,
-                      image_size: Tuple[int, int] = (224, 224)) -> List[Tuple[np.ndarray,
-                                                                              np.ndarray]]:
+def round_table_seats(n_seats: int, radius: float, height: float, fov: float,
+                      image_size: Tuple[int, int]) -> List[Tuple[np.ndarray, np.ndarray]]:
     """Cameras ``(K, camera_to_head)`` of the other ``n_seats - 1`` seats of a round table.
 
     The subject sits at seat 0 at the table's edge, facing its centre ``(0, 0, -radius)``;
-    ``height`` is the viewers' eye height above the head centre (metres); ``fov`` is horizontal
-    (degrees); ``image_size`` is ``(H, W)``. Entry ``i`` is seat ``i + 1``.
+    every seat looks at the head centre. ``height`` is the viewers' eye height above it
+    (metres); ``fov`` is horizontal (degrees); ``image_size`` is ``(H, W)``. Entry ``i`` is
+    seat ``i + 1``. No defaults: the one table is ``render.*``'s (:func:`table_seats`).
     """
     if n_seats < 2:
         raise InputError(f"round_table_seats: n_seats={n_seats}; a table needs at least 2 seats")
@@ -126,8 +126,18 @@ def round_table_seats(n_seats: int, radius: float = 0.6, height: float = 0.0,
     for k in range(1, n_seats):
         a = 2.0 * math.pi * k / n_seats
         eye = np.array([radius * math.sin(a), -height, -radius + radius * math.cos(a)])
-        seats.append((K.copy(), look_at(eye, np.asarray(target, dtype=np.float64))))
+        seats.append((K.copy(), look_at(eye, np.zeros(3))))
     return seats
+
+
+def table_seats(render: RenderConfig, size: int, n_seats: int = 0
+                ) -> List[Tuple[np.ndarray, np.ndarray]]:
+    """The other seats of ``render.*``'s table (seats, radius, height, fov) in ``size``-pixel
+    square views: the one table every path draws (video tracks, the page, bench, evaluation,
+    seat scores), so none can disagree. ``n_seats`` grows it past ``render.seats`` (a page
+    whose participants outnumber them)."""
+    return round_table_seats(max(render.seats, n_seats), render.table_radius,
+                             render.seat_height, render.fov, (size, size))
 
 
 def pixel_rays(K, camera_to_head, height: int, width: int, pixels=None, aabb=None,

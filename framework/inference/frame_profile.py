@@ -101,7 +101,8 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
             what = "untrained graph, no dataset (occupancy grid all occupied: worst case)"
         renderer = Renderer(graph, background, inference_options(cfg))
     views = (dataset_views(dataset, normalise, background, opts.size, device)
-             if dataset is not None else seat_views(graph.code_dim, opts.size or 64, device))
+             if dataset is not None else seat_views(cfg.render, graph.code_dim,
+                                                 opts.size or cfg.render.size, device))
     estimator = None
     if opts.pose:
         estimator = _pose_estimator(dataset)
@@ -144,14 +145,14 @@ def dataset_views(dataset, normalise, background, size: int, device) -> List[Vie
     return views
 
 
-def seat_views(code_dim: int, size: int, device) -> List[View]:
-    """The other seats of a six-seat round table, neutral (mean) expression."""
-    from framework.geometry.cameras import round_table_seats
+def seat_views(render_opts, code_dim: int, size: int, device) -> List[View]:
+    """The other seats of ``render.*``'s table, neutral (mean) expression."""
+    from framework.geometry.cameras import table_seats
 
     code = torch.zeros(code_dim, device=device) if code_dim else None
     return [View(torch.as_tensor(K, dtype=torch.float32, device=device),
                  torch.as_tensor(c2h, dtype=torch.float32, device=device), code, size, size)
-            for K, c2h in round_table_seats(6, image_size=(size, size))]
+            for K, c2h in table_seats(render_opts, size)]
 
 
 def _pose_estimator(dataset):

@@ -349,13 +349,12 @@ def live_pose(cfg, face_model):
                           face_model=face_model)
 
 
-def seat_cameras(render_opts, views, size):
-    """``(K, camera_to_table)`` of the chosen seats (``stream.views``; empty: all others)."""
-    from framework.geometry.cameras import round_table_seats
+def stream_seats(render_opts, views, size):
+    """``(K, camera_to_head)`` of the seats ``stream.views`` chooses (empty: all others) of
+    ``render.*``'s table."""
+    from framework.geometry.cameras import table_seats
 
-    seats = round_table_seats(render_opts.seats, render_opts.table_radius,
-                              render_opts.seat_height, fov=render_opts.fov,
-                              image_size=(size, size))
+    seats = table_seats(render_opts, size)
     bad = [v for v in views if not 1 <= v <= len(seats)]
     if bad:
         raise ConfigError(f"stream.views={list(views)}: seats are 1..{len(seats)} "
@@ -374,7 +373,7 @@ def live_runner(avatar, renderer, cfg, opts, detector, intrinsics, live_camera):
                           "needs one (train on a dataset written by task=preprocess)")
     face_model = FaceModel.from_arrays(avatar.face_model, where=f"{avatar.path} face model")
     return LiveStream(avatar, renderer, live_pose(cfg, face_model), detector,
-                      seat_cameras(cfg.render, opts.views, opts.size), opts.size,
+                      stream_seats(cfg.render, opts.views, opts.size), opts.size,
                       intrinsics=intrinsics, own_view=opts.own_view,
                       follow_head=opts.head_motion, realtime=opts.realtime,
                       drop_late=opts.drop_late, live_camera=live_camera)

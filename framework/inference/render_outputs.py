@@ -103,7 +103,7 @@ def render_all(avatar, renderer, opts, output_dir: Path):
     """Render and write every output ``opts`` (``render.*``) asks for; their frame counts and
     the ms per seat view."""
     from framework.data.video_writer import write_mp4
-    from framework.inference.live import seat_cameras
+    from framework.geometry.cameras import table_seats
     from framework.core.images import write_png
 
     dim = avatar.graph.code_dim
@@ -123,7 +123,7 @@ def render_all(avatar, renderer, opts, output_dir: Path):
     def u8(image):
         return (image.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
 
-    seats = seat_cameras(opts, [], size)
+    seats = table_seats(opts, size)
     start = time.perf_counter()
     seat_views = [view(K, c2h) for K, c2h in seats]
     ms_per_view = 1000 * (time.perf_counter() - start) / len(seats)

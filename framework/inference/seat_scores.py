@@ -98,9 +98,9 @@ def score_seats(avatar, renderer, dataset, render_opts) -> Tuple[Dict[str, float
     """Coverage, seat yaws and the seats' depth error for ``task=evaluate`` and the main job:
     ``(metrics, coverage warning or '')``. The seats are the table ``render.*`` draws."""
     from framework.data.face_model import FaceModel
-    from framework.inference.live import seat_cameras
+    from framework.geometry.cameras import table_seats
 
-    seats = seat_cameras(render_opts, [], render_opts.size)
+    seats = table_seats(render_opts, render_opts.size)
     covered = coverage(dataset.cameras("train"))
     metrics = dict(covered)
     yaws, _ = camera_angles(np.stack([c2h for _, c2h in seats]))

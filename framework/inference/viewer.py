@@ -105,10 +105,10 @@ class Viewer:
     def __init__(self, avatar, renderer, render_opts, clip_codes: Optional[torch.Tensor], opts):
         import viser
 
-        from framework.inference.live import seat_cameras
+        from framework.geometry.cameras import table_seats
 
         self.avatar, self.renderer, self.clip_codes, self.opts = avatar, renderer, clip_codes, opts
-        self.seats = [c2h for _, c2h in seat_cameras(render_opts, [], opts.size)]
+        self.seats = [c2h for _, c2h in table_seats(render_opts, opts.size)]
         self.renders, self.tabs_seen = 0, 0
         self.last: Dict[int, ViewRender] = {}  # per tab id
         dim = avatar.graph.code_dim

@@ -80,16 +80,14 @@ def roster_of(guests: Sequence[Guest]) -> Dict[str, str]:
     return {g.name: g.key for g in guests if g.key is not None}
 
 
-def seat_cameras(names: Sequence[str], render_opts, size: int) -> Dict[str, dict]:
+def page_cameras(names: Sequence[str], render_opts, size: int) -> Dict[str, dict]:
     """Each participant's view from the viewer's seat (seat 0): the ``k``-th at seat ``k + 1``
     (as ``stream.views`` numbers them) of the round table of ``render.*`` (radius, height,
     fov), grown to ``len(names) + 1`` seats when ``render.seats`` has fewer: the table's size
     follows from who sits at it (issue 32: a table of 5 at the default 6 seats crashed)."""
-    from framework.geometry.cameras import round_table_seats
+    from framework.geometry.cameras import table_seats
 
-    table = round_table_seats(max(render_opts.seats, len(names) + 1),
-                              render_opts.table_radius, render_opts.seat_height,
-                              fov=render_opts.fov, image_size=(size, size))
+    table = table_seats(render_opts, size, len(names) + 1)
     return {name: {"K": table[k][0].tolist(), "camToHead": table[k][1].tolist(),
                    "size": size} for k, name in enumerate(names)}
 
@@ -137,7 +135,7 @@ def call_routes(table: Optional[str], relay: bool, size: int, render_opts,
     call's relay on the same app (``POST /join``; a fresh call id per start, so no grant
     outlives its call)."""
     guests = read_table(table) if table is not None else []
-    config = {"cameras": seat_cameras([g.name for g in guests], render_opts, size)}
+    config = {"cameras": page_cameras([g.name for g in guests], render_opts, size)}
     adds = []
     if relay:
         call = Relay(f"call-{secrets.token_hex(6)}", roster_of(guests), log)
