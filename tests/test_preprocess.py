@@ -16,7 +16,10 @@ needs_data = pytest.mark.skipif(not (DATA / "face_landmarker.task").exists(),
                                 reason=f"real test data not found in {DATA}")
 
 
-def _run(tmp_path, data, pose=None, **task):
+THREEDMM = {"name": "threedmm"}
+
+
+def _run(tmp_path, data, pose=THREEDMM, **task):
     load_plugins()
     cfg = OmegaConf.create({"task": {"name": "preprocess", **task}, "data": data, "pose": pose})
     job = registry.build("task", cfg.task, where="task")
@@ -34,6 +37,8 @@ def test_config_errors(tmp_path):
         _run(tmp_path, {"name": "video"})
     with pytest.raises(ConfigError, match="needs a data source"):
         _run(tmp_path, None)
+    with pytest.raises(ConfigError, match="needs a pose estimator: pose=<name>"):
+        _run(tmp_path, {"name": "synthetic"}, pose=None)
     with pytest.raises(ConfigError, match="data.mask"):
         _run(tmp_path, _video("x.mp4", mask="magic"))
     with pytest.raises(ConfigError, match="novel_every"):

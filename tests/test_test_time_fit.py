@@ -5,6 +5,7 @@ import math
 
 import torch
 
+from framework.core.config import EvaluateConfig
 from framework.inference import test_time_fit as ttf
 from framework.rendering.avatar import load_avatar
 from framework.training.trainer import Trainer
@@ -25,7 +26,7 @@ def test_the_fit_never_sees_the_pixels_it_is_scored_on(sphere, tmp_path, monkeyp
         return real(K, c2h, H, W, pixels=pixels, aabb=aabb)
 
     monkeypatch.setattr(ttf, "pixel_rays", spy)
-    scores = ttf.test_time_fit(avatar, sphere, steps=3)
+    scores = ttf.test_time_fit(avatar, sphere, 3, EvaluateConfig().test_time_fit_refiner)
     assert len(seen) == 3 * len(sphere.ids("val"))
     assert all(int(cols.max()) < width // 2 for cols in seen)
     for key in ("psnr_ttf_val", "psnr_right_val", "ssim_ttf_val"):
@@ -35,7 +36,6 @@ def test_the_fit_never_sees_the_pixels_it_is_scored_on(sphere, tmp_path, monkeyp
 
 
 def test_an_avatar_without_refinement_gets_no_test_time_fit(sphere, tmp_path):
-    from framework.core.config import EvaluateConfig
     from framework.inference.test_time_fit import refined_scores
 
     cfg = make_cfg(sphere, tmp_path, "train.steps=1")

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from dataclasses import field as default
-from typing import Any, List, Optional
+from typing import Any, Dict, List, Optional
 
 from omegaconf import DictConfig
 
@@ -123,6 +123,10 @@ class TrainConfig:
                      background=colour())
 
 
+#: the refiner of a run that learns no per-frame corrections (a distillation, a checkpoint
+#: that names none): ``conf/config.yaml``'s default
+NO_REFINER = "none"
+
 #: radiance backends: the torch modules, or ONNX Runtime on an export (task=export)
 BACKENDS = ("torch", "onnx")
 #: implementations of the hot loops: fused Warp kernels, or the plain-torch reference (the one
@@ -179,6 +183,10 @@ class EvaluateConfig:
     #: frame's camera, code and colour on its left half, scored on its right half
     #: (framework/inference/test_time_fit.py; 0: off).
     test_time_fit_steps: int = 30
+    #: the refiner the test-time fit learns a held-out frame's corrections with (one frame, so
+    #: not zero-mean).
+    test_time_fit_refiner: Dict[str, Any] = default(
+        default_factory=lambda: {"name": "full", "zero_mean": False})
 
     def __post_init__(self) -> None:
         check_ranges("evaluate", self, max_frames=at_least(0), max_novel_views=at_least(0),
@@ -227,7 +235,7 @@ class BenchConfig:
     size: int = 0
     #: rounds of the timer-overhead check (profiler off / hooks removed / on); 0: skip it.
     overhead_rounds: int = 5
-    #: time the live pose estimator (``pose=landmark`` on the dataset's landmarks) per frame.
+    #: time the live pose estimator (``stream.pose`` on the dataset's landmarks) per frame.
     pose: bool = False
 
     def __post_init__(self) -> None:
@@ -251,6 +259,10 @@ class StreamConfig:
     min_presence_confidence: float = 0.5
     max_frames: Optional[int] = None
     stride: int = 1
+    #: the live pose estimator (a ``pose`` registry name), fitted to each frame's landmarks
+    #: with the checkpoint's face model; its camera fields (``fov_deg``, ``intrinsics``,
+    #: ``expression_ridge``) are read from ``pose.*`` (training typically used another).
+    pose: str = "landmark"
     #: side of each rendered seat view (pixels).
     size: int = 96
     #: seats to render (1..render.seats-1); empty: every other seat.

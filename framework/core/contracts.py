@@ -54,6 +54,9 @@ class Encoder(nn.Module, ABC):
     in_dim: int
     out_dim: int
     domain: tuple = (-1.0, 1.0)
+    #: a multiresolution grid's cells per side at each level (``task=analyze`` compares them
+    #: with the detail a dataset holds); None: the encoding has no grid levels.
+    resolutions: Optional[List[int]] = None
 
     def set_step(self, step: int) -> None:
         """Training step, for encoders with a schedule (coarse-to-fine windows). Default: none."""
@@ -411,6 +414,10 @@ class Refiner(nn.Module, ABC):
     def param_groups(self, lr: float) -> List[Dict[str, Any]]:
         """Optimiser groups with the refiner's own learning rates (none: nothing learns); a
         group's ``start_step`` is the training step from which it learns."""
+
+    #: whether it learns any correction (False for the no-op refiner): only an avatar trained
+    #: with corrections gets the test-time fit's scores.
+    corrects: ClassVar[bool] = True
 
     def summary(self) -> Dict[str, Any]:
         """Per-frame corrections for the user (plots, metrics): name -> array [F, ...]."""

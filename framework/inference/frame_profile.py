@@ -105,7 +105,7 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
                                                  opts.size or cfg.render.size, device))
     estimator = None
     if opts.pose:
-        estimator = _pose_estimator(dataset)
+        estimator = _pose_estimator(cfg.stream.pose, dataset)
     return Setup(renderer, views, normalise, estimator,
                  f"{what}; {len(views)} distinct views of {views[0].height}x{views[0].width}; "
                  f"renderer {renderer.active}; {renderer.path_report()}")
@@ -155,12 +155,12 @@ def seat_views(render_opts, code_dim: int, size: int, device) -> List[View]:
             for K, c2h in table_seats(render_opts, size)]
 
 
-def _pose_estimator(dataset):
+def _pose_estimator(name: str, dataset):
     from framework.core import registry
 
     if dataset is None or dataset.face_model_path is None:
         raise InputError("bench.pose=true needs a dataset with a face model (bench.dataset=...)")
-    return registry.build("pose", {"name": "landmark"}, where="pose",
+    return registry.build("pose", {"name": name}, where="stream.pose",
                           face_model=str(dataset.face_model_path))
 
 

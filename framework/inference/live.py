@@ -337,15 +337,15 @@ def open_source(cfg, opts, code_source: str = "fit"):
 
 
 def live_pose(cfg, face_model):
-    """``pose=landmark`` with the checkpoint's face model; the camera fields (``fov_deg``,
-    ``intrinsics``, ``expression_ridge``) are read from the ``pose`` section whichever
-    estimator it names (training typically used ``threedmm``)."""
+    """The live pose estimator ``stream.pose`` with the checkpoint's face model; the camera
+    fields (``fov_deg``, ``intrinsics``, ``expression_ridge``) are read from the ``pose``
+    section whichever estimator it names (training typically used another)."""
     from framework.core import registry
 
     pose = cfg.get("pose")
     fields = {k: pose[k] for k in ("fov_deg", "intrinsics", "expression_ridge")
               if pose is not None and k in pose}
-    return registry.build("pose", {"name": "landmark", **fields}, where="pose",
+    return registry.build("pose", {"name": cfg.stream.pose, **fields}, where="stream.pose",
                           face_model=face_model)
 
 

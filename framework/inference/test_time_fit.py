@@ -23,9 +23,10 @@ def _half(width: int, right: bool) -> slice:
 
 
 def fit_and_score(avatar, renderer, val: Dict[str, torch.Tensor], i: int, steps: int,
-                  rays_per_step: int = 1024, seed: int = 0) -> Dict[str, float]:
+                  refiner, rays_per_step: int = 1024, seed: int = 0) -> Dict[str, float]:
     """``psnr``/``ssim``/... of held-out frame ``i``'s right half, after fitting its camera,
-    code and appearance on its left half (``ttf_``) and without (``right_``)."""
+    code and appearance on its left half (``ttf_``) and without (``right_``) with the refiner
+    config ``refiner`` (``evaluate.test_time_fit_refiner``)."""
     from framework.core import registry
 
     graph, device = avatar.graph, avatar.device
@@ -35,7 +36,7 @@ def fit_and_score(avatar, renderer, val: Dict[str, torch.Tensor], i: int, steps:
     bg = avatar.background
     truth = val["images"][i] * mask[..., None] + bg * (1 - mask[..., None])
     code = avatar.normalise(val["expressions"][i])
-    fit = registry.build("refiner", {"name": "full", "zero_mean": False}, where="refiner",
+    fit = registry.build("refiner", refiner, where="evaluate.test_time_fit_refiner",
                          frames=1, code_dim=graph.code_dim).to(device)
     optimizer = torch.optim.Adam(fit.param_groups(1e-2), betas=(0.9, 0.99), eps=1e-15)
     g = torch.Generator().manual_seed(seed)
@@ -77,14 +78,15 @@ def fit_and_score(avatar, renderer, val: Dict[str, torch.Tensor], i: int, steps:
     return scores
 
 
-def test_time_fit(avatar, dataset, steps: int, max_frames: int = 0) -> Dict[str, float]:
+def test_time_fit(avatar, dataset, steps: int, refiner, max_frames: int = 0
+                  ) -> Dict[str, float]:
     """The mean right-half scores over the held-out frames (``*_ttf_val``, ``*_right_val``)."""
     import numpy as np
 
     val = dataset.tensors("val", device=avatar.device)
     n = len(val["images"]) if not max_frames else min(max_frames, len(val["images"]))
     renderer = avatar.renderer(InferenceConfig(kernels="torch"))
-    rows = [fit_and_score(avatar, renderer, val, i, steps) for i in range(n)]
+    rows = [fit_and_score(avatar, renderer, val, i, steps, refiner) for i in range(n)]
     if not rows:
         return {}
     return {f"{k}_val": float(np.mean([r[k] for r in rows])) for k in rows[0]}
@@ -92,6 +94,9 @@ def test_time_fit(avatar, dataset, steps: int, max_frames: int = 0) -> Dict[str,
 
 def refined_scores(avatar, dataset, opts):
     """The test-time fit's right-half scores of an avatar trained with a refiner ({} else)."""
-    if avatar.refiner == "none" or not opts.test_time_fit_steps:
+    from framework.core import registry
+
+    if not registry.get("refiner", avatar.refiner).cls.corrects or not opts.test_time_fit_steps:
         return {}
-    return test_time_fit(avatar, dataset, opts.test_time_fit_steps, opts.max_frames)
+    return test_time_fit(avatar, dataset, opts.test_time_fit_steps, opts.test_time_fit_refiner,
+                         opts.max_frames)

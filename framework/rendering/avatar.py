@@ -17,7 +17,7 @@ import torch
 from omegaconf import OmegaConf
 
 from framework.core import checkpoint
-from framework.core.config import InferenceConfig
+from framework.core.config import NO_REFINER, InferenceConfig
 from framework.core.errors import InputError
 from framework.rendering.graph import AvatarGraph, planned_graph
 from framework.rendering.renderer import Renderer
@@ -40,8 +40,8 @@ class Avatar:
     #: ``fit`` (face-model coefficients, from the live pose fit) or ``blendshapes``
     #: (MediaPipe's scores, from the live landmarker): what drives this avatar
     code_source: str = "fit"
-    #: the refiner it was trained with (``none``: no per-frame corrections)
-    refiner: str = "none"
+    #: the refiner it was trained with (``NO_REFINER``: no per-frame corrections)
+    refiner: str = NO_REFINER
 
     def training_dataset(self) -> "Dataset":
         """The dataset this avatar was trained on, if the checkpoint still finds it (relative to
@@ -89,7 +89,7 @@ def avatar_from(saved: Mapping[str, Any], path: "str | Path", device: str = "cpu
                   dataset_reference={k: saved.get(k) for k in ("dataset", "dataset_digest")},
                   step=int(saved["step"]), path=Path(path),
                   code_source=_code_source(saved, path),
-                  refiner=saved.get("refiner_config", {"name": "none"})["name"])
+                  refiner=saved.get("refiner_config", {"name": NO_REFINER})["name"])
 
 
 def _code_source(saved, path) -> str:

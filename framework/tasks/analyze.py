@@ -42,11 +42,12 @@ class AnalyzeTask(Task):
         occupancy = occupancy_analysis(dataset, opts.resolution, opts.tolerance, avatar)
         motion = motion_analysis(dataset, opts.motion_mm, opts.code_mm, opts.max_node_resolution)
         detail = None
-        if cfg.get("encoder") is not None and cfg.encoder.get("name") == "hash":
+        if cfg.get("encoder") is not None:
             from framework.core import registry  # the configured grid's own level resolutions
 
-            grid = registry.build("encoder", cfg.encoder, where="encoder", in_dim=3)
-            detail = detail_analysis(dataset, grid.resolutions)
+            encoder = registry.build("encoder", cfg.encoder, where="encoder", in_dim=3)
+            if encoder.resolutions is not None:
+                detail = detail_analysis(dataset, encoder.resolutions)
         rec = recommend(occupancy, motion, opts.occupancy_below, detail)
         out = Path(output_dir)
         preset = out / "preset" / "recommended.yaml"

@@ -59,8 +59,10 @@ class PreprocessTask(Task):
         if cfg.get("data") is None:
             raise ConfigError("task=preprocess needs a data source: data=video "
                               "data.source=<clip> or data=synthetic")
+        if cfg.get("pose") is None:
+            raise ConfigError("task=preprocess needs a pose estimator: pose=<name>")
         data = resolve_data_config(cfg.data)
-        estimator = registry.build("pose", cfg.get("pose") or "threedmm", where="pose")
+        estimator = registry.build("pose", cfg.pose, where="pose")
         started = time.perf_counter()
         metrics = capture_dataset(self.cfg, data, estimator, Path(out), Path(output_dir),
                                   OmegaConf.to_container(cfg, resolve=True))

@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from omegaconf import OmegaConf
 
 from framework.core import checkpoint
-from framework.core.config import InferenceConfig, TrainConfig, device_of
+from framework.core.config import NO_REFINER, InferenceConfig, TrainConfig, device_of
 from framework.core import registry
 from framework.core.contracts import Encoder, Refiner
 from framework.data.dataset import Dataset
@@ -197,7 +197,7 @@ class Trainer:
                                       cfg.seed, 0.0 if self.distilling else self.opts.mirror)
         self.code_bank = farthest_codes(self.codes, self.opts.occupancy_codes)
         #: per-frame corrections (``refiner=``); a distillation refines nothing
-        self.refiner_config = {"name": "none"} if self.distilling or cfg.get("refiner") is None \
+        self.refiner_config = {"name": NO_REFINER} if self.distilling or cfg.get("refiner") is None \
             else OmegaConf.to_container(cfg.refiner, resolve=True)
         self.refiner: Refiner = registry.build(
             "refiner", self.refiner_config, where="refiner", frames=len(self.codes),
@@ -276,7 +276,7 @@ class Trainer:
         saved = checkpoint.load(path)
         checkpoint.check_same_model(saved["model_config"], self.cfg, path)
         checkpoint.load_state(path, self.graph, saved["model"], "model")
-        if saved.get("refiner_config", {"name": "none"}) != self.refiner_config:
+        if saved.get("refiner_config", {"name": NO_REFINER}) != self.refiner_config:
             raise ConfigError(f"{path} was trained with refiner "
                               f"{saved.get('refiner_config')}, not {self.refiner_config}: "
                               "resume with the same refiner= or train anew")

@@ -39,6 +39,8 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
 class NoRefiner(Refiner):
     """No per-frame correction: the tracker's cameras and codes, one appearance."""
 
+    corrects = False
+
     @dataclass
     class Config(ComponentConfig):
         pass
