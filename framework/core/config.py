@@ -16,7 +16,7 @@ from typing import Any, Dict, List, Optional
 from omegaconf import DictConfig
 
 from framework.core.errors import ConfigError
-from framework.core.ranges import (Rule, above, at_least, box, check_ranges, colour, each,
+from framework.core.ranges import (Rule, above, at_least, check_ranges, colour, each,
                                    one_of, optional, within)
 
 
@@ -28,25 +28,31 @@ class TrainConfig:
     dataset: Optional[str] = None
     #: where checkpoints are written (and read with ``resume``); null: ``<run dir>/checkpoint.pt``.
     checkpoint: Optional[str] = None
+    #: continue the checkpoint at ``checkpoint`` (its step, optimiser and schedule).
     resume: bool = False
     #: replace a checkpoint already at ``checkpoint`` with a new run (without it, or ``resume``,
     #: a run that finds one there is refused before any work).
     overwrite: bool = False
-    steps: int = 2000
+    #: the step cap; the main job's 3-minute ``max_seconds`` ends training first (a splat
+    #: field makes ~20 steps a second), and the learning rate's decay is set by
+    #: ``lr_decay_steps``, not by the cap.
+    steps: int = 20000
     #: wall-clock budget in seconds (0: none); training stops at whichever budget ends first.
-    max_seconds: float = 0.0
-    batch_rays: int = 2048
+    max_seconds: float = 180.0
+    #: rays per training step (a ray field; a splat field trains on ``images_per_step``).
+    batch_rays: int = 1024
     #: share of each batch drawn from (dilated) foreground pixels; the rest uniformly.
     foreground_fraction: float = 0.75
     #: frames each batch is drawn from (0: all): few distinct codes per step keep a node-based
     #: deformer's per-code network evaluations cheap.
     frames_per_batch: int = 8
+    #: the optimiser's (Adam) starting learning rate.
     lr: float = 1e-2
     #: learning rate at the last step relative to ``lr`` (exponential decay).
     lr_final_ratio: float = 0.1
     #: the step at which the decay reaches ``lr_final_ratio`` and stops (0: ``steps``): a
     #: time-budgeted run's schedule need not depend on how many steps the budget allows.
-    lr_decay_steps: int = 0
+    lr_decay_steps: int = 2000
     #: a splat field (``field=gaussians``) trains on whole frames: this many per step.
     images_per_step: int = 1
     #: a splat field's loss is ``(1 - w) L1 + w (1 - SSIM)`` (3DGS's 0.2); rays have no
@@ -63,6 +69,7 @@ class TrainConfig:
     #: 21.06 dB, SSIM 0.66 -> 0.71, seat depth error 27.3 -> 3.9 mm, and twice the steps in
     #: the same 3 minutes (the density gathers at the face, so rays hold fewer samples).
     face_prior: float = 1e-3
+    #: metres from the fitted face surface within which the face prior leaves the weights free.
     face_prior_tolerance: float = 0.005
     #: the same prior from the round table's other seats: each frame's camera turned about the
     #: head's vertical axis by these yaws (degrees; [] off) sees the frame's face model, and
@@ -74,6 +81,7 @@ class TrainConfig:
     #: -> 22.10 +- 0.46 dB though it trains 626 steps instead of 844; single_face.mp4 29.38 ->
     #: 29.39 dB.
     face_prior_seats: List[float] = default(default_factory=lambda: [-60.0, -30.0, 30.0, 60.0])
+    #: rays per step of the seat prior (``face_prior_seats``).
     face_prior_seat_rays: int = 512
     #: a splat field's face-surface prior (``field=gaussians``): on each step's frame and one
     #: of its turned seat views, where the face model is seen, the rendered depth within
@@ -97,8 +105,11 @@ class TrainConfig:
     mirror: float = 0.0
     #: expression codes whose maximum density the occupancy grid keeps.
     occupancy_codes: int = 4
+    #: steps between held-out scores in the training log.
     val_every: int = 250
+    #: steps between checkpoints (a killed run resumes from the last).
     checkpoint_every: int = 250
+    #: steps between progress-bar updates of loss, PSNR and samples per ray.
     log_every: int = 10
     #: rays per chunk when rendering whole images (memory bound).
     chunk: int = 16384
@@ -157,6 +168,7 @@ class InferenceConfig:
     #: ``torch`` (the graph's modules) or ``onnx`` (ONNX Runtime on ``onnx_model``, a directory
     #: written by ``task=export``; sampler and compositor stay torch).
     backend: str = "torch"
+    #: ``backend=onnx``: the directory ``task=export`` wrote.
     onnx_model: Optional[str] = None
     #: ``warp``: fused kernels (framework/kernels/: one thread per ray marches, looks up and
     #: composites a baked field; the packed compositor); ``torch``: the plain-torch reference.
@@ -177,8 +189,9 @@ class EvaluateConfig:
     #: dataset to evaluate on; null: the one the checkpoint was trained on.
     dataset: Optional[str] = None
     #: held-out frames / novel views to evaluate (0: all).
-    max_frames: int = 0
-    max_novel_views: int = 0
+    max_frames: int = 6
+    #: ground-truth novel views to evaluate (synthetic head; 0: all).
+    max_novel_views: int = 10
     #: an avatar trained with a refiner: Adam steps of the test-time fit of each held-out
     #: frame's camera, code and colour on its left half, scored on its right half
     #: (framework/inference/test_time_fit.py; 0: off).
@@ -199,21 +212,35 @@ class RenderConfig:
 
     #: seats around the table, the subject's own included (views are rendered for the others).
     seats: int = 6
+    #: the round table's radius, metres (the subject sits at its edge).
     table_radius: float = 0.6
     #: viewers' eye height above the subject's head centre, metres.
     seat_height: float = 0.0
+    #: the seats' horizontal field of view, degrees.
     fov: float = 30.0
     #: side of the rendered square views, pixels.
-    size: int = 224
-    turntable_frames: int = 36
+    size: int = 64
+    #: frames of ``turntable.mp4``, an arc of ``turntable_degrees`` around the head.
+    turntable_frames: int = 16
+    #: the turntable's arc, degrees (centred on the frontal view).
     turntable_degrees: float = 60.0
+    #: frames per second of the written videos.
     fps: float = 12.0
     #: optional camera path: a .json list of {"camera_to_head": 4x4, "intrinsics": 3x3}.
     camera_path: Optional[str] = None
     #: expression: a dataset frame id, a .npy/.json code file, or frames to interpolate between.
     expression_frame: int = 0
+    #: a .npy/.json expression code to render instead of ``expression_frame``'s.
     expression_file: Optional[str] = None
+    #: dataset frame ids whose codes are interpolated between (a clip per pair; []: none).
     interpolate_frames: List[int] = default(default_factory=list)
+
+    def __post_init__(self) -> None:
+        check_ranges("render", self, seats=within(2, 64), table_radius=within(0.1, 10),
+                     seat_height=within(-1, 1), fov=within(1, 170), size=within(8, 4096),
+                     turntable_frames=at_least(1), turntable_degrees=within(0, 360),
+                     fps=above(0), expression_frame=at_least(0),
+                     interpolate_frames=each(at_least(0)))
 
 
 @dataclass
@@ -223,12 +250,11 @@ class BenchConfig:
     #: dataset whose held-out cameras and codes are rendered (for an untrained graph its masks
     #: also carve the occupancy grid); null: the checkpoint's dataset, or round-table seats.
     dataset: Optional[str] = None
-    #: scene box of an untrained graph without a dataset (the synthetic head's, metres).
-    aabb: List[float] = default(default_factory=lambda: [-0.1, -0.135, -0.125, 0.1, 0.23, 0.115])
     #: expression-code size of an untrained graph without a dataset.
     code_dim: int = 4
     #: timed frames (views cycle if the dataset has fewer); untimed warm-up frames before them.
     frames: int = 8
+    #: untimed warm-up frames before the timed ones.
     warmup: int = 1
     #: side of the rendered square views; 0: the dataset's image size (``render.size`` for
     #: seats).
@@ -240,7 +266,7 @@ class BenchConfig:
 
     def __post_init__(self) -> None:
         check_ranges("bench", self, frames=at_least(1), warmup=at_least(0), size=at_least(0),
-                     overhead_rounds=at_least(0), code_dim=at_least(0), aabb=box())
+                     overhead_rounds=at_least(0), code_dim=at_least(0))
 
 
 @dataclass
@@ -255,9 +281,13 @@ class StreamConfig:
     source: Optional[str] = None
     #: the FaceLandmarker bundle for real video (MediaPipe on LiteRT); null: the packaged one.
     landmark_model: Optional[str] = "${oc.env:ROUNDTABLE_FACE_LANDMARKER,null}"
+    #: the landmarker's face-detection confidence threshold.
     min_detection_confidence: float = 0.5
+    #: the landmarker's face-presence confidence threshold (below it: ``no_face``).
     min_presence_confidence: float = 0.5
+    #: stop after this many input frames; null: the whole source.
     max_frames: Optional[int] = None
+    #: process every ``stride``-th input frame.
     stride: int = 1
     #: the live pose estimator (a ``pose`` registry name), fitted to each frame's landmarks
     #: with the checkpoint's face model; its camera fields (``fov_deg``, ``intrinsics``,
@@ -369,7 +399,10 @@ class ExportConfig:
     #: ``format=web``: the owner's Ed25519 key (PEM; made there when absent) that signs the
     #: package, with the consent record of ``owner`` and ``source_clip`` (its SHA-256).
     signing_key: Optional[str] = None
+    #: ``format=web`` with ``signing_key``: the name of the person the avatar shows (the consent
+    #: record).
     owner: Optional[str] = None
+    #: ``format=web`` with ``signing_key``: the clip it was trained from (its SHA-256 is recorded).
     source_clip: Optional[str] = None
     #: random samples on which ONNX Runtime is checked against PyTorch.
     verify_samples: int = 65536
@@ -377,13 +410,17 @@ class ExportConfig:
     tolerance: float = 1e-3
 
     def __post_init__(self) -> None:
-        check_ranges("export", self, verify_samples=at_least(1), tolerance=above(0))
-        if self.format not in ("onnx", "web"):
-            raise ConfigError(f"export.format={self.format}: must be onnx or web")
-        if self.signing_key and (self.format != "web" or not self.owner or not self.source_clip):
-            raise ConfigError("export.signing_key signs a web package: give export.format=web, "
-                              "export.owner=<name> and export.source_clip=<the clip it was "
-                              "trained from>")
+        signed = self.format == "web" and bool(self.owner) and bool(self.source_clip)
+        check_ranges("export", self, format=one_of(EXPORT_FORMATS), verify_samples=at_least(1),
+                     tolerance=above(0),
+                     signing_key=Rule(lambda v: not v or signed,
+                                      "null unless export.format=web, export.owner=<name> and "
+                                      "export.source_clip=<the clip it was trained from> are "
+                                      "given (it signs a web package)"))
+
+
+#: what ``task=export`` writes: the radiance function as ONNX, or a baked avatar's web package
+EXPORT_FORMATS = ("onnx", "web")
 
 
 @dataclass
@@ -401,11 +438,14 @@ class BakeConfig:
     min_thickness: float = 1e-3
     #: fine-tuning steps of the baked tables + shading MLP on the training images (0: none).
     steps: int = 200
+    #: rays per distillation step.
     batch_rays: int = 2048
     #: frames each distillation batch is drawn from (few codes: the deformer's node network
     #: runs once per distinct code); 0: all.
     frames_per_batch: int = 4
+    #: the distillation's learning rate.
     lr: float = 1e-2
+    #: weight of the opacity-vs-mask loss in the distillation (``train.mask_weight``'s).
     mask_weight: float = 0.1
     #: sharpening in the distillation: the weights of the distortion loss and of the ray
     #: weights' entropy (``train.distortion``, ``train.weight_entropy``; 0: off). Entropy
@@ -413,6 +453,7 @@ class BakeConfig:
     #: from 17.6 to 7.9 samples per pixel with pruning, at +0.1 dB held out; distortion 1e-2
     #: and entropy 1e-3 sharpened less.
     distortion: float = 0.0
+    #: the ray weights' entropy weight in the distillation (see ``distortion``).
     weight_entropy: float = 1e-2
     #: after distillation, empty every occupancy cell whose samples weigh less than this in
     #: every pixel of ``prune_frames`` training frames rendered as inference renders
@@ -420,6 +461,7 @@ class BakeConfig:
     #: that rays would still step through. The baked vertices no remaining cell reaches are
     #: then dropped from the tables.
     prune_weight: float = 0.01
+    #: training frames whose pixels decide which cells ``prune_weight`` keeps.
     prune_frames: int = 32
     #: the baked avatar's early-termination transmittance (``sampler.early_stop_eps``; null:
     #: the trained avatar's, 1e-4): a ray stops once this little light is left behind it.
@@ -440,6 +482,9 @@ class BakeConfig:
 
 @dataclass
 class RoundtableConfig:
+    """The whole job: the run-wide keys, one slot per component kind, one section per stage."""
+
+    #: seeds every RNG of the job (torch, numpy, the samplers): a fixed step count reproduces.
     seed: int = 0
     #: ``cpu``, ``cuda``, ``cuda:1``... ; ``auto`` takes CUDA when present.
     device: str = "auto"

@@ -27,7 +27,7 @@ class DataConfig:
     #: the option's name (``synthetic``, ``video``): picks the schema when resolving.
     name: str = MISSING
     #: side of the square crop written to the dataset, in pixels.
-    image_size: int = 224
+    image_size: int = 64
     #: share of the frames (the last ones, by order) held out as ``val``: the field's
     #: self-reenactment protocol holds out the end of the clip (``held_out_split``).
     val_fraction: float = 0.1

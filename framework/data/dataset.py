@@ -83,8 +83,6 @@ def held_out_split(n_frames: int, val_fraction: float,
     positive and there are two frames or more, clamped to ``[1, n_frames - 1]``: at least one
     held-out frame and at least one train frame. A single frame is train only.
     """
-    if not 0.0 <= val_fraction < 1.0:
-        raise ConfigError(f"val_fraction={val_fraction}: must be in [0, 1)")
     n_val = math.floor(n_frames * val_fraction + 0.5)
     if val_fraction > 0 and n_frames >= 2:
         n_val = min(max(n_val, 1), n_frames - 1)

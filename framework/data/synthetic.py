@@ -17,7 +17,7 @@ import numpy as np
 
 from framework.data.config import DataConfig, data_schema
 from framework.core.errors import ConfigError, InputError
-from framework.core.ranges import Rule, above, at_least, check_ranges, within
+from framework.core.ranges import above, at_least, check_ranges, colour, within
 
 
 @data_schema("synthetic")
@@ -26,25 +26,37 @@ class SyntheticConfig(DataConfig):
     """The synthetic clip: webcam, motion ranges, landmark noise, round-table seats."""
 
     name: str = "synthetic"
+    #: frames of the generated clip.
     num_frames: int = 120
+    #: the webcam image's width, pixels.
     width: int = 320
+    #: the webcam image's height, pixels.
     height: int = 240
+    #: the clip's frame rate (the stream's arrival clock).
     fps: float = 30.0
-    #: the webcam's horizontal field of view (degrees) and the head's mean distance (metres).
+    #: the webcam's horizontal field of view, degrees.
     fov: float = 55.0
+    #: the head's mean distance from the webcam, metres.
     distance: float = 0.5
+    #: the head's shape and the motion's random draw.
     seed: int = 0
-    #: peak head rotation (degrees) and translation (metres) over the clip.
+    #: peak head yaw over the clip, degrees.
     yaw_range: float = 40.0
+    #: peak pitch, degrees.
     pitch_range: float = 20.0
+    #: peak roll, degrees.
     roll_range: float = 5.0
+    #: peak head translation, metres.
     translation_range: float = 0.03
     #: std of the Gaussian noise on the synthetic landmark source's 2-D points (pixels).
     landmark_noise_px: float = 0.0
+    #: the webcam image's background colour (RGB in [0, 1]).
     background: List[float] = field(default_factory=lambda: [0.35, 0.42, 0.48])
-    #: round table for the ground-truth novel views: seats, radius (m), seat camera fov (deg).
+    #: seats of the round table the ground-truth novel views are rendered from.
     seats: int = 6
+    #: that table's radius, metres.
     seat_radius: float = 0.6
+    #: that table's seat cameras' horizontal field of view, degrees.
     seat_fov: float = 25.0
 
     def __post_init__(self) -> None:
@@ -52,14 +64,12 @@ class SyntheticConfig(DataConfig):
         if self.codes != "fit":
             raise ConfigError("data.codes=blendshapes needs MediaPipe's scores of a real clip "
                               "(data=video); the synthetic head has fitted codes only")
-        colour = Rule(lambda v: len(v) == 3 and all(0.0 <= c <= 1.0 for c in v),
-                      "3 values in [0, 1]")
         check_ranges("data", self, num_frames=at_least(1), width=within(16, 4096),
                      height=within(16, 4096), fps=above(0), fov=within(5.0, 120.0),
                      distance=within(0.25, 5.0), yaw_range=within(0.0, 80.0),
                      pitch_range=within(0.0, 45.0), roll_range=within(0.0, 45.0),
                      translation_range=within(0.0, 0.2), landmark_noise_px=within(0.0, 50.0),
-                     background=colour, seats=within(2, 64), seat_radius=within(0.2, 5.0),
+                     background=colour(), seats=within(2, 64), seat_radius=within(0.2, 5.0),
                      seat_fov=within(5.0, 120.0))
 
 

@@ -207,13 +207,19 @@ class VideoDataConfig(DataConfig):
 
     #: a video file, an image folder, or a camera index (``0``).
     source: str = ""
+    #: read every ``stride``-th frame of the source.
     stride: int = 1
+    #: first frame read (source frame index).
     start: int = 0
+    #: frame index to stop before; null: the end of the source.
     end: Optional[int] = None
+    #: frames kept at most (after ``stride``); null: all.
     max_frames: Optional[int] = None
     #: the FaceLandmarker bundle (``face_landmarker.task``); null: the packaged one.
     landmark_model: Optional[str] = "${oc.env:ROUNDTABLE_FACE_LANDMARKER,null}"
+    #: the landmarker's face-detection confidence threshold.
     min_detection_confidence: float = 0.5
+    #: the landmarker's face-presence confidence threshold.
     min_presence_confidence: float = 0.5
     #: temporal smoothing of the landmarks (Gaussian sigma in frames; 0: off).
     smoothing: float = 1.0
@@ -221,16 +227,21 @@ class VideoDataConfig(DataConfig):
     mask: str = "segmentation"
     #: the selfie segmentation ``.tflite``; null: the packaged one.
     segmentation_model: Optional[str] = "${oc.env:ROUNDTABLE_SEGMENTATION,null}"
+    #: segmentation score above which a pixel is the person.
     mask_threshold: float = 0.5
-    #: hull fallback: hair / neck extension and dilation, as shares of the face size.
+    #: hull fallback: the hair's extension above the brow (face sizes).
     hull_hair: float = 0.45
+    #: the hull's neck extension below the chin (face sizes).
     hull_neck: float = 0.5
+    #: the hull's dilation (face sizes).
     hull_grow: float = 0.08
-    #: crop side as a multiple of the landmark extent; upward shift of its centre (face sizes).
+    #: crop side as a multiple of the landmark extent.
     crop_scale: float = 1.9
+    #: upward shift of the crop's centre (face sizes).
     crop_shift_up: float = 0.12
     #: temporal smoothing of the crop box (sigma in frames).
     crop_smoothing: float = 2.0
+    #: show a progress bar while preprocessing.
     progress: bool = True
 
     def __post_init__(self) -> None:

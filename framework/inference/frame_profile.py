@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from framework.core.config import BenchConfig, inference_options
-from framework.core.errors import InputError, RoundtableError
+from framework.core.errors import ConfigError, InputError, RoundtableError
 from framework.core.profiling import CATEGORIES, PROFILER, Profiler
 from framework.rendering.renderer import Renderer
 
@@ -85,7 +85,7 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
         from framework.rendering.graph import AvatarGraph
 
         dataset = Dataset.load(opts.dataset) if opts.dataset else None
-        aabb = dataset.scene_aabb if dataset is not None else opts.aabb
+        aabb = dataset.scene_aabb if dataset is not None else synthetic_box(cfg)
         code_dim = dataset.expression_dim if dataset is not None else opts.code_dim
         graph = AvatarGraph(cfg, torch.as_tensor(aabb, dtype=torch.float32), code_dim)
         graph.to(device).eval()
@@ -109,6 +109,21 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
     return Setup(renderer, views, normalise, estimator,
                  f"{what}; {len(views)} distinct views of {views[0].height}x{views[0].width}; "
                  f"renderer {renderer.active}; {renderer.path_report()}")
+
+
+def synthetic_box(cfg) -> np.ndarray:
+    """The scene box of ``data=synthetic``'s head (the box its datasets get): an untrained
+    graph without a dataset has no other."""
+    from framework.data.config import resolve_data_config
+    from framework.data.synthetic import SyntheticConfig
+    from framework.data.synthetic_head import SyntheticHead
+
+    data = resolve_data_config(cfg.data) if cfg.get("data") is not None else None
+    if not isinstance(data, SyntheticConfig):
+        raise ConfigError("task=bench without avatar or bench.dataset times an untrained graph "
+                          "in the synthetic head's box: give data=synthetic or bench.dataset="
+                          "<dataset dir>")
+    return SyntheticHead(data.seed).scene_aabb()
 
 
 def carve_occupancy(graph, dataset) -> None:

@@ -5,6 +5,7 @@ from dataclasses import dataclass
 import torch
 
 from framework.core.contracts import Encoder
+from framework.core.ranges import Rule, check_ranges
 from framework.core.registry import ComponentConfig, register
 
 
@@ -15,6 +16,9 @@ class IdentityEncoder(Encoder):
     @dataclass
     class Config(ComponentConfig):
         scale: float = 1.0
+
+        def __post_init__(self) -> None:
+            check_ranges("encoder", self, scale=Rule(lambda v: v != 0, "non-zero"))
 
     def __init__(self, cfg: Config, in_dim: int):
         super().__init__()
