@@ -41,7 +41,7 @@ def clip_estimator(checkpoint: str, source, frames: int):
     import cv2
     from omegaconf import open_dict
 
-    from framework.inference.avatar import load_for_inference
+    from framework.inference.loading import load_for_inference
     from framework.inference.live import live_runner, open_source
     from tests.conftest import compose
 

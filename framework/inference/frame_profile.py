@@ -70,7 +70,7 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
     from framework.data.dataset import Dataset
 
     if cfg.avatar:
-        from framework.inference.avatar import load_for_inference
+        from framework.inference.loading import load_for_inference
 
         avatar, renderer = load_for_inference(cfg.avatar, cfg)
         graph, background, normalise = avatar.graph, avatar.background, avatar.normalise

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from framework.inference.avatar import avatar_path
+from framework.inference.loading import avatar_path
 from framework.training.bake import bake_checkpoint
 from framework.core.config import BakeConfig, device_of
 from framework.core.contracts import Task

@@ -50,7 +50,7 @@ class EvaluateTask(Task):
 
     def run(self, cfg, output_dir):
         from framework.data.dataset import Dataset
-        from framework.inference.avatar import avatar_path, load_for_inference
+        from framework.inference.loading import avatar_path, load_for_inference
         from framework.inference.scorecard import scorecard
 
         opts = cfg.evaluate

@@ -30,7 +30,7 @@ class ExportTask(Task):
     def run(self, cfg, output_dir):
         from omegaconf import OmegaConf
 
-        from framework.inference.avatar import avatar_path, load_avatar
+        from framework.inference.loading import avatar_path, load_avatar
         from framework.inference.onnx_export import export_onnx
 
         opts = OmegaConf.to_object(cfg.export)

@@ -31,7 +31,7 @@ class MainTask(Task):
 
     def run(self, cfg, output_dir):
         from framework.data.dataset import Dataset
-        from framework.inference.avatar import load_for_inference
+        from framework.inference.loading import load_for_inference
         from framework.inference.evaluation import headline
         from framework.inference.render_outputs import render_all
         from framework.inference.scorecard import scorecard

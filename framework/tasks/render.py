@@ -23,7 +23,7 @@ class RenderTask(Task):
         check_render_size(cfg)
 
     def run(self, cfg, output_dir):
-        from framework.inference.avatar import avatar_path, load_for_inference
+        from framework.inference.loading import avatar_path, load_for_inference
         from framework.inference.render_outputs import render_all
 
         avatar, renderer = load_for_inference(avatar_path(cfg), cfg)

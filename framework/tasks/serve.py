@@ -33,7 +33,7 @@ class ServeTask(Task):
         from omegaconf import OmegaConf
 
         from framework.inference.access import token_for
-        from framework.inference.avatar import avatar_path, load_for_inference
+        from framework.inference.loading import avatar_path, load_for_inference
         from framework.inference.live import live_runner, open_source, write_frame_log
         from framework.inference.web.server import call_routes
         from framework.kernels.warp_runtime import shutdown_pool

@@ -23,7 +23,7 @@ class StreamTask(Task):
     def run(self, cfg, output_dir) -> Dict[str, float]:
         from omegaconf import OmegaConf
 
-        from framework.inference.avatar import avatar_path, load_for_inference
+        from framework.inference.loading import avatar_path, load_for_inference
         from framework.inference.live import open_source
 
         opts = OmegaConf.to_object(cfg.stream)

@@ -24,7 +24,7 @@ class ViewTask(Task):
         from omegaconf import OmegaConf
 
         from framework.inference.access import is_loopback
-        from framework.inference.avatar import avatar_path, load_for_inference
+        from framework.inference.loading import avatar_path, load_for_inference
         from framework.inference.viewer import Viewer, clip_codes
         from framework.core.extras import import_extra
 
