@@ -125,7 +125,7 @@ def pack(n_rays: int, spr: int, seed: int = 0):
 
 
 def composite_cases(batch_rays: int, view_rays: int, spr: int, repeats: int) -> List[Dict]:
-    from framework.kernels.compositing import composite
+    from framework.kernels.composite_warp import composite_warp
 
     def ref(sigma, rgb, t0, t1, rays, n):
         s = Samples(positions=t0.new_zeros(len(t0), 3), t_starts=t0, t_ends=t1,
@@ -133,7 +133,7 @@ def composite_cases(batch_rays: int, view_rays: int, spr: int, repeats: int) -> 
         return render.composite(sigma, rgb, s, 0.5)
 
     def fast(sigma, rgb, t0, t1, rays, n):
-        return composite(sigma, rgb, t0, t1, rays, n, 0.5)
+        return composite_warp(sigma, rgb, t0, t1, rays, n, 0.5)
 
     keys = ("rgb", "opacity", "depth", "weights")
     train = pack(batch_rays, spr)

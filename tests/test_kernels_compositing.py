@@ -1,4 +1,4 @@
-"""Warp packed compositor (framework/kernels/compositing.py) against framework.rendering.compositing.composite:
+"""Warp packed compositor (framework/kernels/composite_warp.py) against framework.rendering.compositing.composite:
 outputs and gradients, the stability suite's extremes (sigma 0 / 1e6 / 1e30 / inf, delta -> 0,
 rays without samples, M = 0), input errors, gradcheck in float64, CPU thread split."""
 
@@ -9,8 +9,8 @@ from torch.autograd import gradcheck
 from framework.rendering import compositing as render
 from framework.core.contracts import Samples
 from framework.core.errors import InputError
-from framework.kernels import compositing
-from framework.kernels.compositing import composite
+from framework.kernels import composite_warp as kernel
+from framework.kernels.composite_warp import composite_warp
 
 
 def pack(seed=0, n_rays=60, max_samples=7, dtype=torch.float32):
@@ -43,7 +43,7 @@ def check(sigma, rgb, t_starts, t_ends, ray_indices, n_rays, background=0.0, ato
     """Kernel outputs vs the reference in float32, gradients vs the reference's autograd in
     float64 (the reference's own float32 rounding is not the yardstick)."""
     s, c = sigma.clone().requires_grad_(True), rgb.clone().requires_grad_(True)
-    out = composite(s, c, t_starts, t_ends, ray_indices, n_rays, background)
+    out = composite_warp(s, c, t_starts, t_ends, ray_indices, n_rays, background)
     ref = reference(sigma, rgb, t_starts, t_ends, ray_indices, n_rays, background)
     for key in ("rgb", "opacity", "depth", "weights"):
         assert out[key].dtype == ref[key].dtype
@@ -92,7 +92,8 @@ def test_vanishing_and_reversed_intervals(delta):
 def test_tiny_thickness_keeps_relative_precision():
     """alpha = -expm1(-tau) without cancellation: a weight of 1e-9 is 1e-9, not 0 or 1.19e-7."""
     t0 = torch.zeros(1)
-    out = composite(torch.tensor([1e-9]), torch.ones(1, 3), t0, t0 + 1, torch.zeros(1).long(), 1)
+    out = composite_warp(torch.tensor([1e-9]), torch.ones(1, 3), t0, t0 + 1,
+                         torch.zeros(1).long(), 1)
     torch.testing.assert_close(out["weights"], torch.tensor([1e-9]), atol=0, rtol=1e-6)
 
 
@@ -102,7 +103,7 @@ def test_no_samples_and_no_rays():
     out = check(zero, torch.zeros(0, 3), zero, zero, rays, 4, torch.tensor([0.1, 0.2, 0.3]))
     torch.testing.assert_close(out["rgb"], torch.tensor([[0.1, 0.2, 0.3]]).expand(4, 3))
     sigma = torch.zeros(0, requires_grad=True)
-    out = composite(sigma, torch.zeros(0, 3), zero, zero, rays, 0)
+    out = composite_warp(sigma, torch.zeros(0, 3), zero, zero, rays, 0)
     assert out["rgb"].shape == (0, 3) and out["weights"].shape == (0,)
     out["weights"].sum().backward()
     assert sigma.grad.shape == (0,)
@@ -115,14 +116,14 @@ def test_gradcheck_float64():
     bg = torch.rand(3, dtype=torch.float64, requires_grad=True)
 
     def f(sigma, rgb, bg):
-        out = composite(sigma, rgb, t0, t1, rays, n, bg)
+        out = composite_warp(sigma, rgb, t0, t1, rays, n, bg)
         return out["rgb"], out["opacity"], out["depth"], out["weights"]
     assert gradcheck(f, (sigma, rgb, bg), eps=1e-6, atol=1e-6)
 
 
 def test_half_inputs_composite_in_float32():
     sigma, rgb, t0, t1, rays, n = pack(4)
-    out = composite(sigma.half(), rgb.half(), t0.half(), t1.half(), rays, n)
+    out = composite_warp(sigma.half(), rgb.half(), t0.half(), t1.half(), rays, n)
     ref = reference(sigma.half(), rgb.half(), t0.half(), t1.half(), rays, n)
     for key in out:
         assert out[key].dtype == torch.float16
@@ -140,11 +141,11 @@ def test_bad_inputs_raise_one_line_input_errors():
            ((sigma[:, None], rgb, t0, t1, rays, n), "sigma: expected shape")]
     for args, match in bad:
         with pytest.raises(InputError, match=match):
-            composite(*args)
+            composite_warp(*args)
     with pytest.raises(InputError, match="background"):
-        composite(sigma, rgb, t0, t1, rays, n, torch.zeros(2))
+        composite_warp(sigma, rgb, t0, t1, rays, n, torch.zeros(2))
     with pytest.raises(InputError, match="t_starts/t_ends"):
-        composite(sigma, rgb, t0.requires_grad_(True), t1, rays, n)
+        composite_warp(sigma, rgb, t0.requires_grad_(True), t1, rays, n)
 
 
 def test_split_over_cpu_threads_matches_one_thread():
@@ -155,7 +156,7 @@ def test_split_over_cpu_threads_matches_one_thread():
         for k in (1, 2):
             torch.set_num_threads(k)
             s = sigma.clone().requires_grad_(True)
-            out = composite(s, rgb, t0, t1, rays, n)
+            out = composite_warp(s, rgb, t0, t1, rays, n)
             results.append([out["rgb"], out["weights"], *torch.autograd.grad(loss(out), [s])])
     finally:
         torch.set_num_threads(threads)
@@ -164,5 +165,5 @@ def test_split_over_cpu_threads_matches_one_thread():
 
 
 def test_constants_agree_with_the_reference():
-    assert compositing.TAU_MAX == render.TAU_MAX
-    assert compositing.DEPTH_EPS == render._DEPTH_EPS
+    assert kernel.TAU_MAX == render.TAU_MAX
+    assert kernel.DEPTH_EPS == render._DEPTH_EPS

@@ -5,7 +5,7 @@ Each kernel has a torch implementation that stays the reference and the fallback
 (all cores, see ``warp_runtime``) and on ``cuda``; torch and Warp share memory (no copies).
 
 * ``hash_encoding``: Instant-NGP hash encoding forward + backward (``HashEncoder``'s layout).
-* ``compositing``: the packed compositor forward + backward (``framework.rendering.compositing.composite``).
+* ``composite_warp``: the packed compositor forward + backward (``framework.rendering.compositing.composite``).
 * ``march``: the fused inference marcher for a baked field (occupancy DDA, per-frame warp grid,
   sparse baked grid, early termination), with its plain-torch reference.
 

@@ -45,7 +45,7 @@ from framework.core.contracts import OccupancyGrid, Rays, SparseGrid
 from framework.core.errors import InputError
 from framework.geometry import grid
 from framework.geometry.warp_lattice import FrameWarp
-from framework.kernels.compositing import DEPTH_EPS, TAU_MAX, one_minus_exp
+from framework.kernels.composite_warp import DEPTH_EPS, TAU_MAX, one_minus_exp
 from framework.kernels.warp_runtime import array, device_of, launch, warp
 
 wp = warp()

@@ -110,8 +110,8 @@ Compositor = Callable[..., Dict[str, torch.Tensor]]
 def fused_composite(sigma: torch.Tensor, rgb: torch.Tensor, samples: Samples,
                     background: Union[torch.Tensor, float] = 0.0) -> Dict[str, torch.Tensor]:
     """:func:`composite` (forward and backward) as one Warp thread per ray
-    (framework/kernels/compositing.py)."""
-    from framework.kernels.compositing import composite as fused
+    (framework/kernels/composite_warp.py)."""
+    from framework.kernels.composite_warp import composite_warp as fused
 
     return fused(sigma, rgb, samples.t_starts, samples.t_ends, samples.ray_indices,
                  samples.n_rays, background)

@@ -228,7 +228,7 @@ class _Composite(torch.autograd.Function):
                 d_rgb if ctx.needs_input_grad[1] else None, None, None, None, None)
 
 
-def composite(sigma: torch.Tensor, rgb: torch.Tensor, t_starts: torch.Tensor,
+def composite_warp(sigma: torch.Tensor, rgb: torch.Tensor, t_starts: torch.Tensor,
               t_ends: torch.Tensor, ray_indices: torch.Tensor, n_rays: int,
               background: Union[torch.Tensor, float] = 0.0) -> Dict[str, torch.Tensor]:
     """Volume-render packed samples (``sigma [M]``, ``rgb [M, 3]`` over ``[t_starts, t_ends]``
@@ -248,8 +248,8 @@ def composite(sigma: torch.Tensor, rgb: torch.Tensor, t_starts: torch.Tensor,
         raise InputError("composite kernels=warp: no gradient w.r.t. t_starts/t_ends; detach "
                          "them or use kernels=torch")
     if sigma.dtype in (torch.float16, torch.bfloat16):  # as the reference: float32 inside
-        out = composite(sigma.float(), rgb.float(), t_starts.float(), t_ends.float(),
-                        ray_indices, n_rays, background)
+        out = composite_warp(sigma.float(), rgb.float(), t_starts.float(), t_ends.float(),
+                             ray_indices, n_rays, background)
         return {k: v.to(sigma.dtype) for k, v in out.items()}
     if sigma.dtype not in _DTYPES:
         raise InputError(f"composite kernels=warp: sigma must be a float tensor, got {sigma.dtype}")
