@@ -83,7 +83,7 @@ def test_held_out_split_takes_the_last_frames(n, fraction, n_val):
 
 
 def test_held_out_split_is_the_last_tenth_by_default_for_every_clip_length():
-    from framework.data.config import DataConfig
+    from framework.data.schema import DataConfig
 
     fraction = DataConfig(name="x").val_fraction
     assert fraction == 0.1

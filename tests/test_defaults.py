@@ -10,7 +10,7 @@ from omegaconf import OmegaConf
 from framework.core import config as schema
 from framework.core import registry
 from framework.core.errors import ConfigError
-from framework.data.config import resolve_data_config
+from framework.data.schema import resolve_data_config
 from tests.conftest import compose
 
 SECTIONS = {"train": schema.TrainConfig, "evaluate": schema.EvaluateConfig,

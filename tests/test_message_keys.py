@@ -55,7 +55,7 @@ def mentioned_keys():
 def option_fields(kind: str):
     """The keys some registered option of ``kind`` (or data source) declares."""
     from framework.core.discovery import load_plugins
-    from framework.data.config import DataConfig
+    from framework.data.schema import DataConfig
 
     load_plugins()
     if kind == "data":

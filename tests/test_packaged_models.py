@@ -82,7 +82,7 @@ def test_a_user_model_overrides_without_matching_the_packaged_digest(tmp_path):
 
 def test_default_paths_are_the_packaged_models_and_env_variables_override(monkeypatch):
     import framework.data.video  # noqa: F401  (the video schema)
-    from framework.data.config import resolve_data_config
+    from framework.data.schema import resolve_data_config
 
     for var in ("ROUNDTABLE_FACE_LANDMARKER", "ROUNDTABLE_SEGMENTATION"):
         monkeypatch.delenv(var, raising=False)

@@ -54,7 +54,7 @@ def avatar_path(tiny_avatar):
 
 @pytest.fixture(scope="module")
 def clip():
-    from framework.data.config import resolve_data_config
+    from framework.data.schema import resolve_data_config
     from framework.data.synthetic import generate_clip
 
     return generate_clip(resolve_data_config(compose(DATA + ["data.num_frames=4"]).data))

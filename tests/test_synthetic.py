@@ -5,7 +5,7 @@ import pytest
 from omegaconf import OmegaConf
 from scipy.ndimage import binary_dilation
 
-from framework.data.config import resolve_data_config
+from framework.data.schema import resolve_data_config
 from framework.data.raycast import Raycaster, render
 from framework.data.synthetic import SyntheticConfig, generate_clip, motion
 from framework.data.synthetic_head import SyntheticHead

@@ -19,7 +19,7 @@ from typing import Iterator, List, Optional, Union
 
 import numpy as np
 
-from framework.data.config import DataConfig, data_schema
+from framework.data.schema import DataConfig, data_schema
 from framework.core.errors import ConfigError, InputError
 from framework.core.ranges import above, at_least, check_ranges, one_of
 

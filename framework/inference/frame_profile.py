@@ -114,7 +114,7 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
 def synthetic_box(cfg) -> np.ndarray:
     """The scene box of ``data=synthetic``'s head (the box its datasets get): an untrained
     graph without a dataset has no other."""
-    from framework.data.config import resolve_data_config
+    from framework.data.schema import resolve_data_config
     from framework.data.synthetic import SyntheticConfig
     from framework.data.synthetic_head import SyntheticHead
 

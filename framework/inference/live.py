@@ -307,7 +307,7 @@ def open_source(cfg, opts, code_source: str = "fit"):
     from framework.data.video import VideoSource
 
     if opts.source is None:
-        from framework.data.config import resolve_data_config
+        from framework.data.schema import resolve_data_config
         from framework.data.synthetic import generate_clip
         from framework.data.video import Frame
 

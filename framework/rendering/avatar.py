@@ -93,7 +93,7 @@ def avatar_from(saved: Mapping[str, Any], path: "str | Path", device: str = "cpu
 
 
 def _code_source(saved, path) -> str:
-    from framework.data.config import CODE_SOURCES
+    from framework.data.schema import CODE_SOURCES
 
     source = saved.get("code_source", "fit")
     if source not in CODE_SOURCES:

@@ -15,7 +15,7 @@ from framework.core.contracts import Task
 from framework.core.io import write_text
 from framework.core.ranges import Rule, check_ranges
 from framework.core.registry import ComponentConfig, register
-from framework.data.config import DataConfig
+from framework.data.schema import DataConfig
 from framework.data.synthetic import SyntheticConfig
 from framework.data.video import VideoDataConfig
 

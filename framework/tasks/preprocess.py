@@ -54,7 +54,7 @@ class PreprocessTask(Task):
         from omegaconf import OmegaConf
 
         from framework.data.capture import capture_dataset
-        from framework.data.config import resolve_data_config
+        from framework.data.schema import resolve_data_config
 
         if cfg.get("data") is None:
             raise ConfigError("task=preprocess needs a data source: data=video "

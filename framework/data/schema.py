@@ -66,7 +66,7 @@ def data_schema(name: str) -> Callable[[Type[T]], Type[T]]:
 
         if not (dataclasses.is_dataclass(cls) and issubclass(cls, DataConfig)):
             raise TypeError(f"{cls.__qualname__}: a data schema is a dataclass subclassing "
-                            "framework.data.config.DataConfig")
+                            "framework.data.schema.DataConfig")
         old = _SCHEMAS.get(name)
         if old is not None and old is not cls:
             raise ConfigError(f"data schema '{name}' is defined twice: by "
