@@ -81,7 +81,7 @@ def test_turned_cameras_circle_the_head_about_its_vertical_axis():
 def test_seat_rays_hit_the_face_model_at_their_depth_from_the_turned_cameras(tmp_path):
     from framework.data.landmarks.mediapipe import packaged_face_triangles
     from framework.data.face_model import FaceModel
-    from framework.data.raycast import _intersector
+    from framework.data.raycast import intersector
 
     dataset, eye, _ = _canonical_face_dataset(tmp_path, frames=2)
     aabb = torch.tensor([-0.3, -0.3, -0.3, 0.3, 0.3, 0.3])
@@ -92,7 +92,7 @@ def test_seat_rays_hit_the_face_model_at_their_depth_from_the_turned_cameras(tmp
     o = rays.origins.double().numpy()
     d = rays.directions.double().numpy()
     vertices = FaceModel.load(dataset.face_model_path).shape(np.zeros(1))[:468]
-    _, idx, loc = _intersector(vertices, packaged_face_triangles()).intersects_id(
+    _, idx, loc = intersector(vertices, packaged_face_triangles()).intersects_id(
         o, d, multiple_hits=False, return_locations=True)
     assert len(idx) == len(o)  # every drawn ray hits the face model ...
     t = np.einsum("ij,ij->i", loc - o[idx], d[idx])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from framework.inference.viewer import Refiner, viser_camera
+from framework.inference.viewer import RenderSchedule, viser_camera
 from tests.browser import browser
 from tests.conftest import compose
 from tests.tiny_avatar import DATA
@@ -39,7 +39,7 @@ def test_viser_camera_is_the_renderers_camera():
 
 
 def test_refiner_previews_a_change_at_once_and_refines_once_settled():
-    r = Refiner(preview=16, size=64, settle_s=0.3)
+    r = RenderSchedule(preview=16, size=64, settle_s=0.3)
     assert r.next(0.0) is None and r.due_in(0.0) is None  # nothing to show yet
     r.changed(0.0)  # a tab connects
     assert r.next(0.0) == 16
@@ -50,7 +50,7 @@ def test_refiner_previews_a_change_at_once_and_refines_once_settled():
     r.changed(6.1)  # moving on: one preview answers both changes
     assert r.next(6.15) == 16 and r.next(6.2) is None
     assert r.next(6.39) is None and r.next(6.4) == 64  # settle counts from the last change
-    same = Refiner(preview=64, size=64, settle_s=0.3)  # nothing to refine
+    same = RenderSchedule(preview=64, size=64, settle_s=0.3)  # nothing to refine
     same.changed(0.0)
     assert same.next(0.0) == 64 and same.next(9.0) is None
 

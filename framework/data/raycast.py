@@ -33,7 +33,7 @@ class ColouredMesh:
     static_key: object = None
 
 
-def _intersector(vertices: np.ndarray, faces: np.ndarray):
+def intersector(vertices: np.ndarray, faces: np.ndarray):
     import trimesh
 
     return trimesh.Trimesh(vertices, faces, process=False, validate=False).ray
@@ -59,12 +59,12 @@ class Raycaster:
         if n_static:
             if self._static_key is not mesh.static_key:
                 self._static_key = mesh.static_key
-                self._static = _intersector(mesh.vertices, mesh.faces[:n_static])
+                self._static = intersector(mesh.vertices, mesh.faces[:n_static])
             groups.append((0, self._static))
         if n_static < len(mesh.faces):
             if self._dynamic_of is not mesh:
                 self._dynamic_of = mesh
-                self._dynamic = _intersector(mesh.vertices, mesh.faces[n_static:])
+                self._dynamic = intersector(mesh.vertices, mesh.faces[n_static:])
             groups.append((n_static, self._dynamic))
         best = np.full(len(origins), np.inf)
         face = np.full(len(origins), -1)

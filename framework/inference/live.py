@@ -58,7 +58,7 @@ def head_motion(head_to_camera: np.ndarray, reference_translation: np.ndarray) -
 
 
 @dataclass
-class FrameRecord:
+class FrameOutcome:
     """What happened to one input frame (the per-frame log, ``stream_frames.json``)."""
 
     index: int
@@ -79,7 +79,7 @@ class LiveFrame:
 
 @dataclass
 class LiveStats:
-    frames: List[FrameRecord] = field(default_factory=list)
+    frames: List[FrameOutcome] = field(default_factory=list)
     #: the renderer's render path and why faster ones were skipped (``Renderer.path_report``)
     render_path: str = ""
 
@@ -255,7 +255,7 @@ class LiveStream:
                 else frame.time_s - first_time
             action = schedule(arrival, free_at, self.realtime, self.drop_late,
                               previous_reused)
-            record = FrameRecord(frame.index, 1000.0 * arrival, "dropped")
+            record = FrameOutcome(frame.index, 1000.0 * arrival, "dropped")
             if action != "drop":
                 start = max(arrival, free_at)
                 result = self.process(frame, fresh=action == "process")

@@ -56,7 +56,7 @@ def viser_camera(wxyz: Sequence[float], position: Sequence[float], fov_y: float,
     return K, c2h, height, width
 
 
-class Refiner:
+class RenderSchedule:
     """When to render one tab's view, and how high: a change renders a preview at once; a view
     unchanged for ``settle_s`` is refined once to ``size``. Not thread-safe (the viewer locks)."""
 
@@ -116,7 +116,7 @@ class Viewer:
             else torch.zeros(dim, device=avatar.device)
         self._lock = threading.Lock()
         self._wake, self._stop = threading.Event(), threading.Event()
-        self._tabs: Dict[int, Tuple[object, Refiner]] = {}
+        self._tabs: Dict[int, Tuple[object, RenderSchedule]] = {}
         self._playing, self._next_tick, self._frame = False, 0.0, 0
 
         self.server = viser.ViserServer(host=opts.host, port=opts.port, label="Roundtable",
@@ -200,10 +200,10 @@ class Viewer:
 
     # -- tabs
     def _connected(self, client) -> None:
-        refiner = Refiner(self.opts.preview_size, self.opts.size, self.opts.settle_s)
-        refiner.changed(time.monotonic())  # its first view
+        schedule = RenderSchedule(self.opts.preview_size, self.opts.size, self.opts.settle_s)
+        schedule.changed(time.monotonic())  # its first view
         with self._lock:
-            self._tabs[client.client_id] = (client, refiner)
+            self._tabs[client.client_id] = (client, schedule)
             self.tabs_seen += 1
         client.camera.on_update(lambda _: self._changed(client.client_id))
         self._wake.set()
@@ -217,9 +217,9 @@ class Viewer:
         """A tab's camera moved (``client_id``) or the expression changed (every tab)."""
         now = time.monotonic()
         with self._lock:
-            for tab_id, (_, refiner) in self._tabs.items():
+            for tab_id, (_, schedule) in self._tabs.items():
                 if client_id is None or tab_id == client_id:
-                    refiner.changed(now)
+                    schedule.changed(now)
         self._wake.set()
 
     # -- the render thread
@@ -229,7 +229,7 @@ class Viewer:
             now = time.monotonic()
             self._advance(now)
             with self._lock:
-                jobs = [(client, refiner.next(now)) for client, refiner in self._tabs.values()]
+                jobs = [(client, schedule.next(now)) for client, schedule in self._tabs.values()]
                 code = self._code.clone()
             for client, height in jobs:
                 if height is not None:

@@ -42,7 +42,7 @@ from framework.core.errors import ConfigError, InputError
 from framework.core.jsonread import parse_json
 from framework.inference.access import is_loopback, token_ok
 from framework.inference.door import OneLineRunner, one_line, one_line_errors, unusable_sdp
-from framework.inference.live import STAGES, FrameRecord, pad_even
+from framework.inference.live import STAGES, FrameOutcome, pad_even
 
 #: RTP's video clock
 VIDEO_CLOCK = 90_000
@@ -208,7 +208,7 @@ class Pipeline:
                 replaced = self._mailbox.put(Arrival(frame, at, epoch_ms))
                 if replaced is not None:
                     self.dropped += 1
-                    self.runner.stats.frames.append(FrameRecord(
+                    self.runner.stats.frames.append(FrameOutcome(
                         replaced.frame.index, 1000.0 * (replaced.at - self._t0), "dropped"))
             if self.live_camera or not self.replay or first is None:
                 return
@@ -222,7 +222,7 @@ class Pipeline:
                 return
             result = self.runner.process(item.frame)
             ms = {**result.ms, "latency": 1000.0 * (time.monotonic() - item.at)}
-            self.runner.stats.frames.append(FrameRecord(
+            self.runner.stats.frames.append(FrameOutcome(
                 item.frame.index, 1000.0 * (item.at - self._t0), result.status, ms))
             views = [pad_even(v) for v in result.views]
             if self.marker:

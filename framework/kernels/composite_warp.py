@@ -31,7 +31,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from framework.core.errors import InputError
-from framework.kernels.warp_runtime import array, device_of, launch, warp
+from framework.kernels.warp_runtime import array, warp_device, launch, warp
 
 wp = warp()
 wp.set_module_options({"enable_backward": False})  # the backward is written by hand below
@@ -188,7 +188,7 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, sigma, rgb, t_starts, t_ends, ray_indices, n_rays: int):
-        m, device = sigma.shape[0], device_of(sigma)
+        m, device = sigma.shape[0], warp_device(sigma)
         starts = torch.zeros(n_rays, dtype=torch.int32, device=sigma.device)
         ends = torch.zeros_like(starts)
         color = sigma.new_zeros(n_rays, 3)
@@ -223,7 +223,7 @@ class _Composite(torch.autograd.Function):
                     array(t_ends), array(weights), array(trans),
                     array(grad(g_color, n_rays, 3)), array(grad(g_opacity, n_rays)),
                     array(grad(g_depth_sum, n_rays)), array(grad(g_weights, m)),
-                    array(d_sigma), array(d_rgb)], device_of(sigma))
+                    array(d_sigma), array(d_rgb)], warp_device(sigma))
         return (d_sigma if ctx.needs_input_grad[0] else None,
                 d_rgb if ctx.needs_input_grad[1] else None, None, None, None, None)
 

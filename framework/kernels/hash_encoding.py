@@ -33,7 +33,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from framework.core.errors import ConfigError
-from framework.kernels.warp_runtime import (MIN_SPLIT, array, device_of, ensure_loaded,
+from framework.kernels.warp_runtime import (MIN_SPLIT, array, warp_device, ensure_loaded,
                                             launch, run_parallel, warp)
 
 wp = warp()
@@ -166,7 +166,7 @@ class _HashEncode(torch.autograd.Function):
         if n:
             launch(encode, n, [array(x), array(table, vec), array(res), array(offsets),
                                num_dense, wp.uint32(mask), array(out.view(n, levels, nf), vec),
-                               int(need_jac), array(jac, vec)], device_of(x))
+                               int(need_jac), array(jac, vec)], warp_device(x))
         ctx.save_for_backward(x, res, offsets, jac if need_jac else None)
         ctx.table_shape = table.shape
         return out
@@ -176,7 +176,7 @@ class _HashEncode(torch.autograd.Function):
     def backward(ctx, grad_out):
         x, res, offsets, jac = ctx.saved_tensors
         need_x, need_table = ctx.needs_input_grad[:2]
-        n, levels, device = x.shape[0], res.shape[0], device_of(x)
+        n, levels, device = x.shape[0], res.shape[0], warp_device(x)
         nf = ctx.table_shape[1]
         _, encode_grad, vec = _kernels(nf, _DTYPES[x.dtype])
         grad_table = x.new_zeros(ctx.table_shape) if need_table else None

@@ -46,7 +46,7 @@ from framework.core.errors import InputError
 from framework.geometry import grid
 from framework.geometry.warp_lattice import FrameWarp
 from framework.kernels.composite_warp import DEPTH_EPS, TAU_MAX, one_minus_exp
-from framework.kernels.warp_runtime import array, device_of, launch, warp
+from framework.kernels.warp_runtime import array, warp_device, launch, warp
 
 wp = warp()
 wp.set_module_options({"enable_backward": False})
@@ -485,7 +485,7 @@ def _march_warp(rays: Rays, occupancy: OccupancyGrid, baked: SparseGrid,
             float(occupancy.step_size), float(occupancy.early_stop_eps),
             float(MAX_LOG_DENSITY), array(out.features, vec),
             array(out.opacity), array(out.depth), array(out.samples), array(bad)],
-           device_of(origins))
+           warp_device(origins))
     _raise_if_bad(bad, "march_baked")
     return out
 
@@ -570,7 +570,7 @@ def march_rounds(rays: Rays, occupancy: OccupancyGrid, field_fn: FieldFn, num_va
     occ_box = occupancy.occupied_box()
     if occ_box is None or r == 0:
         return out
-    device, f32 = device_of(origins), torch.float32
+    device, f32 = warp_device(origins), torch.float32
     o, d = origins.to(f32).contiguous(), dirs.to(f32).contiguous()
     rays = [array(o, wp.vec3), array(d, wp.vec3)]
     zeros = o.new_zeros(r)

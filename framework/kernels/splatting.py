@@ -23,7 +23,7 @@ from torch.autograd.function import once_differentiable
 
 from framework.kernels import splatting_reference as ref
 from framework.kernels.splatting_reference import Bins, Projected
-from framework.kernels.warp_runtime import array, device_of, launch, warp
+from framework.kernels.warp_runtime import array, warp_device, launch, warp
 
 wp = warp()
 wp.set_module_options({"enable_backward": False})  # the backward is written by hand below
@@ -237,7 +237,7 @@ def project_fused(means: torch.Tensor, rotations: torch.Tensor, scales: torch.Te
     inputs = (means, rotations, scales, K, camera_to_head)
     if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
         return ref.project_splats(means, rotations, scales, K, camera_to_head, height, width)
-    device = device_of(means)
+    device = warp_device(means)
     n = len(means)
     f = means.new_zeros
     out = Projected(f(n, 2), f(n, 3), f(n), torch.zeros(n, 4, dtype=torch.int32,
@@ -263,7 +263,7 @@ class _FusedBlend(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, opacities, colors, depths, background, bins: Bins,
                 rects):
-        device = device_of(means2d)
+        device = warp_device(means2d)
         P = bins.height * bins.width
         f = means2d.new_zeros
         out_rgb, out_T, out_depth = f(P, 3), means2d.new_ones(P), f(P)

@@ -58,7 +58,7 @@ def warp():
     return _wp
 
 
-def device_of(t: torch.Tensor) -> str:
+def warp_device(t: torch.Tensor) -> str:
     """The Warp device of a torch tensor's device: ``cpu`` or ``cuda:<i>``."""
     if t.device.type == "cpu":
         return "cpu"

@@ -48,7 +48,7 @@ def face_depth_maps(dataset, split: str = "train", cameras: Optional[np.ndarray]
     None when the dataset's face model has no mesh."""
     from framework.data.face_model import FaceModel
     from framework.data.landmarks.mediapipe import packaged_face_triangles
-    from framework.data.raycast import _intersector
+    from framework.data.raycast import intersector
     from framework.geometry.cameras import pixel_rays
 
     if dataset.face_model_path is None:
@@ -67,7 +67,7 @@ def face_depth_maps(dataset, split: str = "train", cameras: Optional[np.ndarray]
         rays = pixel_rays(torch.as_tensor(K, dtype=torch.float64),
                           torch.as_tensor(c2h, dtype=torch.float64), H, W)
         o, d = rays.origins.numpy(), rays.directions.numpy()
-        _, idx, loc = _intersector(vertices, triangles).intersects_id(
+        _, idx, loc = intersector(vertices, triangles).intersects_id(
             o, d, multiple_hits=False, return_locations=True)
         t = np.einsum("ij,ij->i", loc - o[idx], d[idx])
         flat = maps[f].reshape(-1)
