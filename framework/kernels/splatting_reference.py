@@ -1,5 +1,5 @@
 """3-D Gaussian splatting in plain torch: EWA projection, binning into pixel bands with a
-per-band depth order, and the reference of the front-to-back blend (``splatting.py`` holds the
+per-band depth order, and the reference of the front-to-back blend (``splat_warp.py`` holds the
 blend forward and backward as Warp kernels; this module needs no Warp, so ``kernels=torch``
 runs without it).
 

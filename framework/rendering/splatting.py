@@ -31,11 +31,11 @@ DEPTH_EPS = 1e-10
 
 
 def splatter(kernels: str) -> Splatter:
-    """The implementation ``kernels`` names: ``warp`` (framework/kernels/splatting.py,
+    """The implementation ``kernels`` names: ``warp`` (framework/kernels/splat_warp.py,
     imported here so that ``kernels=torch`` never imports Warp) or ``torch`` (the plain-torch
     reference, framework/kernels/splatting_reference.py)."""
     if kernels == "warp":
-        from framework.kernels.splatting import blend_fused, project_fused
+        from framework.kernels.splat_warp import blend_fused, project_fused
 
         return Splatter(project_fused, blend_fused)
     return Splatter(project_splats, blend_reference)

@@ -2,7 +2,7 @@
 free splats for what the mesh does not cover, rasterised instead of ray-marched.
 
 Why: a Gaussian costs no MLP per sample; a view is a projection, a sort and a blend of the
-few splats each pixel sees (framework/kernels/splatting.py), so a 224^2 view takes
+few splats each pixel sees (framework/kernels/splat_warp.py), so a 224^2 view takes
 milliseconds on two CPU cores where the volumetric field takes 150 ms, and training runs many
 more steps in the same budget.
 
