@@ -23,7 +23,7 @@ def main() -> None:
     parser.add_argument("--out", default="bench_synthetic.json")
     args = parser.parse_args()
 
-    from framework.data.raycast import Raycaster, render
+    from framework.data.raycast import Raycaster, render_mesh
     from framework.data.synthetic import SyntheticConfig, motion
     from framework.data.synthetic_head import SyntheticHead
     from framework.geometry.cameras import intrinsics_from_fov
@@ -47,7 +47,7 @@ def main() -> None:
                 if not reuse:
                     mesh = dataclasses.replace(mesh, static_faces=0, static_key=None)
                 t1 = time.perf_counter()
-                render(mesh, K, invert_rigid(T[f]), (H, W), cfg.background, caster)
+                render_mesh(mesh, K, invert_rigid(T[f]), (H, W), cfg.background, caster)
                 t2 = time.perf_counter()
                 mesh_ms.append(1e3 * (t1 - t))
                 render_ms.append(1e3 * (t2 - t1))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from framework.data.landmarks import LandmarkLayout, LandmarkResult, LandmarkTrack, smooth_tracks
-from framework.data.landmarks.mediapipe import (Roi, blazeface_anchors, decode_detections, warp)
+from framework.data.landmarks.mediapipe import (Roi, blazeface_anchors, decode_detections, warp_crop)
 from framework.core.errors import ConfigError, InputError
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -56,7 +56,7 @@ def test_roi_warp_matches_its_affine_map():
     image = np.stack([xs, ys, xs + ys], -1).astype(np.float32)
     roi = Roi(np.array([150.0, 95.0]), 80.0, np.deg2rad(25.0))
     L, b = roi.linear(32), roi.offset(32)
-    crop = warp(image, L, b, 32)
+    crop = warp_crop(image, L, b, 32)
     jj, ii = np.mgrid[0:32, 0:32] + 0.5
     src = np.stack([ii, jj], -1) @ L.T + b
     np.testing.assert_allclose(crop[..., 0], src[..., 0], atol=2e-3)

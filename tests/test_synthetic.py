@@ -6,7 +6,7 @@ from omegaconf import OmegaConf
 from scipy.ndimage import binary_dilation
 
 from framework.data.schema import resolve_data_config
-from framework.data.raycast import Raycaster, render
+from framework.data.raycast import Raycaster, render_mesh
 from framework.data.synthetic import SyntheticConfig, generate_clip, motion
 from framework.data.synthetic_head import SyntheticHead
 from framework.core.errors import ConfigError, InputError
@@ -31,7 +31,7 @@ def clip():
 def _frontal(head, expression, target=(0.0, 0.0, -0.08), fov=20.0, size=64):
     K = intrinsics_from_fov(fov, size, size)
     c2h = look_at(np.asarray(target) + [0.0, 0.0, -0.5], np.asarray(target))
-    return render(head.mesh(expression), K, c2h, (size, size), BG)
+    return render_mesh(head.mesh(expression), K, c2h, (size, size), BG)
 
 
 def test_config_is_validated_naming_the_field():
@@ -190,10 +190,10 @@ def test_raycaster_reuses_the_static_bvh(head):
     K = intrinsics_from_fov(30.0, 32, 32)
     c2h = look_at(np.array([0.0, 0.0, -0.5]), np.zeros(3))
     for e in (NEUTRAL, [1, 0, 0, 0]):
-        render(head.mesh(e), K, c2h, (32, 32), BG, caster)
+        render_mesh(head.mesh(e), K, c2h, (32, 32), BG, caster)
         static = caster._static
-    render(head.mesh(NEUTRAL), K, c2h, (32, 32), BG, caster)
+    render_mesh(head.mesh(NEUTRAL), K, c2h, (32, 32), BG, caster)
     assert caster._static is static
-    fresh, _ = render(head.mesh(NEUTRAL), K, c2h, (32, 32), BG)
-    np.testing.assert_array_equal(render(head.mesh(NEUTRAL), K, c2h, (32, 32), BG, caster)[0],
+    fresh, _ = render_mesh(head.mesh(NEUTRAL), K, c2h, (32, 32), BG)
+    np.testing.assert_array_equal(render_mesh(head.mesh(NEUTRAL), K, c2h, (32, 32), BG, caster)[0],
                                   fresh)

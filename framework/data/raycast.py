@@ -112,7 +112,7 @@ def _covered_pixels(mesh: ColouredMesh, K: np.ndarray, camera_to_head: np.ndarra
     return np.stack([cols.reshape(-1), rows.reshape(-1)], axis=-1)
 
 
-def render(mesh: ColouredMesh, K: np.ndarray, camera_to_head: np.ndarray,
+def render_mesh(mesh: ColouredMesh, K: np.ndarray, camera_to_head: np.ndarray,
            size: Tuple[int, int], background: Sequence[float],
            raycaster: "Raycaster | None" = None) -> Tuple[np.ndarray, np.ndarray]:
     """Render ``(rgb [H, W, 3] uint8, mask [H, W] bool)``; the mask is "a ray hit the mesh"."""

@@ -148,13 +148,13 @@ class SyntheticClip:
                     size: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray]:
         """Frame ``frame_index``'s head seen by another camera: ``(rgb uint8, mask bool)``;
         ``size`` is ``(H, W)``."""
-        from framework.data.raycast import render
+        from framework.data.raycast import render_mesh
 
         if not 0 <= frame_index < len(self):
             raise InputError(f"render_view: frame {frame_index} is outside the clip "
                              f"(0..{len(self) - 1})")
         mesh = self.head.mesh(self.expression[frame_index])
-        return render(mesh, K, camera_to_head, size, self.config.background)
+        return render_mesh(mesh, K, camera_to_head, size, self.config.background)
 
     def seat_cameras(self, image_size: Tuple[int, int]) -> List[Tuple[np.ndarray, np.ndarray]]:
         """``(K, camera_to_head)`` of the round table's other seats, looking at the head."""
@@ -166,7 +166,7 @@ class SyntheticClip:
 
 def generate_clip(cfg: SyntheticConfig) -> SyntheticClip:
     """Render the clip ``cfg`` describes (about 0.1 s per 320x240 frame on one CPU core)."""
-    from framework.data.raycast import Raycaster, render, visible
+    from framework.data.raycast import Raycaster, render_mesh, visible
     from framework.data.synthetic_head import SyntheticHead
     from framework.geometry.cameras import intrinsics_from_fov, project_points
     from framework.geometry.rigid import invert_rigid
@@ -185,7 +185,7 @@ def generate_clip(cfg: SyntheticConfig) -> SyntheticClip:
     for f in range(F):
         mesh = head.mesh(expression[f])
         camera_to_head = invert_rigid(head_to_camera[f])
-        images[f], masks[f] = render(mesh, K, camera_to_head, (cfg.height, cfg.width),
+        images[f], masks[f] = render_mesh(mesh, K, camera_to_head, (cfg.height, cfg.width),
                                      cfg.background, caster)
         lm3[f] = head.landmarks(expression[f])
         vis[f] = visible(mesh, camera_to_head[:3, 3], lm3[f], caster)

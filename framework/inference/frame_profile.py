@@ -181,7 +181,7 @@ def _pose_estimator(name: str, dataset):
 
 # -------------------------------------------------------------------------------- timing
 
-def render(setup: Setup, view: View) -> Dict[str, torch.Tensor]:
+def render_bench_view(setup: Setup, view: View) -> Dict[str, torch.Tensor]:
     code = view.code
     if setup.estimator is not None:
         with PROFILER.section("pose"):
@@ -200,7 +200,7 @@ def bench(setup: Setup, opts: BenchConfig) -> Dict[str, float]:
 
     views = setup.views
     for k in range(opts.warmup):
-        render(setup, views[k % len(views)])
+        render_bench_view(setup, views[k % len(views)])
     PROFILER.frames.clear()
     PROFILER.frame_calls.clear()
     spr, psnrs, pixels = [], [], 0
@@ -209,7 +209,7 @@ def bench(setup: Setup, opts: BenchConfig) -> Dict[str, float]:
         for k in range(opts.frames):
             view = views[k % len(views)]
             with PROFILER.frame():
-                out = render(setup, view)
+                out = render_bench_view(setup, view)
             spr.append(out["samples_per_ray"].mean().item())
             pixels += view.height * view.width
             if view.truth is not None:
@@ -247,7 +247,7 @@ def _render_all(setup: Setup, opts: BenchConfig, arm: str) -> float:
             start = time.perf_counter()
             for view in views:
                 with PROFILER.frame():
-                    render(setup, view)
+                    render_bench_view(setup, view)
             return time.perf_counter() - start
         finally:
             PROFILER.enabled = False

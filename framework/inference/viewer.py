@@ -30,8 +30,8 @@ HEAD_UP = (0.0, -1.0, 0.0)
 SLIDER_RANGE = 3.0
 
 
-def render(renderer, K, camera_to_head, height: int, width: int, code: torch.Tensor
-           ) -> Dict[str, torch.Tensor]:
+def render_tab_view(renderer, K, camera_to_head, height: int, width: int, code: torch.Tensor
+                    ) -> Dict[str, torch.Tensor]:
     """One view through the inference renderer (the options of ``inference.*``)."""
     device = renderer.graph.aabb.device
     return renderer.render_view(torch.as_tensor(K, dtype=torch.float32, device=device),
@@ -259,7 +259,7 @@ class Viewer:
         aspect = camera.image_width / max(camera.image_height, 1)
         K, c2h, h, w = viser_camera(camera.wxyz, camera.position, camera.fov, aspect, height)
         start = time.perf_counter()
-        out = render(self.renderer, K, c2h, h, w, code)
+        out = render_tab_view(self.renderer, K, c2h, h, w, code)
         ms = 1000.0 * (time.perf_counter() - start)
         with self._lock:
             if client.client_id not in self._tabs:  # the tab closed while it rendered

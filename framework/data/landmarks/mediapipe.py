@@ -160,7 +160,7 @@ class Roi:
         return self.centre - self.linear(out_size) @ np.full(2, out_size / 2)
 
 
-def warp(image: np.ndarray, linear: np.ndarray, offset: np.ndarray, size: int) -> np.ndarray:
+def warp_crop(image: np.ndarray, linear: np.ndarray, offset: np.ndarray, size: int) -> np.ndarray:
     """Crop ``[size, size]`` with ``src = linear @ dst + offset`` in continuous pixel coords.
 
     OpenCV samples at integer indices (pixel centres at +0), hence the half-pixel shifts.
@@ -263,7 +263,7 @@ class MediaPipeLandmarks(LandmarkSource):
         scale = _DETECTOR_SIZE / max(h, w)  # letterbox: fit, centre, pad black
         pad = (np.full(2, _DETECTOR_SIZE) - scale * np.array([w, h])) / 2
         linear = np.eye(2) / scale
-        tensor = warp(image, linear, -pad / scale, _DETECTOR_SIZE)
+        tensor = warp_crop(image, linear, -pad / scale, _DETECTOR_SIZE)
         reg, cls = self._detector(tensor[None].astype(np.float32) / 127.5 - 1.0)
         found = decode_detections(reg[0], cls[0, :, 0], self.min_detection)
         for d in found:  # tensor [0, 1] -> image pixels
@@ -275,7 +275,7 @@ class MediaPipeLandmarks(LandmarkSource):
     def _landmarks_in(self, image: np.ndarray, roi: Roi) -> tuple:
         """Run the landmark model on ``roi``: (points [478, 3] image pixels, presence)."""
         linear, offset = roi.linear(_LANDMARK_SIZE), roi.offset(_LANDMARK_SIZE)
-        crop = warp(image, linear, offset, _LANDMARK_SIZE)
+        crop = warp_crop(image, linear, offset, _LANDMARK_SIZE)
         raw, presence, _ = self._landmarker(crop[None].astype(np.float32) / 255.0)
         local = raw.reshape(NUM_LANDMARKS, 3).astype(np.float64)
         points = np.empty_like(local)
