@@ -106,3 +106,13 @@ def test_no_import_cycle_between_modules():
 
     for module in sorted(graph):
         visit(module)
+
+
+def test_no_module_imports_another_modules_private_name():
+    """A leading underscore is a module's own (issue 31: face_prior imported
+    raycast._intersector); what another module needs is public."""
+    private = [f"{path.relative_to(ROOT)}:{line} imports {module}"
+               for path in project_files() for line, module in imported_modules(path)
+               if group_of(module) is not None and module.rsplit(".", 1)[-1].startswith("_")
+               and not module.rsplit(".", 1)[-1].startswith("__")]
+    assert private == []
