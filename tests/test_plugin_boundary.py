@@ -18,9 +18,10 @@ ALLOWED = {
     "framework/core/config.py": "the config defaults",
     # its output is a preset: it names the options it recommends
     "framework/data/scene_analysis.py": "writes a recommended preset",
-    # issue 29 removes its DualQuaternionGridDeformer branch (the deformer declares its export
-    # form in its contract); take it off this list at that merge
-    "framework/inference/web/package.py": "issue 29",
+    # issue 29's web package reads the code and direction encoders by class (IdentityEncoder,
+    # SphericalHarmonicsEncoder): their export forms belong in the encoder contract, as the
+    # deformer's now is (its DualQuaternionGridDeformer branch is gone); then this entry goes
+    "framework/inference/web/baked_package.py": "issue 29",
     # builds the 'baked' field by name; issue 33 is editing this file: after that merge the
     # bake's target field belongs in the field kind's contract and this entry goes
     "framework/training/bake.py": "issue 33",

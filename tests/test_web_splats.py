@@ -23,7 +23,7 @@ MIN_PSNR = 35.0
 def _camera(seat=2):
     from framework.geometry.cameras import round_table_seats
 
-    K, c2h = round_table_seats(6, image_size=(SIZE, SIZE))[seat]
+    K, c2h = round_table_seats(6, 0.6, 0.0, 30.0, (SIZE, SIZE))[seat]
     return torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(c2h, dtype=torch.float32)
 
 
