@@ -65,9 +65,7 @@ class TrainConfig:
     #: weight of the face-surface prior (framework/training/face_prior.py): each ray that hits
     #: the frame's fitted face model keeps its weights within ``face_prior_tolerance`` metres
     #: of that surface (0: off; real clips only, the landmarks must be MediaPipe's mesh). On by
-    #: measurement (bench/quality.py, carphone.mp4 at the default preset): held-out 20.18 ->
-    #: 21.06 dB, SSIM 0.66 -> 0.71, seat depth error 27.3 -> 3.9 mm, and twice the steps in
-    #: the same 3 minutes (the density gathers at the face, so rays hold fewer samples).
+    #: measurement: docs/results.md, 2026-12-16.
     face_prior: float = 1e-3
     #: metres from the fitted face surface within which the face prior leaves the weights free.
     face_prior_tolerance: float = 0.005
@@ -75,11 +73,8 @@ class TrainConfig:
     #: head's vertical axis by these yaws (degrees; [] off) sees the frame's face model, and
     #: ``face_prior_seat_rays`` of those rays per step keep their weights at it (geometry only:
     #: framework/training/face_prior.py SeatDepthRays). The default table's seats, on by
-    #: measurement (README "The other seats of a real clip"): the +-60 deg seats of both real
-    #: clips show a profile instead of a wall; carphone.mp4 at 800 steps held-out 21.85 ->
-    #: 22.52 dB; in the main job's 3 minutes, over seeds 0-2, carphone.mp4 held-out 21.93 +- 1.00
-    #: -> 22.10 +- 0.46 dB though it trains 626 steps instead of 844; single_face.mp4 29.38 ->
-    #: 29.39 dB.
+    #: measurement (the +-60 deg seats of both real clips show a profile instead of a wall):
+    #: docs/results.md, 2026-12-18.
     face_prior_seats: List[float] = default(default_factory=lambda: [-60.0, -30.0, 30.0, 60.0])
     #: rays per step of the seat prior (``face_prior_seats``).
     face_prior_seat_rays: int = 512
