@@ -12,7 +12,7 @@ from framework.core.errors import ConfigError
 from framework.data.scene_analysis import (detail_analysis, lattice_resolution, motion_analysis,
                                      recommend)
 from plugins.encoders.hash import level_resolutions
-from tests.conftest import REPO, compose, run_cli
+from tests.conftest import compose, run_cli
 from tests.sphere_dataset import AMPLITUDE_M, BOX, MOVING, codes, write_sphere_dataset
 
 
@@ -94,8 +94,7 @@ def test_task_writes_a_preset_that_runs_back(sphere, tmp_path):
     levels, finest = analysis["detail"]["hash_levels_recommended"]
     assert (job.encoder.name, job.encoder.num_levels, job.encoder.max_resolution) == \
         ("hash", levels, finest)
-    base = OmegaConf.load(REPO / "conf" / "preset" / "balanced.yaml")
-    assert job.train.steps == base.train.steps  # the base preset's budgets are kept
+    assert job.train == compose().train  # the base preset's (balanced: the defaults') budgets
 
 
 def test_task_errors_name_the_cause(tmp_path):
