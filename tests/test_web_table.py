@@ -240,7 +240,7 @@ def test_a_table_of_2_5_or_8_serves_at_the_default_settings(people, web_baked, t
         return page, received
 
     page, received = asyncio.run(call())
-    cameras = json.loads(re.search(r'"cameras": (\{.*?\}\}), "call"', page).group(1))
+    cameras = json.loads(re.search(r'"cameras": (\{.*?\}\}), "', page).group(1))
     table = round_table_seats(max(6, people + 1), 0.6, 0.0, 30.0, (SIZE, SIZE))
     assert list(cameras) == names
     for k, name in enumerate(names):  # the k-th participant at seat k + 1, each its own
