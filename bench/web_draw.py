@@ -80,7 +80,7 @@ def main(argv=None) -> int:
 
     from framework.core.config import RenderConfig
     from framework.inference.web.package import export_web, read_package
-    from framework.inference.web.server import seat_cameras, serving
+    from framework.inference.web.server import page_cameras, serving
     from framework.rendering.avatar import load_avatar
 
     args, paths = parse_args(argv)
@@ -88,7 +88,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     load = os.getloadavg()[0]
     rows, truths, shown = {}, {}, {}
-    camera = seat_cameras(["them"], RenderConfig(), args.size)["them"]
+    camera = page_cameras(["them"], RenderConfig(), args.size)["them"]
     for name, path in paths.items():
         avatar = load_avatar(path)
         folder = out / "packages" / name

@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     from framework.inference.web.package import export_web
     from framework.inference.web.provenance import consent_record, public_hex
     from framework.inference.web.relay import Relay
-    from framework.inference.web.server import seat_cameras, serving
+    from framework.inference.web.server import page_cameras, serving
     from framework.rendering.avatar import load_avatar
 
     args = parse_args()
@@ -74,7 +74,7 @@ def main(argv=None) -> int:
     roster = {name: public_hex(key) for name, key in keys.items()}
     relay = Relay("call-bench", roster, log=lambda line: None)
     config = {"call": "call-bench", "roster": roster, "headMotion": True,
-              "cameras": seat_cameras(list(NAMES), RenderConfig(), args.size),
+              "cameras": page_cameras(list(NAMES), RenderConfig(), args.size),
               "pose": {"fov_deg": 60.0, "intrinsics": None, "expression_ridge": 0.1}}
     load = os.getloadavg()[0]
     loop = asyncio.new_event_loop()

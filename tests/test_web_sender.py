@@ -153,7 +153,7 @@ def test_a_page_joins_with_its_camera_and_sends_what_the_python_sender_would(cam
     from framework.inference.web.participant import Participant
     from framework.inference.web.provenance import public_hex
     from framework.inference.web.relay import Relay
-    from framework.inference.web.server import seat_cameras, serving
+    from framework.inference.web.server import page_cameras, serving
     from plugins.pose.landmark import LandmarkPose
     from tests.browser import page_until
 
@@ -161,7 +161,7 @@ def test_a_page_joins_with_its_camera_and_sends_what_the_python_sender_would(cam
     roster = {name: public_hex(key) for name, key in c["keys"].items()}
     relay = Relay("call-cam", roster, log=lambda line: None)
     pose_opts = {"fov_deg": 60.0, "intrinsics": None, "expression_ridge": 0.1}
-    config = {"call": "call-cam", "cameras": seat_cameras(["bob"], RenderConfig(), 32),
+    config = {"call": "call-cam", "cameras": page_cameras(["bob"], RenderConfig(), 32),
               "roster": roster, "pose": pose_opts}
     loop = asyncio.new_event_loop()
 
@@ -238,13 +238,13 @@ def test_two_browsers_hold_a_call_each_drawing_the_other_from_the_codes_it_sent(
     from framework.core.config import InferenceConfig, RenderConfig
     from framework.inference.web.provenance import public_hex
     from framework.inference.web.relay import Relay
-    from framework.inference.web.server import seat_cameras, serving
+    from framework.inference.web.server import page_cameras, serving
     from tests.browser import browsers, page_until
 
     c, size = camera_call, 32
     roster = {name: public_hex(key) for name, key in c["keys"].items()}
     relay = Relay("call-two", roster, log=lambda line: None)
-    cameras = seat_cameras(["alice", "bob"], RenderConfig(), size)
+    cameras = page_cameras(["alice", "bob"], RenderConfig(), size)
     config = {"call": "call-two", "roster": roster, "headMotion": False, "cameras": cameras,
               "pose": {"fov_deg": 60.0, "intrinsics": None, "expression_ridge": 0.1}}
     loop = asyncio.new_event_loop()
@@ -303,7 +303,7 @@ def test_joining_says_what_stops_it_in_one_line_and_the_seats_carry_on(camera_ca
     from framework.data.video import read_frames
     from framework.inference.web.provenance import public_hex
     from framework.inference.web.relay import Relay
-    from framework.inference.web.server import seat_cameras, serving
+    from framework.inference.web.server import page_cameras, serving
     from tests.browser import browsers, page_until, write_y4m
 
     c = camera_call
@@ -311,7 +311,7 @@ def test_joining_says_what_stops_it_in_one_line_and_the_seats_carry_on(camera_ca
     no_face = write_y4m([empty] * 30, tmp_path / "no_face.y4m")
     roster = {name: public_hex(key) for name, key in c["keys"].items()}
     relay = Relay("call-lines", roster, log=lambda line: None)
-    config = {"call": "call-lines", "roster": roster, "cameras": seat_cameras(
+    config = {"call": "call-lines", "roster": roster, "cameras": page_cameras(
         ["alice", "bob"], RenderConfig(), 32), "pose": {"fov_deg": 60.0, "intrinsics": None,
                                                        "expression_ridge": 0.1}}
     loop = asyncio.new_event_loop()

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from framework.core.config import BenchConfig, inference_options
-from framework.core.errors import InputError, RoundtableError
+from framework.core.errors import ConfigError, InputError, RoundtableError
 from framework.core.profiling import CATEGORIES, PROFILER, Profiler
 from framework.rendering.renderer import Renderer
 
@@ -70,7 +70,7 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
     from framework.data.dataset import Dataset
 
     if cfg.avatar:
-        from framework.inference.avatar import load_for_inference
+        from framework.inference.loading import load_for_inference
 
         avatar, renderer = load_for_inference(cfg.avatar, cfg)
         graph, background, normalise = avatar.graph, avatar.background, avatar.normalise
@@ -85,7 +85,7 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
         from framework.rendering.graph import AvatarGraph
 
         dataset = Dataset.load(opts.dataset) if opts.dataset else None
-        aabb = dataset.scene_aabb if dataset is not None else opts.aabb
+        aabb = dataset.scene_aabb if dataset is not None else synthetic_box(cfg)
         code_dim = dataset.expression_dim if dataset is not None else opts.code_dim
         graph = AvatarGraph(cfg, torch.as_tensor(aabb, dtype=torch.float32), code_dim)
         graph.to(device).eval()
@@ -101,13 +101,29 @@ def prepare(cfg, opts: BenchConfig, device: str) -> Setup:
             what = "untrained graph, no dataset (occupancy grid all occupied: worst case)"
         renderer = Renderer(graph, background, inference_options(cfg))
     views = (dataset_views(dataset, normalise, background, opts.size, device)
-             if dataset is not None else seat_views(graph.code_dim, opts.size or 64, device))
+             if dataset is not None else seat_views(cfg.render, graph.code_dim,
+                                                 opts.size or cfg.render.size, device))
     estimator = None
     if opts.pose:
-        estimator = _pose_estimator(dataset)
+        estimator = _pose_estimator(cfg.stream.pose, dataset)
     return Setup(renderer, views, normalise, estimator,
                  f"{what}; {len(views)} distinct views of {views[0].height}x{views[0].width}; "
                  f"renderer {renderer.active}; {renderer.path_report()}")
+
+
+def synthetic_box(cfg) -> np.ndarray:
+    """The scene box of ``data=synthetic``'s head (the box its datasets get): an untrained
+    graph without a dataset has no other."""
+    from framework.data.schema import resolve_data_config
+    from framework.data.synthetic import SyntheticConfig
+    from framework.data.synthetic_head import SyntheticHead
+
+    data = resolve_data_config(cfg.data) if cfg.get("data") is not None else None
+    if not isinstance(data, SyntheticConfig):
+        raise ConfigError("task=bench without avatar or bench.dataset times an untrained graph "
+                          "in the synthetic head's box: give data=synthetic or bench.dataset="
+                          "<dataset dir>")
+    return SyntheticHead(data.seed).scene_aabb()
 
 
 def carve_occupancy(graph, dataset) -> None:
@@ -144,28 +160,28 @@ def dataset_views(dataset, normalise, background, size: int, device) -> List[Vie
     return views
 
 
-def seat_views(code_dim: int, size: int, device) -> List[View]:
-    """The other seats of a six-seat round table, neutral (mean) expression."""
-    from framework.geometry.cameras import round_table_seats
+def seat_views(render_opts, code_dim: int, size: int, device) -> List[View]:
+    """The other seats of ``render.*``'s table, neutral (mean) expression."""
+    from framework.geometry.cameras import table_seats
 
     code = torch.zeros(code_dim, device=device) if code_dim else None
     return [View(torch.as_tensor(K, dtype=torch.float32, device=device),
                  torch.as_tensor(c2h, dtype=torch.float32, device=device), code, size, size)
-            for K, c2h in round_table_seats(6, image_size=(size, size))]
+            for K, c2h in table_seats(render_opts, size)]
 
 
-def _pose_estimator(dataset):
+def _pose_estimator(name: str, dataset):
     from framework.core import registry
 
     if dataset is None or dataset.face_model_path is None:
         raise InputError("bench.pose=true needs a dataset with a face model (bench.dataset=...)")
-    return registry.build("pose", {"name": "landmark"}, where="pose",
+    return registry.build("pose", {"name": name}, where="stream.pose",
                           face_model=str(dataset.face_model_path))
 
 
 # -------------------------------------------------------------------------------- timing
 
-def render(setup: Setup, view: View) -> Dict[str, torch.Tensor]:
+def render_bench_view(setup: Setup, view: View) -> Dict[str, torch.Tensor]:
     code = view.code
     if setup.estimator is not None:
         with PROFILER.section("pose"):
@@ -184,7 +200,7 @@ def bench(setup: Setup, opts: BenchConfig) -> Dict[str, float]:
 
     views = setup.views
     for k in range(opts.warmup):
-        render(setup, views[k % len(views)])
+        render_bench_view(setup, views[k % len(views)])
     PROFILER.frames.clear()
     PROFILER.frame_calls.clear()
     spr, psnrs, pixels = [], [], 0
@@ -193,7 +209,7 @@ def bench(setup: Setup, opts: BenchConfig) -> Dict[str, float]:
         for k in range(opts.frames):
             view = views[k % len(views)]
             with PROFILER.frame():
-                out = render(setup, view)
+                out = render_bench_view(setup, view)
             spr.append(out["samples_per_ray"].mean().item())
             pixels += view.height * view.width
             if view.truth is not None:
@@ -231,7 +247,7 @@ def _render_all(setup: Setup, opts: BenchConfig, arm: str) -> float:
             start = time.perf_counter()
             for view in views:
                 with PROFILER.frame():
-                    render(setup, view)
+                    render_bench_view(setup, view)
             return time.perf_counter() - start
         finally:
             PROFILER.enabled = False
