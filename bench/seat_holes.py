@@ -34,13 +34,13 @@ REPO = Path(__file__).resolve().parents[1]
 def seat_views(avatar, codes: List[torch.Tensor], size: int) -> List[List[dict]]:
     """Per code, every seat's render (``rgb``, ``opacity``, ``samples_per_ray``)."""
     from framework.core.config import InferenceConfig, RenderConfig
-    from framework.inference.live import seat_cameras
+    from framework.geometry.cameras import table_seats
     from framework.rendering.renderer import ViewRequest
 
     renderer = avatar.renderer(InferenceConfig())
     seats = [ViewRequest(torch.as_tensor(K, dtype=torch.float32),
                          torch.as_tensor(c2h, dtype=torch.float32), size, size)
-             for K, c2h in seat_cameras(RenderConfig(), [], size)]
+             for K, c2h in table_seats(RenderConfig(), size)]
     with torch.no_grad():
         return [renderer.render_views(seats, renderer.prepare(code)) for code in codes]
 

@@ -44,7 +44,7 @@ def render(avatar, K, c2h, size, code, **options):
 def _view(avatar, size):
     from framework.geometry.cameras import round_table_seats
 
-    K, c2h = round_table_seats(6, image_size=(size, size))[1]
+    K, c2h = round_table_seats(6, 0.6, 0.0, 30.0, (size, size))[1]
     return (torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(c2h, dtype=torch.float32),
             avatar.normalise(torch.zeros(avatar.graph.code_dim)))
 
@@ -247,7 +247,7 @@ def test_visibility_counts_the_seats(tiny):
     more from a seat than from any training frame (issue 33: holes at the seats after
     pruning by the training frames alone), none outside the occupied cells."""
     from framework.core.config import InferenceConfig, RenderConfig
-    from framework.inference.live import seat_cameras
+    from framework.geometry.cameras import table_seats
     from framework.rendering.avatar import load_avatar
     from framework.rendering.compositing import composite
     from framework.training.bake import seat_cells, seen_cells
@@ -257,7 +257,7 @@ def test_visibility_counts_the_seats(tiny):
     graph, dataset = avatar.graph, avatar.training_dataset()
     codes = avatar.normalise(dataset.tensors("train")["expressions"])
     lattice = InferenceConfig().warp_grid_res
-    seats = [(K, c2h, 24) for K, c2h in seat_cameras(RenderConfig(), [], 24)]
+    seats = [(K, c2h, 24) for K, c2h in table_seats(RenderConfig(), 24)]
     occupied = graph.sampler.occupancy_grid().occupied
     frames = seen_cells(graph, dataset, codes, composite, 3, lattice)
     from_seats = seat_cells(graph, dataset, codes, composite, 2, lattice, seats)

@@ -15,9 +15,9 @@ from typing import List, Tuple
 
 import numpy as np
 
-from framework.data.config import DataConfig, data_schema
+from framework.data.schema import DataConfig, data_schema
 from framework.core.errors import ConfigError, InputError
-from framework.core.ranges import Rule, above, at_least, check_ranges, within
+from framework.core.ranges import above, at_least, check_ranges, colour, within
 
 
 @data_schema("synthetic")
@@ -26,25 +26,37 @@ class SyntheticConfig(DataConfig):
     """The synthetic clip: webcam, motion ranges, landmark noise, round-table seats."""
 
     name: str = "synthetic"
+    #: frames of the generated clip.
     num_frames: int = 120
+    #: the webcam image's width, pixels.
     width: int = 320
+    #: the webcam image's height, pixels.
     height: int = 240
+    #: the clip's frame rate (the stream's arrival clock).
     fps: float = 30.0
-    #: the webcam's horizontal field of view (degrees) and the head's mean distance (metres).
+    #: the webcam's horizontal field of view, degrees.
     fov: float = 55.0
+    #: the head's mean distance from the webcam, metres.
     distance: float = 0.5
+    #: the head's shape and the motion's random draw.
     seed: int = 0
-    #: peak head rotation (degrees) and translation (metres) over the clip.
+    #: peak head yaw over the clip, degrees.
     yaw_range: float = 40.0
+    #: peak pitch, degrees.
     pitch_range: float = 20.0
+    #: peak roll, degrees.
     roll_range: float = 5.0
+    #: peak head translation, metres.
     translation_range: float = 0.03
     #: std of the Gaussian noise on the synthetic landmark source's 2-D points (pixels).
     landmark_noise_px: float = 0.0
+    #: the webcam image's background colour (RGB in [0, 1]).
     background: List[float] = field(default_factory=lambda: [0.35, 0.42, 0.48])
-    #: round table for the ground-truth novel views: seats, radius (m), seat camera fov (deg).
+    #: seats of the round table the ground-truth novel views are rendered from.
     seats: int = 6
+    #: that table's radius, metres.
     seat_radius: float = 0.6
+    #: that table's seat cameras' horizontal field of view, degrees.
     seat_fov: float = 25.0
 
     def __post_init__(self) -> None:
@@ -52,14 +64,12 @@ class SyntheticConfig(DataConfig):
         if self.codes != "fit":
             raise ConfigError("data.codes=blendshapes needs MediaPipe's scores of a real clip "
                               "(data=video); the synthetic head has fitted codes only")
-        colour = Rule(lambda v: len(v) == 3 and all(0.0 <= c <= 1.0 for c in v),
-                      "3 values in [0, 1]")
         check_ranges("data", self, num_frames=at_least(1), width=within(16, 4096),
                      height=within(16, 4096), fps=above(0), fov=within(5.0, 120.0),
                      distance=within(0.25, 5.0), yaw_range=within(0.0, 80.0),
                      pitch_range=within(0.0, 45.0), roll_range=within(0.0, 45.0),
                      translation_range=within(0.0, 0.2), landmark_noise_px=within(0.0, 50.0),
-                     background=colour, seats=within(2, 64), seat_radius=within(0.2, 5.0),
+                     background=colour(), seats=within(2, 64), seat_radius=within(0.2, 5.0),
                      seat_fov=within(5.0, 120.0))
 
 
@@ -138,25 +148,25 @@ class SyntheticClip:
                     size: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray]:
         """Frame ``frame_index``'s head seen by another camera: ``(rgb uint8, mask bool)``;
         ``size`` is ``(H, W)``."""
-        from framework.data.raycast import render
+        from framework.data.raycast import render_mesh
 
         if not 0 <= frame_index < len(self):
             raise InputError(f"render_view: frame {frame_index} is outside the clip "
                              f"(0..{len(self) - 1})")
         mesh = self.head.mesh(self.expression[frame_index])
-        return render(mesh, K, camera_to_head, size, self.config.background)
+        return render_mesh(mesh, K, camera_to_head, size, self.config.background)
 
     def seat_cameras(self, image_size: Tuple[int, int]) -> List[Tuple[np.ndarray, np.ndarray]]:
         """``(K, camera_to_head)`` of the round table's other seats, looking at the head."""
         from framework.geometry.cameras import round_table_seats
 
         return round_table_seats(self.config.seats, self.config.seat_radius, 0.0,
-                                 (0.0, 0.0, 0.0), self.config.seat_fov, image_size)
+                                 self.config.seat_fov, image_size)
 
 
 def generate_clip(cfg: SyntheticConfig) -> SyntheticClip:
     """Render the clip ``cfg`` describes (about 0.1 s per 320x240 frame on one CPU core)."""
-    from framework.data.raycast import Raycaster, render, visible
+    from framework.data.raycast import Raycaster, render_mesh, visible
     from framework.data.synthetic_head import SyntheticHead
     from framework.geometry.cameras import intrinsics_from_fov, project_points
     from framework.geometry.rigid import invert_rigid
@@ -175,7 +185,7 @@ def generate_clip(cfg: SyntheticConfig) -> SyntheticClip:
     for f in range(F):
         mesh = head.mesh(expression[f])
         camera_to_head = invert_rigid(head_to_camera[f])
-        images[f], masks[f] = render(mesh, K, camera_to_head, (cfg.height, cfg.width),
+        images[f], masks[f] = render_mesh(mesh, K, camera_to_head, (cfg.height, cfg.width),
                                      cfg.background, caster)
         lm3[f] = head.landmarks(expression[f])
         vis[f] = visible(mesh, camera_to_head[:3, 3], lm3[f], caster)

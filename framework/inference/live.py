@@ -58,7 +58,7 @@ def head_motion(head_to_camera: np.ndarray, reference_translation: np.ndarray) -
 
 
 @dataclass
-class FrameRecord:
+class FrameOutcome:
     """What happened to one input frame (the per-frame log, ``stream_frames.json``)."""
 
     index: int
@@ -79,7 +79,7 @@ class LiveFrame:
 
 @dataclass
 class LiveStats:
-    frames: List[FrameRecord] = field(default_factory=list)
+    frames: List[FrameOutcome] = field(default_factory=list)
     #: the renderer's render path and why faster ones were skipped (``Renderer.path_report``)
     render_path: str = ""
 
@@ -255,7 +255,7 @@ class LiveStream:
                 else frame.time_s - first_time
             action = schedule(arrival, free_at, self.realtime, self.drop_late,
                               previous_reused)
-            record = FrameRecord(frame.index, 1000.0 * arrival, "dropped")
+            record = FrameOutcome(frame.index, 1000.0 * arrival, "dropped")
             if action != "drop":
                 start = max(arrival, free_at)
                 result = self.process(frame, fresh=action == "process")
@@ -307,7 +307,7 @@ def open_source(cfg, opts, code_source: str = "fit"):
     from framework.data.video import VideoSource
 
     if opts.source is None:
-        from framework.data.config import resolve_data_config
+        from framework.data.schema import resolve_data_config
         from framework.data.synthetic import generate_clip
         from framework.data.video import Frame
 
@@ -346,18 +346,20 @@ _LIVE_POSE_FIELDS = ("fov_deg", "intrinsics", "expression_ridge")
 
 
 def _live_pose_config(cfg) -> Dict[str, Any]:
-    """``pose=landmark``'s config with the camera fields (:data:`_LIVE_POSE_FIELDS`) of the
-    ``pose`` section, whichever estimator it names (training typically used ``threedmm``)."""
+    """The live pose estimator ``stream.pose``'s config with the camera fields
+    (:data:`_LIVE_POSE_FIELDS`) of the ``pose`` section, whichever estimator it names
+    (training typically used another)."""
     pose = cfg.get("pose")
-    return {"name": "landmark", **{k: pose[k] for k in _LIVE_POSE_FIELDS
-                                   if pose is not None and k in pose}}
+    return {"name": cfg.stream.pose, **{k: pose[k] for k in _LIVE_POSE_FIELDS
+                                        if pose is not None and k in pose}}
 
 
 def live_pose(cfg, face_model):
     """The live estimator with the checkpoint's face model (:func:`_live_pose_config`)."""
     from framework.core import registry
 
-    return registry.build("pose", _live_pose_config(cfg), where="pose", face_model=face_model)
+    return registry.build("pose", _live_pose_config(cfg), where="stream.pose",
+                          face_model=face_model)
 
 
 def live_pose_fields(cfg) -> Dict[str, Any]:
@@ -365,20 +367,19 @@ def live_pose_fields(cfg) -> Dict[str, Any]:
     a page joining with its camera uses (framework/inference/web/page/sender.js)."""
     from framework.core import registry
 
-    resolved = registry.resolve_config("pose", _live_pose_config(cfg), where="pose")
+    resolved = registry.resolve_config("pose", _live_pose_config(cfg), where="stream.pose")
     fields = {k: getattr(resolved, k) for k in _LIVE_POSE_FIELDS}
     fields["intrinsics"] = None if fields["intrinsics"] is None else \
         [float(v) for v in fields["intrinsics"]]
     return fields
 
 
-def seat_cameras(render_opts, views, size):
-    """``(K, camera_to_table)`` of the chosen seats (``stream.views``; empty: all others)."""
-    from framework.geometry.cameras import round_table_seats
+def stream_seats(render_opts, views, size):
+    """``(K, camera_to_head)`` of the seats ``stream.views`` chooses (empty: all others) of
+    ``render.*``'s table."""
+    from framework.geometry.cameras import table_seats
 
-    seats = round_table_seats(render_opts.seats, render_opts.table_radius,
-                              render_opts.seat_height, fov=render_opts.fov,
-                              image_size=(size, size))
+    seats = table_seats(render_opts, size)
     bad = [v for v in views if not 1 <= v <= len(seats)]
     if bad:
         raise ConfigError(f"stream.views={list(views)}: seats are 1..{len(seats)} "
@@ -397,7 +398,7 @@ def live_runner(avatar, renderer, cfg, opts, detector, intrinsics, live_camera):
                           "needs one (train on a dataset written by task=preprocess)")
     face_model = FaceModel.from_arrays(avatar.face_model, where=f"{avatar.path} face model")
     return LiveStream(avatar, renderer, live_pose(cfg, face_model), detector,
-                      seat_cameras(cfg.render, opts.views, opts.size), opts.size,
+                      stream_seats(cfg.render, opts.views, opts.size), opts.size,
                       intrinsics=intrinsics, own_view=opts.own_view,
                       follow_head=opts.head_motion, realtime=opts.realtime,
                       drop_late=opts.drop_late, live_camera=live_camera)

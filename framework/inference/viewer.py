@@ -30,8 +30,8 @@ HEAD_UP = (0.0, -1.0, 0.0)
 SLIDER_RANGE = 3.0
 
 
-def render(renderer, K, camera_to_head, height: int, width: int, code: torch.Tensor
-           ) -> Dict[str, torch.Tensor]:
+def render_tab_view(renderer, K, camera_to_head, height: int, width: int, code: torch.Tensor
+                    ) -> Dict[str, torch.Tensor]:
     """One view through the inference renderer (the options of ``inference.*``)."""
     device = renderer.graph.aabb.device
     return renderer.render_view(torch.as_tensor(K, dtype=torch.float32, device=device),
@@ -56,7 +56,7 @@ def viser_camera(wxyz: Sequence[float], position: Sequence[float], fov_y: float,
     return K, c2h, height, width
 
 
-class Refiner:
+class RenderSchedule:
     """When to render one tab's view, and how high: a change renders a preview at once; a view
     unchanged for ``settle_s`` is refined once to ``size``. Not thread-safe (the viewer locks)."""
 
@@ -105,10 +105,10 @@ class Viewer:
     def __init__(self, avatar, renderer, render_opts, clip_codes: Optional[torch.Tensor], opts):
         import viser
 
-        from framework.inference.live import seat_cameras
+        from framework.geometry.cameras import table_seats
 
         self.avatar, self.renderer, self.clip_codes, self.opts = avatar, renderer, clip_codes, opts
-        self.seats = [c2h for _, c2h in seat_cameras(render_opts, [], opts.size)]
+        self.seats = [c2h for _, c2h in table_seats(render_opts, opts.size)]
         self.renders, self.tabs_seen = 0, 0
         self.last: Dict[int, ViewRender] = {}  # per tab id
         dim = avatar.graph.code_dim
@@ -116,7 +116,7 @@ class Viewer:
             else torch.zeros(dim, device=avatar.device)
         self._lock = threading.Lock()
         self._wake, self._stop = threading.Event(), threading.Event()
-        self._tabs: Dict[int, Tuple[object, Refiner]] = {}
+        self._tabs: Dict[int, Tuple[object, RenderSchedule]] = {}
         self._playing, self._next_tick, self._frame = False, 0.0, 0
 
         self.server = viser.ViserServer(host=opts.host, port=opts.port, label="Roundtable",
@@ -200,10 +200,10 @@ class Viewer:
 
     # -- tabs
     def _connected(self, client) -> None:
-        refiner = Refiner(self.opts.preview_size, self.opts.size, self.opts.settle_s)
-        refiner.changed(time.monotonic())  # its first view
+        schedule = RenderSchedule(self.opts.preview_size, self.opts.size, self.opts.settle_s)
+        schedule.changed(time.monotonic())  # its first view
         with self._lock:
-            self._tabs[client.client_id] = (client, refiner)
+            self._tabs[client.client_id] = (client, schedule)
             self.tabs_seen += 1
         client.camera.on_update(lambda _: self._changed(client.client_id))
         self._wake.set()
@@ -217,9 +217,9 @@ class Viewer:
         """A tab's camera moved (``client_id``) or the expression changed (every tab)."""
         now = time.monotonic()
         with self._lock:
-            for tab_id, (_, refiner) in self._tabs.items():
+            for tab_id, (_, schedule) in self._tabs.items():
                 if client_id is None or tab_id == client_id:
-                    refiner.changed(now)
+                    schedule.changed(now)
         self._wake.set()
 
     # -- the render thread
@@ -229,7 +229,7 @@ class Viewer:
             now = time.monotonic()
             self._advance(now)
             with self._lock:
-                jobs = [(client, refiner.next(now)) for client, refiner in self._tabs.values()]
+                jobs = [(client, schedule.next(now)) for client, schedule in self._tabs.values()]
                 code = self._code.clone()
             for client, height in jobs:
                 if height is not None:
@@ -259,7 +259,7 @@ class Viewer:
         aspect = camera.image_width / max(camera.image_height, 1)
         K, c2h, h, w = viser_camera(camera.wxyz, camera.position, camera.fov, aspect, height)
         start = time.perf_counter()
-        out = render(self.renderer, K, c2h, h, w, code)
+        out = render_tab_view(self.renderer, K, c2h, h, w, code)
         ms = 1000.0 * (time.perf_counter() - start)
         with self._lock:
             if client.client_id not in self._tabs:  # the tab closed while it rendered

@@ -35,7 +35,7 @@ class JoinTask(Task):
     def run(self, cfg, output_dir):
         from omegaconf import OmegaConf
 
-        from framework.inference.avatar import avatar_path, load_for_inference
+        from framework.inference.loading import avatar_path, load_for_inference
         from framework.inference.live import live_runner, open_source
         from framework.inference.web.provenance import load_key
 

@@ -31,7 +31,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from framework.core.errors import InputError
-from framework.kernels.warp_runtime import array, device_of, launch, warp
+from framework.kernels.warp_runtime import array, warp_device, launch, warp
 
 wp = warp()
 wp.set_module_options({"enable_backward": False})  # the backward is written by hand below
@@ -188,7 +188,7 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, sigma, rgb, t_starts, t_ends, ray_indices, n_rays: int):
-        m, device = sigma.shape[0], device_of(sigma)
+        m, device = sigma.shape[0], warp_device(sigma)
         starts = torch.zeros(n_rays, dtype=torch.int32, device=sigma.device)
         ends = torch.zeros_like(starts)
         color = sigma.new_zeros(n_rays, 3)
@@ -223,12 +223,12 @@ class _Composite(torch.autograd.Function):
                     array(t_ends), array(weights), array(trans),
                     array(grad(g_color, n_rays, 3)), array(grad(g_opacity, n_rays)),
                     array(grad(g_depth_sum, n_rays)), array(grad(g_weights, m)),
-                    array(d_sigma), array(d_rgb)], device_of(sigma))
+                    array(d_sigma), array(d_rgb)], warp_device(sigma))
         return (d_sigma if ctx.needs_input_grad[0] else None,
                 d_rgb if ctx.needs_input_grad[1] else None, None, None, None, None)
 
 
-def composite(sigma: torch.Tensor, rgb: torch.Tensor, t_starts: torch.Tensor,
+def composite_warp(sigma: torch.Tensor, rgb: torch.Tensor, t_starts: torch.Tensor,
               t_ends: torch.Tensor, ray_indices: torch.Tensor, n_rays: int,
               background: Union[torch.Tensor, float] = 0.0) -> Dict[str, torch.Tensor]:
     """Volume-render packed samples (``sigma [M]``, ``rgb [M, 3]`` over ``[t_starts, t_ends]``
@@ -248,8 +248,8 @@ def composite(sigma: torch.Tensor, rgb: torch.Tensor, t_starts: torch.Tensor,
         raise InputError("composite kernels=warp: no gradient w.r.t. t_starts/t_ends; detach "
                          "them or use kernels=torch")
     if sigma.dtype in (torch.float16, torch.bfloat16):  # as the reference: float32 inside
-        out = composite(sigma.float(), rgb.float(), t_starts.float(), t_ends.float(),
-                        ray_indices, n_rays, background)
+        out = composite_warp(sigma.float(), rgb.float(), t_starts.float(), t_ends.float(),
+                             ray_indices, n_rays, background)
         return {k: v.to(sigma.dtype) for k, v in out.items()}
     if sigma.dtype not in _DTYPES:
         raise InputError(f"composite kernels=warp: sigma must be a float tensor, got {sigma.dtype}")

@@ -12,8 +12,8 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from framework.inference.avatar import avatar_path
-from framework.inference.live import seat_cameras
+from framework.geometry.cameras import table_seats
+from framework.inference.loading import avatar_path
 from framework.training.bake import bake_checkpoint
 from framework.core.config import BakeConfig, device_of
 from framework.core.contracts import Task
@@ -36,7 +36,7 @@ class BakeTask(Task):
         opts: BakeConfig = OmegaConf.to_object(cfg.bake)
         output = self._output(cfg, output_dir)
         size = opts.prune_seat_size
-        seats = [(K, c2h, size) for K, c2h in seat_cameras(cfg.render, [], size)]
+        seats = [(K, c2h, size) for K, c2h in table_seats(cfg.render, size)]
         report = bake_checkpoint(avatar_path(cfg), output, opts,
                                  OmegaConf.to_object(cfg.inference), seats, seed=cfg.seed,
                                  device=device_of(cfg))
