@@ -168,13 +168,14 @@ def test_a_page_joins_with_its_camera_and_sends_what_the_python_sender_would(cam
     def run(coro):
         return asyncio.run_coroutine_threadsafe(coro, loop).result(60)
 
-    bob = Participant("bob", c["keys"]["bob"], "call-cam", roster)
     with serving(c["root"] / "table", page_config=config, app=relay.app(), loop=loop) as url, \
             browser(camera=c["camera"]) as context:
-        async def join():
+        async def join():  # made on the server's loop: aiortc binds to the running loop
+            bob = Participant("bob", c["keys"]["bob"], "call-cam", roster)
             async with aiohttp.ClientSession() as session:
                 await bob.join(session, url.rsplit("/", 1)[0])
-        run(join())
+            return bob
+        bob = run(join())
         page = context.new_page()
         page.goto(url + "?me=alice")
         page_until(page, "() => window.roundtable.sender", "the join button")
