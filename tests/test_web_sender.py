@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import base64
 import json
+import time
 
 import numpy as np
 import pytest
@@ -134,7 +135,8 @@ def camera_call(tmp_path_factory):
         (root / f"{name}.pem").write_bytes(key.private_bytes(
             serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
             serialization.NoEncryption()))
-    return {"root": root, "keys": keys, "avatar": avatar, "frame": frame,
+    return {"root": root, "keys": keys, "avatar": avatar, "frame": frame, "clip": clip,
+            "checkpoint": trainer.ckpt_path,
             "camera": write_y4m([frame] * 30, root / "camera.y4m"),
             "other_camera": write_y4m([other] * 30, root / "other.y4m")}
 
@@ -228,63 +230,58 @@ def test_a_page_joins_with_its_camera_and_sends_what_the_python_sender_would(cam
         assert measured[key] <= limit, (key, measured[key])
 
 
-def test_two_browsers_hold_a_call_each_drawing_the_other_from_the_codes_it_sent(camera_call):
-    """Issue 30's whole call: one server (page + relay), two Chromiums, each with a fake
-    camera on another clip, each sending its codes and drawing the other; a third page that
-    holds a key which signed no package of the table cannot send."""
-    import asyncio
-
+def test_two_browsers_hold_a_call_through_task_serve_each_drawing_the_other(camera_call):
+    """Issue 30's whole call: one ``task=serve serve.relay=true serve.web_package=<both
+    packages>`` process, two Chromiums, each with a fake camera on another clip, each sending
+    its codes and drawing the other (as the rasteriser renders the codes sent, at the camera
+    the page drew with); a page holding a key that signed no package of the table cannot send."""
     import torch
 
-    from framework.core.config import InferenceConfig, RenderConfig
-    from framework.inference.web.provenance import public_hex
-    from framework.inference.web.relay import Relay
-    from framework.inference.web.server import page_cameras, serving
-    from tests.browser import browsers, page_until
+    from framework.core.config import InferenceConfig
+    from tests.browser import ServeProcess, browsers, page_until
 
     c, size = camera_call, 32
-    roster = {name: public_hex(key) for name, key in c["keys"].items()}
-    relay = Relay("call-two", roster, log=lambda line: None)
-    cameras = page_cameras(["alice", "bob"], RenderConfig(), size)
-    config = {"call": "call-two", "roster": roster, "headMotion": False, "cameras": cameras,
-              "pose": {"fov_deg": 60.0, "intrinsics": None, "expression_ridge": 0.1}}
-    loop = asyncio.new_event_loop()
-    with serving(c["root"] / "table", page_config=config, app=relay.app(), loop=loop) as url, \
-            browsers([c["camera"], c["other_camera"]]) as contexts:
-        pages = {}
-        for name, context in zip(("alice", "bob"), contexts):
-            page = pages[name] = context.new_page()
-            page.goto(f"{url}?me={name}")
-            page_until(page, "() => window.roundtable.sender && window.roundtable.relay",
-                       f"{name}'s page in the call")
-            page.set_input_files("#key", str(c["root"] / f"{name}.pem"))
-            page.click("#camera")
-        for name, page in pages.items():
-            page_until(page, "() => window.roundtable.sender.sent >= 3 && window.roundtable"
-                             ".seats[0].renderedFrame !== null || window.roundtable.sender"
-                             ".error", f"{name} sending and drawing", timeout=300)
-            assert page.evaluate("() => window.roundtable.sender.error") is None
-        for page in pages.values():
-            page.evaluate("() => { window.roundtable.sender.stopped = true; }")
-        asyncio.run_coroutine_threadsafe(asyncio.sleep(1.5), loop).result(10)
-        drawn = {name: page.evaluate("""() => { const s = window.roundtable.seats[0];
-                     return [s.name, s.stream.last.code, s.shown(), s.stream.counts]; }""")
-                 for name, page in pages.items()}
-        # a page whose key signed no package of this table: refused at the relay, one line
-        intruder = contexts[0].new_page()
-        intruder.goto(f"{url}?me=bob")
-        page_until(intruder, "() => window.roundtable.sender", "the intruder's page")
-        intruder.set_input_files("#key", str(c["root"] / "mallory.pem"))
-        intruder.click("#camera")
-        page_until(intruder, "() => window.roundtable.sender.error", "the relay's refusal",
-                   timeout=120)
-        refused = intruder.inner_text("#sending")
-        asyncio.run_coroutine_threadsafe(relay.close(), loop).result(30)
+    served = ServeProcess([f"avatar={c['checkpoint']}", f"stream.source={c['clip']}",
+                           f"stream.size={size}", f"serve.web_package={c['root'] / 'table'}",
+                           "serve.relay=true"], c["root"] / "serve")
+    try:
+        url = served.url(timeout=600)
+        with browsers([c["camera"], c["other_camera"]]) as contexts:
+            pages = {}
+            for name, context in zip(("alice", "bob"), contexts):
+                page = pages[name] = context.new_page()
+                page.goto(f"{url}avatar?me={name}")
+                page_until(page, "() => window.roundtable.sender && window.roundtable.relay",
+                           f"{name}'s page in the call", timeout=180)
+                page.set_input_files("#key", str(c["root"] / f"{name}.pem"))
+                page.click("#camera")
+            for name, page in pages.items():
+                page_until(page, "() => window.roundtable.sender.sent >= 3 && window.roundtable"
+                                 ".seats[0].renderedFrame !== null || window.roundtable.sender"
+                                 ".error", f"{name} sending and drawing", timeout=300)
+                assert page.evaluate("() => window.roundtable.sender.error") is None
+            for page in pages.values():
+                page.evaluate("() => { window.roundtable.sender.stopped = true; }")
+            time.sleep(2.0)  # the last packets drawn
+            drawn = {name: page.evaluate("""() => { const s = window.roundtable.seats[0];
+                         return [s.name, s.stream.last.code, s.shown(), s.stream.counts,
+                                 s.lastCamera]; }""") for name, page in pages.items()}
+            # a page whose key signed no package of this table: refused at the relay
+            intruder = contexts[0].new_page()
+            intruder.goto(f"{url}avatar?me=bob")
+            page_until(intruder, "() => window.roundtable.sender", "the intruder's page")
+            intruder.set_input_files("#key", str(c["root"] / "mallory.pem"))
+            intruder.click("#camera")
+            page_until(intruder, "() => window.roundtable.sender.error", "the relay's refusal",
+                       timeout=120)
+            refused = intruder.inner_text("#sending")
+        assert served.interrupt() == 0
+    finally:
+        served.close()
     renderer = c["avatar"].renderer(InferenceConfig(kernels="warp"))
-    for viewer, (other, code, shown, counts) in drawn.items():
+    for viewer, (other, code, shown, counts, camera) in drawn.items():
         assert other != viewer and counts["forged"] == 0 and counts["accepted"] >= 3
-        cam = cameras[other]
-        K, c2h = (torch.as_tensor(cam[k], dtype=torch.float32) for k in ("K", "camToHead"))
+        K, c2h = (torch.as_tensor(camera[k], dtype=torch.float32) for k in ("K", "camToHead"))
         truth = renderer.render_view(K, c2h, size, size, renderer.prepare(
             torch.tensor(code, dtype=torch.float32)))["rgb"].clamp(0, 1).numpy()
         image = np.frombuffer(base64.b64decode(shown), np.uint8).reshape(size, size, 4)[
