@@ -152,11 +152,11 @@ def test_bake_needs_a_bakeable_field(tiny):
 
     avatar = load_avatar(tiny[0])
     graph, codes = avatar.graph, torch.zeros(1, avatar.graph.code_dim)
-    baked, _ = bake_graph(graph, codes, 8)
+    baked, _ = bake_graph(graph, codes, 8, target="baked")
     assert baked.color_head is graph.field.color_head
     with pytest.raises(ConfigError, match="geometry/colour split"):
         graph.field = baked
-        bake_graph(graph, codes, 8)
+        bake_graph(graph, codes, 8, target="baked")
     teacher = load_avatar(tiny[0]).graph.field
     teacher.density_depends_on_code = True
     with pytest.raises(ConfigError, match="density_code"):
@@ -171,9 +171,9 @@ def test_min_thickness_prunes_cells_the_field_leaves_empty(tiny):
 
     avatar = load_avatar(tiny[0])
     codes = avatar.normalise(torch.zeros(1, avatar.graph.code_dim))
-    _, every = bake_graph(avatar.graph, codes, 12, min_thickness=0.0)
-    _, some = bake_graph(avatar.graph, codes, 12, min_thickness=0.05)
-    empty, none = bake_graph(avatar.graph, codes, 12, min_thickness=1e9)
+    _, every = bake_graph(avatar.graph, codes, 12, min_thickness=0.0, target="baked")
+    _, some = bake_graph(avatar.graph, codes, 12, min_thickness=0.05, target="baked")
+    empty, none = bake_graph(avatar.graph, codes, 12, min_thickness=1e9, target="baked")
     assert every >= some and none == 0 and empty.stored_vertices == 0
     assert empty.density(torch.zeros(5, 3)).max().item() < 1e-10
 

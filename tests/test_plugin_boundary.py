@@ -18,9 +18,6 @@ ALLOWED = {
     "framework/core/config.py": "the config defaults",
     # its output is a preset: it names the options it recommends
     "framework/data/scene_analysis.py": "writes a recommended preset",
-    # builds the 'baked' field by name; issue 33 is editing this file: after that merge the
-    # bake's target field belongs in the field kind's contract and this entry goes
-    "framework/training/bake.py": "issue 33",
 }
 
 

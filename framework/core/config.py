@@ -451,6 +451,9 @@ class BakeConfig:
 
     #: file to write; null: ``<run dir>/baked.pt``.
     output: Optional[str] = None
+    #: the field the bake writes: a registered field whose ``create_from`` hook fills it
+    #: from the trained one (``baked``: the sparse grid the fused marcher and the page read).
+    field: str = "baked"
     #: bake cells along each side of the scene box.
     resolution: int = 128
     #: rings of cells added around the occupied ones (the warp moves the head a little).

@@ -334,6 +334,13 @@ class DeferredField(Field):
     def sparse_grid(self) -> Optional[SparseGrid]:
         return None
 
+    @classmethod
+    def create_from(cls, teacher: "SplitField", aabb: torch.Tensor, code_dim: int,
+                    resolution: int, vertices: torch.Tensor) -> "DeferredField":
+        """A field filled from a trained ``teacher`` at the lattice ``vertices`` of a
+        ``resolution^3`` grid over ``aabb``: what ``task=bake`` writes (``bake.field``)."""
+        raise NotImplementedError(f"{cls.__name__} cannot be baked into")
+
     @abstractmethod
     def lookup(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         ...

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from framework.core import checkpoint, registry
 from framework.core.config import BakeConfig, InferenceConfig
-from framework.core.contracts import Rays, SplitField
+from framework.core.contracts import DeferredField, Rays, SplitField
 from framework.core.errors import ConfigError, InputError
 from framework.geometry import grid
 from framework.geometry.cameras import pixel_rays
@@ -97,9 +97,10 @@ def _thick_cells(graph, cells: torch.Tensor, occupied: torch.Tensor, resolution:
 
 
 def bake_graph(graph, codes: torch.Tensor, resolution: int, dilation: int = 1,
-               min_thickness: float = 0.0) -> Tuple[object, int]:
+               min_thickness: float = 0.0, *, target: str) -> Tuple[object, int]:
     """The baked field of ``graph``'s trained field over its occupied space (built by the
-    baked plugin's ``create_from`` hook), and the number of occupied bake cells."""
+    ``target`` field plugin's ``create_from`` hook, ``bake.field``), and the number of
+    occupied bake cells."""
     if not isinstance(graph.field, SplitField):
         raise ConfigError(f"task=bake bakes a field with a geometry/colour split (e.g. nerf); "
                           f"this checkpoint's field is {type(graph.field).__name__}")
@@ -107,7 +108,10 @@ def bake_graph(graph, codes: torch.Tensor, resolution: int, dilation: int = 1,
     cells = torch.nonzero(occupied).squeeze(1)
     if min_thickness > 0:
         cells = _thick_cells(graph, cells, occupied, resolution, min_thickness)
-    baked_cls = registry.get("field", "baked").cls
+    baked_cls = registry.get("field", target).cls
+    if not issubclass(baked_cls, DeferredField):
+        raise ConfigError(f"bake.field={target}: a bake writes a deferred-shading field (a "
+                          f"grid filled from the trained one), not a {baked_cls.__name__}")
     baked = baked_cls.create_from(graph.field, graph.aabb, graph.code_dim, resolution,
                                   grid.cell_vertices(cells, resolution))
     return baked, len(cells)
@@ -217,7 +221,7 @@ def bake_checkpoint(checkpoint_path: "str | Path", output: "str | Path", opts: B
     train = replace(opts.distil, background=avatar.background.tolist())
     bank = farthest_codes(codes, train.occupancy_codes)
     graph.field, cells = bake_graph(graph, bank, opts.resolution, opts.dilation,
-                                    opts.min_thickness)
+                                    opts.min_thickness, target=opts.field)
     loss0 = loss1 = float("nan")
     if train.steps:
         field = graph.field
