@@ -41,7 +41,7 @@ def _fit(track, K):
 
 
 def test_unprojected_mediapipe_landmarks_give_the_true_relative_motion(turning_clip):
-    from framework.data.landmarks.synthetic import SyntheticLandmarks
+    from framework.data.landmarks.synthetic_landmarks import SyntheticLandmarks
 
     K = turning_clip.intrinsics
     pixels = _mediapipe_format(SyntheticLandmarks(turning_clip).track(), K)
@@ -57,7 +57,7 @@ def test_unprojected_mediapipe_landmarks_give_the_true_relative_motion(turning_c
 
 
 def test_unprojection_recovers_camera_frame_points(turning_clip):
-    from framework.data.landmarks.synthetic import SyntheticLandmarks
+    from framework.data.landmarks.synthetic_landmarks import SyntheticLandmarks
 
     K = turning_clip.intrinsics
     track = SyntheticLandmarks(turning_clip).track()

@@ -111,7 +111,7 @@ def video_source(data, estimator) -> CaptureSource:
 
 def synthetic_source(data) -> CaptureSource:
     """The synthetic head: its landmark source, GT masks, and what evaluation needs."""
-    from framework.data.landmarks.synthetic import SyntheticLandmarks
+    from framework.data.landmarks.synthetic_landmarks import SyntheticLandmarks
     from framework.data.synthetic import generate_clip
 
     clip = generate_clip(data)
