@@ -7,13 +7,16 @@ from pathlib import Path
 from framework.core.config import RoundtableConfig
 from framework.core.config_reference import (field_docs, keys, reference, stage_sections,
                                              top_level_keys)
-from framework.tasks.inspect import DATA_SCHEMAS
+from framework.core.config_reference import component_keys
+from framework.core.discovery import load_plugins
+from framework.tasks.inspect import DATA_SCHEMAS, shipped_components
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "config.md"
 
 
 def test_the_reference_is_generated_from_the_schema():
-    assert DOC.read_text() == reference(DATA_SCHEMAS), \
+    load_plugins()
+    assert DOC.read_text() == reference(DATA_SCHEMAS, shipped_components()), \
         "regenerate: python -m framework.run task=inspect task.reference=docs/config.md"
 
 
@@ -23,7 +26,10 @@ def test_every_key_is_documented():
     shared = [f.name for f in dataclasses.fields(DATA_SCHEMAS[0][1])]
     rows += keys("data", DATA_SCHEMAS[0][1], ["name"])
     rows += [row for _, cls in DATA_SCHEMAS[1:] for row in keys("data", cls, shared)]
-    assert len(rows) > 150
+    load_plugins()
+    components = [row for entry in shipped_components() for row in component_keys(entry)]
+    assert len(rows) > 150 and len(components) > 150
+    rows += components
     assert [key for key, _, _ in rows if f"| `{key}` |" not in text] == []
     assert [key for key, _, doc in rows if not doc] == []
 

@@ -70,15 +70,21 @@ def top_level_keys() -> List[Tuple[str, str, str]]:
     return keys("", RoundtableConfig, typed + slots)
 
 
-def reference(data_schemas: Sequence[Tuple[str, type]]) -> str:
-    """The whole reference: top-level keys, each stage section, then the data sources
-    (``data_schemas``: ``(option, dataclass)``, the shared base first)."""
+def component_keys(entry) -> List[Tuple[str, str, str]]:
+    """A registered component's own keys (``<kind>.<key>``, its ``name`` left out)."""
+    return keys(entry.kind, entry.config_cls, ["name"])
+
+
+def reference(data_schemas: Sequence[Tuple[str, type]], components: Sequence = ()) -> str:
+    """The whole reference: top-level keys, each stage section, the data sources
+    (``data_schemas``: ``(option, dataclass)``, the shared base first), then each registered
+    component's own keys (``components``: registry entries, e.g. the shipped plugins')."""
     lines = ["# Config reference", "",
              "Every key of the schema, its default and what it does, generated from the "
              "dataclasses' `#:` comments by `framework/core/config_reference.py` (regenerate: "
              "`python -m framework.run task=inspect task.reference=docs/config.md`). A "
-             "component's own options (`encoder.*`, `deformer.*`, ...) are its plugin's "
-             "`Config`; `python -m framework.run --help` lists them.",
+             "component's own options (`encoder.*`, `deformer.*`, ...) follow the stages, one section "
+             "per shipped plugin (its `Config`).",
              *_section("Top level", RoundtableConfig, top_level_keys())]
     for name, cls in stage_sections():
         lines += _section(f"`{name}`", cls, keys(name, cls))
@@ -87,4 +93,8 @@ def reference(data_schemas: Sequence[Tuple[str, type]]) -> str:
     lines += _section("`data` (every source)", base, keys("data", base, ["name"]))
     for name, cls in data_schemas[1:]:
         lines += _section(f"`data={name}`", cls, keys("data", cls, shared))
+    for entry in components:
+        rows = component_keys(entry)
+        if rows:
+            lines += _section(f"`{entry.kind}={entry.name}`", entry.cls, rows)
     return "\n".join(lines) + "\n"

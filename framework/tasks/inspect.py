@@ -26,6 +26,14 @@ DATA_SCHEMAS = (("shared", DataConfig), ("synthetic", SyntheticConfig),
 _SLOTS = ("encoder", "deformer", "sampler", "field", "pose")
 
 
+def shipped_components() -> list:
+    """The registry entries this package ships (not a third-party plugin's: the reference
+    documents Roundtable), by kind and name."""
+    return [e for kind in registry.KINDS for e in sorted(registry.entries(kind),
+                                                         key=lambda e: e.name)
+            if e.provider.split(".")[0] in ("framework", "plugins")]
+
+
 @register("task", "inspect")
 class InspectTask(Task):
     """Resolve each configured component against its schema; list every registered option."""
@@ -42,7 +50,7 @@ class InspectTask(Task):
 
     def run(self, cfg, output_dir):
         if self.cfg.reference:
-            write_text(Path(self.cfg.reference), reference(DATA_SCHEMAS))
+            write_text(Path(self.cfg.reference), reference(DATA_SCHEMAS, shipped_components()))
             print(f"config reference: {self.cfg.reference}")
         metrics = {}
         for kind in registry.KINDS:

@@ -46,8 +46,11 @@ class LearnedDeformerConfig(ComponentConfig):
     """Fields every learned deformer has. Encoders are registry slots; None means ``identity``
     (the YAML fills in the real defaults)."""
 
+    #: the encoder of the point (a registry slot; the YAML names it).
     pos_encoder: Any = None
+    #: the encoder of the expression code (a registry slot; the YAML names it).
     code_encoder: Any = None
+    #: hidden units per layer of the MLP.
     width: int = 128
     #: hidden layers of the MLP
     depth: int = 3

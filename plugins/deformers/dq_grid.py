@@ -55,6 +55,7 @@ class DualQuaternionGridDeformer(LearnedDeformer):
 
     @dataclass
     class Config(LearnedDeformerConfig):
+        #: hidden units per layer of the node network (one network shared by all nodes).
         width: int = 64
         depth: int = 2
         #: lattice nodes along the box's longest side (>= 2); other sides get the same spacing

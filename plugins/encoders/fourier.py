@@ -56,7 +56,9 @@ class FourierEncoder(Encoder):
 
     @dataclass
     class Config(ComponentConfig):
+        #: octaves L: sin and cos of 2^k pi x for k < L, per input axis.
         num_frequencies: int = 6
+        #: the input itself joins the features (the identity alongside the sines).
         include_input: bool = True
         #: inputs are multiplied by this before encoding (the domain stays [-1, 1]).
         input_scale: float = 1.0

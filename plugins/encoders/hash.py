@@ -72,9 +72,13 @@ class HashEncoder(Encoder):
         #: defaults are sized for a head on a CPU (a 0.3 m box, 224 px views: the finest level
         #: is ~0.6 mm); conf/encoder/hash_large.yaml has Instant-NGP's GPU sizes.
         num_levels: int = 8
+        #: features each level's table stores per entry.
         features_per_level: int = 2
+        #: log2 of each level's table entries (a finer level's cells hash into it).
         log2_table_size: int = 16
+        #: cells per side of the coarsest level.
         base_resolution: int = 16
+        #: cells per side of the finest level (levels grow geometrically between).
         max_resolution: int = 512
         #: points outside the unit cube: clamp onto it, or encode to zero.
         outside: str = "clamp"

@@ -15,6 +15,7 @@ class IdentityEncoder(Encoder):
 
     @dataclass
     class Config(ComponentConfig):
+        #: the factor the values are multiplied by (non-zero).
         scale: float = 1.0
 
         def __post_init__(self) -> None:

@@ -34,11 +34,15 @@ class OneBlobEncoder(Encoder):
 
     @dataclass
     class Config(ComponentConfig):
+        #: kernels across [low, high] per input axis (the features per axis).
         bins: int = 16
         #: kernel width as a fraction of the range; 0 means Mueller et al.'s 1 / bins.
         sigma: float = 0.0
+        #: the input range the bins cover: its lower end ...
         low: float = 0.0
+        #: ... and its upper end (> low).
         high: float = 1.0
+        #: inputs outside [low, high]: "clamp" onto the range, or "wrap" around it (periodic).
         boundary: str = "clamp"
 
         def __post_init__(self):

@@ -23,6 +23,7 @@ class SphericalHarmonicsEncoder(Encoder):
 
     @dataclass
     class Config(ComponentConfig):
+        #: bands l < degree: degree^2 features (1-4).
         degree: int = 4
 
         def __post_init__(self):

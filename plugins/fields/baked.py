@@ -45,11 +45,17 @@ class BakedField(DeferredField):
     class Config(ComponentConfig):
         #: bake cells along each side of the scene box.
         resolution: int = 128
+        #: features stored per lattice vertex (the teacher's geometry features).
         feature_dim: int = 15
+        #: hidden units of the colour head (shared with the teacher's).
         color_hidden_dim: int = 64
+        #: hidden layers of the colour head.
         color_num_layers: int = 2
+        #: the colour head takes the expression code.
         color_code: bool = True
+        #: the colour head's view-direction encoder (a registry slot).
         dir_encoder: Any = None
+        #: the colour head's code encoder (a registry slot).
         code_encoder: Any = None
         #: the teacher's density activation (applied to the blended raw density).
         density_activation: str = "trunc_exp"

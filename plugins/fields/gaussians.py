@@ -85,19 +85,27 @@ class GaussianField(SplatField):
         init_opacity: float = 0.3
         #: Adam learning rates per parameter (3DGS's, for a head-sized scene)
         lr_means: float = 2e-4
+        #: Adam's learning rate of the log-scales
         lr_scales: float = 5e-3
+        #: Adam's learning rate of the rotations (quaternions)
         lr_quats: float = 1e-3
+        #: Adam's learning rate of the opacity logits
         lr_opacity: float = 5e-2
+        #: Adam's learning rate of the base (degree-0) colour
         lr_sh: float = 2.5e-3
         #: the view-dependent SH coefficients learn this much slower than the base colour
         sh_rest_lr_ratio: float = 0.05
+        #: training steps between densifications
         densify_every: int = 100
+        #: the first step that densifies (the splats settle before)
         densify_from: int = 300
+        #: no densification from this step on (the count stays)
         densify_until: int = 6000
         #: mean screen-space gradient (NDC units, as 3DGS) above which a splat is densified
         densify_grad: float = 2e-4
         #: splats larger than this (m, largest axis) are split, smaller ones cloned
         split_scale: float = 0.004
+        #: splats fainter than this are pruned
         prune_opacity: float = 0.005
         #: prune free splats that no training pixel ever blended (after ``densify_from``):
         #: they change no training view, and from the other seats they are the floaters
@@ -108,10 +116,12 @@ class GaussianField(SplatField):
         prune_scale: float = 0.08
         #: weight of the penalty on scales above ``scale_limit`` (m)
         scale_reg: float = 1.0
+        #: the scale (m) above which ``scale_reg`` penalises
         scale_limit: float = 0.02
         #: weight of the penalty on a bound splat's distance to its triangle beyond
         #: ``binding_limit`` (m): it stays on the face it follows
         binding_reg: float = 1.0
+        #: the distance (m) from its triangle beyond which ``binding_reg`` penalises
         binding_limit: float = 0.004
 
         def __post_init__(self):

@@ -35,17 +35,25 @@ class NerfField(SplitField):
 
     @dataclass
     class Config(ComponentConfig):
+        #: hidden units of the density MLP.
         hidden_dim: int = 64
+        #: hidden layers of the density MLP.
         num_layers: int = 2
+        #: geometry features the density MLP hands the colour head (besides density).
         geo_feat_dim: int = 15
+        #: hidden units of the colour head.
         color_hidden_dim: int = 64
+        #: hidden layers of the colour head.
         color_num_layers: int = 2
+        #: raw output -> density (trunc_exp: Instant-NGP's clamped exponential).
         density_activation: str = "trunc_exp"
         #: condition the density head on the expression code (NeRFace-style, no deformer).
         density_code: bool = False
         #: condition the colour head on the expression code (wrinkles, mouth interior).
         color_code: bool = True
+        #: the colour head's view-direction encoder (a registry slot).
         dir_encoder: Any = None
+        #: the encoder of the code where a head takes it (a registry slot).
         code_encoder: Any = None
 
         def __post_init__(self):

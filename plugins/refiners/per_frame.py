@@ -70,17 +70,24 @@ class PerFrameRefiner(Refiner):
 
     @dataclass
     class Config(ComponentConfig):
+        #: correct each training frame's camera (a rotation and translation delta).
         pose: bool = True
+        #: correct each training frame's expression code (an offset).
         expression: bool = False
+        #: correct each training frame's colour (an affine A x + b).
         appearance: bool = False
         #: learning rates relative to ``train.lr``.
         pose_lr: float = 0.02
+        #: the code offsets' learning rate, relative to ``train.lr``.
         expression_lr: float = 0.1
+        #: the colour affines' learning rate, relative to ``train.lr``.
         appearance_lr: float = 0.1
         #: L2 prior weights: on the rotation (rad^2) + translation (in cm^2), on the code
         #: offset (normalised units^2), on ``A - I`` and ``b``.
         pose_prior: float = 1e-3
+        #: L2 prior weight on the code offset (normalised units^2).
         expression_prior: float = 1e-2
+        #: L2 prior weight on ``A - I`` and ``b``.
         appearance_prior: float = 1e-2
         #: corrections are used zero-mean over the clip (training); a test-time fit of one
         #: held-out frame (framework/inference/test_time_fit.py) uses them as they are.

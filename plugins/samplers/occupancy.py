@@ -64,12 +64,17 @@ class OccupancySampler(Sampler, OccupancyGrid):
         num_steps: int = 256
         #: > 0: steps grow as t * cone_angle (capped at one cell); 0: fixed steps.
         cone_angle: float = 0.0
+        #: training steps between grid updates.
         update_every: int = 16
+        #: steps during which every update re-evaluates all cells (then a fraction of them).
         warmup_steps: int = 64
+        #: each update keeps this share of a cell's previous optical thickness (EMA decay).
         decay: float = 0.95
+        #: a cell is occupied when its thickness per step exceeds min(this, the mean).
         threshold: float = 0.01
         #: after warm-up: this fraction of all cells, plus as many occupied cells, per update.
         update_fraction: float = 0.25
+        #: samples behind this transmittance are dropped (early termination).
         early_stop_eps: float = 1e-4
         #: random per-ray offset of the marching lattice in training.
         stratified: bool = True

@@ -25,6 +25,7 @@ class UniformSampler(Sampler):
 
     @dataclass
     class Config(ComponentConfig):
+        #: samples per ray, evenly spaced between its entry to and exit from the box.
         num_samples: int = 64
         #: jitter each sample inside its interval in training (always the midpoint in eval).
         stratified: bool = True
