@@ -16,8 +16,6 @@ ROOT = Path(__file__).resolve().parents[1]
 ALLOWED = {
     "framework/core/registry.py": "the registry",
     "framework/core/config.py": "the config defaults",
-    # its output is a preset: it names the options it recommends
-    "framework/data/scene_analysis.py": "writes a recommended preset",
 }
 
 

@@ -244,7 +244,8 @@ def recommend(occupancy: Dict[str, Any], motion: Dict[str, Any],
     if motion["droppable_code_dims"]:
         reasons.append(f"code dims {motion['droppable_code_dims']} move no landmark by "
                        "more than the threshold: they could be dropped")
-    region = motion.get("moving_region_aabb") if deformer == "dq_grid" else None
+    # a node lattice was recommended (it alone has a resolution): its nodes keep to the region
+    region = motion.get("moving_region_aabb") if resolution is not None else None
     hash_levels = None
     if detail and "hash_levels_recommended" in detail:
         hash_levels = tuple(detail["hash_levels_recommended"])
