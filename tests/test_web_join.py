@@ -35,6 +35,16 @@ def _canvas(page, seat: int) -> np.ndarray:
     return np.frombuffer(base64.b64decode(data), np.uint8).astype(float)
 
 
+def _changed(page, seat: int, before: np.ndarray, timeout: float = 60.0) -> np.ndarray:
+    """The seat's canvas once it differs from ``before`` (or the last one seen, at timeout)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        now = _canvas(page, seat)
+        if np.abs(now - before).mean() > 0.5 or time.monotonic() > deadline:
+            return now
+        time.sleep(0.05)
+
+
 def test_start_a_call_join_it_and_every_avatar_moves_with_its_codes(web_baked, tmp_path):  # noqa: F811
     # the packages drawn: the tiny bake made dense, its deformer moving with the code
     keys = signed_table(avatar_variants(web_baked)["deformed"], tmp_path / "table",
@@ -74,7 +84,9 @@ def test_start_a_call_join_it_and_every_avatar_moves_with_its_codes(web_baked, t
             page_until(page, f"() => window.roundtable.seats.every((s, i) => s.frames >= "
                              f"{frames}[i] + 4)", "four more codes drawn at each seat",
                        timeout=300)
-            after = [_canvas(page, s) for s in (0, 1)]
+            # each seat's canvas until it differs from before: a clip looped at a period that
+            # divides the draws between two snapshots shows the same frame again
+            after = [_changed(page, s, before[s]) for s in (0, 1)]
             state = page.evaluate("() => ({waiting: window.roundtable.waiting, "
                                   "fps: window.roundtable.fps, lastMs: window.roundtable.lastMs,"
                                   " drawn: window.roundtable.seats.map(s => s.renderedFrame),"
