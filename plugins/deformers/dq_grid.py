@@ -285,12 +285,16 @@ class _FixedPointsBlend(torch.nn.Module):
     def __init__(self, deformer: DualQuaternionGridDeformer, points: torch.Tensor):
         super().__init__()
         self.deformer = deformer
+        #: no active node: every point stays (as warp_with_state leaves it)
+        self.still = deformer.num_active_nodes == 0
         slot, weights = deformer.neighbours(points.detach())
         self.register_buffer("points", points.detach().clone())
         self.register_buffer("slot", slot.to(torch.int32))
         self.register_buffer("weights", weights.detach().clone())
 
     def forward(self, code: torch.Tensor) -> torch.Tensor:
+        if self.still:
+            return self.points
         table = self.deformer.frame_state(code)
         dq = _rows(table, self.slot.long())
         return dq_transform_points(dq_blend(dq, self.weights), self.points)

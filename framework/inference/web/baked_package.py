@@ -32,8 +32,8 @@ from framework.geometry import grid
 from framework.geometry.spherical_harmonics import MAX_DEGREE, real_sh
 from framework.geometry.warp_lattice import WarpLattice, lattice_cells
 from framework.inference.web.deformer_graph import frame_warp_graph
-from framework.inference.web.manifest import (NUMBER, TEXT, Maybe, Rule, bits, count, floats,
-                                              is_int, vector)
+from framework.inference.web.manifest import (NUMBER, TEXT, Maybe, Rule, bits, check_shapes,
+                                              count, floats, is_int, vector)
 from framework.kernels.march import MAX_LOG_DENSITY
 
 #: a baked package's arrays and their dtypes
@@ -212,15 +212,13 @@ def check_baked(manifest: Dict[str, Any], package, where: str) -> None:
     if manifest["warp"] is not None:
         wres = manifest["warp"]["res"]
         needs["warp_cells"] = [-(-wres ** 3 // 8)]
-    for name, shape in needs.items():
-        if name not in arrays or list(arrays[name].shape) != shape:
-            raise InputError(f"{where}: {name} must have shape {shape}, has "
-                             f"{list(arrays[name].shape) if name in arrays else 'no file'}")
+    check_shapes(arrays, needs, where)
     if manifest["warp"] is not None:
         w = len(grid.cell_vertices(package.cells("warp_cells", wres), wres))
         if manifest["deformer"]["points"] != w:
             raise InputError(f"{where}: the deformer moves {manifest['deformer']['points']} "
                              f"points; the warp lattice has {w} vertices")
-    if len(package.baked_vertices()) != rows - 1:
-        raise InputError(f"{where}: baked_cells stores {len(package.baked_vertices())} "
-                         f"vertices, the tables have {rows - 1} rows")
+    stored = len(package.baked_vertices())
+    if stored != rows - 1:
+        raise InputError(f"{where}: baked_cells stores {stored} vertices, the tables have "
+                         f"{rows - 1} rows")

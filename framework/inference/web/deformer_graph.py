@@ -17,7 +17,7 @@ from typing import Tuple
 import numpy as np
 import torch
 
-from framework.core.errors import ConfigError
+from framework.core.errors import ConfigError, InputError
 from framework.inference.onnx_export import export_module
 
 #: the codes a graph is checked on: zero, and normalised codes of spread 1 and 3 (the codes a
@@ -37,22 +37,27 @@ def check_codes(code_dim: int, seed: int = 0) -> torch.Tensor:
     return codes
 
 
+def _session(data: bytes):
+    """An ONNX Runtime session of the graph on one CPU thread (the page runs it on one too)."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    return ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
+
+
 def frame_warp_graph(deformer, points: torch.Tensor, code_dim: int, name: str
                      ) -> Tuple[bytes, float]:
     """The ONNX bytes of ``deformer.frame_warp(points)`` (input ``code [C]``, output ``moved
     [N, 3]``) and the largest difference from the module over :func:`check_codes`; refused
     in one line when that exceeds :data:`TOLERANCE`."""
-    import onnxruntime as ort
-
     module = deformer.frame_warp(points.detach().float()).eval()
     codes = check_codes(code_dim)
     with tempfile.TemporaryDirectory(prefix="roundtable-deformer-") as tmp:
         path = Path(tmp) / "deformer.onnx"
         export_module(module, {"code": codes[1].clone()}, ("moved",), path)
         data = path.read_bytes()
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    session = ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
+    session = _session(data)
     error = 0.0
     with torch.no_grad():
         for code in codes:
@@ -67,3 +72,23 @@ def frame_warp_graph(deformer, points: torch.Tensor, code_dim: int, name: str
                           f"its module (max {error:.3g} m over {CHECK_CODES} codes, tolerance "
                           f"{TOLERANCE:g} m); the page could not draw this deformer")
     return data, error
+
+
+def check_graph(data: bytes, code_dim: int, points: int, where: str) -> None:
+    """A package's graph, untrusted: it loads, takes ``code [code_dim]`` and maps the zero code
+    to finite ``[points, 3]`` -- what the page runs (one line naming the cause otherwise)."""
+    try:
+        session = _session(data)
+        inputs = [(i.name, i.shape) for i in session.get_inputs()]
+        if inputs != [("code", [code_dim])]:
+            raise InputError(f"{where}: the deformer graph takes {inputs}, not code "
+                             f"[{code_dim}]")
+        moved = session.run(["moved"], {"code": np.zeros(code_dim, np.float32)})[0]
+    except InputError:
+        raise
+    except Exception as err:  # ONNX Runtime's errors are many kinds; each is one line here
+        raise InputError(f"{where}: the deformer graph does not load or run: "
+                         f"{str(err).splitlines()[0][:200]}") from None
+    if list(moved.shape) != [points, 3] or not np.isfinite(moved).all():
+        raise InputError(f"{where}: the deformer graph gives {list(moved.shape)} points, the "
+                         f"manifest says [{points}, 3] (or a non-finite point)")

@@ -92,6 +92,14 @@ def check_sections(manifest: Dict[str, Any], schema: Dict[str, Any], where: str)
         check_fields(manifest[key], rule, key, where)
 
 
+def check_shapes(arrays: Dict[str, np.ndarray], needs: Dict[str, list], where: str) -> None:
+    """Each array of ``needs`` present with exactly its shape (a reader indexes by them)."""
+    for name, shape in needs.items():
+        if name not in arrays or list(arrays[name].shape) != shape:
+            raise InputError(f"{where}: {name} must have shape {shape}, has "
+                             f"{list(arrays[name].shape) if name in arrays else 'no file'}")
+
+
 def shown(value: Any) -> str:
     text = json.dumps(value) if not isinstance(value, float) or math.isfinite(value) else \
         str(value)

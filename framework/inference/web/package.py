@@ -40,6 +40,7 @@ from framework.core.io import atomic_dir, write_json
 from framework.core.jsonread import read_bytes, read_json
 from framework.geometry import grid
 from framework.inference.web import baked_package, splat_package
+from framework.inference.web.deformer_graph import check_graph
 from framework.inference.web.manifest import (FORMAT, MANIFEST, NUMBER, SIGNATURE, TEXT,
                                               VERSION, Maybe, check_sections, count, entry,
                                               floats, is_int, little_endian, one_of, shown,
@@ -217,34 +218,9 @@ def read_package(folder: "str | Path") -> WebPackage:
     package = WebPackage(manifest, arrays, folder)
     KINDS[manifest["kind"]][2](manifest, package, where)
     if manifest["deformer"] is not None:
-        _check_deformer_graph(manifest, arrays["deformer_onnx"], where)
+        check_graph(arrays["deformer_onnx"].tobytes(), manifest["avatar"]["code_dim"],
+                    manifest["deformer"]["points"], where)
     return package
-
-
-def _check_deformer_graph(manifest: Dict[str, Any], data: np.ndarray, where: str) -> None:
-    """The deformer graph loads and maps the zero code ``[C]`` to finite ``[points, 3]``: the
-    page runs exactly this."""
-    import onnxruntime as ort
-
-    code_dim, points = manifest["avatar"]["code_dim"], manifest["deformer"]["points"]
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    try:
-        session = ort.InferenceSession(data.tobytes(), options,
-                                       providers=["CPUExecutionProvider"])
-        inputs = [(i.name, i.shape) for i in session.get_inputs()]
-        if inputs != [("code", [code_dim])]:
-            raise InputError(f"{where}: the deformer graph takes {inputs}, not code "
-                             f"[{code_dim}]")
-        moved = session.run(["moved"], {"code": np.zeros(code_dim, np.float32)})[0]
-    except InputError:
-        raise
-    except Exception as err:  # ONNX Runtime's errors are many kinds; each is one line here
-        raise InputError(f"{where}: the deformer graph does not load or run: "
-                         f"{str(err).splitlines()[0][:200]}") from None
-    if list(moved.shape) != [points, 3] or not np.isfinite(moved).all():
-        raise InputError(f"{where}: the deformer graph gives {list(moved.shape)} points, the "
-                         f"manifest says [{points}, 3] (or a non-finite point)")
 
 
 def export_web(avatar, out: "str | Path", consent: Optional[Dict[str, Any]] = None,

@@ -21,7 +21,7 @@ import torch
 
 from framework.core.errors import InputError
 from framework.inference.web.deformer_graph import frame_warp_graph
-from framework.inference.web.manifest import count
+from framework.inference.web.manifest import check_shapes, count
 
 #: a splat package's arrays and their dtypes
 ARRAYS = {"splat_means": "float16", "splat_quats": "float16", "splat_scales": "float16",
@@ -80,10 +80,7 @@ def check_splats(manifest: Dict[str, Any], package, where: str) -> None:
     needs = {"splat_means": [n, 3], "splat_quats": [n, 4], "splat_scales": [n, 3],
              "splat_opacity": [n], "splat_sh": [n, s["sh_k"], 3], "splat_triangle": [n],
              "mesh_triangles": [t, 3], "mesh_base": [v, 3], "mesh_basis": [code_dim, v, 3]}
-    for name, shape in needs.items():
-        if name not in arrays or list(arrays[name].shape) != shape:
-            raise InputError(f"{where}: {name} must have shape {shape}, has "
-                             f"{list(arrays[name].shape) if name in arrays else 'no file'}")
+    check_shapes(arrays, needs, where)
     triangle = arrays["splat_triangle"]
     if n and (int(triangle.min()) < -1 or int(triangle.max()) >= t):
         raise InputError(f"{where}: splat_triangle names a triangle outside the mesh's {t}")

@@ -10,7 +10,7 @@
 
 const query = new URL(import.meta.url).search;
 const {cellBit, cellVertices} = await import("./package.js" + query);
-const {compileProgram, context, invert3, readRows} = await import("./webgl.js" + query);
+const {FULL_SCREEN_VS, compileProgram, context, invert3, readRows} = await import("./webgl.js" + query);
 
 const TEX_W = 2048;  // width of the 2-D row textures (a table row r is texel r, row-major)
 
@@ -198,9 +198,6 @@ void main() {
 }`;
 }
 
-const VERTEX = `#version 300 es
-void main() { gl_Position = vec4(gl_VertexID == 1 ? 3.0 : -1.0, gl_VertexID == 2 ? 3.0 : -1.0, 0.0, 1.0); }`;
-
 // ------------------------------------------------------------------ the renderer
 
 export class WebAvatar {
@@ -209,7 +206,7 @@ export class WebAvatar {
     const gl = this.gl = context(canvas);
     this.pkg = pkg; this.canvas = canvas; this.warp = warp;
     const m = pkg.manifest, a = {...pkg.arrays, ...bakedTables(pkg)};
-    this.program = compileProgram(gl, VERTEX, fragmentSource(m));
+    this.program = compileProgram(gl, FULL_SCREEN_VS, fragmentSource(m));
     gl.useProgram(this.program);
     const occ = m.occupancy, baked = m.baked;
     this.units = 0;

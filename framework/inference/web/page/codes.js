@@ -3,15 +3,15 @@
 // package, then every packet's tag, drop replayed and late packets, hold the newest code.
 "use strict";
 
-const HEAD = 40;  // "R", version, slot, C (4), frame u32 (4), time f64 (8), pose 6 x f32 (24)
-const TAG = 16;
+export const HEAD = 40;  // "R", version, slot, C (4), frame u32 (4), time f64 (8), pose 6 x f32 (24)
+export const TAG = 16;
 
 function hexBytes(hex) { return Uint8Array.from(hex.match(/../g) || [], h => parseInt(h, 16)); }
 
 // A sender's slot follows from its name: its index in the sorted roster (relay.slot_of)
 export function slotOf(roster, name) { return Object.keys(roster).sort().indexOf(name); }
 
-function canonicalGrant(call, participant, keyDigest) {  // packets.grant_message, sorted keys
+export function canonicalGrant(call, participant, keyDigest) {  // packets.grant_message, sorted keys
   return JSON.stringify({call, mac_key_sha256: keyDigest, participant});
 }
 
@@ -86,6 +86,15 @@ export function unbundle(buffer) {
   return out;
 }
 
+// The offer of pc, set, once it carries every ICE candidate (the relay takes no trickle ICE)
+export async function gatheredOffer(pc) {
+  await pc.setLocalDescription(await pc.createOffer());
+  await new Promise(resolve => {
+    if (pc.iceGatheringState === "complete") return resolve();
+    pc.onicegatheringstatechange = () => pc.iceGatheringState === "complete" && resolve();
+  });
+}
+
 // Join the relay as a listener (relay.py: a page holds no owner's key, so it takes no name
 // and sends nothing); onHello(hello), onPacket(ArrayBuffer) and onRefuse(reason) hear the
 // channel
@@ -97,11 +106,7 @@ export async function joinRelay(onHello, onPacket, onRefuse, query) {
     if (typeof event.data === "string") return onHello(JSON.parse(event.data));
     try { unbundle(event.data).forEach(onPacket); } catch (err) { onRefuse(err.message); }
   };
-  await pc.setLocalDescription(await pc.createOffer());
-  await new Promise(resolve => {  // no trickle ICE: the offer carries every candidate
-    if (pc.iceGatheringState === "complete") return resolve();
-    pc.onicegatheringstatechange = () => pc.iceGatheringState === "complete" && resolve();
-  });
+  await gatheredOffer(pc);
   const reply = await fetch("join" + query, {method: "POST", headers: {"Content-Type": "application/json"},
                                      body: JSON.stringify({sdp: pc.localDescription.sdp})});
   if (!reply.ok) throw new Error("the relay refused to join: " + (await reply.text()).trim());

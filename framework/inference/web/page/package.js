@@ -7,7 +7,7 @@
 const VERSION = 2;
 const KINDS = ["baked", "splats"];
 
-function hex(buffer) {
+export function hex(buffer) {  // bytes -> lowercase hex
   return Array.from(new Uint8Array(buffer), b => b.toString(16).padStart(2, "0")).join("");
 }
 

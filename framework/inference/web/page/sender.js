@@ -12,11 +12,11 @@
 
 const query = new URL(import.meta.url).search;
 const {landmarkPose, axisAngle} = await import("./pose.js" + query);
+const {hex} = await import("./package.js" + query);
+const {HEAD, TAG, canonicalGrant, gatheredOffer} = await import("./codes.js" + query);
 
-const MAGIC = 82, VERSION = 1, HEAD = 40, TAG = 16;
+const MAGIC = 82, VERSION = 1;
 const enc = new TextEncoder();
-
-function hex(bytes) { return Array.from(bytes, b => b.toString(16).padStart(2, "0")).join(""); }
 
 function floatToHalf(value) {  // number -> IEEE binary16 bits, round to nearest even
   const f32 = new Float32Array([value]), u = new Uint32Array(f32.buffer)[0];
@@ -106,16 +106,11 @@ export class Sender {
     const callKey = crypto.getRandomValues(new Uint8Array(32));
     this.mac = await crypto.subtle.importKey("raw", callKey, {name: "HMAC", hash: "SHA-256"}, false, ["sign"]);
     const digest = hex(new Uint8Array(await crypto.subtle.digest("SHA-256", callKey)));
-    const grant = await sign(enc.encode(JSON.stringify({call: this.call, mac_key_sha256: digest,
-                                                        participant: this.name})));
+    const grant = await sign(enc.encode(canonicalGrant(this.call, this.name, digest)));
     const pc = this.pc = new RTCPeerConnection();
     const channel = this.channel = pc.createDataChannel("codes");
     const opened = new Promise(resolve => { channel.onopen = resolve; });
-    await pc.setLocalDescription(await pc.createOffer());
-    await new Promise(resolve => {  // no trickle ICE: the offer carries every candidate
-      if (pc.iceGatheringState === "complete") return resolve();
-      pc.onicegatheringstatechange = () => pc.iceGatheringState === "complete" && resolve();
-    });
+    await gatheredOffer(pc);
     const {nonce} = await post("join/challenge", {participant: this.name});
     const proof = await sign(enc.encode(JSON.stringify({call: this.call, join_nonce: nonce,
                                                         participant: this.name})));

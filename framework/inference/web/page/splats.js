@@ -17,7 +17,7 @@
 
 const query = new URL(import.meta.url).search;
 const {halfToFloat} = await import("./package.js" + query);
-const {compileProgram, context, readRows} = await import("./webgl.js" + query);
+const {FULL_SCREEN_VS, compileProgram, context, readRows} = await import("./webgl.js" + query);
 
 // framework/kernels/splatting_reference.py's constants
 const LOW_PASS = 0.3, ALPHA_MIN = 1 / 255, ALPHA_MAX = 0.99, NEAR = 0.01;
@@ -60,8 +60,6 @@ void main() {
   color = vec4(rgb * alpha, alpha);  // premultiplied, blended under what is in front
 }`;
 
-const FULL_VS = `#version 300 es
-void main() { gl_Position = vec4(gl_VertexID == 1 ? 3.0 : -1.0, gl_VertexID == 2 ? 3.0 : -1.0, 0.0, 1.0); }`;
 const BACKGROUND_FS = `#version 300 es
 precision highp float; uniform vec3 background; out vec4 color;
 void main() { color = vec4(background, 1.0); }`;
@@ -140,8 +138,8 @@ export class SplatAvatar {
     this.floatTarget = gl.getExtension("EXT_color_buffer_float") !== null;
     this.blendFloat32 = this.floatTarget && gl.getExtension("EXT_float_blend") !== null;
     this.splatProgram = compileProgram(gl, SPLAT_VS, SPLAT_FS);
-    this.backgroundProgram = compileProgram(gl, FULL_VS, BACKGROUND_FS);
-    this.copyProgram = compileProgram(gl, FULL_VS, COPY_FS);
+    this.backgroundProgram = compileProgram(gl, FULL_SCREEN_VS, BACKGROUND_FS);
+    this.copyProgram = compileProgram(gl, FULL_SCREEN_VS, COPY_FS);
     this.instances = gl.createBuffer();
     this.vao = gl.createVertexArray();
     gl.bindVertexArray(this.vao);

@@ -2,6 +2,10 @@
 // its pixels, a program compiled or refused in one line, the pixels read back top row first.
 "use strict";
 
+// one triangle over the whole viewport (the marcher's rays, the splat renderer's passes)
+export const FULL_SCREEN_VS = `#version 300 es
+void main() { gl_Position = vec4(gl_VertexID == 1 ? 3.0 : -1.0, gl_VertexID == 2 ? 3.0 : -1.0, 0.0, 1.0); }`;
+
 export function context(canvas) {
   const gl = canvas.getContext("webgl2", {antialias: false, preserveDrawingBuffer: true});
   if (!gl) throw new Error("this browser has no WebGL2: use the server's video path");
